@@ -1,0 +1,83 @@
+"""The command: ``python -m cortexwarp [SCENE] [--device D] [--out DIR] [-o KEY=VALUE ...] [--quiet]``.
+
+Exit status: 0 the run completed, 2 bad input (scene, mesh, device, run folder),
+3 numerical failure (NaN or infinity; the frames before it are kept), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+from .errors import CortexwarpError
+
+__all__ = ["main"]
+
+EXIT_INTERRUPTED = 130
+
+
+def _parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="cortexwarp",
+        description="Simulate the folding of a growing cortical surface and write a run folder "
+        "(frames.h5, measures.csv, series.pvd, final.ply, run.json).",
+        epilog="exit status: 0 done, 2 bad input, 3 numerical failure (NaN or inf), 130 interrupted",
+    )
+    parser.add_argument("scene", nargs="?", metavar="SCENE", help="scene file (TOML); without it the built-in default scene runs")
+    parser.add_argument("--device", metavar="DEVICE", help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
+    parser.add_argument("--out", metavar="DIR", help="run folder (default: output.dir of the scene, else runs/<scene name>)")
+    parser.add_argument(
+        "-o",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scene key, e.g. -o model.growth_rate=0.004 (repeatable; VALUE is read as TOML)",
+    )
+    parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
+    parser.add_argument("--version", action="version", version=f"cortexwarp {__version__}")
+    return parser
+
+
+def _error(message: str) -> None:
+    for line in str(message).splitlines() or [""]:
+        print(f"cortexwarp: error: {line}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command with ``argv`` (default: ``sys.argv[1:]``); return the exit status."""
+    args = _parser().parse_args(argv)
+    # Ctrl-C (SIGINT) ends the run cleanly even where the parent started us with SIGINT ignored.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    out = None
+    try:
+        from .scene import Scene, load_scene
+
+        if args.scene is not None:
+            scene = load_scene(args.scene, overrides=args.overrides)
+        elif args.overrides:
+            scene = Scene().with_overrides(args.overrides)
+        else:
+            scene = Scene()
+
+        import warp as wp
+
+        wp.config.log_level = wp.LOG_WARNING  # before Warp initialises: no start-up chatter
+
+        from .runner import resolve_out, run
+        from .simulation import resolve_device
+
+        device = resolve_device(args.device) if args.device is not None else None
+        out = resolve_out(scene, args.out)
+        run(scene, out=out, device=device, quiet=args.quiet)
+    except CortexwarpError as e:  # NumericalError included: exit status 3
+        _error(str(e))
+        return e.exit_code
+    except KeyboardInterrupt:
+        where = f"; every finished frame is in {out}" if out is not None else ""
+        print(f"cortexwarp: interrupted{where}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0

@@ -1,0 +1,47 @@
+"""Errors a user can cause, each rendered as one clear line by the command."""
+
+from __future__ import annotations
+
+__all__ = ["CortexwarpError", "MeshError", "SceneError", "NumericalError"]
+
+
+class CortexwarpError(Exception):
+    """Base of every error caused by user input or by the run itself.
+
+    The command prints ``str(error)`` and exits with :attr:`exit_code`,
+    never a traceback.
+    """
+
+    exit_code = 2
+
+
+class MeshError(CortexwarpError):
+    """A surface that cannot be simulated: the message names the file and the defect."""
+
+
+class SceneError(CortexwarpError):
+    """One or more problems in a scene; :attr:`problems` lists every one.
+
+    Each problem is a one-line string ``"<file>: <key>: <what is wrong and what is valid>"``.
+    """
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+class NumericalError(CortexwarpError):
+    """The state became NaN or infinite.
+
+    Attributes:
+        step: index of the first step whose result is not finite (1-based:
+            the state after ``step`` steps is bad, the one after ``step - 1`` is good).
+        frame: output frame the failing step belongs to (``None`` outside a run).
+    """
+
+    exit_code = 3
+
+    def __init__(self, message: str, *, step: int, frame: int | None = None):
+        self.step = step
+        self.frame = frame
+        super().__init__(message)

@@ -1,0 +1,125 @@
+"""Surface measures of the spec: total area, mean |K|, mean |H|, gyrification index.
+
+Per-vertex area, K and H are computed on the device
+(:func:`cortexwarp.kernels.measures.vertex_curvature`); the area-weighted sums
+are taken in float64 on the host, in a fixed order, and the convex hull
+(for the gyrification index) by Qhull through SciPy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .kernels.measures import vertex_curvature
+
+__all__ = ["MEASURE_NAMES", "measures"]
+
+MEASURE_NAMES = (
+    "area",
+    "mean_abs_gaussian_curvature",
+    "mean_abs_mean_curvature",
+    "gyrification_index",
+)
+"""The per-frame scalar measures: total area [mm^2], area-weighted mean |K| [1/mm^2],
+area-weighted mean |H| [1/mm], area / convex-hull area [1]."""
+
+
+def convex_hull_area(points: np.ndarray) -> float:
+    """Surface area of the convex hull of (N, 3) points [mm^2]; NaN if the points span no volume."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return float(ConvexHull(points).area)
+    except (QhullError, ValueError):
+        return float("nan")
+
+
+def summarize(
+    positions: np.ndarray,
+    vertex_area: np.ndarray,
+    gaussian_curvature: np.ndarray,
+    mean_curvature: np.ndarray,
+    *,
+    per_vertex: bool,
+) -> dict:
+    """The measure dictionary from per-vertex quantities (boundary vertices carry NaN curvature)."""
+    area = vertex_area.astype(np.float64)
+    interior = np.isfinite(gaussian_curvature) & np.isfinite(mean_curvature)
+    weight = area[interior]
+    total = float(area.sum())
+    result = {
+        "area": total,
+        "mean_abs_gaussian_curvature": float(np.abs(gaussian_curvature[interior].astype(np.float64)) @ weight / weight.sum()),
+        "mean_abs_mean_curvature": float(np.abs(mean_curvature[interior].astype(np.float64)) @ weight / weight.sum()),
+        "gyrification_index": total / convex_hull_area(positions),
+    }
+    if per_vertex:
+        result["gaussian_curvature"] = gaussian_curvature
+        result["mean_curvature"] = mean_curvature
+        result["vertex_area"] = vertex_area
+    return result
+
+
+class MeasureEvaluator:
+    """Evaluates the measures of a :class:`~cortexwarp.model.Model` at given device positions."""
+
+    def __init__(self, model):
+        self.model = model
+        n, d = model.num_vertices, model.device
+        self._area = wp.empty(n, dtype=wp.float32, device=d)
+        self._k = wp.empty(n, dtype=wp.float32, device=d)
+        self._h = wp.empty(n, dtype=wp.float32, device=d)
+
+    def __call__(self, x: wp.array, *, per_vertex: bool = False) -> dict:
+        m = self.model
+        wp.launch(
+            vertex_curvature,
+            dim=m.num_vertices,
+            inputs=[m.faces, m.vertex_triangle_start, m.vertex_triangles, m.boundary_vertex, x],
+            outputs=[self._area, self._k, self._h],
+            device=m.device,
+        )
+        return summarize(
+            x.numpy().astype(np.float64),
+            self._area.numpy(),
+            self._k.numpy(),
+            self._h.numpy(),
+            per_vertex=per_vertex,
+        )
+
+
+def measures(vertices, faces=None, *, device: str | None = "cpu", per_vertex: bool = False) -> dict:
+    """The measures of any triangle mesh, without a simulation.
+
+    Args:
+        vertices: (V, 3) positions [mm], or a :class:`~cortexwarp.TriangleMesh` (then no faces).
+        faces: (T, 3) vertex indices, consistently oriented.
+        device: Warp device to compute on ("cpu", "cuda", "cuda:N"; None: CUDA if present).
+        per_vertex: also return "gaussian_curvature" and "mean_curvature" (V,) float32
+            (NaN on boundary vertices) and "vertex_area" (V,) float32.
+
+    Returns:
+        A dict with the keys of :data:`MEASURE_NAMES` (floats), plus the per-vertex arrays on request.
+    """
+    from .mesh import TriangleMesh
+    from .model import Model
+    from .simulation import resolve_device
+
+    mesh = vertices if isinstance(vertices, TriangleMesh) else TriangleMesh(vertices, faces)
+    device = resolve_device(device)
+    model = Model(
+        mesh.vertices,
+        mesh.topology,
+        elastic_stiffness=0.0,
+        elastic_relaxation_time=float("inf"),
+        bending_stiffness=0.0,
+        bending_relaxation_time=float("inf"),
+        growth_rate=0.0,
+        carrying_capacity=1.0,
+        density=1.0,
+        damping=0.0,
+        device=device,
+    )
+    x = wp.array(model.initial_vertices, dtype=wp.vec3, device=device)
+    return MeasureEvaluator(model)(x, per_vertex=per_vertex)

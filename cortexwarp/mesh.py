@@ -1,0 +1,574 @@
+"""Triangle surfaces: reading them from files and validating them for simulation.
+
+A :class:`TriangleMesh` is checked once, when it is made, and is then
+immutable (its arrays are read-only), so its :attr:`TriangleMesh.topology`
+always matches its faces. Every defect that would make the model
+ill-defined raises :class:`~cortexwarp.errors.MeshError` with a one-line
+message that starts with the mesh name (the file path); the two harmless
+ones are repaired and recorded in :attr:`TriangleMesh.notes`:
+
+- vertices that no triangle uses are dropped (faces renumbered);
+- a closed surface with inward normals (negative signed volume) gets the
+  winding of every triangle reversed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import MeshError
+from .topology import Topology, build_topology
+
+__all__ = ["TriangleMesh"]
+
+logger = logging.getLogger("cortexwarp")
+
+# A triangle is degenerate when its area is at most this fraction of the
+# squared bounding-box diagonal.
+_DEGENERATE_RTOL = 1e-12
+
+_FREESURFER_SUFFIXES = (".pial", ".white", ".smoothwm", ".orig", ".sphere", ".inflated")
+_SUPPORTED = (
+    ".ply, .obj, .off, .stl, .vtk, .vtu, .gii (GIfTI) and FreeSurfer surfaces "
+    "(lh.pial, rh.white, *.pial, *.white, *.smoothwm, *.orig, *.sphere, *.inflated)"
+)
+_ONLY_TRIANGLES = "only triangle meshes are supported (triangulate the surface first)"
+_NIBABEL_MISSING = "reading GIfTI/FreeSurfer surfaces needs nibabel: pip install 'cortexwarp[nifti]'"
+
+
+class TriangleMesh:
+    """A validated, consistently oriented manifold triangle surface.
+
+    ``V`` is the number of vertices, ``T`` of triangles. Lengths are in the
+    unit of the source (the built-in phantom uses millimetres).
+
+    Attributes:
+        vertices: (V, 3) float64, read-only: vertex positions.
+        faces: (T, 3) int32, read-only: vertex indices of each triangle,
+            counter-clockwise seen from outside on a closed surface.
+        name: the file the surface was read from, or ``"<arrays>"``.
+        notes: one sentence per repair made while validating (dropped
+            unreferenced vertices, flipped inward normals); empty if none.
+        topology: edges, flaps and incidence lists of :attr:`faces`.
+    """
+
+    def __init__(self, vertices, faces, *, name: str = "<arrays>"):
+        """Validate ``vertices`` (V, 3) and ``faces`` (T, 3) and repair what is harmless.
+
+        The inputs are copied, never modified. Raises :class:`MeshError` whose
+        message starts with ``name``.
+        """
+        self.name = str(name)
+        self.notes: list[str] = []
+        v, f, used = _checked_arrays(vertices, faces, self.name)
+        v, f, dropped = self._drop_unreferenced(v, f, used)
+        diagonal = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+        _check_degenerate(v, f, diagonal, self.name)
+        _check_duplicates(f, self.name)
+        topology = _topology(f, len(v), self.name, dropped)
+        if topology.is_closed:
+            volume = _signed_volume(v, f)
+            if volume < 0:
+                f = f[:, [0, 2, 1]]
+                topology = _topology(f, len(v), self.name, dropped)
+                self._note(
+                    f"flipped inward-facing normals: the closed surface had signed volume "
+                    f"{volume:.6g} < 0; reversed the winding of all {len(f)} triangles",
+                    logging.WARNING,
+                )
+        self.topology: Topology = topology
+        self.vertices = v
+        self.faces = topology.faces  # (T, 3) int32, shared with the topology
+        self.vertices.flags.writeable = False
+        self.faces.flags.writeable = False
+        self._diagonal = diagonal
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike, *, scale: float = 1.0) -> TriangleMesh:
+        """Read and validate a triangle surface.
+
+        Formats, chosen by file name: PLY, OBJ, OFF, STL (identical vertex
+        copies merged exactly), VTK and VTU (triangle cells), and with the
+        ``nifti`` extra GIfTI ``.gii`` and FreeSurfer surfaces (``lh.pial``,
+        ``rh.white``, ``*.pial``, ``*.white``, ``*.smoothwm``, ``*.orig``,
+        ``*.sphere``, ``*.inflated``). Only triangles are accepted: a file
+        with quads or other polygons is an error.
+
+        Args:
+            path: the surface file; it becomes :attr:`name`.
+            scale: positive factor multiplying every coordinate (for example
+                0.001 to turn micrometres into millimetres).
+        """
+        name = os.fspath(path)
+        name = name if isinstance(name, str) else os.fsdecode(name)
+        path = Path(name)
+        if isinstance(scale, bool) or not isinstance(scale, (int, float, np.integer, np.floating)) or not (
+            math.isfinite(scale) and scale > 0
+        ):
+            raise MeshError(f"{name}: scale must be a positive finite number, got {scale!r}")
+        if not path.exists():
+            raise MeshError(f"{name}: no such file")
+        if not path.is_file():
+            raise MeshError(f"{name}: not a file")
+        reader, label = _reader_for(path, name)
+        try:
+            vertices, faces = reader(path, name)
+        except MeshError:
+            raise
+        except Exception as exc:  # any failure of a reader means the file is unreadable
+            raise MeshError(f"{name}: cannot read as {label}: {_one_line(exc)}") from exc
+        vertices = np.asarray(vertices, dtype=np.float64)
+        if scale != 1:
+            vertices = vertices * float(scale)
+        return cls(vertices, faces, name=name)
+
+    @property
+    def num_vertices(self) -> int:
+        """V, the number of vertices."""
+        return len(self.vertices)
+
+    @property
+    def num_triangles(self) -> int:
+        """T, the number of triangles."""
+        return len(self.faces)
+
+    @property
+    def is_closed(self) -> bool:
+        """Every edge lies in exactly two triangles."""
+        return self.topology.is_closed
+
+    @property
+    def bounding_box_diagonal(self) -> float:
+        """Length of the diagonal of the axis-aligned bounding box, in mesh length units."""
+        return self._diagonal
+
+    def __repr__(self) -> str:
+        return f"TriangleMesh({self.name!r}, {self.num_vertices} vertices, {self.num_triangles} triangles)"
+
+    def _note(self, note: str, level: int) -> None:
+        self.notes.append(note)
+        logger.log(level, "%s: %s", self.name, note)
+
+    def _drop_unreferenced(
+        self, v: np.ndarray, f: np.ndarray, used: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        dropped = len(v) - int(np.count_nonzero(used))
+        if dropped == 0:
+            return v, f, 0
+        first = ", ".join(str(i) for i in np.flatnonzero(~used)[:5])
+        remap = np.cumsum(used) - 1
+        self._note(
+            f"dropped {dropped} unreferenced vertices (first: {first}{', ...' if dropped > 5 else ''}); "
+            f"faces renumbered",
+            logging.INFO,
+        )
+        return np.ascontiguousarray(v[used]), remap[f], dropped
+
+
+def _one_line(exc: Exception) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _fmt(indices) -> str:
+    return "[" + ", ".join(str(int(i)) for i in indices) + "]"
+
+
+def _checked_arrays(vertices, faces, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Shapes, types, emptiness, index range, repeated and non-finite vertices.
+
+    Returns float64 vertices, int64 faces and the (V,) mask of vertices some face uses.
+    """
+    try:
+        v = np.array(vertices, order="C")
+    except (ValueError, TypeError) as exc:
+        raise MeshError(f"{name}: vertices must be a (V, 3) array of coordinates: {_one_line(exc)}") from None
+    try:
+        f = np.asarray(faces)
+    except (ValueError, TypeError) as exc:
+        raise MeshError(f"{name}: faces must be a (T, 3) array of vertex indices: {_one_line(exc)}") from None
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise MeshError(f"{name}: vertices must be a (V, 3) array of coordinates, got shape {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        hint = "; only triangle meshes are supported" if f.ndim == 2 and f.shape[1] > 3 else ""
+        raise MeshError(f"{name}: faces must be a (T, 3) array of vertex indices, got shape {f.shape}{hint}")
+    if len(v) == 0:
+        raise MeshError(f"{name}: the mesh has no vertices; a surface needs at least one triangle")
+    if len(f) == 0:
+        raise MeshError(
+            f"{name}: the mesh has {len(v)} vertices but no triangles; a surface needs at least one triangle"
+        )
+    if v.dtype.kind not in "iuf":
+        raise MeshError(f"{name}: vertices must be real numbers, got dtype {v.dtype}")
+    if f.dtype.kind not in "iu":
+        raise MeshError(f"{name}: faces must be integer vertex indices, got dtype {f.dtype}")
+    if len(v) > np.iinfo(np.int32).max:
+        raise MeshError(f"{name}: {len(v)} vertices is more than the {np.iinfo(np.int32).max} supported")
+    v = v.astype(np.float64, copy=False)
+    f = f.astype(np.int64)
+
+    bad = np.flatnonzero(np.any((f < 0) | (f >= len(v)), axis=1))
+    if len(bad):
+        t = bad[0]
+        raise MeshError(
+            f"{name}: {len(bad)} face(s) use vertex indices out of range: first face {t} = {_fmt(f[t])}; "
+            f"valid indices are 0..{len(v) - 1}"
+        )
+    bad = np.flatnonzero((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0]))
+    if len(bad):
+        t = bad[0]
+        raise MeshError(
+            f"{name}: {len(bad)} face(s) repeat a vertex: first face {t} = {_fmt(f[t])}; "
+            f"a triangle needs three distinct vertices"
+        )
+    used = np.zeros(len(v), dtype=bool)
+    used[f.reshape(-1)] = True
+    bad = np.flatnonzero(used & ~np.all(np.isfinite(v), axis=1))
+    if len(bad):
+        i = bad[0]
+        raise MeshError(
+            f"{name}: {len(bad)} vertices have NaN or infinite coordinates: first vertex {i} = "
+            f"{v[i].tolist()}; coordinates must be finite"
+        )
+    return v, f, used
+
+
+def _check_degenerate(v: np.ndarray, f: np.ndarray, diagonal: float, name: str) -> None:
+    p0 = v[f[:, 0]]
+    doubled_area = np.linalg.norm(np.cross(v[f[:, 1]] - p0, v[f[:, 2]] - p0), axis=1)
+    tolerance = _DEGENERATE_RTOL * diagonal**2
+    bad = np.flatnonzero(0.5 * doubled_area <= tolerance)
+    if len(bad):
+        t = bad[0]
+        raise MeshError(
+            f"{name}: {len(bad)} degenerate (zero-area) triangle(s): first face {t} = {_fmt(f[t])} has area "
+            f"{0.5 * doubled_area[t]:.3g}; areas must exceed {tolerance:.3g} "
+            f"({_DEGENERATE_RTOL:g} x the squared bounding-box diagonal)"
+        )
+
+
+def _check_duplicates(f: np.ndarray, name: str) -> None:
+    s = np.sort(f, axis=1)
+    order = np.lexsort((s[:, 2], s[:, 1], s[:, 0]))
+    s = s[order]
+    same = np.all(s[1:] == s[:-1], axis=1)
+    if not np.any(same):
+        return
+    later = np.maximum(order[1:], order[:-1])
+    k = np.flatnonzero(same)[np.argmin(later[same])]
+    a, b = sorted((int(order[k]), int(order[k + 1])))
+    # Two triangles on the same vertices have the same orientation iff their
+    # vertex orders have the same permutation parity.
+    fa, fb = f[a], f[b]
+    count = int(np.count_nonzero(same))
+    if _parity(fa) == _parity(fb):
+        what = f"duplicate triangles: faces {a} = {_fmt(fa)} and {b} = {_fmt(fb)} are the same triangle"
+    else:
+        what = (
+            f"flap with p == q: faces {a} = {_fmt(fa)} and {b} = {_fmt(fb)} are folded onto each other "
+            f"(same vertices, opposite orientation)"
+        )
+    raise MeshError(
+        f"{name}: {what}; {count} triangle(s) repeat another's vertices (each triangle must appear once)"
+    )
+
+
+def _parity(face: np.ndarray) -> int:
+    """0 for an even permutation of the sorted vertices (same winding), 1 for an odd one."""
+    a, b, c = (int(x) for x in face)
+    return ((a > b) + (a > c) + (b > c)) % 2
+
+
+def _topology(f: np.ndarray, num_vertices: int, name: str, dropped: int) -> Topology:
+    try:
+        return build_topology(f, num_vertices)
+    except MeshError as exc:
+        where = f" (vertex indices after dropping {dropped} unreferenced vertices)" if dropped else ""
+        raise MeshError(f"{name}: {exc}{where}") from None
+
+
+def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
+    """Volume enclosed by a closed surface, positive for outward normals."""
+    p = v - v.mean(axis=0)
+    return float(np.einsum("ij,ij->", p[f[:, 0]], np.cross(p[f[:, 1]], p[f[:, 2]]))) / 6.0
+
+
+# --- readers: each returns (vertices (V, 3), faces (T, 3)) as found in the file ---
+
+
+def _reader_for(path: Path, name: str):
+    suffix = path.suffix.lower()
+    readers = {
+        ".ply": (_read_ply, "PLY"),
+        ".obj": (_read_obj, "OBJ"),
+        ".off": (_read_off, "OFF"),
+        ".stl": (_read_stl, "STL"),
+        ".vtk": (_read_vtk, "VTK"),
+        ".vtu": (_read_vtk, "VTU"),
+        ".gii": (_read_gifti, "GIfTI"),
+    }
+    if suffix in readers:
+        return readers[suffix]
+    if suffix in _FREESURFER_SUFFIXES or path.name.startswith(("lh.", "rh.")):
+        return _read_freesurfer, "a FreeSurfer surface"
+    found = path.suffix or "(no extension)"
+    raise MeshError(f"{name}: unknown surface format {found!r}; supported: {_SUPPORTED}")
+
+
+def _polygon_error(name: str, where: str, count: int) -> MeshError:
+    return MeshError(f"{name}: {where} has {count} vertices; {_ONLY_TRIANGLES}")
+
+
+def _read_ply(path: Path, name: str):
+    from trimesh.exchange.ply import load_ply
+
+    declared = 0
+    with open(path, "rb") as stream:
+        for raw in stream:
+            words = raw.split()
+            if words[:2] == [b"element", b"face"] and len(words) == 3:
+                declared = int(words[2])
+            if words[:1] == [b"end_header"]:
+                break
+        stream.seek(0)
+        loaded = load_ply(stream, fix_texture=False, skip_materials=True)
+    vertices = loaded.get("vertices")
+    faces = loaded.get("faces")
+    vertices = np.zeros((0, 3)) if vertices is None else vertices
+    faces = np.zeros((0, 3), dtype=np.int64) if faces is None else np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) != declared:
+        raise MeshError(f"{name}: quads or polygons among its {declared} faces; {_ONLY_TRIANGLES}")
+    return vertices, faces
+
+
+def _read_stl(path: Path, name: str):
+    import trimesh
+
+    loaded = trimesh.load_mesh(path, file_type="stl", process=False)
+    corners = np.asarray(loaded.vertices, dtype=np.float64)[np.asarray(loaded.faces)].reshape(-1, 3)
+    # STL stores every triangle with its own vertex copies: merge bit-identical
+    # positions (+ 0.0 makes -0.0 and 0.0 one value), numbered by first appearance.
+    corners = corners + 0.0
+    order = np.lexsort((corners[:, 2], corners[:, 1], corners[:, 0]))
+    sorted_corners = corners[order]
+    starts = np.ones(len(corners), dtype=bool)
+    starts[1:] = np.any(sorted_corners[1:] != sorted_corners[:-1], axis=1)
+    group = np.empty(len(corners), dtype=np.int64)
+    group[order] = np.cumsum(starts) - 1
+    first = order[starts]  # the stable sort puts each group's first appearance first
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return corners[np.sort(first)], rank[group].reshape(-1, 3)
+
+
+def _text_lines(path: Path):
+    """Yield (line number, tokens) of the non-empty lines, '#' comments removed."""
+    text = path.read_text(encoding="utf-8", errors="replace").replace("\\\n", " ")
+    for number, line in enumerate(text.splitlines(), start=1):
+        tokens = line.split("#", 1)[0].split()
+        if tokens:
+            yield number, tokens
+
+
+def _read_obj(path: Path, name: str):
+    vertices: list[tuple[float, float, float]] = []
+    faces: list[list[int]] = []
+    number = 0
+    try:
+        for number, tokens in _text_lines(path):
+            key = tokens[0]
+            if key == "v":
+                vertices.append((float(tokens[1]), float(tokens[2]), float(tokens[3])))
+            elif key == "f":
+                if len(tokens) != 4:
+                    raise _polygon_error(name, f"line {number}: face", len(tokens) - 1)
+                face = []
+                for token in tokens[1:]:
+                    # "v", "v/vt", "v//vn" or "v/vt/vn"; 1-based, negative counts back from the last vertex
+                    index = int(token.split("/", 1)[0])
+                    if index == 0:
+                        raise ValueError("vertex index 0 (OBJ indices start at 1)")
+                    face.append(index - 1 if index > 0 else len(vertices) + index)
+                faces.append(face)
+    except (ValueError, IndexError) as exc:
+        raise MeshError(f"{name}: line {number}: cannot parse OBJ: {exc}") from None
+    return np.array(vertices, dtype=np.float64).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3)
+
+
+def _read_off(path: Path, name: str):
+    lines = _text_lines(path)
+    number = 0
+    try:
+        number, tokens = next(lines)
+        header = tokens[0]
+        if not header.endswith("OFF"):
+            raise ValueError(f"the first line must start with OFF, found {header!r}")
+        prefix = header[:-3]
+        if "4" in prefix or "n" in prefix:
+            raise ValueError(f"only 3-D OFF is supported, found {header!r}")
+        counts = tokens[1:]
+        if counts[:1] == ["BINARY"]:
+            raise ValueError("binary OFF is not supported; save it as ASCII OFF")
+        if not counts:
+            number, counts = next(lines)
+        num_vertices, num_faces = int(counts[0]), int(counts[1])
+        vertices = np.empty((num_vertices, 3), dtype=np.float64)
+        for i in range(num_vertices):
+            number, tokens = next(lines)
+            vertices[i] = (float(tokens[0]), float(tokens[1]), float(tokens[2]))
+        faces = np.empty((num_faces, 3), dtype=np.int64)
+        for t in range(num_faces):
+            number, tokens = next(lines)
+            if int(tokens[0]) != 3:
+                raise _polygon_error(name, f"line {number}: face", int(tokens[0]))
+            faces[t] = (int(tokens[1]), int(tokens[2]), int(tokens[3]))
+    except StopIteration:
+        raise MeshError(f"{name}: cannot parse OFF: the file ends early (after line {number})") from None
+    except (ValueError, IndexError) as exc:
+        raise MeshError(f"{name}: line {number}: cannot parse OFF: {exc}") from None
+    return vertices, faces
+
+
+def _read_vtk(path: Path, name: str):
+    if path.suffix.lower() == ".vtu":
+        from meshio.vtu import read
+    else:
+        header = _LegacyVtk(path.read_bytes())
+        if header.dataset == "POLYDATA":
+            return header.polydata(name)
+        from meshio.vtk import read
+    # The format's own reader: meshio.read reports a failure by exiting the process.
+    mesh = read(path)
+    others = sorted({block.type for block in mesh.cells if block.type != "triangle"})
+    if others:
+        raise MeshError(f"{name}: has {', '.join(others)} cells; {_ONLY_TRIANGLES}")
+    blocks = [block.data for block in mesh.cells]
+    return mesh.points, np.concatenate(blocks) if blocks else np.zeros((0, 3), dtype=np.int64)
+
+
+_VTK_TYPES = {
+    "unsigned_char": "u1", "char": "i1", "unsigned_short": "u2", "short": "i2",
+    "unsigned_int": "u4", "int": "i4", "unsigned_long": "u8", "long": "i8",
+    "float": "f4", "double": "f8", "vtktypeint32": "i4", "vtktypeuint32": "u4",
+    "vtktypeint64": "i8", "vtktypeuint64": "u8",
+}  # fmt: skip
+_VTK_CELL_KINDS = {
+    "VERTICES": "vertex", "LINES": "line", "POLYGONS": "polygon", "TRIANGLE_STRIPS": "triangle strip",
+}  # fmt: skip
+
+
+class _LegacyVtk:
+    """Sections of a legacy VTK file (ASCII or big-endian binary, versions up to 5.1), read in order.
+
+    meshio reads every legacy dataset but POLYDATA, the usual one for surfaces;
+    this reads that one.
+    """
+
+    def __init__(self, data: bytes):
+        self.data, self.pos = data, 0
+        version, _title, encoding = (self._raw_line() for _ in range(3))
+        if not version.startswith("# vtk DataFile"):
+            raise ValueError("the first line must be '# vtk DataFile Version ...'")
+        self.binary = encoding.strip().upper() == "BINARY"
+        words = self._line()
+        self.dataset = words[1].upper() if words[:1] == ["DATASET"] and len(words) > 1 else ""
+
+    def _raw_line(self) -> str:
+        end = self.data.find(b"\n", self.pos)
+        end = len(self.data) if end < 0 else end
+        line = self.data[self.pos : end].decode("ascii", "replace")
+        self.pos = end + 1
+        return line
+
+    def _line(self) -> list[str]:
+        while self.pos < len(self.data):
+            words = self._raw_line().split()
+            if words:
+                return words
+        return []
+
+    def _values(self, count: int, type_name: str) -> np.ndarray:
+        dtype = np.dtype(_VTK_TYPES[type_name.lower()])
+        if self.binary:
+            values = np.frombuffer(self.data, dtype=dtype.newbyteorder(">"), count=count, offset=self.pos)
+            self.pos += count * dtype.itemsize
+            return values.astype(dtype)
+        tokens = self.data[self.pos :].split(maxsplit=count)
+        if len(tokens) < count:
+            raise ValueError(f"expected {count} values, the file ends after {len(tokens)}")
+        self.pos = len(self.data) - (len(tokens[count]) if len(tokens) > count else 0)
+        return np.array(tokens[:count], dtype=dtype)
+
+    def polydata(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        points = np.zeros((0, 3))
+        faces = np.zeros((0, 3), dtype=np.int64)
+        while words := self._line():
+            key = words[0].upper()
+            if key == "POINTS":
+                count = int(words[1])
+                points = self._values(3 * count, words[2]).reshape(count, 3)
+            elif key in _VTK_CELL_KINDS:
+                if key != "POLYGONS":
+                    raise MeshError(f"{name}: has {_VTK_CELL_KINDS[key]} cells; {_ONLY_TRIANGLES}")
+                faces = self._triangles(int(words[1]), int(words[2]), name)
+            elif key == "METADATA":
+                while self.pos < len(self.data) and self._raw_line().strip():
+                    pass
+            elif key in ("POINT_DATA", "CELL_DATA"):
+                break
+            else:
+                raise ValueError(f"unsupported POLYDATA section {words[0]!r}")
+        return points, faces
+
+    def _triangles(self, count: int, size: int, name: str) -> np.ndarray:
+        start = self.pos
+        words = self._line()
+        if words[:1] == ["OFFSETS"]:  # version 5.1: offsets then connectivity
+            sizes = np.diff(self._values(count, words[1]))
+            words = self._line()
+            if words[:1] != ["CONNECTIVITY"]:
+                raise ValueError("POLYGONS: OFFSETS must be followed by CONNECTIVITY")
+            connectivity = self._values(size, words[1])
+            triangles = bool(np.all(sizes == 3))
+        else:  # up to 4.2: each cell as its vertex count then its vertices
+            self.pos = start
+            cells = self._values(size, "int")
+            triangles = size == 4 * count and bool(np.all(cells[0::4] == 3))
+            connectivity = cells.reshape(-1, 4)[:, 1:] if triangles else cells
+        if not triangles:
+            raise MeshError(f"{name}: polygons with other than 3 vertices; {_ONLY_TRIANGLES}")
+        return connectivity.reshape(-1, 3).astype(np.int64)
+
+
+def _nibabel(name: str):
+    try:
+        import nibabel
+    except ImportError:
+        raise MeshError(f"{name}: {_NIBABEL_MISSING}") from None
+    return nibabel
+
+
+def _read_gifti(path: Path, name: str):
+    nibabel = _nibabel(name)
+    image = nibabel.load(path)
+    if not isinstance(image, nibabel.GiftiImage):
+        raise MeshError(f"{name}: not a GIfTI image")
+    arrays = {}
+    for intent in ("NIFTI_INTENT_POINTSET", "NIFTI_INTENT_TRIANGLE"):
+        found = image.get_arrays_from_intent(intent)
+        if len(found) != 1:
+            raise MeshError(
+                f"{name}: a GIfTI surface needs exactly one {intent} data array, found {len(found)}"
+            )
+        arrays[intent] = found[0].data
+    return arrays["NIFTI_INTENT_POINTSET"], arrays["NIFTI_INTENT_TRIANGLE"]
+
+
+def _read_freesurfer(path: Path, name: str):
+    nibabel = _nibabel(name)
+    vertices, faces = nibabel.freesurfer.read_geometry(path)
+    return vertices, faces

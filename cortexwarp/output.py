@@ -1,0 +1,402 @@
+"""The run folder: every file a run writes, written as the run goes.
+
+Layout of a run folder (a public contract; other tools read it):
+
+``frames.h5`` (HDF5)
+    ``/mesh/faces`` (T, 3) int32, vertex indices of each triangle.
+    ``/frames/positions`` (F, V, 3) float32, vertex positions in mesh units
+    (millimetres for the phantom); frame 0 is the initial mesh.
+    ``/frames/step`` (F,) int64, steps done when the frame was taken.
+    ``/frames/time`` (F,) float64, simulated time of the frame.
+    ``/frames/gaussian_curvature`` and ``/frames/mean_curvature`` (F, V) float32,
+    per-vertex K (1/length²) and H (1/length), NaN on boundary vertices; any further
+    per-vertex measure of the simulation likewise as ``/frames/<name>``.
+    ``/measures/<name>`` (F,) float64, one per scalar measure of the frame
+    (``area``, ``mean_abs_gaussian_curvature``, ``mean_abs_mean_curvature``,
+    ``gyrification_index``, and any further scalar the simulation reports).
+    Root attribute ``scene``: the resolved scene as TOML text.
+``measures.csv``
+    Columns ``frame``, ``step``, ``time``, then every scalar measure; one line per frame.
+``series.pvd`` and ``vtu/frame_NNNNN.vtu`` (when ``"vtu"`` is in the formats)
+    A ParaView collection of mesh snapshots (float32 coordinates) with every per-vertex
+    measure as point data (``gaussian_curvature``, ``mean_curvature``); a snapshot every ``mesh_every`` frames, frame 0 and the
+    last frame always.
+``ply/frame_NNNNN.ply`` (when ``"ply"`` is in the formats)
+    The same snapshots as binary PLY with the per-vertex measures as vertex properties.
+``final.ply``
+    The last frame of a completed run as binary PLY (float64 coordinates, per-vertex
+    measures as vertex properties).
+``run.json``
+    Status (``"running"``, ``"completed"``, ``"failed: <message>"`` or ``"interrupted"``),
+    the resolved scene, versions, device, timings, steps and frames written; written
+    when the run starts and rewritten when it ends, however it ends.
+
+Every frame is flushed to disk before the next one is computed, so a run that
+fails or is stopped keeps every finished frame readable. While a run is still
+writing, ``frames.h5`` can be read from another process with
+``h5py.File(path, "r", locking=False)``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import re
+import time as _time
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import h5py
+import meshio
+import numpy as np
+
+from .errors import CortexwarpError
+
+__all__ = ["RunWriter", "PER_VERTEX_MEASURES"]
+
+#: Per-vertex entries of a frame's measures; every other entry is a scalar measure.
+PER_VERTEX_MEASURES = ("gaussian_curvature", "mean_curvature")
+
+_SNAPSHOT_FORMATS = ("vtu", "ply")
+_STALE = (re.compile(r"frame_\d+\.vtu"), re.compile(r"frame_\d+\.ply"))
+
+
+def _version(distribution: str) -> str | None:
+    try:
+        return metadata.version(distribution)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _jsonable(value: Any) -> Any:
+    """``value`` as strict JSON data: paths and other objects as strings, arrays as
+    lists, non-finite floats as the strings ``"inf"``, ``"-inf"`` and ``"nan"``."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return _jsonable(value.item())
+    if isinstance(value, bool) or value is None or isinstance(value, (int, str)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else repr(value)
+    return str(value)
+
+
+def _replace_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file, so that ``path`` is always whole."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class RunWriter:
+    """Writes a run folder frame by frame (layout in this module's docstring).
+
+    Creating the writer creates the folder, ``frames.h5`` with the faces and the
+    scene, ``measures.csv`` and ``run.json`` with status ``"running"``; files of an
+    earlier run in the same folder are replaced. Then call :meth:`write_frame` once
+    per frame, frame 0 (the initial mesh) first, and :meth:`close` once at the end.
+    Used as a context manager, an exception leaving the block closes the writer with
+    status ``"interrupted"`` (KeyboardInterrupt) or ``"failed: <message>"``.
+
+    Args:
+        out: the run folder (created with its parents).
+        faces: (T, 3) triangle vertex indices.
+        scene_toml: the resolved scene as TOML text (root attribute ``scene``).
+        scene: the resolved scene as a dict (``run.json``).
+        frames: the last frame index the run will reach (frames after frame 0);
+            that frame always gets a mesh snapshot.
+        mesh_every: frames between mesh snapshots (≥ 1).
+        formats: snapshot formats, any of ``"vtu"`` and ``"ply"``.
+        device: the Warp device alias of the run, e.g. ``"cpu"`` or ``"cuda:0"``.
+        device_name: the device's human-readable name.
+
+    Raises:
+        CortexwarpError: the folder or a file in it cannot be created.
+    """
+
+    def __init__(
+        self,
+        out: str | os.PathLike,
+        *,
+        faces: np.ndarray,
+        scene_toml: str,
+        scene: Mapping[str, Any],
+        frames: int,
+        mesh_every: int,
+        formats: Sequence[str],
+        device: str,
+        device_name: str,
+    ):
+        unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
+        if unknown:
+            raise ValueError(f"unknown snapshot formats {unknown}; valid: {list(_SNAPSHOT_FORMATS)}")
+        if mesh_every < 1:
+            raise ValueError(f"mesh_every must be at least 1, got {mesh_every}")
+        self.out = Path(out)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int32)
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ValueError(f"faces must have shape (T, 3), got {self.faces.shape}")
+        self.frames = int(frames)
+        self.mesh_every = int(mesh_every)
+        self.formats = tuple(formats)
+        self.frames_written = 0
+        self.status = "running"
+        self._measure_names: tuple[str, ...] | None = None
+        self._snapshots: list[tuple[float, str]] = []
+        self._last: tuple[np.ndarray, dict[str, np.ndarray]] | None = None
+        self._field_names: tuple[str, ...] = ()
+        self._closed = False
+        self._h5 = None
+        self._csv_file = None
+        self._info: dict[str, Any] = {
+            "status": self.status,
+            "started": _time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "finished": None,
+            "device": {"alias": device, "name": device_name},
+            "versions": {
+                "cortexwarp": _version("cortexwarp"),
+                "warp": _version("warp-lang"),
+                "numpy": np.__version__,
+                "h5py": h5py.__version__,
+                "meshio": _version("meshio"),
+                "python": platform.python_version(),
+            },
+            "compile_time": None,
+            "run_time": None,
+            "wall_time": None,
+            "steps": 0,
+            "frames_written": 0,
+            "final_measures": None,
+            "scene": _jsonable(scene),
+        }
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+            self._remove_stale()
+            self._write_info()
+            self._h5 = h5py.File(self.out / "frames.h5", "w")
+            self._h5.attrs["scene"] = scene_toml
+            faces_ds = self._h5.create_dataset("mesh/faces", data=self.faces)
+            faces_ds.attrs["description"] = "vertex indices of each triangle, (T, 3)"
+            self._h5.flush()
+            self._csv_file = open(self.out / "measures.csv", "w", newline="", encoding="utf-8")
+        except OSError as e:
+            self._release()
+            raise CortexwarpError(f"{self.out}: cannot write the run folder: {e.strerror or e}") from e
+        self._csv = csv.writer(self._csv_file)
+
+    # ------------------------------------------------------------------ frames
+
+    def write_frame(
+        self,
+        *,
+        step: int,
+        time: float,
+        positions: np.ndarray,
+        measures: Mapping[str, Any],
+    ) -> None:
+        """Append the next frame and flush it to disk.
+
+        Args:
+            step: steps done at this frame.
+            time: simulated time at this frame.
+            positions: (V, 3) vertex positions.
+            measures: the frame's measures, as ``Simulation.measures(per_vertex=True)``
+                gives them: scalars (to ``/measures/<name>`` and ``measures.csv``) and
+                (V,) per-vertex arrays (to ``/frames/<name>`` and the snapshots' point
+                data), ``gaussian_curvature`` and ``mean_curvature`` among them. The first
+                frame fixes the names; later frames must report the same ones.
+        """
+        if self._closed:
+            raise RuntimeError("write_frame on a closed RunWriter")
+        positions = np.asarray(positions)
+        if positions.ndim != 2 or positions.shape[1] != 3:
+            raise ValueError(f"positions must have shape (V, 3), got {positions.shape}")
+        nv = positions.shape[0]
+        missing = [name for name in PER_VERTEX_MEASURES if name not in measures]
+        if missing:
+            raise ValueError(f"measures lack the per-vertex entries {missing}")
+        fields = {k: np.asarray(v, dtype=np.float32) for k, v in measures.items() if np.ndim(v) > 0}
+        scalars = {k: float(v) for k, v in measures.items() if np.ndim(v) == 0}
+        for name, value in fields.items():
+            if value.shape != (nv,):
+                raise ValueError(f"per-vertex measure {name} must have shape ({nv},), got {value.shape}")
+        if self._measure_names is None:
+            self._start_datasets(nv, tuple(scalars), tuple(fields))
+        elif set(scalars) != set(self._measure_names) or set(fields) != set(self._field_names) or nv != self._nv:
+            raise ValueError(
+                f"frame {self.frames_written} has measures {sorted(measures)} on {nv} vertices, "
+                f"frame 0 had {sorted(self._measure_names + self._field_names)} on {self._nv} vertices"
+            )
+        frame = self.frames_written
+
+        h5 = self._h5
+        values = {
+            "frames/positions": positions.astype(np.float32),
+            "frames/step": int(step),
+            "frames/time": float(time),
+        }
+        values.update({f"frames/{k}": fields[k] for k in self._field_names})
+        values.update({f"measures/{k}": scalars[k] for k in self._measure_names})
+        for name, value in values.items():
+            ds = h5[name]
+            ds.resize(frame + 1, axis=0)
+            ds[frame] = value
+        h5.flush()
+
+        self._csv.writerow([frame, int(step), repr(float(time))] + [repr(scalars[k]) for k in self._measure_names])
+        self._csv_file.flush()
+
+        self.frames_written = frame + 1
+        self._csv_end = self._csv_file.tell()
+        self._info["steps"] = int(step)
+        self._info["frames_written"] = self.frames_written
+        self._info["final_measures"] = {k: scalars[k] for k in self._measure_names}
+        self._last = (np.array(positions, dtype=np.float64), fields)
+
+        if frame % self.mesh_every == 0 or frame == self.frames:
+            self._snapshot(frame, float(time))
+
+    def _start_datasets(self, nv: int, names: tuple[str, ...], fields: tuple[str, ...]) -> None:
+        self._nv = nv
+        self._measure_names = names
+        self._field_names = fields
+        h5 = self._h5
+        described = [
+            ("frames/positions", (nv, 3), np.float32, "vertex positions in mesh units, (F, V, 3); frame 0 is the initial mesh"),
+            ("frames/step", (), np.int64, "steps done at each frame, (F,)"),
+            ("frames/time", (), np.float64, "simulated time at each frame, (F,)"),
+        ]
+        texts = {
+            "gaussian_curvature": "per-vertex Gaussian curvature K, 1/length^2, (F, V); NaN on boundary vertices",
+            "mean_curvature": "per-vertex mean curvature H, 1/length, (F, V); NaN on boundary vertices",
+            "vertex_area": "per-vertex area, a third of the areas of its triangles, length^2, (F, V)",
+        }
+        described += [(f"frames/{k}", (nv,), np.float32, texts.get(k, f"per-vertex {k}, (F, V)")) for k in fields]
+        described += [(f"measures/{k}", (), np.float64, f"{k} at each frame, (F,)") for k in names]
+        for name, shape, dtype, text in described:
+            ds = h5.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), chunks=(1, *shape) if shape else (1024,), dtype=dtype)
+            ds.attrs["description"] = text
+        self._csv.writerow(["frame", "step", "time", *names])
+        self._csv_end = self._csv_file.tell()
+
+    # --------------------------------------------------------------- snapshots
+
+    def _snapshot(self, frame: int, time: float) -> None:
+        positions, fields = self._last
+        mesh = meshio.Mesh(positions.astype(np.float32), [("triangle", self.faces)], point_data=fields)
+        if "vtu" in self.formats:
+            rel = f"vtu/frame_{frame:05d}.vtu"
+            (self.out / "vtu").mkdir(exist_ok=True)
+            meshio.write(self.out / rel, mesh, file_format="vtu")
+            self._snapshots.append((time, rel))
+            self._write_pvd()
+        if "ply" in self.formats:
+            (self.out / "ply").mkdir(exist_ok=True)
+            meshio.write(self.out / f"ply/frame_{frame:05d}.ply", mesh, file_format="ply", binary=True)
+
+    def _write_pvd(self) -> None:
+        lines = [
+            '<?xml version="1.0"?>',
+            '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
+            "  <Collection>",
+        ]
+        lines += [f'    <DataSet timestep="{t!r}" group="" part="0" file="{rel}"/>' for t, rel in self._snapshots]
+        lines += ["  </Collection>", "</VTKFile>", ""]
+        _replace_text(self.out / "series.pvd", "\n".join(lines))
+
+    # ------------------------------------------------------------------- close
+
+    def close(
+        self,
+        status: str,
+        *,
+        compile_time: float | None = None,
+        run_time: float | None = None,
+        wall_time: float | None = None,
+    ) -> None:
+        """Finish the run folder: close every file and rewrite ``run.json``.
+
+        A ``"completed"`` run also gets ``final.ply`` (its last frame). Frames cut off
+        midway (an interrupt while a frame was being written) are dropped, so every
+        dataset and ``measures.csv`` hold the same finished frames. Closing twice does nothing.
+
+        Args:
+            status: ``"completed"``, ``"interrupted"`` or ``"failed: <message>"``.
+            compile_time: seconds spent loading and compiling kernels and capturing graphs.
+            run_time: the remaining seconds of the run.
+            wall_time: total seconds of the run.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        self.status = status
+        try:
+            if self._h5 is not None and self._measure_names is not None:
+                for group in ("frames", "measures"):
+                    for ds in self._h5[group].values():
+                        if ds.shape[0] != self.frames_written:
+                            ds.resize(self.frames_written, axis=0)
+                self._csv_file.truncate(self._csv_end)
+            if status == "completed" and self._last is not None:
+                positions, fields = self._last
+                meshio.write(
+                    self.out / "final.ply",
+                    meshio.Mesh(positions, [("triangle", self.faces)], point_data=fields),
+                    file_format="ply",
+                    binary=True,
+                )
+        finally:
+            self._release()
+            self._info.update(
+                status=status,
+                finished=_time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                compile_time=compile_time,
+                run_time=run_time,
+                wall_time=wall_time,
+            )
+            self._write_info()
+
+    def _release(self) -> None:
+        if self._h5 is not None:
+            self._h5.close()
+            self._h5 = None
+        if self._csv_file is not None:
+            self._csv_file.close()
+            self._csv_file = None
+
+    def _write_info(self) -> None:
+        _replace_text(self.out / "run.json", json.dumps(_jsonable(self._info), indent=2) + "\n")
+
+    def _remove_stale(self) -> None:
+        """Remove snapshots and ``final.ply`` left by an earlier run in this folder."""
+        (self.out / "final.ply").unlink(missing_ok=True)
+        (self.out / "series.pvd").unlink(missing_ok=True)
+        for sub, pattern in zip(("vtu", "ply"), _STALE):
+            folder = self.out / sub
+            if folder.is_dir():
+                for p in folder.iterdir():
+                    if pattern.fullmatch(p.name):
+                        p.unlink()
+
+    def __enter__(self) -> "RunWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close("completed")
+        elif issubclass(exc_type, KeyboardInterrupt):
+            self.close("interrupted")
+        else:
+            self.close(f"failed: {exc}")

@@ -1,0 +1,289 @@
+"""A whole run: a scene stepped frame by frame on a device, every frame written to a run folder.
+
+Importing this module is cheap (the standard library only); Warp and the file
+writers load when a run starts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import signal
+import sys
+import threading
+import time as _time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, TextIO
+
+from .errors import NumericalError
+
+__all__ = ["run", "RunResult", "FrameProgress", "resolve_out"]
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What a finished run did.
+
+    Attributes:
+        out: the run folder (absolute).
+        status: ``"completed"`` (a run that ends otherwise raises).
+        frames_written: frames in ``frames.h5``, frame 0 (the initial mesh) included.
+        steps: steps done.
+        compile_time: seconds spent loading and compiling kernels and capturing graphs
+            (``Simulation.compile_time``).
+        run_time: every other second of the run: building the model on the device,
+            the steps, the measures and writing the outputs (``wall_time - compile_time``).
+        wall_time: seconds from the start of the run to its end.
+        measures: the scalar measures of the last frame.
+    """
+
+    out: Path
+    status: str
+    frames_written: int
+    steps: int
+    compile_time: float
+    run_time: float
+    wall_time: float
+    measures: dict[str, float]
+
+
+@dataclass(frozen=True)
+class FrameProgress:
+    """Passed to a run's ``progress`` callback after each frame is written.
+
+    Attributes:
+        frame: the frame just written (0 is the initial mesh).
+        frames: the last frame of the run.
+        step: steps done.
+        time: simulated time reached.
+        measures: the frame's scalar measures.
+        steps_per_second: steps per wall-clock second of stepping so far, compiling and
+            graph capture left out (None at frame 0).
+        eta: estimated seconds to the end of the run, from the mean wall time of a frame
+            so far, compiling left out (None at frame 0).
+    """
+
+    frame: int
+    frames: int
+    step: int
+    time: float
+    measures: dict[str, float]
+    steps_per_second: float | None
+    eta: float | None
+
+
+def resolve_out(scene, out: str | os.PathLike | None = None) -> Path:
+    """The run folder (absolute): ``out`` if given, else ``scene.output.dir``, else
+    ``runs/<scene file stem>`` (``runs/default`` for a scene without a file) in the
+    current directory."""
+    if out is None:
+        out = scene.output.dir
+    if out is None:
+        out = Path("runs") / scene.name
+    return Path(out).absolute()
+
+
+def run(
+    scene,
+    *,
+    out: str | os.PathLike | None = None,
+    device: str | None = None,
+    quiet: bool = True,
+    progress: Callable[[FrameProgress], None] | None = None,
+) -> RunResult:
+    """Run ``scene`` and write its run folder (layout in :mod:`cortexwarp.output`).
+
+    Frame 0 is the initial mesh; each further frame is ``scene.solver.steps_per_frame``
+    steps later, up to ``scene.solver.frames``. Every frame is on disk before the next
+    one is computed.
+
+    Args:
+        scene: a :class:`~cortexwarp.Scene`.
+        out: the run folder; None: see :func:`resolve_out`.
+        device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
+        quiet: False: a progress bar on stderr and a summary on stdout, as the command shows.
+        progress: called with a :class:`FrameProgress` after each frame (instead of the
+            progress bar).
+
+    Timings: ``compile_time`` is what the simulation reports as spent loading and
+    compiling its kernels and capturing frame graphs, wherever in the run that happened;
+    ``run_time`` is the rest of the wall time (model setup, steps, measures, writing).
+    Both are written to ``run.json`` however the run ends.
+
+    Raises:
+        CortexwarpError: bad input (scene, mesh, device, unwritable folder); nothing is
+            written when the scene or its mesh is bad.
+        NumericalError: the state became NaN or infinite; its message names the step and
+            frame, ``frame`` is set, and every frame before it stays in the run folder
+            (``run.json`` status ``"failed: <message>"``).
+        KeyboardInterrupt: passed on after the files are closed (status ``"interrupted"``).
+    """
+    from .output import RunWriter
+    from .simulation import Simulation
+
+    started = _time.perf_counter()
+    folder = resolve_out(scene, out)
+    sim = Simulation(scene, device=device)
+    frames = int(scene.solver.frames)
+    bar = None
+    if progress is None and not quiet:
+        progress = bar = ProgressBar(sys.stderr)
+    writer = RunWriter(
+        folder,
+        faces=sim.faces,
+        scene_toml=scene.to_toml(),
+        scene=scene.to_dict(),
+        frames=frames,
+        mesh_every=scene.output.mesh_every,
+        formats=scene.output.formats,
+        device=sim.device,
+        device_name=sim.device_name,
+    )
+
+    def close(status: str) -> tuple[float, float, float]:
+        wall = _time.perf_counter() - started
+        compile_time = sim.compile_time
+        with _interrupt_after():
+            writer.close(status, compile_time=compile_time, run_time=wall - compile_time, wall_time=wall)
+        if bar is not None:
+            bar.finish()
+        return compile_time, wall - compile_time, wall
+
+    frame = 0
+    try:
+        stepping = 0.0  # wall seconds inside sim.step, compiling left out
+        framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
+        measures = _write_frame(writer, sim)
+        if progress is not None:
+            progress(FrameProgress(0, frames, sim.step_count, sim.time, measures, None, None))
+        for frame in range(1, frames + 1):
+            t0, c0 = _time.perf_counter(), sim.compile_time
+            try:
+                sim.step(sim.steps_per_frame, check=True)
+            except NumericalError as e:
+                raise NumericalError(
+                    f"numerical failure in frame {frame}: {e}; every frame up to {frame - 1} is in {folder}",
+                    step=e.step,
+                    frame=frame,
+                ) from e
+            t1, c1 = _time.perf_counter(), sim.compile_time
+            stepping += (t1 - t0) - (c1 - c0)
+            measures = _write_frame(writer, sim)
+            framing += (_time.perf_counter() - t0) - (sim.compile_time - c0)
+            if progress is not None:
+                rate = frame * sim.steps_per_frame / stepping if stepping > 0 else math.inf
+                progress(FrameProgress(frame, frames, sim.step_count, sim.time, measures, rate, framing / frame * (frames - frame)))
+    except KeyboardInterrupt:
+        close("interrupted")
+        raise
+    except BaseException as e:
+        close(f"failed: {e}")
+        raise
+    compile_time, run_time, wall = close("completed")
+    result = RunResult(folder, "completed", writer.frames_written, sim.step_count, compile_time, run_time, wall, measures)
+    if not quiet:
+        print(summary(result), file=sys.stdout)
+    return result
+
+
+@contextlib.contextmanager
+def _interrupt_after():
+    """Hold Ctrl-C (SIGINT) back until the block is done, then raise KeyboardInterrupt.
+
+    An interrupt inside HDF5's bindings can leave them locked, so a frame is
+    written whole or not at all. Outside the main thread (no signals there) this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
+def _write_frame(writer, sim) -> dict[str, float]:
+    """Write the simulation's current frame; return its scalar measures."""
+    measures = sim.measures(per_vertex=True)
+    with _interrupt_after():
+        writer.write_frame(step=sim.step_count, time=sim.time, positions=sim.positions(), measures=measures)
+    return {k: float(v) for k, v in measures.items() if getattr(v, "ndim", 0) == 0}
+
+
+def summary(result: RunResult) -> str:
+    """A few lines for the end of a run: the folder, the counts and timings, the final measures."""
+    lines = [
+        f"run folder: {result.out}",
+        f"frames: {result.frames_written} (steps: {result.steps}); compile time {result.compile_time:.2f} s, "
+        f"run time {result.run_time:.2f} s",
+    ]
+    width = max(len(k) for k in result.measures)
+    lines += [f"  {k:<{width}}  {v:.6g}" for k, v in result.measures.items()]
+    return "\n".join(lines)
+
+
+def _duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "--"
+    seconds = int(round(seconds))
+    if seconds >= 3600:
+        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+    if seconds >= 60:
+        return f"{seconds // 60}m{seconds % 60:02d}s"
+    return f"{seconds}s"
+
+
+class ProgressBar:
+    """A one-line progress display of a run on ``stream``.
+
+    On a terminal the line is redrawn in place after every frame; otherwise (a log
+    file, a pipe) a line is written at frame 0, about every tenth of the run and at
+    the last frame.
+    """
+
+    WIDTH = 20
+
+    def __init__(self, stream: TextIO):
+        self.stream = stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self._decile = -1
+        self._drawn = 0
+
+    def __call__(self, p: FrameProgress) -> None:
+        line = self.format(p)
+        if self.tty:
+            self.stream.write("\r" + line.ljust(self._drawn))
+            self._drawn = len(line)
+        else:
+            decile = 10 * p.frame // max(p.frames, 1)
+            if decile <= self._decile and p.frame != p.frames:
+                return
+            self._decile = decile
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        """End the line drawn on a terminal."""
+        if self.tty and self._drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._drawn = 0
+
+    def format(self, p: FrameProgress) -> str:
+        """The progress line for ``p``."""
+        done = p.frame / p.frames if p.frames else 1.0
+        filled = int(round(done * self.WIDTH))
+        digits = len(str(p.frames))
+        rate = "-- steps/s" if p.steps_per_second is None else f"{p.steps_per_second:,.0f} steps/s"
+        eta = "--" if p.eta is None else _duration(p.eta)
+        return (
+            f"frame {p.frame:>{digits}}/{p.frames} [{'#' * filled}{'.' * (self.WIDTH - filled)}] {100 * done:3.0f}%"
+            f"  {rate}  ETA {eta}"
+            f"  area {p.measures['area']:.6g}  mean|H| {p.measures['mean_abs_mean_curvature']:.4g}"
+        )

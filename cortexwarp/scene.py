@@ -1,0 +1,897 @@
+"""Scenes: what to simulate, read from a TOML file or given from Python.
+
+A scene has the sections ``[mesh]`` (with ``[mesh.phantom]``), ``[model]``,
+``[solver]`` and ``[output]``; ``docs/scene-format.md`` is the full reference.
+The schema is strict: unknown sections and keys, wrong types and values out of
+range are all collected and raised together as one :class:`SceneError`, one
+line per problem, ``"<file>: <dotted.key>: <what is wrong; what is valid>"``.
+
+The schema is the registry ``_SECTIONS`` (dotted section name -> parameter
+dataclass). Each dataclass field is one key: its default is the key's default,
+its ``metadata["check"]`` validates and converts a value, and the docstring
+under it gives unit and meaning. A section ``"a.b"`` is the field ``b`` of
+section ``"a"``. Adding a section is adding a dataclass and its registry entry.
+
+Units: length is the unit of the mesh coordinates (millimetres for the
+phantom), time is the model's time unit (one step advances it by ``dt``) and
+mass is ``density`` times area.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import inspect
+import math
+import numbers
+import os
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import SceneError
+
+__all__ = [
+    "Scene",
+    "load_scene",
+    "MeshParams",
+    "PhantomParams",
+    "ModelParams",
+    "SolverParams",
+    "OutputParams",
+]
+
+#: ``mesh.source`` value that selects the built-in phantom instead of a file.
+_PHANTOM = "phantom"
+
+
+# ---------------------------------------------------------------------------
+# Checks: each validates one value and returns it converted, or raises _Invalid.
+
+
+class _Invalid(Exception):
+    """A value that a check rejects; the message says what is valid and what was given."""
+
+
+@dataclass(frozen=True)
+class _Origin:
+    """Where values come from: a scene file, the overrides, or a Scene built in Python.
+
+    Attributes:
+        label: prefix of a problem line (the file as given, ``"-o"`` or ``"<scene>"``).
+        base: folder that relative paths are resolved against.
+        base_text: how the base is named in messages.
+        library: values come from Python (arrays and paths allowed), not from TOML text.
+        index: order of the layer; later layers override earlier ones.
+    """
+
+    label: str
+    base: Path
+    base_text: str
+    library: bool
+    index: int
+
+    def problem(self, key: str, message: str) -> str:
+        """The problem line for ``key``."""
+        if self.label == "-o":
+            return f"-o {key}: {message}"
+        return f"{self.label}: {key}: {message}"
+
+
+def _show(value: Any) -> str:
+    """A given value, as it would be written in TOML where possible."""
+    if isinstance(value, Mapping):
+        return "a table"
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape}"
+    try:
+        return _toml_value(value)
+    except TypeError:
+        return repr(value)
+
+
+def _fmt(x: float) -> str:
+    """A range bound in messages: 0, 0.5, 1000."""
+    return f"{x:g}"
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def _float(value: Any) -> float:
+    """A real number as a float; NaN for an integer too large for one (never in range)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.nan
+
+
+def _is_integer(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+@dataclass(frozen=True)
+class _Number:
+    """A number in a range; ``integer`` asks for an int, ``inf`` also admits +inf,
+    ``per_triangle`` also admits (from Python) a 1-D array with one value per triangle."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    integer: bool = False
+    inf: bool = False
+    per_triangle: bool = False
+
+    def describe(self) -> str:
+        kind = "an integer" if self.integer else "a number"
+        if self.lo is not None and self.lo == self.hi:
+            return _fmt(self.lo)
+        if self.lo is not None and self.hi is not None:
+            text = f"{kind} in {'(' if self.lo_open else '['}{_fmt(self.lo)}, {_fmt(self.hi)}{')' if self.hi_open else ']'}"
+        elif self.lo is not None:
+            text = f"{kind} {'>' if self.lo_open else '>='} {_fmt(self.lo)}"
+        elif self.hi is not None:
+            text = f"{kind} {'<' if self.hi_open else '<='} {_fmt(self.hi)}"
+        else:
+            text = kind
+        return text + (" or inf" if self.inf else "")
+
+    def admits(self, x: Any) -> Any:
+        """Whether the float (or each float of the array) ``x`` is in range; NaN never is."""
+        x = np.asarray(x, dtype=np.float64)
+        finite = np.isfinite(x)
+        ok = finite | (x == np.inf) if self.inf else finite
+        if self.lo is not None:
+            ok &= ~finite | ((x > self.lo) if self.lo_open else (x >= self.lo))
+        if self.hi is not None:
+            ok &= ~finite | ((x < self.hi) if self.hi_open else (x <= self.hi))
+        return ok
+
+    def check(self, value: Any, origin: _Origin) -> Any:
+        if self.per_triangle and isinstance(value, (np.ndarray, list, tuple)):
+            if not origin.library:
+                raise _Invalid(
+                    f"must be {self.describe()}, got {_show(value)} "
+                    "(one value per triangle can be given from Python only, as a numpy array)"
+                )
+            return self._check_array(value)
+        ok_type = _is_integer(value) if self.integer else _is_real(value)
+        if not ok_type or not self.admits(_float(value)):
+            raise _Invalid(f"must be {self.describe()}, got {_show(value)}")
+        return int(value) if self.integer else float(value)
+
+    def _check_array(self, value: Any) -> np.ndarray:
+        what = f"{self.describe().replace('a number', 'numbers', 1)}, one per triangle"
+        array = np.asarray(value)
+        if array.dtype.kind not in "iuf" or array.ndim != 1 or array.size == 0:
+            raise _Invalid(f"must be a number or a 1-D array of {what}, got an array of {array.dtype} with shape {array.shape}")
+        array = array.astype(np.float64)
+        bad = np.flatnonzero(~self.admits(array))
+        if bad.size:
+            raise _Invalid(f"must be {what}; {bad.size} of {array.size} values are not, the first at index {bad[0]}: {_show(float(array[bad[0]]))}")
+        array.setflags(write=False)
+        return array
+
+
+@dataclass(frozen=True)
+class _Choice:
+    """One of a fixed list of strings."""
+
+    values: tuple[str, ...]
+
+    def describe(self) -> str:
+        return "one of " + ", ".join(f'"{v}"' for v in self.values)
+
+    def check(self, value: Any, origin: _Origin) -> str:
+        if not isinstance(value, str) or value not in self.values:
+            raise _Invalid(f"must be {self.describe()}, got {_show(value)}")
+        return value
+
+
+@dataclass(frozen=True)
+class _Distinct:
+    """A list of distinct strings, each from a fixed list; stored as a tuple."""
+
+    values: tuple[str, ...]
+
+    def describe(self) -> str:
+        return "a list of distinct values from " + ", ".join(f'"{v}"' for v in self.values)
+
+    def check(self, value: Any, origin: _Origin) -> tuple[str, ...]:
+        if (
+            not isinstance(value, (list, tuple))
+            or not all(isinstance(v, str) and v in self.values for v in value)
+            or len(set(value)) != len(value)
+        ):
+            raise _Invalid(f"must be {self.describe()}, got {_show(value)}")
+        return tuple(value)
+
+
+@dataclass(frozen=True)
+class _Vector:
+    """A fixed number of numbers, each checked by ``item``; stored as a tuple of floats."""
+
+    length: int
+    item: _Number
+
+    def describe(self) -> str:
+        return f"a list of {self.length} numbers, each {self.item.describe().removeprefix('a number ')}"
+
+    def check(self, value: Any, origin: _Origin) -> tuple[float, ...]:
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        if (
+            not isinstance(value, (list, tuple))
+            or len(value) != self.length
+            or not all(_is_real(v) and self.item.admits(_float(v)) for v in value)
+        ):
+            raise _Invalid(f"must be {self.describe()}, got {_show(value)}")
+        return tuple(float(v) for v in value)
+
+
+def _path(value: Any, origin: _Origin, expected: str) -> Path:
+    """``value`` (a string or, from Python, a path) as an absolute path resolved against the origin's base."""
+    if isinstance(value, os.PathLike):
+        value = os.fspath(value)
+    if not isinstance(value, str) or not value:
+        raise _Invalid(f"must be {expected}, got {_show(value)}")
+    return Path(os.path.abspath(origin.base / Path(value).expanduser()))
+
+
+@dataclass(frozen=True)
+class _MeshSource:
+    """``"phantom"`` or the path of an existing mesh file (stored as an absolute Path)."""
+
+    def describe(self) -> str:
+        return f'"{_PHANTOM}" or the path of a mesh file'
+
+    def check(self, value: Any, origin: _Origin) -> str | Path:
+        if isinstance(value, str) and value == _PHANTOM:
+            return _PHANTOM
+        path = _path(value, origin, self.describe())
+        if not path.exists():
+            raise _Invalid(f"file not found: {path} (a relative path is relative to {origin.base_text}); valid: {self.describe()}")
+        if not path.is_file():
+            raise _Invalid(f"not a file: {path}; valid: {self.describe()}")
+        return path
+
+
+@dataclass(frozen=True)
+class _Folder:
+    """A folder path (need not exist; stored as an absolute Path)."""
+
+    def describe(self) -> str:
+        return "a folder path (a string)"
+
+    def check(self, value: Any, origin: _Origin) -> Path | None:
+        if value is None and origin.library:  # the default, as _raw gives it
+            return None
+        return _path(value, origin, self.describe())
+
+
+def _key(default: Any, check: Any) -> Any:
+    """A dataclass field that is a scene key: its default and its check."""
+    return field(default=default, metadata={"check": check})
+
+
+# ---------------------------------------------------------------------------
+# The sections.
+
+
+@dataclass(frozen=True)
+class PhantomParams:
+    """``[mesh.phantom]``: the built-in phantom (see :func:`cortexwarp.make_phantom`)."""
+
+    subdivisions: int = _key(5, _Number(lo=0, hi=9, integer=True))
+    """Icosphere subdivision level; the phantom has ``20 * 4**subdivisions`` triangles (5: 20,480)."""
+
+    radii: tuple[float, float, float] = _key((34.0, 27.0, 23.0), _Vector(3, _Number(lo=0, lo_open=True)))
+    """Semi-axes of the ellipsoid, front-back, left-right, bottom-top [mm]."""
+
+    amplitude: float = _key(0.06, _Number(lo=0, hi=0.3))
+    """Relative size of the smooth radial shape variation [1] (0: the plain ellipsoid)."""
+
+    seed: int = _key(0, _Number(lo=0, integer=True))
+    """Seed of the random shape variation; equal seeds give identical meshes."""
+
+
+@dataclass(frozen=True)
+class MeshParams:
+    """``[mesh]``: the initial surface, stress-free at t = 0."""
+
+    source: str | Path = _key(_PHANTOM, _MeshSource())
+    """``"phantom"`` (the built-in phantom) or the absolute path of a mesh file
+    (in a scene file: relative to that file's folder)."""
+
+    scale: float = _key(1.0, _Number(lo=0, lo_open=True))
+    """Factor multiplying every coordinate of the mesh [1]."""
+
+    phantom: PhantomParams = field(default_factory=PhantomParams)
+    """Options of the phantom (used only when ``source`` is ``"phantom"``)."""
+
+
+@dataclass(frozen=True)
+class ModelParams:
+    """``[model]``: the folding model's constants (``shared/spec/model.md``).
+
+    ``growth_rate`` and ``carrying_capacity`` are a float, or from Python a
+    read-only (T,) float64 array with one value per triangle.
+    """
+
+    elastic_stiffness: float = _key(1.0, _Number(lo=0))
+    """K_c, stiffness of the edge springs [force per unit strain]; 0 switches them off."""
+
+    elastic_relaxation_time: float = _key(1000.0, _Number(lo=0, lo_open=True, inf=True))
+    """tau_ce, time constant of the edges' plastic relaxation [time]; inf: no plasticity."""
+
+    bending_stiffness: float = _key(5.0, _Number(lo=0))
+    """K_b, stiffness of the bending (flap) springs [force per unit strain]; 0 switches them off."""
+
+    bending_relaxation_time: float = _key(1000.0, _Number(lo=0, lo_open=True, inf=True))
+    """tau_cb, time constant of the flaps' plastic relaxation [time]; inf: no plasticity."""
+
+    growth_rate: float | np.ndarray = _key(0.002, _Number(lo=0, per_triangle=True))
+    """m, Malthusian parameter of the logistic growth of each triangle's rest area [1/time]; 0: no growth."""
+
+    carrying_capacity: float | np.ndarray = _key(3.0, _Number(lo=0, lo_open=True, per_triangle=True))
+    """k, the rest area each triangle grows toward [length²]."""
+
+    density: float = _key(1.0, _Number(lo=0, lo_open=True))
+    """rho, mass per unit rest area [mass/length²]; vertex mass m_i = rho * A_i."""
+
+    damping: float = _key(0.5, _Number(lo=0))
+    """c, mass-proportional damping, force -c * m_i * v_i [1/time]; 0: undamped."""
+
+
+#: Integrators by name, each with the values its Newmark ``beta`` may take.
+_INTEGRATORS: dict[str, _Number] = {
+    "newmark-explicit": _Number(lo=0, hi=0),
+}
+
+
+@dataclass(frozen=True)
+class SolverParams:
+    """``[solver]``: time integration and run length."""
+
+    integrator: str = _key("newmark-explicit", _Choice(tuple(_INTEGRATORS)))
+    """Time integrator: ``"newmark-explicit"`` (Newmark with beta = 0)."""
+
+    beta: float = _key(0.0, _Number(lo=0))
+    """Newmark beta [1]; must be 0 for ``"newmark-explicit"``."""
+
+    gamma: float = _key(0.5, _Number(lo=0.5, hi=1))
+    """Newmark gamma [1]; 1/2 is second-order accurate and undamped, more adds numerical damping."""
+
+    dt: float = _key(0.05, _Number(lo=0, lo_open=True))
+    """Time step [time]."""
+
+    frames: int = _key(200, _Number(lo=1, integer=True))
+    """Number of output frames after the initial one."""
+
+    steps_per_frame: int = _key(100, _Number(lo=1, integer=True))
+    """Steps between two frames (a frame is the paper's "iteration")."""
+
+    def _cross_check(self) -> list[tuple[str, str]]:
+        """Problems between keys, as (key, message)."""
+        rule = _INTEGRATORS[self.integrator]
+        if not rule.admits(self.beta):
+            return [("beta", f'must be {rule.describe()} for integrator "{self.integrator}", got {_show(self.beta)}')]
+        return []
+
+
+@dataclass(frozen=True)
+class OutputParams:
+    """``[output]``: the run folder and its mesh snapshots."""
+
+    dir: Path | None = _key(None, _Folder())
+    """Run folder (absolute); None: ``runs/<scene name>`` in the current directory
+    (in a scene file a relative path is relative to that file's folder)."""
+
+    mesh_every: int = _key(10, _Number(lo=1, integer=True))
+    """Frames between two mesh snapshots."""
+
+    formats: tuple[str, ...] = _key(("vtu",), _Distinct(("vtu", "ply")))
+    """Snapshot formats: ``"vtu"`` (ParaView series) and/or ``"ply"``; empty: no snapshots."""
+
+
+#: The schema: dotted section name -> parameter dataclass, in the order sections are written.
+_SECTIONS: dict[str, type] = {
+    "mesh": MeshParams,
+    "mesh.phantom": PhantomParams,
+    "model": ModelParams,
+    "solver": SolverParams,
+    "output": OutputParams,
+}
+
+
+def _top_sections() -> list[str]:
+    return [name for name in _SECTIONS if "." not in name]
+
+
+# ---------------------------------------------------------------------------
+# Resolution: layers of raw values (file, overrides) -> parameter objects.
+
+
+def _unknown(name: str, valid: list[str], what: str) -> str:
+    close = difflib.get_close_matches(name, valid, n=1)
+    if close:
+        return f'unknown {what}; did you mean "{close[0]}"?'
+    return f"unknown {what}; valid: " + ", ".join(valid)
+
+
+class _Resolver:
+    """Collects the values of every layer, then builds the sections and their problems."""
+
+    def __init__(self) -> None:
+        self.entries: dict[str, tuple[Any, _Origin]] = {}
+        self.tables: dict[str, list[_Origin]] = {}
+        self.problems: list[str] = []
+        self.layers: list[_Origin] = []
+
+    def add(self, data: Mapping[str, Any], origin: _Origin) -> None:
+        """Add one layer: a nested mapping {section: {key: value}}."""
+        self.layers.append(origin)
+        top = _top_sections()
+        for name, table in data.items():
+            if name not in top:
+                self.problems.append(origin.problem(name, _unknown(name, top, "section")))
+            else:
+                self._add_table(name, table, origin)
+
+    def _add_table(self, section: str, table: Any, origin: _Origin) -> None:
+        if not isinstance(table, Mapping):
+            self.problems.append(origin.problem(section, f"must be a table ([{section}]), got {_show(table)}"))
+            return
+        self.tables.setdefault(section, []).append(origin)
+        keys = [f.name for f in dataclasses.fields(_SECTIONS[section])]
+        for key, value in table.items():
+            dotted = f"{section}.{key}"
+            if dotted in _SECTIONS:
+                self._add_table(dotted, value, origin)
+            elif key in keys:
+                self.entries[dotted] = (value, origin)
+            else:
+                self.problems.append(origin.problem(dotted, _unknown(key, keys, "key")))
+
+    def set_aside_phantom(self) -> None:
+        """With a file as mesh source, drop [mesh.phantom] given before that source
+        (an override replacing the phantom); [mesh.phantom] given with or after it is a problem."""
+        if "mesh.source" not in self.entries:
+            return
+        source, source_origin = self.entries["mesh.source"]
+        if not isinstance(source, (str, os.PathLike)) or source == _PHANTOM:
+            return
+        later = [o for o in self.tables.get("mesh.phantom", []) if o.index >= source_origin.index]
+        if later:
+            self.problems.append(
+                later[0].problem(
+                    "mesh.phantom",
+                    f'only valid with mesh.source = "{_PHANTOM}", but mesh.source is the file {_show(os.fspath(source))}; '
+                    "remove the phantom options",
+                )
+            )
+        self.tables.pop("mesh.phantom", None)
+        for dotted in [d for d in self.entries if d.startswith("mesh.phantom.")]:
+            del self.entries[dotted]
+
+    def build(self, section: str) -> Any:
+        """The parameter object of ``section``: given values checked, defaults for the rest."""
+        cls = _SECTIONS[section]
+        values: dict[str, Any] = {}
+        before = len(self.problems)
+        for f in dataclasses.fields(cls):
+            dotted = f"{section}.{f.name}"
+            if dotted in _SECTIONS:
+                values[f.name] = self.build(dotted)
+            elif dotted in self.entries:
+                value, origin = self.entries[dotted]
+                try:
+                    values[f.name] = f.metadata["check"].check(value, origin)
+                except _Invalid as e:
+                    self.problems.append(origin.problem(dotted, str(e)))
+        params = cls(**values)
+        if len(self.problems) == before and hasattr(params, "_cross_check"):
+            for key, message in params._cross_check():
+                self.problems.append(self.origin_of(f"{section}.{key}").problem(f"{section}.{key}", message))
+        return params
+
+    def origin_of(self, dotted: str) -> _Origin:
+        """Origin of a key: where it was given, else where its section was last given, else the last layer."""
+        if dotted in self.entries:
+            return self.entries[dotted][1]
+        return self.tables.get(dotted.rsplit(".", 1)[0], self.layers)[-1]
+
+
+def _raw(params: Any) -> dict[str, Any]:
+    """A parameter object as a nested dict of its values (building it from this gives it back);
+    ``[mesh.phantom]`` is left out when the mesh source is a file."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if not dataclasses.is_dataclass(value):
+            out[f.name] = value
+        elif not (isinstance(params, MeshParams) and params.source != _PHANTOM):
+            out[f.name] = _raw(value)
+    return out
+
+
+def _parse_overrides(overrides: Any) -> tuple[dict[str, Any], list[str]]:
+    """Overrides as one nested layer, and the problems of their syntax.
+
+    ``overrides`` is a mapping {"section.key": value} (values used as given) or
+    a sequence of ``"section.key=value"`` strings (value parsed as TOML, else
+    taken as a string).
+    """
+    if isinstance(overrides, Mapping):
+        items = [(str(k), v) for k, v in overrides.items()]
+        problems: list[str] = []
+    elif isinstance(overrides, (list, tuple)) and all(isinstance(o, str) for o in overrides):
+        items, problems = [], []
+        for text in overrides:
+            key, sep, value = text.partition("=")
+            if not sep:
+                problems.append(f"-o {text.strip()}: expected KEY=VALUE, e.g. -o model.growth_rate=0.004")
+            else:
+                items.append((key.strip(), _parse_value(value.strip())))
+    else:
+        raise TypeError("overrides must be a dict {'section.key': value} or a list of 'section.key=value' strings")
+    layer: dict[str, Any] = {}
+    for key, value in items:
+        parts = key.split(".")
+        if len(parts) < 2 or not all(parts):
+            problems.append(f"-o {key}: expected a dotted key section.key, e.g. model.growth_rate")
+            continue
+        table = layer
+        for part in parts[:-1]:
+            if not isinstance(table.get(part), dict):
+                table[part] = {}
+            table = table[part]
+        table[parts[-1]] = value
+    return layer, problems
+
+
+def _parse_value(text: str) -> Any:
+    """A command-line value as a TOML value (number, inf, string, list, ...), else the raw text."""
+    try:
+        parsed = tomllib.loads("v = " + text)
+    except tomllib.TOMLDecodeError:
+        return text
+    return parsed["v"] if len(parsed) == 1 else text
+
+
+def _triangle_count_problems(model: ModelParams, num_triangles: int, origin_of) -> list[str]:
+    """Problems of per-triangle arrays whose length is not the mesh's triangle count."""
+    problems = []
+    for name in ("growth_rate", "carrying_capacity"):
+        value = getattr(model, name)
+        if isinstance(value, np.ndarray) and value.size != num_triangles:
+            problems.append(
+                origin_of(f"model.{name}").problem(
+                    f"model.{name}",
+                    f"has {value.size} values, but the mesh has {num_triangles} triangles; "
+                    "give one value per triangle or a single number",
+                )
+            )
+    return problems
+
+
+# ---------------------------------------------------------------------------
+# The scene.
+
+
+def _cwd_origin(label: str, index: int, *, library: bool) -> _Origin:
+    return _Origin(label, Path.cwd(), "the current directory", library, index)
+
+
+class Scene:
+    """A resolved scene: every section validated, every default filled in.
+
+    ``Scene()`` is the built-in default scene (the phantom with the paper's
+    parameters). Give sections as keyword arguments, each a dict of the same
+    keys as the TOML section (or the section's parameter object); ``mesh`` may
+    also be a ready :class:`~cortexwarp.TriangleMesh`, used as is. ``model``'s
+    ``growth_rate`` and ``carrying_capacity`` may be (T,) numpy arrays, one
+    value per triangle. Problems raise :class:`SceneError`, prefixed ``<scene>``.
+    Relative paths are relative to the folder of ``path`` if given, else to the
+    current directory. ``path`` (the scene file, if any) also gives the name.
+
+    Attributes:
+        mesh: :class:`MeshParams`, or the ready TriangleMesh given.
+        model: :class:`ModelParams`.
+        solver: :class:`SolverParams`.
+        output: :class:`OutputParams`.
+        path: the scene file, or None.
+
+    Two scenes are equal when all their sections are; path and name are not compared.
+    """
+
+    mesh: Any
+    model: ModelParams
+    solver: SolverParams
+    output: OutputParams
+    path: Path | None
+
+    def __init__(self, *, path: str | os.PathLike | None = None, **sections: Any):
+        if path is None:
+            origin = _cwd_origin("<scene>", 0, library=True)
+        else:
+            path = Path(path)
+            origin = _Origin("<scene>", Path(os.path.abspath(path)).parent, "the folder of the scene file", True, 0)
+        layer: dict[str, Any] = {}
+        problems: list[str] = []
+        ready = None
+        for name, value in sections.items():
+            if value is None:
+                continue
+            cls = _SECTIONS.get(name) if "." not in name else None
+            if isinstance(value, Mapping):
+                layer[name] = value
+            elif cls is not None and isinstance(value, cls):
+                layer[name] = _raw(value)
+            elif name == "mesh" and _is_triangle_mesh(value):
+                ready = value
+            elif cls is None:
+                layer[name] = value  # reported as an unknown section
+            else:
+                extra = " or a TriangleMesh" if name == "mesh" else ""
+                problems.append(origin.problem(name, f"must be a dict of [{name}] keys, a {cls.__name__}{extra}, got {_show(value)}"))
+        resolver = _Resolver()
+        resolver.problems.extend(problems)
+        resolver.add(layer, origin)
+        self._setup(path, "<scene>", resolver, ready)
+
+    def _setup(self, path: Path | None, label: str, resolver: _Resolver, ready: Any) -> None:
+        """Build every section from ``resolver``; raise SceneError with all problems."""
+        if ready is not None and "mesh" in resolver.tables:
+            if "mesh.source" in resolver.entries:
+                ready = None
+            else:
+                key = next((d for d in resolver.entries if d.startswith("mesh.")), "mesh")
+                resolver.problems.append(
+                    resolver.tables["mesh"][-1].problem(key, "the scene's mesh is a TriangleMesh given in Python; set mesh.source to replace it")
+                )
+        resolver.set_aside_phantom()
+        before = len(resolver.problems)
+        built = {"mesh": resolver.build("mesh")}
+        mesh_ok = len(resolver.problems) == before
+        built.update((name, resolver.build(name)) for name in _top_sections() if name != "mesh")
+        if ready is not None:
+            built["mesh"] = ready
+            count = len(ready.faces)
+        elif built["mesh"].source == _PHANTOM and mesh_ok:
+            count = 20 * 4 ** built["mesh"].phantom.subdivisions
+        else:
+            count = None  # a file: checked by build_mesh
+        if count is not None:
+            resolver.problems.extend(_triangle_count_problems(built["model"], count, resolver.origin_of))
+        if resolver.problems:
+            raise SceneError(resolver.problems)
+        self.path = path
+        self._label = label
+        for name, params in built.items():
+            setattr(self, name, params)
+
+    @classmethod
+    def _resolve(cls, path: Path | None, label: str, resolver: _Resolver, ready: Any = None) -> Scene:
+        scene = cls.__new__(cls)
+        scene._setup(path, label, resolver, ready)
+        return scene
+
+    @property
+    def name(self) -> str:
+        """The scene file's stem, or ``"default"``."""
+        return self.path.stem if self.path is not None else "default"
+
+    def build_mesh(self):
+        """The initial surface as a :class:`~cortexwarp.TriangleMesh` (built anew on each call).
+
+        The phantom from :func:`cortexwarp.make_phantom` scaled by ``mesh.scale``,
+        the mesh file read with that scale, or the ready mesh given. Raises
+        MeshError for a bad file, SceneError when a per-triangle array does not
+        match the triangle count.
+        """
+        from .mesh import TriangleMesh
+
+        if not isinstance(self.mesh, MeshParams):
+            mesh = self.mesh
+        elif self.mesh.source == _PHANTOM:
+            from .phantom import make_phantom
+
+            mesh = make_phantom(**{f.name: getattr(self.mesh.phantom, f.name) for f in dataclasses.fields(PhantomParams)})
+            if self.mesh.scale != 1.0:
+                mesh = TriangleMesh(mesh.vertices * self.mesh.scale, mesh.faces, name=f"{mesh.name} * {self.mesh.scale:g}")
+        else:
+            mesh = TriangleMesh.from_file(self.mesh.source, scale=self.mesh.scale)
+        label = _Origin(self._label, Path.cwd(), "", True, 0)
+        problems = _triangle_count_problems(self.model, len(mesh.faces), lambda key: label)
+        if problems:
+            raise SceneError(problems)
+        return mesh
+
+    def with_overrides(self, overrides: Any) -> Scene:
+        """A new scene with ``overrides`` applied (as in :func:`load_scene`; relative paths
+        are relative to the current directory)."""
+        resolver = _Resolver()
+        base = _Origin(self._label, Path.cwd(), "the current directory", True, 0)
+        resolver.add({name: _raw(p) for name, p in self._sections().items() if dataclasses.is_dataclass(p)}, base)
+        layer, problems = _parse_overrides(overrides)
+        resolver.problems.extend(problems)
+        resolver.add(layer, _cwd_origin("-o", 1, library=isinstance(overrides, Mapping)))
+        ready = None if isinstance(self.mesh, MeshParams) else self.mesh
+        return Scene._resolve(self.path, self._label, resolver, ready)
+
+    def _sections(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in _top_sections()}
+
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved scene as a nested dict of plain values.
+
+        Paths are absolute strings; ``output.dir`` is None when not set; tuples are
+        lists; a per-triangle array is the string ``"<array of T values in [lo, hi]>"``;
+        a ready TriangleMesh is ``{"source": "<TriangleMesh NAME: V vertices, T triangles>"}``;
+        ``[mesh.phantom]`` is left out when the source is a file.
+        """
+        out: dict[str, Any] = {}
+        for name, params in self._sections().items():
+            if dataclasses.is_dataclass(params):
+                out[name] = _plain(_raw(params))
+            else:
+                out[name] = {"source": f"<TriangleMesh {params.name}: {len(params.vertices)} vertices, {len(params.faces)} triangles>"}
+        return out
+
+    def to_toml(self) -> str:
+        """The resolved scene as TOML text; :func:`load_scene` of it gives an equal scene
+        (unless it holds per-triangle arrays or a ready mesh, which TOML cannot carry)."""
+        lines = [f"# cortexwarp scene {self.name!r}, resolved: every key, defaults filled in"]
+        _emit(self.to_dict(), "", lines)
+        return "\n".join(lines) + "\n"
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Scene):
+            return NotImplemented
+        return all(_same(a, b) for a, b in zip(self._sections().values(), other._sections().values()))
+
+    def __repr__(self) -> str:
+        body = ", ".join(f"{name}={value!r}" for name, value in self._sections().items())
+        return f"Scene(name={self.name!r}, {body})"
+
+
+def _signature() -> inspect.Signature:
+    """Scene's signature as the registry gives it: one keyword per top-level section, then path."""
+    kw = inspect.Parameter.KEYWORD_ONLY
+    params = [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+    params += [inspect.Parameter(name, kw, default=None) for name in _top_sections()]
+    params.append(inspect.Parameter("path", kw, default=None))
+    return inspect.Signature(params)
+
+
+Scene.__init__.__signature__ = _signature()  # type: ignore[attr-defined]
+
+
+def _is_triangle_mesh(value: Any) -> bool:
+    from .mesh import TriangleMesh
+
+    return isinstance(value, TriangleMesh)
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equality of section values, arrays compared element-wise."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.shape == b.shape and bool(np.all(a == b))
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        return type(a) is type(b) and all(_same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+    if hasattr(a, "vertices") and hasattr(a, "faces"):
+        return a is b or (
+            hasattr(b, "vertices") and _same(np.asarray(a.vertices), np.asarray(b.vertices)) and _same(np.asarray(a.faces), np.asarray(b.faces))
+        )
+    return bool(a == b)
+
+
+def _plain(value: Any) -> Any:
+    """A value of :func:`_raw`'s dict as plain data: paths as strings, tuples as lists, arrays summarized."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return f"<array of {value.size} values in [{value.min():g}, {value.max():g}]>"
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, tuple):
+        return list(value)
+    return value
+
+
+# ---------------------------------------------------------------------------
+# TOML text for the nested dict of a scene: tables of scalars and lists.
+
+
+def _toml_string(text: str) -> str:
+    out = []
+    for ch in text:
+        if ch in '"\\':
+            out.append("\\" + ch)
+        elif ch in "\b\t\n\f\r":
+            out.append({"\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}[ch])
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _toml_value(value: Any) -> str:
+    """One value as TOML; TypeError for what TOML cannot hold."""
+    if isinstance(value, (bool, np.bool_)):
+        return "true" if value else "false"
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        x = float(value)
+        if math.isnan(x):
+            return "nan"
+        if math.isinf(x):
+            return "inf" if x > 0 else "-inf"
+        return repr(x)
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML form for {type(value).__name__}")
+
+
+def _emit(table: Mapping[str, Any], prefix: str, lines: list[str]) -> None:
+    scalars = {k: v for k, v in table.items() if not isinstance(v, Mapping) and v is not None}
+    if prefix:
+        lines.append("")
+        lines.append(f"[{prefix}]")
+    for key, value in scalars.items():
+        lines.append(f"{key} = {_toml_value(value)}")
+    for key, value in table.items():
+        if isinstance(value, Mapping):
+            _emit(value, f"{prefix}.{key}" if prefix else key, lines)
+
+
+# ---------------------------------------------------------------------------
+
+
+def load_scene(path: str | os.PathLike, *, overrides: Any = None) -> Scene:
+    """Read, validate and resolve a TOML scene file.
+
+    Args:
+        path: the scene file; relative paths inside it are relative to its folder.
+        overrides: ``{"model.growth_rate": 0.004}`` (values as given) or a list of
+            ``"model.growth_rate=0.004"`` strings as ``-o`` gives them (each value
+            parsed as a TOML value, else taken as a string). Applied over the
+            file, validated the same way; relative paths are relative to the
+            current directory.
+
+    Raises:
+        SceneError: listing every problem of the file and the overrides.
+    """
+    path = Path(path)
+    label = str(path)
+    resolver = _Resolver()
+    try:
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        resolver.problems.append(f"{label}: scene file not found")
+    except IsADirectoryError:
+        resolver.problems.append(f"{label}: is a folder, not a scene file")
+    except OSError as e:
+        resolver.problems.append(f"{label}: cannot read: {e.strerror}")
+    except UnicodeDecodeError as e:
+        resolver.problems.append(f"{label}: not UTF-8 text (byte {e.start}); a TOML file is UTF-8")
+    except tomllib.TOMLDecodeError as e:
+        resolver.problems.append(f"{label}: invalid TOML: {e}")
+    else:
+        resolver.add(data, _Origin(label, Path(os.path.abspath(path)).parent, "the folder of the scene file", False, 0))
+    if overrides is not None:
+        layer, problems = _parse_overrides(overrides)
+        resolver.problems.extend(problems)
+        resolver.add(layer, _cwd_origin("-o", 1, library=isinstance(overrides, Mapping)))
+    return Scene._resolve(path, label, resolver)

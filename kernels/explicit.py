@@ -1,0 +1,251 @@
+"""The explicit Newmark step (beta = 0) as two fused kernels.
+
+One step from state n to n+1 is
+
+1. :func:`edge_kernel`, one thread per edge: predicts x_{n+1} of the edge's
+   two vertices and of its flap (x_{n+1} = x~ when beta = 0), evaluates the
+   elastic and bending springs there, and, with the lengths it has just
+   measured, updates the rest state (logistic growth of the edge's
+   triangles, rest-length growth, plasticity) into the output state.
+2. :func:`vertex_kernel`, one thread per vertex: gathers the spring forces of
+   its edges and flaps in a fixed order (no atomics, so a run repeats bit for
+   bit), takes its mass from the rest areas of its triangles, and finishes the
+   Newmark update of x, v and a.
+
+Rest-state updates are fused into the edge kernel because, without
+constraints, the lengths after the step are the lengths the springs were
+evaluated at. Every term is a compile-time switch: a term switched off is not
+in the generated code at all.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import warp as wp
+
+from .growth import logistic_area
+from .newmark import damped_acceleration, predict_position, predict_velocity
+from .springs import relax, spring_force
+
+
+class StepTerms(NamedTuple):
+    """Which physics terms the step is compiled with."""
+
+    elastic: bool
+    bending: bool
+    growth: bool
+    elastic_plasticity: bool
+    bending_plasticity: bool
+    damping: bool
+
+    def names(self) -> tuple[str, ...]:
+        """The terms the step runs, in step order."""
+        return ("predict",) + tuple(name for name, on in self._asdict().items() if on)
+
+    @property
+    def rest_length_changes(self) -> bool:
+        return self.elastic and (self.growth or self.elastic_plasticity)
+
+    @property
+    def bending_rest_length_changes(self) -> bool:
+        return self.bending and (self.growth or self.bending_plasticity)
+
+
+@wp.func
+def gather(
+    start: wp.array(dtype=wp.int32),
+    codes: wp.array(dtype=wp.int32),
+    pair_force: wp.array(dtype=wp.vec3),
+    i: int,
+):
+    """Sum of the forces on vertex i of its pairs, in list order: +f where it is the first end, -f the second."""
+    force = wp.vec3(0.0)
+    for k in range(start[i], start[i + 1]):
+        code = codes[k]
+        f = pair_force[code >> 1]
+        if (code & 1) != 0:
+            force -= f
+        else:
+            force += f
+    return force
+
+
+@functools.cache
+def edge_kernel(terms: StepTerms) -> wp.Kernel:
+    """Spring forces at x_{n+1} and the rest-state update, one thread per edge."""
+    ELASTIC = terms.elastic
+    BENDING = terms.bending
+    GROWTH = terms.growth
+    EL_PLASTIC = terms.elastic_plasticity
+    BEND_PLASTIC = terms.bending_plasticity
+    L_CHANGES = terms.rest_length_changes
+    B_CHANGES = terms.bending_rest_length_changes
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def explicit_edges(
+        # Model:
+        edges: wp.array(dtype=wp.vec2i),
+        flaps: wp.array(dtype=wp.vec2i),
+        edge_triangles: wp.array(dtype=wp.vec2i),
+        edge_owns: wp.array(dtype=wp.int32),
+        growth_rate: wp.array(dtype=wp.float32),
+        carrying_capacity: wp.array(dtype=wp.float32),
+        elastic_stiffness: float,
+        bending_stiffness: float,
+        elastic_decay: float,
+        bending_decay: float,
+        dt: float,
+        # State in:
+        x: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        a: wp.array(dtype=wp.vec3),
+        rest_length: wp.array(dtype=wp.float32),
+        bending_rest_length: wp.array(dtype=wp.float32),
+        rest_area: wp.array(dtype=wp.float32),
+        # State out:
+        rest_length_out: wp.array(dtype=wp.float32),
+        bending_rest_length_out: wp.array(dtype=wp.float32),
+        rest_area_out: wp.array(dtype=wp.float32),
+        # Scratch out:
+        elastic_force: wp.array(dtype=wp.vec3),
+        bending_force: wp.array(dtype=wp.vec3),
+    ):
+        e = wp.tid()
+        scale = float(1.0)
+        if wp.static(GROWTH):
+            tri = edge_triangles[e]
+            owns = edge_owns[e]
+            a0 = rest_area[tri[0]]
+            a0_new = logistic_area(a0, growth_rate[tri[0]], carrying_capacity[tri[0]], dt)
+            if (owns & 1) != 0:
+                rest_area_out[tri[0]] = a0_new
+            g = a0_new / a0
+            if tri[1] >= 0:
+                a1 = rest_area[tri[1]]
+                a1_new = logistic_area(a1, growth_rate[tri[1]], carrying_capacity[tri[1]], dt)
+                if (owns & 2) != 0:
+                    rest_area_out[tri[1]] = a1_new
+                g = 0.5 * (g + a1_new / a1)
+            scale = wp.sqrt(g)
+
+        if wp.static(ELASTIC):
+            ij = edges[e]
+            d = predict_position(x[ij[0]], v[ij[0]], a[ij[0]], dt, 0.0) - predict_position(
+                x[ij[1]], v[ij[1]], a[ij[1]], dt, 0.0
+            )
+            length = wp.length(d)
+            rest = rest_length[e]
+            elastic_force[e] = spring_force(d, length, rest, elastic_stiffness)
+            if wp.static(L_CHANGES):
+                rest = scale * rest
+                if wp.static(EL_PLASTIC):
+                    rest = relax(rest, length, elastic_decay)
+                rest_length_out[e] = rest
+
+        if wp.static(BENDING):
+            pq = flaps[e]
+            if pq[0] >= 0:
+                d = predict_position(x[pq[0]], v[pq[0]], a[pq[0]], dt, 0.0) - predict_position(
+                    x[pq[1]], v[pq[1]], a[pq[1]], dt, 0.0
+                )
+                length = wp.length(d)
+                rest = bending_rest_length[e]
+                bending_force[e] = spring_force(d, length, rest, bending_stiffness)
+                if wp.static(B_CHANGES):
+                    rest = scale * rest
+                    if wp.static(BEND_PLASTIC):
+                        rest = relax(rest, length, bending_decay)
+                    bending_rest_length_out[e] = rest
+
+    return explicit_edges
+
+
+@functools.cache
+def vertex_kernel(terms: StepTerms) -> wp.Kernel:
+    """Fixed-order force gather and the Newmark update, one thread per vertex."""
+    ELASTIC = terms.elastic
+    BENDING = terms.bending
+    DAMPING = terms.damping
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def explicit_vertices(
+        # Model:
+        vertex_edge_start: wp.array(dtype=wp.int32),
+        vertex_edges: wp.array(dtype=wp.int32),
+        vertex_flap_start: wp.array(dtype=wp.int32),
+        vertex_flaps: wp.array(dtype=wp.int32),
+        vertex_triangle_start: wp.array(dtype=wp.int32),
+        vertex_triangles: wp.array(dtype=wp.int32),
+        density: float,
+        damping: float,
+        dt: float,
+        gamma: float,
+        # State in:
+        x: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        a: wp.array(dtype=wp.vec3),
+        rest_area: wp.array(dtype=wp.float32),
+        # Scratch in:
+        elastic_force: wp.array(dtype=wp.vec3),
+        bending_force: wp.array(dtype=wp.vec3),
+        # State out:
+        x_out: wp.array(dtype=wp.vec3),
+        v_out: wp.array(dtype=wp.vec3),
+        a_out: wp.array(dtype=wp.vec3),
+    ):
+        i = wp.tid()
+        xi = x[i]
+        vi = v[i]
+        ai = a[i]
+        force = wp.vec3(0.0)
+        if wp.static(ELASTIC):
+            force += gather(vertex_edge_start, vertex_edges, elastic_force, i)
+        if wp.static(BENDING):
+            force += gather(vertex_flap_start, vertex_flaps, bending_force, i)
+        area = float(0.0)
+        for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
+            area += rest_area[vertex_triangles[k] // 3]
+        mass = density * area / 3.0
+
+        v_pred = predict_velocity(vi, ai, dt, gamma)
+        if wp.static(DAMPING):
+            a_new = damped_acceleration(force, mass, v_pred, damping, dt, gamma)
+        else:
+            a_new = force / mass
+        x_out[i] = predict_position(xi, vi, ai, dt, 0.0)
+        v_out[i] = v_pred + (gamma * dt) * a_new
+        a_out[i] = a_new
+
+    return explicit_vertices
+
+
+@functools.cache
+def force_gather_kernel(terms: StepTerms) -> wp.Kernel:
+    """Total spring force per vertex from the per-edge forces of :func:`edge_kernel`, for checks and tools."""
+    ELASTIC = terms.elastic
+    BENDING = terms.bending
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def gather_spring_forces(
+        # Model:
+        vertex_edge_start: wp.array(dtype=wp.int32),
+        vertex_edges: wp.array(dtype=wp.int32),
+        vertex_flap_start: wp.array(dtype=wp.int32),
+        vertex_flaps: wp.array(dtype=wp.int32),
+        # Scratch in:
+        elastic_force: wp.array(dtype=wp.vec3),
+        bending_force: wp.array(dtype=wp.vec3),
+        # Out:
+        force_out: wp.array(dtype=wp.vec3),
+    ):
+        i = wp.tid()
+        force = wp.vec3(0.0)
+        if wp.static(ELASTIC):
+            force += gather(vertex_edge_start, vertex_edges, elastic_force, i)
+        if wp.static(BENDING):
+            force += gather(vertex_flap_start, vertex_flaps, bending_force, i)
+        force_out[i] = force
+
+    return gather_spring_forces

@@ -1,0 +1,564 @@
+"""Scene files: schema, defaults, errors, overrides, paths, round trip, library scenes."""
+
+from __future__ import annotations
+
+import inspect
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cortexwarp.errors import SceneError
+from cortexwarp.scene import ModelParams, Scene, load_scene
+
+REPO = Path(__file__).resolve().parents[1]
+PHANTOM_TOML = REPO / "scenes" / "phantom.toml"
+
+# A closed tetrahedron with outward faces, as an OFF file.
+TETRA_OFF = """OFF
+4 4 0
+0 0 0
+1 0 0
+0 1 0
+0 0 1
+3 0 2 1
+3 0 1 3
+3 0 3 2
+3 1 2 3
+"""
+
+
+def write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def problems_of(call) -> list[str]:
+    with pytest.raises(SceneError) as info:
+        call()
+    assert str(info.value) == "\n".join(info.value.problems)
+    return info.value.problems
+
+
+# --------------------------------------------------------------------------- defaults
+
+
+def test_defaults_are_the_papers_parameters():
+    s = Scene()
+    assert s.name == "default" and s.path is None
+    assert (s.mesh.source, s.mesh.scale) == ("phantom", 1.0)
+    p = s.mesh.phantom
+    assert (p.subdivisions, p.radii, p.amplitude, p.seed) == (5, (34.0, 27.0, 23.0), 0.06, 0)
+    m = s.model
+    assert (
+        m.elastic_stiffness,
+        m.elastic_relaxation_time,
+        m.bending_stiffness,
+        m.bending_relaxation_time,
+        m.growth_rate,
+        m.carrying_capacity,
+        m.density,
+        m.damping,
+    ) == (1.0, 1000.0, 5.0, 1000.0, 0.002, 3.0, 1.0, 0.5)
+    v = s.solver
+    assert (v.integrator, v.beta, v.gamma, v.dt, v.frames, v.steps_per_frame) == ("newmark-explicit", 0.0, 0.5, 0.05, 200, 100)
+    o = s.output
+    assert (o.dir, o.mesh_every, o.formats) == (None, 10, ("vtu",))
+
+
+def test_phantom_toml_is_the_default_scene_and_spells_out_every_key():
+    scene = load_scene(PHANTOM_TOML)
+    assert scene == Scene()
+    assert scene.name == "phantom"
+    import tomllib
+
+    text = tomllib.loads(PHANTOM_TOML.read_text())
+    resolved = Scene().to_dict()
+    for section in ("mesh", "model", "solver", "output"):
+        given = {k for k, v in text[section].items() if not isinstance(v, dict)}
+        expected = {k for k, v in resolved[section].items() if not isinstance(v, dict) and v is not None}
+        assert given == expected, section
+    assert set(text["mesh"]["phantom"]) == set(resolved["mesh"]["phantom"])
+
+
+def test_scene_equality_sees_every_section():
+    assert Scene(model={"damping": 0.4}) != Scene()
+    assert Scene(mesh={"phantom": {"seed": 1}}) != Scene()
+    assert Scene(output={"formats": ["ply"]}) != Scene()
+    assert Scene(model={"damping": 0.5}) == Scene()
+
+
+def test_signature_lists_the_sections():
+    params = inspect.signature(Scene).parameters
+    assert list(params) == ["mesh", "model", "solver", "output", "path"]
+    assert all(p.kind is inspect.Parameter.KEYWORD_ONLY and p.default is None for p in params.values())
+
+
+def test_int_accepted_for_float_and_converted(tmp_path):
+    f = write(tmp_path / "s.toml", "[model]\nelastic_stiffness = 2\ndamping = 0\n[solver]\ngamma = 1\n")
+    s = load_scene(f)
+    assert type(s.model.elastic_stiffness) is float and s.model.elastic_stiffness == 2.0
+    assert type(s.model.damping) is float and s.solver.gamma == 1.0
+
+
+def test_inf_relaxation_times(tmp_path):
+    f = write(tmp_path / "s.toml", "[model]\nelastic_relaxation_time = inf\nbending_relaxation_time = +inf\n")
+    s = load_scene(f)
+    assert s.model.elastic_relaxation_time == math.inf and s.model.bending_relaxation_time == math.inf
+
+
+# --------------------------------------------------------------------------- errors
+
+
+BAD_FILE = """\
+[mesh]
+scale = 0
+
+[mesh.phantom]
+subdivisions = 3.0
+radii = [34, 27]
+amplitude = 0.5
+seed = -1
+
+[model]
+growth_rat = 0.1
+growth_rate = "fast"
+elastic_stiffness = -1
+elastic_relaxation_time = 0
+bending_relaxation_time = -inf
+carrying_capacity = inf
+density = true
+damping = nan
+
+[solver]
+integrator = "runge-kutta"
+gamma = 0.4
+dt = 0
+frames = 0
+steps_per_frame = 2.5
+
+[output]
+dir = 3
+mesh_every = 0
+formats = ["vtu", "vtu"]
+
+[modle]
+x = 1
+"""
+
+
+def test_every_problem_of_a_file_is_reported_at_once(tmp_path):
+    f = write(tmp_path / "bad.toml", BAD_FILE)
+    problems = problems_of(lambda: load_scene(f))
+    expected = [
+        "mesh.scale: must be a number > 0, got 0",
+        "mesh.phantom.subdivisions: must be an integer in [0, 9], got 3.0",
+        "mesh.phantom.radii: must be a list of 3 numbers, each > 0, got [34, 27]",
+        "mesh.phantom.amplitude: must be a number in [0, 0.3], got 0.5",
+        "mesh.phantom.seed: must be an integer >= 0, got -1",
+        'model.growth_rat: unknown key; did you mean "growth_rate"?',
+        'model.growth_rate: must be a number >= 0, got "fast"',
+        "model.elastic_stiffness: must be a number >= 0, got -1",
+        "model.elastic_relaxation_time: must be a number > 0 or inf, got 0",
+        "model.bending_relaxation_time: must be a number > 0 or inf, got -inf",
+        "model.carrying_capacity: must be a number > 0, got inf",
+        "model.density: must be a number > 0, got true",
+        "model.damping: must be a number >= 0, got nan",
+        'solver.integrator: must be one of "newmark-explicit", got "runge-kutta"',
+        "solver.gamma: must be a number in [0.5, 1], got 0.4",
+        "solver.dt: must be a number > 0, got 0",
+        "solver.frames: must be an integer >= 1, got 0",
+        "solver.steps_per_frame: must be an integer >= 1, got 2.5",
+        "output.dir: must be a folder path (a string), got 3",
+        "output.mesh_every: must be an integer >= 1, got 0",
+        'output.formats: must be a list of distinct values from "vtu", "ply", got ["vtu", "vtu"]',
+        'modle: unknown section; did you mean "model"?',
+    ]
+    assert sorted(problems) == sorted(f"{f}: {line}" for line in expected)
+
+
+@pytest.mark.parametrize(
+    "key, good, bad",
+    [
+        ("mesh.scale", [1e-9, 2, 1000.0], [0, -1, "inf", "nan", "true", '"2"']),
+        ("mesh.phantom.subdivisions", [0, 9], [-1, 10, 2.0, "true"]),
+        ("mesh.phantom.amplitude", [0, 0.3], [-0.01, 0.31]),
+        ("mesh.phantom.radii", ["[1, 2, 3.5]"], ["[1, 2, 0]", "[1, 2, 3, 4]", "1", '["a", 1, 2]']),
+        ("mesh.phantom.seed", [0, 12345], [-1, 1.5]),
+        ("mesh.phantom.radii", ["[1, 2, 3]"], [f"[1, 2, 1{'0' * 400}]"]),
+        ("model.elastic_relaxation_time", ["1" + "0" * 300], ["1" + "0" * 400]),
+        ("model.elastic_stiffness", [0, 1e6], [-1e-9, "inf"]),
+        ("model.elastic_relaxation_time", [1e-6, "inf"], [0, -1, "nan"]),
+        ("model.bending_stiffness", [0, 5], [-1, "inf"]),
+        ("model.bending_relaxation_time", [1, "inf"], [0]),
+        ("model.growth_rate", [0, 0.01], [-0.001, "inf", "[0.1, 0.2]"]),
+        ("model.carrying_capacity", [1e-6, 3], [0, "inf"]),
+        ("model.density", [1e-3, 2], [0, "inf"]),
+        ("model.damping", [0, 10], [-0.1, "inf"]),
+        ("solver.gamma", [0.5, 0.75, 1], [0.49, 1.01]),
+        ("solver.dt", [1e-4], [0, -0.1, "inf"]),
+        ("solver.frames", [1, 5000], [0, 1.0]),
+        ("solver.steps_per_frame", [1, 3], [0, "false"]),
+        ("output.mesh_every", [1, 7], [0, -3, 1.5]),
+        ("output.formats", ['["ply"]', '["ply", "vtu"]', "[]"], ['["obj"]', '"vtu"', '["ply", "ply"]']),
+        ("output.dir", ['"runs/x"'], ['""', "3", "[1]"]),
+    ],
+)
+def test_ranges_and_types(tmp_path, key, good, bad):
+    section, _, name = key.rpartition(".")
+    for i, value in enumerate(good + bad):
+        f = write(tmp_path / f"s{i}.toml", f"[{section}]\n{name} = {value}\n")
+        if i < len(good):
+            load_scene(f)
+        else:
+            problems = problems_of(lambda: load_scene(f))
+            assert len(problems) == 1 and problems[0].startswith(f"{f}: {key}: must be "), problems
+
+
+def test_beta_must_be_zero_for_the_explicit_integrator(tmp_path):
+    f = write(tmp_path / "s.toml", '[solver]\nintegrator = "newmark-explicit"\nbeta = 0.25\n')
+    assert problems_of(lambda: load_scene(f)) == [f'{f}: solver.beta: must be 0 for integrator "newmark-explicit", got 0.25']
+    assert load_scene(write(tmp_path / "z.toml", "[solver]\nbeta = 0\n")).solver.beta == 0.0
+
+
+def test_unknown_names_without_a_close_match_list_the_valid_ones(tmp_path):
+    f = write(tmp_path / "s.toml", "[model]\nzzz = 1\n[qqq]\na = 1\n")
+    problems = problems_of(lambda: load_scene(f))
+    assert f"{f}: model.zzz: unknown key; valid: " + ", ".join(ModelParams.__dataclass_fields__) in problems
+    assert f"{f}: qqq: unknown section; valid: mesh, model, solver, output" in problems
+
+
+def test_did_you_mean_for_subsections_and_non_tables(tmp_path):
+    f = write(tmp_path / "s.toml", "model = 3\n[mesh.phantm]\nseed = 1\n[solver.dt]\nx = 1\n")
+    problems = problems_of(lambda: load_scene(f))
+    assert sorted(problems) == sorted(
+        [
+            f"{f}: model: must be a table ([model]), got 3",
+            f'{f}: mesh.phantm: unknown key; did you mean "phantom"?',
+            f"{f}: solver.dt: must be a number > 0, got a table",
+        ]
+    )
+
+
+def test_toml_syntax_error_names_the_line(tmp_path):
+    f = write(tmp_path / "s.toml", "[model]\ndamping = 0.5\ngrowth_rate = = 1\n")
+    (problem,) = problems_of(lambda: load_scene(f))
+    assert problem.startswith(f"{f}: invalid TOML: ") and "line 3" in problem
+
+
+def test_missing_unreadable_and_non_utf8_files(tmp_path):
+    missing = tmp_path / "none.toml"
+    assert problems_of(lambda: load_scene(missing)) == [f"{missing}: scene file not found"]
+    assert problems_of(lambda: load_scene(tmp_path)) == [f"{tmp_path}: is a folder, not a scene file"]
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes(b'[output]\ndir = "r\xe9sultats"\n')
+    (problem,) = problems_of(lambda: load_scene(latin))
+    assert problem.startswith(f"{latin}: not UTF-8 text")
+
+
+def test_missing_file_and_bad_overrides_are_reported_together(tmp_path):
+    missing = tmp_path / "none.toml"
+    problems = problems_of(lambda: load_scene(missing, overrides=["model.dampin=1"]))
+    assert problems == [f"{missing}: scene file not found", '-o model.dampin: unknown key; did you mean "damping"?']
+
+
+def test_mesh_source_must_exist_relative_to_the_scene_file(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    f = write(tmp_path / "scenes" / "s.toml", '[mesh]\nsource = "brain.off"\n')
+    write(tmp_path / "brain.off", TETRA_OFF)  # in the current directory, not next to the scene
+    (problem,) = problems_of(lambda: load_scene(f))
+    assert problem.startswith(f"{f}: mesh.source: file not found: {tmp_path / 'scenes' / 'brain.off'} ")
+    assert "relative to the folder of the scene file" in problem
+    write(tmp_path / "scenes" / "brain.off", TETRA_OFF)
+    assert load_scene(f).mesh.source == tmp_path / "scenes" / "brain.off"
+    f2 = write(tmp_path / "scenes" / "dir.toml", '[mesh]\nsource = "."\n')
+    (problem,) = problems_of(lambda: load_scene(f2))
+    assert problem.startswith(f"{f2}: mesh.source: not a file: ")
+
+
+def test_paths_resolve_against_the_scene_file(tmp_path, monkeypatch):
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    monkeypatch.chdir(other)
+    write(tmp_path / "data" / "brain.off", TETRA_OFF)
+    f = write(
+        tmp_path / "scenes" / "run.toml",
+        '[mesh]\nsource = "../data/brain.off"\nscale = 2\n[output]\ndir = "out/a"\n',
+    )
+    s = load_scene(f)
+    assert s.mesh.source == tmp_path / "data" / "brain.off" and s.mesh.source.is_absolute()
+    assert s.output.dir == tmp_path / "scenes" / "out" / "a"
+    assert s.name == "run"
+    # An absolute path stays as it is.
+    g = write(tmp_path / "abs.toml", f'[mesh]\nsource = "{tmp_path / "data" / "brain.off"}"\n')
+    assert load_scene(g).mesh.source == tmp_path / "data" / "brain.off"
+
+
+def test_phantom_options_with_a_file_source(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write(tmp_path / "brain.off", TETRA_OFF)
+    f = write(tmp_path / "s.toml", '[mesh]\nsource = "brain.off"\n[mesh.phantom]\nsubdivisions = 3\n')
+    (problem,) = problems_of(lambda: load_scene(f))
+    assert problem.startswith(f'{f}: mesh.phantom: only valid with mesh.source = "phantom"')
+    # Replacing the phantom from the command line sets the file's phantom options aside ...
+    s = load_scene(PHANTOM_TOML, overrides=["mesh.source=brain.off"])
+    assert s.mesh.source == tmp_path / "brain.off"
+    assert "phantom" not in s.to_dict()["mesh"]
+    # ... but phantom options given with a file source on the command line are a problem.
+    problems = problems_of(lambda: load_scene(PHANTOM_TOML, overrides=["mesh.source=brain.off", "mesh.phantom.seed=2"]))
+    assert len(problems) == 1 and problems[0].startswith('-o mesh.phantom: only valid with mesh.source = "phantom"')
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+def test_override_values_are_parsed_as_toml(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write(tmp_path / "brain.off", TETRA_OFF)
+    s = load_scene(
+        PHANTOM_TOML,
+        overrides=[
+            "model.growth_rate=0.004",
+            "model.elastic_relaxation_time=inf",
+            "solver.frames=3",
+            "model.density=2",
+            "output.formats=[\"vtu\", \"ply\"]",
+            "output.dir=runs/x",
+            "mesh.source=brain.off",
+            "solver.integrator=\"newmark-explicit\"",
+            " model.damping = 1e-1 ",
+        ],
+    )
+    assert s.model.growth_rate == 0.004
+    assert s.model.elastic_relaxation_time == math.inf
+    assert s.solver.frames == 3 and type(s.solver.frames) is int
+    assert s.model.density == 2.0
+    assert s.output.formats == ("vtu", "ply")
+    assert s.output.dir == tmp_path / "runs" / "x"  # relative to the current directory
+    assert s.mesh.source == tmp_path / "brain.off"
+    assert s.model.damping == 0.1
+    # Untouched keys keep the file's values.
+    assert s.model.bending_stiffness == 5.0 and s.solver.dt == 0.05
+
+
+def test_override_errors():
+    problems = problems_of(
+        lambda: load_scene(
+            PHANTOM_TOML,
+            overrides=[
+                "model.growth_rat=0.004",
+                "model.growth_rate=fast",
+                "solver.frames=2.0",
+                "modl.damping=1",
+                "damping=1",
+                "solver.dt",
+                "model..x=1",
+                "output.formats=[vtu]",
+                "solver.gamma=true",
+            ],
+        )
+    )
+    assert sorted(problems) == sorted(
+        [
+            '-o model.growth_rat: unknown key; did you mean "growth_rate"?',
+            '-o model.growth_rate: must be a number >= 0, got "fast"',
+            "-o solver.frames: must be an integer >= 1, got 2.0",
+            '-o modl: unknown section; did you mean "model"?',
+            "-o damping: expected a dotted key section.key, e.g. model.growth_rate",
+            "-o solver.dt: expected KEY=VALUE, e.g. -o model.growth_rate=0.004",
+            "-o model..x: expected a dotted key section.key, e.g. model.growth_rate",
+            '-o output.formats: must be a list of distinct values from "vtu", "ply", got "[vtu]"',
+            "-o solver.gamma: must be a number in [0.5, 1], got true",
+        ]
+    )
+
+
+def test_file_and_override_problems_together(tmp_path):
+    f = write(tmp_path / "s.toml", "[model]\ndamping = -1\n")
+    problems = problems_of(lambda: load_scene(f, overrides={"solver.dt": 0, "model.damping": 0.1}))
+    # The override replaces the file's bad damping, so only the dt problem is left.
+    assert problems == ["-o solver.dt: must be a number > 0, got 0"]
+    problems = problems_of(lambda: load_scene(f, overrides={"solver.dt": 0}))
+    assert sorted(problems) == sorted([f"{f}: model.damping: must be a number >= 0, got -1", "-o solver.dt: must be a number > 0, got 0"])
+
+
+def test_dict_overrides_and_the_last_override_wins():
+    s = load_scene(PHANTOM_TOML, overrides={"model.growth_rate": 0.004, "mesh.phantom.subdivisions": 2})
+    assert s.model.growth_rate == 0.004 and s.mesh.phantom.subdivisions == 2
+    s = load_scene(PHANTOM_TOML, overrides=["solver.frames=2", "solver.frames=7"])
+    assert s.solver.frames == 7
+    # A dict value is used as given, not parsed.
+    (problem,) = problems_of(lambda: load_scene(PHANTOM_TOML, overrides={"solver.frames": "7"}))
+    assert problem == '-o solver.frames: must be an integer >= 1, got "7"'
+    with pytest.raises(TypeError):
+        load_scene(PHANTOM_TOML, overrides="solver.frames=7")
+
+
+def test_with_overrides_gives_a_new_scene(tmp_path, monkeypatch):
+    base = load_scene(PHANTOM_TOML)
+    s = base.with_overrides(["model.growth_rate=0.004", "solver.frames=5"])
+    assert base == Scene() and s.name == "phantom"
+    assert s.model.growth_rate == 0.004 and s.solver.frames == 5
+    assert s == Scene(model={"growth_rate": 0.004}, solver={"frames": 5})
+    (problem,) = problems_of(lambda: base.with_overrides({"solver.framez": 5}))
+    assert problem == '-o solver.framez: unknown key; did you mean "frames"?'
+    monkeypatch.chdir(tmp_path)
+    write(tmp_path / "m.off", TETRA_OFF)
+    t = base.with_overrides({"mesh.source": "m.off"})
+    assert t.mesh.source == tmp_path / "m.off"
+    assert t.with_overrides({"mesh.source": "phantom"}) == Scene()
+
+
+# --------------------------------------------------------------------------- round trip
+
+
+def test_to_dict_is_the_resolved_scene():
+    d = Scene().to_dict()
+    assert d["mesh"] == {
+        "source": "phantom",
+        "scale": 1.0,
+        "phantom": {"subdivisions": 5, "radii": [34.0, 27.0, 23.0], "amplitude": 0.06, "seed": 0},
+    }
+    assert d["output"] == {"dir": None, "mesh_every": 10, "formats": ["vtu"]}
+    assert list(d) == ["mesh", "model", "solver", "output"]
+
+
+@pytest.mark.parametrize("where", ["same folder", "other folder"])
+def test_to_toml_round_trip(tmp_path, monkeypatch, where):
+    monkeypatch.chdir(tmp_path)
+    write(tmp_path / 'we"ird\\dir' / "b.off", TETRA_OFF)
+    scene = Scene(
+        mesh={"source": 'we"ird\\dir/b.off', "scale": 0.5},
+        model={"elastic_relaxation_time": math.inf, "growth_rate": 1e-5, "carrying_capacity": 7, "damping": 0},
+        solver={"gamma": 0.6, "dt": 0.001, "frames": 3, "steps_per_frame": 11},
+        output={"dir": "out", "mesh_every": 2, "formats": ["ply", "vtu"]},
+    )
+    text = scene.to_toml()
+    assert "elastic_relaxation_time = inf" in text and "[mesh.phantom]" not in text
+    folder = tmp_path if where == "same folder" else tmp_path / "x" / "y"
+    again = load_scene(write(folder / "resolved.toml", text))
+    assert again == scene
+    assert again.to_dict() == scene.to_dict()
+    assert again.output.dir == tmp_path / "out"
+    # The default scene round trips too (no output.dir written).
+    assert load_scene(write(tmp_path / "d.toml", Scene().to_toml())) == Scene()
+
+
+# --------------------------------------------------------------------------- library scenes
+
+
+def test_library_scene_validates_like_a_file():
+    problems = problems_of(lambda: Scene(model={"growth_rat": 1, "density": "heavy"}, solver={"beta": 0.5}, skull={}))
+    assert sorted(problems) == sorted(
+        [
+            '<scene>: model.growth_rat: unknown key; did you mean "growth_rate"?',
+            '<scene>: model.density: must be a number > 0, got "heavy"',
+            '<scene>: solver.beta: must be 0 for integrator "newmark-explicit", got 0.5',
+            "<scene>: skull: unknown section; valid: mesh, model, solver, output",
+        ]
+    )
+    (problem,) = problems_of(lambda: Scene(model=3))
+    assert problem == "<scene>: model: must be a dict of [model] keys, a ModelParams, got 3"
+
+
+def test_library_scene_accepts_parameter_objects_and_numpy_scalars():
+    model = ModelParams(growth_rate=0.004)
+    assert Scene(model=model).model == model
+    s = Scene(model={"damping": np.float32(0.25)}, solver={"frames": np.int64(4)}, mesh={"phantom": {"radii": np.array([3, 2, 1])}})
+    assert s.model.damping == 0.25 and s.solver.frames == 4 and type(s.solver.frames) is int
+    assert s.mesh.phantom.radii == (3.0, 2.0, 1.0)
+    (problem,) = problems_of(lambda: Scene(model=ModelParams(damping=-1.0)))
+    assert problem == "<scene>: model.damping: must be a number >= 0, got -1.0"
+
+
+def test_library_paths_resolve_against_path_argument(tmp_path):
+    write(tmp_path / "a" / "m.off", TETRA_OFF)
+    s = Scene(mesh={"source": "m.off"}, output={"dir": Path("o")}, path=tmp_path / "a" / "exp.toml")
+    assert s.mesh.source == tmp_path / "a" / "m.off" and s.output.dir == tmp_path / "a" / "o"
+    assert s.name == "exp"
+
+
+def test_per_triangle_arrays():
+    t = 20  # the phantom at subdivisions 0
+    rate = np.linspace(0.0, 0.01, t)
+    cap = np.full(t, 4, dtype=np.int32)
+    s = Scene(mesh={"phantom": {"subdivisions": 0}}, model={"growth_rate": rate, "carrying_capacity": cap})
+    assert s.model.growth_rate.dtype == np.float64 and np.array_equal(s.model.growth_rate, rate)
+    assert s.model.carrying_capacity.dtype == np.float64 and np.all(s.model.carrying_capacity == 4.0)
+    with pytest.raises(ValueError):
+        s.model.growth_rate[0] = 1.0  # read-only: the scene cannot change behind its back
+    rate[0] = 5.0
+    assert s.model.growth_rate[0] == 0.0  # a copy was taken
+    assert s.to_dict()["model"]["growth_rate"] == "<array of 20 values in [0, 0.01]>"
+    same = {"growth_rate": s.model.growth_rate.copy(), "carrying_capacity": np.full(t, 4.0)}
+    assert s == Scene(mesh={"phantom": {"subdivisions": 0}}, model=same)
+    assert s != Scene(mesh={"phantom": {"subdivisions": 0}}, model={**same, "growth_rate": same["growth_rate"] * 2})
+    assert s != Scene(mesh={"phantom": {"subdivisions": 0}}, model={**same, "carrying_capacity": 4.0})
+    # with_overrides keeps the arrays.
+    assert np.array_equal(s.with_overrides({"solver.frames": 2}).model.growth_rate, s.model.growth_rate)
+
+
+def test_per_triangle_array_problems():
+    phantom0 = {"phantom": {"subdivisions": 0}}
+    bad = np.full(20, 1.0)
+    bad[[3, 7]] = [-1.0, np.nan]
+    problems = problems_of(
+        lambda: Scene(mesh=phantom0, model={"growth_rate": bad, "carrying_capacity": np.array([1.0, np.inf] * 10)})
+    )
+    assert sorted(problems) == sorted(
+        [
+            "<scene>: model.growth_rate: must be numbers >= 0, one per triangle; 2 of 20 values are not, the first at index 3: -1.0",
+            "<scene>: model.carrying_capacity: must be numbers > 0, one per triangle; 10 of 20 values are not, the first at index 1: inf",
+        ]
+    )
+    (problem,) = problems_of(lambda: Scene(mesh=phantom0, model={"growth_rate": np.full(21, 0.001)}))
+    assert problem == (
+        "<scene>: model.growth_rate: has 21 values, but the mesh has 20 triangles; give one value per triangle or a single number"
+    )
+    (problem,) = problems_of(lambda: Scene(mesh=phantom0, model={"growth_rate": np.ones((20, 1))}))
+    assert problem.startswith("<scene>: model.growth_rate: must be a number or a 1-D array")
+    (problem,) = problems_of(lambda: Scene(mesh=phantom0, model={"growth_rate": np.array([True] * 20)}))
+    assert problem.startswith("<scene>: model.growth_rate: must be a number or a 1-D array")
+    # Other keys take no arrays.
+    (problem,) = problems_of(lambda: Scene(model={"density": np.ones(20480)}))
+    assert problem == "<scene>: model.density: must be a number > 0, got an array of shape (20480,)"
+
+
+# --------------------------------------------------------------------------- building the mesh
+
+
+def test_build_mesh_from_a_file_with_scale(tmp_path):
+    pytest.importorskip("cortexwarp.mesh")
+    f = write(tmp_path / "t.off", TETRA_OFF)
+    mesh = Scene(mesh={"source": str(f), "scale": 3}).build_mesh()
+    assert mesh.faces.shape == (4, 3)
+    assert np.allclose(np.sort(np.abs(mesh.vertices).sum(axis=1)), [0, 3, 3, 3])
+    rate = np.full(5, 0.001)
+    scene = Scene(mesh={"source": str(f)}, model={"growth_rate": rate})  # the length is checked when built
+    (problem,) = problems_of(scene.build_mesh)
+    assert problem == "<scene>: model.growth_rate: has 5 values, but the mesh has 4 triangles; give one value per triangle or a single number"
+
+
+def test_build_mesh_phantom_and_ready_mesh():
+    pytest.importorskip("cortexwarp.mesh")
+    from cortexwarp.mesh import TriangleMesh
+    from cortexwarp.phantom import make_phantom
+
+    reference = make_phantom(subdivisions=1, radii=(5.0, 4.0, 3.0), amplitude=0.1, seed=3)
+    scene = Scene(mesh={"scale": 2, "phantom": {"subdivisions": 1, "radii": [5, 4, 3], "amplitude": 0.1, "seed": 3}})
+    mesh = scene.build_mesh()
+    assert len(mesh.faces) == 20 * 4**1
+    assert np.array_equal(mesh.faces, reference.faces) and np.allclose(mesh.vertices, 2 * reference.vertices)
+
+    ready = TriangleMesh(reference.vertices, reference.faces)
+    s = Scene(mesh=ready, model={"growth_rate": np.full(80, 0.003)})
+    assert s.build_mesh() is ready and s.mesh is ready
+    assert s.to_dict()["mesh"]["source"].endswith(f"{len(ready.vertices)} vertices, 80 triangles>")
+    (problem,) = problems_of(lambda: Scene(mesh=ready, model={"growth_rate": np.full(81, 0.003)}))
+    assert problem.startswith("<scene>: model.growth_rate: has 81 values, but the mesh has 80 triangles")
+    assert s.with_overrides({"solver.frames": 3}).mesh is ready
+    (problem,) = problems_of(lambda: s.with_overrides({"mesh.scale": 2}))
+    assert problem == "-o mesh.scale: the scene's mesh is a TriangleMesh given in Python; set mesh.source to replace it"
+    assert s.with_overrides({"mesh.source": "phantom", "model.growth_rate": 0.002}) == Scene()
