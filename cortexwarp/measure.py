@@ -43,17 +43,21 @@ def summarize(
     *,
     per_vertex: bool,
 ) -> dict:
-    """The measure dictionary from per-vertex quantities (boundary vertices carry NaN curvature)."""
+    """The measure dictionary from per-vertex quantities (boundary vertices carry NaN curvature).
+
+    A surface that has blown up to infinity gets NaN measures, without NumPy warnings.
+    """
     area = vertex_area.astype(np.float64)
     interior = np.isfinite(gaussian_curvature) & np.isfinite(mean_curvature)
     weight = area[interior]
-    total = float(area.sum())
-    result = {
-        "area": total,
-        "mean_abs_gaussian_curvature": float(np.abs(gaussian_curvature[interior].astype(np.float64)) @ weight / weight.sum()),
-        "mean_abs_mean_curvature": float(np.abs(mean_curvature[interior].astype(np.float64)) @ weight / weight.sum()),
-        "gyrification_index": total / convex_hull_area(positions),
-    }
+    with np.errstate(invalid="ignore", over="ignore"):
+        total = float(area.sum())
+        result = {
+            "area": total,
+            "mean_abs_gaussian_curvature": float(np.abs(gaussian_curvature[interior].astype(np.float64)) @ weight / weight.sum()),
+            "mean_abs_mean_curvature": float(np.abs(mean_curvature[interior].astype(np.float64)) @ weight / weight.sum()),
+            "gyrification_index": total / convex_hull_area(positions),
+        }
     if per_vertex:
         result["gaussian_curvature"] = gaussian_curvature
         result["mean_curvature"] = mean_curvature
@@ -101,6 +105,10 @@ def measures(vertices, faces=None, *, device: str | None = "cpu", per_vertex: bo
 
     Returns:
         A dict with the keys of :data:`MEASURE_NAMES` (floats), plus the per-vertex arrays on request.
+
+    The mesh is validated as :class:`~cortexwarp.TriangleMesh` does: unreferenced vertices are
+    dropped and a closed surface with inward normals is flipped first, so per-vertex arrays
+    follow the validated mesh (pass a TriangleMesh to know its vertices exactly).
     """
     from .mesh import TriangleMesh
     from .model import Model
