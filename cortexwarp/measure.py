@@ -84,11 +84,12 @@ class MeasureEvaluator:
             outputs=[self._area, self._k, self._h],
             device=m.device,
         )
+        # Copies: on the CPU numpy() is a view of device memory the next call overwrites.
         return summarize(
             x.numpy().astype(np.float64),
-            self._area.numpy(),
-            self._k.numpy(),
-            self._h.numpy(),
+            self._area.numpy().copy(),
+            self._k.numpy().copy(),
+            self._h.numpy().copy(),
             per_vertex=per_vertex,
         )
 

@@ -269,10 +269,36 @@ class _Folder:
     def describe(self) -> str:
         return "a folder path (a string)"
 
-    def check(self, value: Any, origin: _Origin) -> Path | None:
-        if value is None and origin.library:  # the default, as _raw gives it
-            return None
+    def check(self, value: Any, origin: _Origin) -> Path:
         return _path(value, origin, self.describe())
+
+
+@dataclass(frozen=True)
+class _Flag:
+    """A boolean (TOML ``true`` / ``false``); numbers and strings are not booleans."""
+
+    def describe(self) -> str:
+        return "true or false"
+
+    def check(self, value: Any, origin: _Origin) -> bool:
+        if not isinstance(value, (bool, np.bool_)):
+            raise _Invalid(f"must be {self.describe()}, got {_show(value)}")
+        return bool(value)
+
+
+@dataclass(frozen=True)
+class _OrUnset:
+    """What ``item`` accepts, or (from Python) None: the key not set, as :func:`_raw` gives it back."""
+
+    item: Any
+
+    def describe(self) -> str:
+        return self.item.describe()
+
+    def check(self, value: Any, origin: _Origin) -> Any:
+        if value is None and origin.library:
+            return None
+        return self.item.check(value, origin)
 
 
 def _key(default: Any, check: Any) -> Any:
@@ -349,21 +375,45 @@ class ModelParams:
     """c, mass-proportional damping, force -c * m_i * v_i [1/time]; 0: undamped."""
 
 
-#: Integrators by name, each with the values its Newmark ``beta`` may take.
-_INTEGRATORS: dict[str, _Number] = {
-    "newmark-explicit": _Number(lo=0, hi=0),
+@dataclass(frozen=True)
+class _Integrator:
+    """A time integrator's Newmark ``beta``: its default and the values it may take."""
+
+    default_beta: float
+    beta: _Number
+    hint: str = ""
+
+    def beta_problem(self, name: str, beta: float, given: Any) -> str | None:
+        """Why ``beta`` (``given`` before conversion) is not valid for the integrator ``name``, or None."""
+        if self.beta.admits(beta):
+            return None
+        return f'must be {self.beta.describe()} for integrator "{name}", got {_show(given)}{self.hint}'
+
+
+#: Integrators by name, each with its ``beta`` rule.
+_INTEGRATORS: dict[str, _Integrator] = {
+    "newmark-explicit": _Integrator(0.0, _Number(lo=0, hi=0), '; use integrator = "newmark-implicit" for beta > 0'),
+    "newmark-implicit": _Integrator(0.25, _Number(lo=0, hi=0.5, lo_open=True)),
 }
 
 
 @dataclass(frozen=True)
 class SolverParams:
-    """``[solver]``: time integration and run length."""
+    """``[solver]``: time integration, run length, the implicit solve and the stability monitor.
+
+    ``beta`` left unset (None) takes the integrator's default: 0 for
+    ``"newmark-explicit"``, 1/4 for ``"newmark-implicit"``; in a scene it is
+    always the float in effect. The ``newton_*`` and ``cg_*`` keys apply to
+    ``"newmark-implicit"`` only and are ignored by the explicit integrator.
+    """
 
     integrator: str = _key("newmark-explicit", _Choice(tuple(_INTEGRATORS)))
-    """Time integrator: ``"newmark-explicit"`` (Newmark with beta = 0)."""
+    """Time integrator: ``"newmark-explicit"`` (Newmark with beta = 0) or
+    ``"newmark-implicit"`` (Newmark with beta > 0, a Newton solve per step)."""
 
-    beta: float = _key(0.0, _Number(lo=0))
-    """Newmark beta [1]; must be 0 for ``"newmark-explicit"``."""
+    beta: float | None = _key(None, _OrUnset(_Number()))
+    """Newmark beta [1]: must be 0 for ``"newmark-explicit"``, in (0, 1/2] for
+    ``"newmark-implicit"``; None: the integrator's default (0, 1/4)."""
 
     gamma: float = _key(0.5, _Number(lo=0.5, hi=1))
     """Newmark gamma [1]; 1/2 is second-order accurate and undamped, more adds numerical damping."""
@@ -377,19 +427,47 @@ class SolverParams:
     steps_per_frame: int = _key(100, _Number(lo=1, integer=True))
     """Steps between two frames (a frame is the paper's "iteration")."""
 
-    def _cross_check(self) -> list[tuple[str, str]]:
-        """Problems between keys, as (key, message)."""
-        rule = _INTEGRATORS[self.integrator]
-        if not rule.admits(self.beta):
-            return [("beta", f'must be {rule.describe()} for integrator "{self.integrator}", got {_show(self.beta)}')]
-        return []
+    newton_tolerance: float = _key(1e-6, _Number(lo=0, lo_open=True))
+    """Relative residual at which a step's Newton solve stops [1]:
+    ||M a - F|| <= newton_tolerance * max(||F_spring||, ||M a||), 2-norms over all vertices."""
+
+    newton_max_iterations: int = _key(8, _Number(lo=1, integer=True))
+    """Most Newton iterations per step; a solve that has not converged by then is a failure."""
+
+    cg_tolerance: float = _key(1e-4, _Number(lo=0, lo_open=True))
+    """Relative residual at which each linear (preconditioned CG) solve of a Newton iteration stops [1]."""
+
+    cg_max_iterations: int = _key(100, _Number(lo=1, integer=True))
+    """Most CG iterations per linear solve."""
+
+    max_energy_growth: float = _key(10.0, _Number(lo=1, lo_open=True))
+    """Stability monitor [1]: the run stops when the total energy (kinetic + spring) at the end
+    of a frame exceeds this factor times max(energy at the end of the previous frame, an energy floor)."""
+
+    max_step_displacement: float = _key(0.5, _Number(lo=0, lo_open=True))
+    """Stability monitor [1]: the run stops when a vertex moves more than this fraction of the
+    shortest initial edge in one step."""
+
+    adaptive: bool = _key(False, _Flag())
+    """Adaptive sub-stepping: halve the step when the monitor or the Newton solve fails, grow it
+    back toward ``dt`` after successes; False: a failure stops the run."""
+
+    def __post_init__(self) -> None:
+        integrator = _INTEGRATORS.get(self.integrator)
+        if self.beta is None and integrator is not None:
+            object.__setattr__(self, "beta", integrator.default_beta)
+
+    def _cross_check(self, given: Any) -> list[tuple[str, str]]:
+        """Problems between keys, as (key, message); ``given(key)`` is a value as given."""
+        problem = _INTEGRATORS[self.integrator].beta_problem(self.integrator, self.beta, given("beta"))
+        return [("beta", problem)] if problem else []
 
 
 @dataclass(frozen=True)
 class OutputParams:
     """``[output]``: the run folder and its mesh snapshots."""
 
-    dir: Path | None = _key(None, _Folder())
+    dir: Path | None = _key(None, _OrUnset(_Folder()))
     """Run folder (absolute); None: ``runs/<scene name>`` in the current directory
     (in a scene file a relative path is relative to that file's folder)."""
 
@@ -430,6 +508,7 @@ class _Resolver:
 
     def __init__(self) -> None:
         self.entries: dict[str, tuple[Any, _Origin]] = {}
+        self.history: dict[str, list[tuple[Any, _Origin]]] = {}
         self.tables: dict[str, list[_Origin]] = {}
         self.problems: list[str] = []
         self.layers: list[_Origin] = []
@@ -456,6 +535,7 @@ class _Resolver:
                 self._add_table(dotted, value, origin)
             elif key in keys:
                 self.entries[dotted] = (value, origin)
+                self.history.setdefault(dotted, []).append((value, origin))
             else:
                 self.problems.append(origin.problem(dotted, _unknown(key, keys, "key")))
 
@@ -480,6 +560,21 @@ class _Resolver:
         for dotted in [d for d in self.entries if d.startswith("mesh.phantom.")]:
             del self.entries[dotted]
 
+    def set_aside_default_beta(self) -> None:
+        """Drop a beta that is the default of its integrator when a later layer sets the
+        integrator (``-o solver.integrator=...`` on a file that spells the default beta out),
+        so that beta follows the integrator; any other beta is kept and checked."""
+        if "solver.beta" not in self.entries or "solver.integrator" not in self.entries:
+            return
+        beta, beta_origin = self.entries["solver.beta"]
+        if self.entries["solver.integrator"][1].index <= beta_origin.index:
+            return
+        earlier = [value for value, origin in self.history["solver.integrator"] if origin.index <= beta_origin.index]
+        name = earlier[-1] if earlier else SolverParams.integrator
+        integrator = _INTEGRATORS.get(name) if isinstance(name, str) else None
+        if integrator is not None and _is_real(beta) and beta == integrator.default_beta:
+            del self.entries["solver.beta"]
+
     def build(self, section: str) -> Any:
         """The parameter object of ``section``: given values checked, defaults for the rest."""
         cls = _SECTIONS[section]
@@ -497,7 +592,11 @@ class _Resolver:
                     self.problems.append(origin.problem(dotted, str(e)))
         params = cls(**values)
         if len(self.problems) == before and hasattr(params, "_cross_check"):
-            for key, message in params._cross_check():
+
+            def given(key: str) -> Any:
+                return self.entries.get(f"{section}.{key}", (getattr(params, key),))[0]
+
+            for key, message in params._cross_check(given):
                 self.problems.append(self.origin_of(f"{section}.{key}").problem(f"{section}.{key}", message))
         return params
 
@@ -657,6 +756,7 @@ class Scene:
                     resolver.tables["mesh"][-1].problem(key, "the scene's mesh is a TriangleMesh given in Python; set mesh.source to replace it")
                 )
         resolver.set_aside_phantom()
+        resolver.set_aside_default_beta()
         before = len(resolver.problems)
         built = {"mesh": resolver.build("mesh")}
         mesh_ok = len(resolver.problems) == before

@@ -11,7 +11,7 @@ from .errors import CortexwarpError, NumericalError
 from .kernels.monitor import flag_non_finite
 from .measure import MeasureEvaluator
 from .model import Model, State
-from .solver import ExplicitNewmarkSolver
+from .solver import make_solver
 
 __all__ = ["Simulation", "resolve_device"]
 
@@ -82,7 +82,8 @@ class Simulation:
             damping=params.damping,
             device=self.device,
         )
-        self.solver = ExplicitNewmarkSolver(self.model, gamma=solver.gamma)
+        self.solver = make_solver(self.model, solver)
+        self._solver_stats = {k: 0 for k in self.solver.stats()}
         self._states = [self.model.state()]
         self._states.append(self._states[0].clone(share=self.solver.constant_fields))
         self._current = 0
@@ -175,6 +176,7 @@ class Simulation:
         self._advance(n)
         if self._is_finite():
             self.step_count += n
+            self._solver_stats = self.solver.stats()
             return
         self._current = start_parity
         self.state.assign(start_state)
@@ -240,5 +242,14 @@ class Simulation:
         return self.solver.spring_forces(self.state)
 
     def measures(self, *, per_vertex: bool = False) -> dict:
-        """The measures of the current surface (see :func:`cortexwarp.measures`)."""
-        return self._measure(self.state.x, per_vertex=per_vertex)
+        """The measures of the current surface (see :func:`cortexwarp.measures`).
+
+        With the implicit integrator they also hold the solver's statistics over the steps
+        of the last ``step(..., check=True)`` call (0 before the first): ``newton_residual``
+        (the largest final relative residual of a step), ``newton_failed_steps`` (steps whose
+        Newton solve stopped above its tolerance), ``newton_iterations`` (the most of a step)
+        and ``cg_iterations`` (all of them).
+        """
+        result = self._measure(self.state.x, per_vertex=per_vertex)
+        result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
+        return result

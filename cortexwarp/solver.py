@@ -11,18 +11,15 @@ import math
 import numpy as np
 import warp as wp
 
+from .kernels import implicit as K
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .model import Model, State
 
-__all__ = ["ExplicitNewmarkSolver"]
+__all__ = ["ExplicitNewmarkSolver", "ImplicitNewmarkSolver", "make_solver"]
 
 
-class ExplicitNewmarkSolver:
-    """Explicit Newmark (beta = 0), the spec's default integrator.
-
-    Args:
-        model: the :class:`~cortexwarp.model.Model` to integrate.
-        gamma: Newmark gamma in [1/2, 1]; 1/2 (the default) is the central-difference scheme.
+class _NewmarkSolver:
+    """What both Newmark variants share: the compiled terms, the state layout, spring forces.
 
     Attributes:
         terms: the :class:`~cortexwarp.kernels.explicit.StepTerms` the step is compiled with;
@@ -31,9 +28,9 @@ class ExplicitNewmarkSolver:
         constant_fields: State fields the step never changes; two alternating states may share them.
     """
 
-    name = "newmark-explicit"
+    name = ""
 
-    def __init__(self, model: Model, *, gamma: float = 0.5):
+    def __init__(self, model: Model, *, gamma: float):
         self.model = model
         self.gamma = float(gamma)
         self.terms = StepTerms(
@@ -54,7 +51,6 @@ class ExplicitNewmarkSolver:
         }
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._edge_kernel = edge_kernel(self.terms)
-        self._vertex_kernel = vertex_kernel(self.terms)
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
         self._elastic_force = wp.empty(model.num_edges if self.terms.elastic else 0, dtype=wp.vec3, device=d)
@@ -62,8 +58,12 @@ class ExplicitNewmarkSolver:
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        """Every kernel the solver launches."""
-        return (self._edge_kernel, self._vertex_kernel, self._gather_kernel)
+        """Every kernel the step launches (to compile ahead of a run)."""
+        raise NotImplementedError
+
+    def stats(self) -> dict:
+        """Solver statistics since the last call (and reset them); empty for a direct step."""
+        return {}
 
     @staticmethod
     def _decay(dt: float, tau: float) -> float:
@@ -103,6 +103,50 @@ class ExplicitNewmarkSolver:
             device=m.device,
         )
 
+    def spring_forces(self, state: State) -> np.ndarray:
+        """(V, 3) float64 elastic plus bending spring forces at ``state.x`` (no damping).
+
+        Evaluated by the explicit step's own edge kernel with dt = 0 (so x~ = x), its
+        rest-state output going to a scratch copy, then gathered like the step does.
+        """
+        m = self.model
+        self._launch_edges(state, state.clone(), 0.0)
+        out = wp.empty(m.num_vertices, dtype=wp.vec3, device=m.device)
+        wp.launch(
+            self._gather_kernel,
+            dim=m.num_vertices,
+            inputs=[
+                m.vertex_edge_start,
+                m.vertex_edges,
+                m.vertex_flap_start,
+                m.vertex_flaps,
+                self._elastic_force,
+                self._bending_force,
+            ],
+            outputs=[out],
+            device=m.device,
+        )
+        return out.numpy().astype(np.float64)
+
+
+class ExplicitNewmarkSolver(_NewmarkSolver):
+    """Explicit Newmark (beta = 0), the spec's default integrator: two fused launches a step.
+
+    Args:
+        model: the :class:`~cortexwarp.model.Model` to integrate.
+        gamma: Newmark gamma in [1/2, 1]; 1/2 (the default) is the central-difference scheme.
+    """
+
+    name = "newmark-explicit"
+
+    def __init__(self, model: Model, *, gamma: float):
+        super().__init__(model, gamma=gamma)
+        self._vertex_kernel = vertex_kernel(self.terms)
+
+    @property
+    def kernels(self) -> tuple[wp.Kernel, ...]:
+        return (self._edge_kernel, self._vertex_kernel)
+
     def step(self, state_in: State, state_out: State, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` into ``state_out`` (two launches, no host synchronisation)."""
         m = self.model
@@ -132,27 +176,288 @@ class ExplicitNewmarkSolver:
             device=m.device,
         )
 
-    def spring_forces(self, state: State) -> np.ndarray:
-        """(V, 3) float64 elastic plus bending spring forces at ``state.x`` (no damping).
 
-        Evaluated by the step's own edge kernel with dt = 0 (so x~ = x), its rest-state
-        output going to a scratch copy, then gathered like the step does.
-        """
-        m = self.model
-        self._launch_edges(state, state.clone(), 0.0)
-        out = wp.empty(m.num_vertices, dtype=wp.vec3, device=m.device)
+class ImplicitNewmarkSolver(_NewmarkSolver):
+    """Implicit Newmark (beta > 0): Newton iterations on a_{n+1}, matrix-free PCG for each solve.
+
+    The defaults of every argument are the scene's (``cortexwarp.scene.SolverParams``).
+
+    Args:
+        model: the :class:`~cortexwarp.model.Model` to integrate.
+        beta: Newmark beta in (0, 1/2]; 1/4 with gamma = 1/2 is the average-acceleration
+            (trapezoidal) method: unconditionally stable, no numerical damping.
+        gamma: Newmark gamma in [1/2, 1].
+        newton_tolerance: the Newton solve stops when |R| <= tolerance * (|F_s| + |M a|), or
+            when its last correction moved the positions by at most tolerance * |x|
+            (the float32 limit; see ``kernels/implicit.py``).
+        newton_max_iterations: Newton iterations at most per step; a step that stops above
+            its tolerance is counted in :meth:`stats`.
+        cg_tolerance: each linear solve stops when its preconditioned residual has fallen
+            by this factor.
+        cg_max_iterations: CG iterations at most per linear solve.
+
+    The loops run on the device (``wp.capture_while``): nothing in a step waits for the host.
+    The method is in ``kernels/implicit.py``.
+    """
+
+    name = "newmark-implicit"
+
+    def __init__(
+        self,
+        model: Model,
+        *,
+        beta: float,
+        gamma: float,
+        newton_tolerance: float,
+        newton_max_iterations: int,
+        cg_tolerance: float,
+        cg_max_iterations: int,
+    ):
+        super().__init__(model, gamma=gamma)
+        self.beta = float(beta)
+        self.newton_tolerance = float(newton_tolerance)
+        self.newton_max_iterations = int(newton_max_iterations)
+        self.cg_tolerance = float(cg_tolerance)
+        self.cg_max_iterations = int(cg_max_iterations)
+        self._forces, self._residual, self._hessian, self._tangent = K.newton_kernels(self.terms)
+        self._rest_update = K.rest_update_kernel(self.terms)
+        self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
+        d, V = model.device, model.num_vertices
+        vec = lambda: wp.zeros(V, dtype=wp.vec3, device=d)  # noqa: E731
+        self._x_pred, self._v_pred = vec(), vec()
+        self._residual_vec, self._force, self._inertia = vec(), vec(), vec()
+        self._r, self._z, self._p, self._q, self._delta = vec(), vec(), vec(), vec(), vec()
+        self._mass = wp.zeros(V, dtype=wp.float32, device=d)
+        self._pinv = wp.zeros(V, dtype=wp.mat33, device=d)
+        self._elastic_y = wp.zeros_like(self._elastic_force)
+        self._bending_y = wp.zeros_like(self._bending_force)
+        one = lambda dtype: wp.zeros(1, dtype=dtype, device=d)  # noqa: E731
+        self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new, self._dd, self._xx = (one(wp.float32) for _ in range(8))
+        self._newton_active, self._cg_active = one(wp.int32), one(wp.int32)
+        self._scalars = wp.zeros(K.NUM_SCALARS, dtype=wp.float32, device=d)
+        self._counters = wp.zeros(K.NUM_COUNTERS, dtype=wp.int32, device=d)
+
+    @property
+    def kernels(self) -> tuple[wp.Kernel, ...]:
+        return (
+            K.implicit_predict,
+            self._forces,
+            self._residual,
+            self._hessian,
+            self._tangent,
+            K.cg_update,
+            K.cg_step_length,
+            K.cg_check,
+            K.newton_check,
+            K.newton_start,
+            K.newton_apply,
+            K.implicit_finish,
+            self._rest_update,
+        )
+
+    def stats(self) -> dict:
+        """Since the last call: steps, the largest final relative Newton residual, steps whose
+        solve stopped above its tolerance, the most Newton iterations of a step, CG iterations.
+        Reading them synchronises with the device; the run does it once per frame."""
+        s, c = self._scalars.numpy().copy(), self._counters.numpy().copy()  # on the CPU numpy() is a view
+        self._scalars.zero_()
+        self._counters.zero_()
+        return {
+            "steps": int(c[K.STEPS]),
+            "newton_residual": float(s[K.MAX_RESIDUAL]),
+            "newton_failed_steps": int(c[K.FAILED_STEPS]),
+            "newton_iterations": int(c[K.MAX_NEWTON]),
+            "cg_iterations": int(c[K.CG_TOTAL]),
+        }
+
+    def step(self, state_in: State, state_out: State, dt: float) -> None:
+        """Advance ``state_in`` by ``dt`` into ``state_out``; the Newton and CG loops stay on the device."""
+        m, d = self.model, self.model.device
+        h = self.beta * dt * dt
+        gamma_dt = self.gamma * dt
+        mass_scale = 1.0 + m.damping * gamma_dt if self.terms.damping else 1.0
+        a = state_out.a
         wp.launch(
-            self._gather_kernel,
+            K.implicit_predict,
             dim=m.num_vertices,
             inputs=[
-                m.vertex_edge_start,
-                m.vertex_edges,
-                m.vertex_flap_start,
-                m.vertex_flaps,
-                self._elastic_force,
-                self._bending_force,
+                m.vertex_triangle_start,
+                m.vertex_triangles,
+                m.density,
+                dt,
+                self.beta,
+                self.gamma,
+                state_in.x,
+                state_in.v,
+                state_in.a,
+                state_in.rest_area,
             ],
-            outputs=[out],
-            device=m.device,
+            outputs=[self._x_pred, self._v_pred, self._mass, a],
+            device=d,
         )
-        return out.numpy().astype(np.float64)
+        springs = [m.edges, m.flaps, m.elastic_stiffness, m.bending_stiffness, h]
+        lengths = [state_in.rest_length, state_in.bending_rest_length]
+        inner = wp.utils.array_inner
+
+        def cg_iteration():
+            wp.launch(
+                self._hessian,
+                dim=m.num_edges,
+                inputs=springs + [self._x_pred, a] + lengths + [self._z, self._p, self._scalars],
+                outputs=[self._elastic_y, self._bending_y],
+                device=d,
+            )
+            wp.launch(
+                self._tangent,
+                dim=m.num_vertices,
+                inputs=[
+                    m.vertex_edge_start,
+                    m.vertex_edges,
+                    m.vertex_flap_start,
+                    m.vertex_flaps,
+                    mass_scale,
+                    h,
+                    self._mass,
+                    self._z,
+                    self._elastic_y,
+                    self._bending_y,
+                    self._scalars,
+                    self._p,
+                ],
+                outputs=[self._q],
+                device=d,
+            )
+            inner(self._p, self._q, out=self._pq)
+            wp.launch(K.cg_step_length, dim=1, inputs=[self._pq, self._scalars], device=d)
+            wp.launch(
+                K.cg_update,
+                dim=m.num_vertices,
+                inputs=[self._pinv, self._p, self._q, self._scalars, self._delta, self._r],
+                outputs=[self._z],
+                device=d,
+            )
+            inner(self._r, self._z, out=self._rz_new)
+            wp.launch(
+                K.cg_check,
+                dim=1,
+                inputs=[self._rz_new, self.cg_tolerance**2, self.cg_max_iterations, self._scalars, self._counters],
+                outputs=[self._cg_active],
+                device=d,
+            )
+
+        def newton_iteration():
+            wp.launch(
+                self._forces,
+                dim=m.num_edges,
+                inputs=springs + [self._x_pred, a] + lengths,
+                outputs=[self._elastic_force, self._bending_force],
+                device=d,
+            )
+            wp.launch(
+                self._residual,
+                dim=m.num_vertices,
+                inputs=[
+                    m.edges,
+                    m.flaps,
+                    m.vertex_edge_start,
+                    m.vertex_edges,
+                    m.vertex_flap_start,
+                    m.vertex_flaps,
+                    m.elastic_stiffness,
+                    m.bending_stiffness,
+                    m.damping,
+                    h,
+                    gamma_dt,
+                    self._x_pred,
+                    self._v_pred,
+                    self._mass,
+                    a,
+                ]
+                + lengths
+                + [self._elastic_force, self._bending_force],
+                outputs=[
+                    self._residual_vec,
+                    self._force,
+                    self._inertia,
+                    self._pinv,
+                    self._r,
+                    self._z,
+                    self._p,
+                    self._delta,
+                ],
+                device=d,
+            )
+            inner(self._residual_vec, self._residual_vec, out=self._rr)
+            inner(self._force, self._force, out=self._ff)
+            inner(self._inertia, self._inertia, out=self._mm)
+            inner(self._r, self._z, out=self._rz)
+            wp.launch(
+                K.newton_check,
+                dim=1,
+                inputs=[
+                    self._rr,
+                    self._ff,
+                    self._mm,
+                    self._rz,
+                    self._dd,
+                    self._xx,
+                    h,
+                    self.newton_tolerance,
+                    self.newton_max_iterations,
+                    self._scalars,
+                    self._counters,
+                ],
+                outputs=[self._newton_active, self._cg_active],
+                device=d,
+            )
+            wp.capture_while(self._cg_active, cg_iteration)
+            inner(self._delta, self._delta, out=self._dd)
+            wp.launch(K.newton_apply, dim=m.num_vertices, inputs=[self._delta], outputs=[a], device=d)
+
+        inner(self._x_pred, self._x_pred, out=self._xx)
+        wp.launch(K.newton_start, dim=1, inputs=[self._counters], outputs=[self._newton_active], device=d)
+        wp.capture_while(self._newton_active, newton_iteration)
+        wp.launch(
+            K.implicit_finish,
+            dim=m.num_vertices,
+            inputs=[h, gamma_dt, self._x_pred, self._v_pred, a],
+            outputs=[state_out.x, state_out.v],
+            device=d,
+        )
+        if self._updates_rest_state:
+            wp.launch(
+                self._rest_update,
+                dim=m.num_edges,
+                inputs=[
+                    m.edges,
+                    m.flaps,
+                    m.edge_triangles,
+                    m.edge_owns,
+                    m.growth_rate,
+                    m.carrying_capacity,
+                    self._decay(dt, m.elastic_relaxation_time),
+                    self._decay(dt, m.bending_relaxation_time),
+                    dt,
+                    state_out.x,
+                    state_in.rest_length,
+                    state_in.bending_rest_length,
+                    state_in.rest_area,
+                ],
+                outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
+                device=d,
+            )
+
+
+def make_solver(model: Model, solver) -> _NewmarkSolver:
+    """The solver a scene's ``[solver]`` section asks for (``solver`` has its keys as attributes)."""
+    if solver.integrator == "newmark-implicit":
+        return ImplicitNewmarkSolver(
+            model,
+            beta=solver.beta,
+            gamma=solver.gamma,
+            newton_tolerance=solver.newton_tolerance,
+            newton_max_iterations=solver.newton_max_iterations,
+            cg_tolerance=solver.cg_tolerance,
+            cg_max_iterations=solver.cg_max_iterations,
+        )
+    return ExplicitNewmarkSolver(model, gamma=solver.gamma)

@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import warp as wp
 
-from .growth import logistic_area
+from .growth import grow_edge_triangles
 from .newmark import damped_acceleration, predict_position, predict_velocity
 from .springs import relax, spring_force
 
@@ -115,20 +115,9 @@ def edge_kernel(terms: StepTerms) -> wp.Kernel:
         e = wp.tid()
         scale = float(1.0)
         if wp.static(GROWTH):
-            tri = edge_triangles[e]
-            owns = edge_owns[e]
-            a0 = rest_area[tri[0]]
-            a0_new = logistic_area(a0, growth_rate[tri[0]], carrying_capacity[tri[0]], dt)
-            if (owns & 1) != 0:
-                rest_area_out[tri[0]] = a0_new
-            g = a0_new / a0
-            if tri[1] >= 0:
-                a1 = rest_area[tri[1]]
-                a1_new = logistic_area(a1, growth_rate[tri[1]], carrying_capacity[tri[1]], dt)
-                if (owns & 2) != 0:
-                    rest_area_out[tri[1]] = a1_new
-                g = 0.5 * (g + a1_new / a1)
-            scale = wp.sqrt(g)
+            scale = grow_edge_triangles(
+                e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
+            )
 
         if wp.static(ELASTIC):
             ij = edges[e]

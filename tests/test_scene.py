@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cortexwarp.errors import SceneError
-from cortexwarp.scene import ModelParams, Scene, load_scene
+from cortexwarp.scene import ModelParams, Scene, SolverParams, load_scene
 
 REPO = Path(__file__).resolve().parents[1]
 PHANTOM_TOML = REPO / "scenes" / "phantom.toml"
@@ -64,6 +64,9 @@ def test_defaults_are_the_papers_parameters():
     ) == (1.0, 1000.0, 5.0, 1000.0, 0.002, 3.0, 1.0, 0.5)
     v = s.solver
     assert (v.integrator, v.beta, v.gamma, v.dt, v.frames, v.steps_per_frame) == ("newmark-explicit", 0.0, 0.5, 0.05, 200, 100)
+    assert (v.newton_tolerance, v.newton_max_iterations, v.cg_tolerance, v.cg_max_iterations) == (1e-6, 8, 1e-4, 100)
+    assert (v.max_energy_growth, v.max_step_displacement, v.adaptive) == (10.0, 0.5, False)
+    assert type(v.beta) is float and type(v.max_energy_growth) is float and v.adaptive is False
     o = s.output
     assert (o.dir, o.mesh_every, o.formats) == (None, 10, ("vtu",))
 
@@ -166,7 +169,7 @@ def test_every_problem_of_a_file_is_reported_at_once(tmp_path):
         "model.carrying_capacity: must be a number > 0, got inf",
         "model.density: must be a number > 0, got true",
         "model.damping: must be a number >= 0, got nan",
-        'solver.integrator: must be one of "newmark-explicit", got "runge-kutta"',
+        'solver.integrator: must be one of "newmark-explicit", "newmark-implicit", got "runge-kutta"',
         "solver.gamma: must be a number in [0.5, 1], got 0.4",
         "solver.dt: must be a number > 0, got 0",
         "solver.frames: must be an integer >= 1, got 0",
@@ -200,6 +203,13 @@ def test_every_problem_of_a_file_is_reported_at_once(tmp_path):
         ("solver.gamma", [0.5, 0.75, 1], [0.49, 1.01]),
         ("solver.dt", [1e-4], [0, -0.1, "inf"]),
         ("solver.frames", [1, 5000], [0, 1.0]),
+        ("solver.newton_tolerance", [1e-12, 1, 0.5], [0, -1e-6, "inf", "nan", "true", '"1e-6"']),
+        ("solver.newton_max_iterations", [1, 50], [0, -1, 8.0, "true"]),
+        ("solver.cg_tolerance", [1e-12, 0.1], [0, -1, "inf"]),
+        ("solver.cg_max_iterations", [1, 1000], [0, 100.0, '"100"']),
+        ("solver.max_energy_growth", [1.000001, 2, 1e6], [1, 0.5, 0, "inf", "nan"]),
+        ("solver.max_step_displacement", [1e-3, 0.5, 3], [0, -0.5, "inf"]),
+        ("solver.adaptive", ["true", "false"], [1, 0, '"true"', "[true]", "0.0"]),
         ("solver.steps_per_frame", [1, 3], [0, "false"]),
         ("output.mesh_every", [1, 7], [0, -3, 1.5]),
         ("output.formats", ['["ply"]', '["ply", "vtu"]', "[]"], ['["obj"]', '"vtu"', '["ply", "ply"]']),
@@ -217,10 +227,110 @@ def test_ranges_and_types(tmp_path, key, good, bad):
             assert len(problems) == 1 and problems[0].startswith(f"{f}: {key}: must be "), problems
 
 
+EXPLICIT_BETA = 'must be 0 for integrator "newmark-explicit", got {}; use integrator = "newmark-implicit" for beta > 0'
+IMPLICIT_BETA = 'must be a number in (0, 0.5] for integrator "newmark-implicit", got {}'
+
+
 def test_beta_must_be_zero_for_the_explicit_integrator(tmp_path):
     f = write(tmp_path / "s.toml", '[solver]\nintegrator = "newmark-explicit"\nbeta = 0.25\n')
-    assert problems_of(lambda: load_scene(f)) == [f'{f}: solver.beta: must be 0 for integrator "newmark-explicit", got 0.25']
+    assert problems_of(lambda: load_scene(f)) == [f"{f}: solver.beta: " + EXPLICIT_BETA.format("0.25")]
+    g = write(tmp_path / "g.toml", "[solver]\nbeta = -0.1\n")  # the integrator left at its default
+    assert problems_of(lambda: load_scene(g)) == [f"{g}: solver.beta: " + EXPLICIT_BETA.format("-0.1")]
     assert load_scene(write(tmp_path / "z.toml", "[solver]\nbeta = 0\n")).solver.beta == 0.0
+
+
+def test_beta_default_follows_the_integrator(tmp_path):
+    assert SolverParams().beta == 0.0
+    assert SolverParams(integrator="newmark-implicit").beta == 0.25
+    assert SolverParams(integrator="newmark-implicit", beta=0.5).beta == 0.5
+    f = write(tmp_path / "s.toml", '[solver]\nintegrator = "newmark-implicit"\n')
+    s = load_scene(f)
+    assert (s.solver.integrator, s.solver.beta, s.solver.gamma) == ("newmark-implicit", 0.25, 0.5)
+    assert type(s.solver.beta) is float
+    # The resolved scene names the value in effect, not "the default".
+    assert s.to_dict()["solver"]["beta"] == 0.25 and "\nbeta = 0.25\n" in s.to_toml()
+    assert Scene().to_dict()["solver"]["beta"] == 0.0 and "\nbeta = 0.0\n" in Scene().to_toml()
+    assert s == Scene(solver={"integrator": "newmark-implicit", "beta": 0.25}) != Scene()
+    assert Scene(solver={"integrator": "newmark-implicit", "beta": None}).solver.beta == 0.25  # None: not set
+    assert Scene(solver=SolverParams(integrator="newmark-implicit")) == s
+
+
+def test_implicit_beta_and_gamma_ranges(tmp_path):
+    for i, (beta, gamma) in enumerate([(0.25, 0.5), (0.5, 1), (1e-9, 0.5), (0.1, 0.9), (0.5, 0.5), (0.3, 0.6)]):
+        f = write(tmp_path / f"ok{i}.toml", f'[solver]\nintegrator = "newmark-implicit"\nbeta = {beta}\ngamma = {gamma}\n')
+        v = load_scene(f).solver
+        assert (v.beta, v.gamma) == (beta, gamma)
+    for i, beta in enumerate(["0", "0.0", "-0.25", "0.5000001", "1", "inf", "nan"]):
+        f = write(tmp_path / f"b{i}.toml", f'[solver]\nintegrator = "newmark-implicit"\nbeta = {beta}\n')
+        (problem,) = problems_of(lambda: load_scene(f))
+        if beta in ("inf", "nan"):  # not a finite number at all, whatever the integrator
+            assert problem == f"{f}: solver.beta: must be a number, got {beta}"
+        else:
+            assert problem == f"{f}: solver.beta: " + IMPLICIT_BETA.format(beta)
+    for i, gamma in enumerate([0.49, 1.01]):
+        f = write(tmp_path / f"g{i}.toml", f'[solver]\nintegrator = "newmark-implicit"\ngamma = {gamma}\n')
+        assert problems_of(lambda: load_scene(f)) == [f"{f}: solver.gamma: must be a number in [0.5, 1], got {gamma}"]
+    f = write(tmp_path / "t.toml", '[solver]\nintegrator = "newmark-implicit"\nbeta = "quarter"\n')
+    assert problems_of(lambda: load_scene(f)) == [f'{f}: solver.beta: must be a number, got "quarter"']
+
+
+def test_new_solver_keys_messages_and_conversion(tmp_path):
+    f = write(
+        tmp_path / "s.toml",
+        "[solver]\nnewton_tolerance = 0\nnewton_max_iterations = 0\ncg_tolerance = -1e-7\ncg_max_iterations = 2.5\n"
+        'max_energy_growth = 1\nmax_step_displacement = 0\nadaptive = "yes"\n',
+    )
+    assert sorted(problems_of(lambda: load_scene(f))) == sorted(
+        f"{f}: solver.{line}"
+        for line in [
+            "newton_tolerance: must be a number > 0, got 0",
+            "newton_max_iterations: must be an integer >= 1, got 0",
+            "cg_tolerance: must be a number > 0, got -1e-07",
+            "cg_max_iterations: must be an integer >= 1, got 2.5",
+            "max_energy_growth: must be a number > 1, got 1",
+            "max_step_displacement: must be a number > 0, got 0",
+            'adaptive: must be true or false, got "yes"',
+        ]
+    )
+    g = write(tmp_path / "g.toml", "[solver]\nnewton_tolerance = 1\nmax_energy_growth = 3\nmax_step_displacement = 1\nadaptive = true\n")
+    v = load_scene(g).solver
+    assert (v.newton_tolerance, v.max_energy_growth, v.max_step_displacement, v.adaptive) == (1.0, 3.0, 1.0, True)
+    assert all(type(x) is float for x in (v.newton_tolerance, v.max_energy_growth, v.max_step_displacement))
+    # From Python: a numpy boolean is a boolean, an integer is not.
+    s = Scene(solver={"adaptive": np.bool_(True), "cg_max_iterations": np.int32(7)})
+    assert s.solver.adaptive is True and s.solver.cg_max_iterations == 7 and type(s.solver.cg_max_iterations) is int
+    (problem,) = problems_of(lambda: Scene(solver={"adaptive": 1}))
+    assert problem == "<scene>: solver.adaptive: must be true or false, got 1"
+
+
+def test_implicit_keys_are_accepted_with_the_explicit_integrator():
+    keys = {"newton_tolerance": 1e-3, "newton_max_iterations": 2, "cg_tolerance": 1e-4, "cg_max_iterations": 5}
+    s = Scene(solver=keys)
+    assert s.solver.integrator == "newmark-explicit" and s.solver.beta == 0.0
+    assert {k: getattr(s.solver, k) for k in keys} == keys
+
+
+def test_overriding_the_integrator_switches_the_beta_default(tmp_path):
+    # scenes/phantom.toml spells out beta = 0.0, the explicit default: it follows the integrator.
+    assert "\nbeta = 0.0 " in PHANTOM_TOML.read_text()
+    s = load_scene(PHANTOM_TOML, overrides=["solver.integrator=newmark-implicit"])
+    assert (s.solver.integrator, s.solver.beta) == ("newmark-implicit", 0.25)
+    assert load_scene(PHANTOM_TOML, overrides={"solver.integrator": "newmark-implicit"}).solver.beta == 0.25
+    implicit = Scene().with_overrides(["solver.integrator=newmark-implicit"])
+    assert implicit == s and implicit.solver.beta == 0.25
+    assert implicit.with_overrides({"solver.integrator": "newmark-explicit"}) == Scene()
+    # A beta given with the override, or one that is not its integrator's default, is kept and checked.
+    assert load_scene(PHANTOM_TOML, overrides=["solver.integrator=newmark-implicit", "solver.beta=0.3"]).solver.beta == 0.3
+    (problem,) = problems_of(lambda: load_scene(PHANTOM_TOML, overrides=["solver.integrator=newmark-implicit", "solver.beta=0"]))
+    assert problem == "-o solver.beta: " + IMPLICIT_BETA.format("0")
+    chosen = Scene(solver={"integrator": "newmark-implicit", "beta": 0.3})
+    (problem,) = problems_of(lambda: chosen.with_overrides({"solver.integrator": "newmark-explicit"}))
+    assert problem == "<scene>: solver.beta: " + EXPLICIT_BETA.format("0.3")
+    f = write(tmp_path / "b.toml", "[solver]\nbeta = 0.25\n")  # invalid alone, valid with the implicit integrator
+    assert load_scene(f, overrides=["solver.integrator=newmark-implicit"]).solver.beta == 0.25
+    # An override naming the integrator the file already has changes nothing.
+    g = write(tmp_path / "g.toml", '[solver]\nintegrator = "newmark-implicit"\nbeta = 0.4\n')
+    assert load_scene(g, overrides=["solver.integrator=newmark-implicit"]).solver.beta == 0.4
 
 
 def test_unknown_names_without_a_close_match_list_the_valid_ones(tmp_path):
@@ -446,6 +556,29 @@ def test_to_toml_round_trip(tmp_path, monkeypatch, where):
     assert load_scene(write(tmp_path / "d.toml", Scene().to_toml())) == Scene()
 
 
+def test_to_toml_round_trip_of_the_implicit_solver_keys(tmp_path):
+    solver = {
+        "integrator": "newmark-implicit",
+        "gamma": 0.6,
+        "newton_tolerance": 1e-9,
+        "newton_max_iterations": 3,
+        "cg_tolerance": 1e-10,
+        "cg_max_iterations": 250,
+        "max_energy_growth": 1.5,
+        "max_step_displacement": 0.05,
+        "adaptive": True,
+    }
+    scene = Scene(solver=solver)
+    text = scene.to_toml()
+    assert "\nbeta = 0.25\n" in text and "\nadaptive = true\n" in text and "\nnewton_tolerance = 1e-09\n" in text
+    again = load_scene(write(tmp_path / "resolved.toml", text))
+    assert again == scene and again.to_dict() == scene.to_dict()
+    assert again.to_dict()["solver"] == {**solver, "beta": 0.25, "dt": 0.05, "frames": 200, "steps_per_frame": 100}
+    # A resolved scene can be run with the other integrator: its spelled-out default beta follows.
+    explicit = load_scene(tmp_path / "resolved.toml", overrides=["solver.integrator=newmark-explicit"])
+    assert explicit.solver.beta == 0.0 and explicit.solver.adaptive is True
+
+
 # --------------------------------------------------------------------------- library scenes
 
 
@@ -455,7 +588,7 @@ def test_library_scene_validates_like_a_file():
         [
             '<scene>: model.growth_rat: unknown key; did you mean "growth_rate"?',
             '<scene>: model.density: must be a number > 0, got "heavy"',
-            '<scene>: solver.beta: must be 0 for integrator "newmark-explicit", got 0.5',
+            "<scene>: solver.beta: " + EXPLICIT_BETA.format("0.5"),
             "<scene>: skull: unknown section; valid: mesh, model, solver, output",
         ]
     )

@@ -1,0 +1,289 @@
+"""Stability of a run: its energy, the explicit step's stable dt and the messages a run prints.
+
+The stability monitor compares the total energy (kinetic plus spring) from one
+output frame to the next; :func:`energy` evaluates it on the device, one value
+per vertex and edge, summed on the host in float64 (repeatable bit for bit).
+:func:`estimate_stable_dt` bounds the explicit integrator's stability limit
+from the largest stiffness-to-mass ratio, for the warning before a run and the
+message when a run fails (:func:`stable_dt_warning`, :func:`instability_message`).
+
+Units: lengths in mm, time in the model's time unit, mass = density * area,
+energy = force * mm (stiffnesses K_c, K_b are forces).
+"""
+
+from __future__ import annotations
+
+import math
+from decimal import Decimal
+
+import numpy as np
+import warp as wp
+
+from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
+from .model import Model, State
+
+__all__ = [
+    "CHECKS",
+    "energy",
+    "energy_floor",
+    "estimate_stable_dt",
+    "instability_message",
+    "stable_dt_warning",
+]
+
+CHECKS = ("non-finite", "energy", "displacement", "newton")
+"""Names of the stability monitor's checks, as :attr:`NumericalError.check` carries them."""
+
+_EXPLICIT = "newmark-explicit"
+_IMPLICIT = "newmark-implicit"
+
+_FLOOR_FRACTION = 1.0e-3
+
+_CHECK_WHAT = {
+    "non-finite": "positions or velocities became NaN or infinite",
+    "energy": "the total energy grew faster than its bound",
+    "displacement": "a vertex moved farther in one step than its bound",
+    "newton": "the implicit step's Newton solve did not converge",
+}
+
+
+def energy(model: Model, state: State) -> dict:
+    """Kinetic and spring energy of ``state`` [force * mm].
+
+    Returns floats ``"kinetic"`` (sum of 1/2 m_i |v_i|^2, m_i = density * A_i from
+    the rest areas), ``"elastic"`` (sum over edges of K_c (l - L - L ln(l / L))),
+    ``"bending"`` (the same law over interior edges with K_b and the bending rest
+    lengths) and ``"total"`` (their sum). A non-finite state gives non-finite values.
+    """
+    d = model.device
+    V, E = model.num_vertices, model.num_edges
+    kinetic = wp.empty(V, dtype=wp.float64, device=d)
+    elastic = wp.empty(E, dtype=wp.float64, device=d)
+    bending = wp.empty(E, dtype=wp.float64, device=d)
+    wp.launch(
+        vertex_kinetic_energy,
+        dim=V,
+        inputs=[model.vertex_triangle_start, model.vertex_triangles, model.density, state.v, state.rest_area],
+        outputs=[kinetic],
+        device=d,
+    )
+    wp.launch(
+        edge_spring_energy,
+        dim=E,
+        inputs=[
+            model.edges,
+            model.flaps,
+            model.elastic_stiffness,
+            model.bending_stiffness,
+            state.x,
+            state.rest_length,
+            state.bending_rest_length,
+        ],
+        outputs=[elastic, bending],
+        device=d,
+    )
+    with np.errstate(invalid="ignore", over="ignore"):
+        out = {
+            "kinetic": float(np.sum(kinetic.numpy())),
+            "elastic": float(np.sum(elastic.numpy())),
+            "bending": float(np.sum(bending.numpy())),
+        }
+        out["total"] = out["kinetic"] + out["elastic"] + out["bending"]
+    return out
+
+
+def energy_floor(model: Model, state: State) -> float:
+    """The energy scale under which the monitor does not judge growth [force * mm].
+
+    1e-3 * (K_c * sum_e L_e + K_b * sum over interior edges of B_e), with the
+    current rest lengths of ``state``.
+
+    Why this value: a spring of stiffness K and rest length L at strain
+    s = (l - L) / L holds K L (s - ln(1 + s)), about K L s^2 / 2; that equals
+    1e-3 K L at s = +4.5 % (or -4.4 %). The floor is therefore the energy of the
+    whole mesh with every spring strained about 4.5 %. A run starts from rest
+    with zero energy, so early on the energy grows from nothing by arbitrarily
+    large factors while the surface barely moves; comparing growth against at
+    least this floor judges only energies that correspond to a visibly deformed
+    mesh, and a blow-up, which grows without bound, still crosses it within a few
+    frames.
+    """
+    t = model.topology
+    rest = state.rest_length.numpy().astype(np.float64)
+    bend = state.bending_rest_length.numpy().astype(np.float64)
+    interior = t.flaps[:, 0] >= 0
+    springs = model.elastic_stiffness * float(np.sum(rest)) + model.bending_stiffness * float(np.sum(bend[interior]))
+    return _FLOOR_FRACTION * springs
+
+
+def _spring_rates(x, pairs, rest, stiffness, num_vertices) -> np.ndarray:
+    # (V,) sum over the vertex's springs of the spring's largest PSD-projected Hessian eigenvalue.
+    d = x[pairs[:, 0]] - x[pairs[:, 1]]
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    k = stiffness * np.maximum(rest, length - rest) / (length * length)
+    return np.bincount(pairs[:, 0], weights=k, minlength=num_vertices) + np.bincount(
+        pairs[:, 1], weights=k, minlength=num_vertices
+    )
+
+
+def estimate_stable_dt(model: Model, state: State, *, gamma: float = 0.5) -> float:
+    """A lower bound of the explicit Newmark stability limit at ``state`` [time].
+
+    Explicit Newmark (beta = 0) is stable for omega_max dt <= sqrt(2 / gamma)
+    (2 / omega_max for the default central difference, gamma = 1/2; mass-proportional
+    damping does not lower this limit), omega_max^2 being the largest eigenvalue of
+    M^-1 K for the spring Hessian K linearised at the current positions.
+
+    Spring stiffness: for a spring with d = x_i - x_j, l = |d|, n = d / l, the force
+    f = -K (l - L) / l^2 d has the Jacobian -df/dd = H with
+
+        H = K [ (l - L) / l^2 (I - n n^T) + L / l^2 n n^T ],
+
+    from d/dl ((l - L) / l^2) = (2 L - l) / l^3 and dl/dd = n: the axial eigenvalue
+    is K L / l^2 (the stretch stiffness, K / L at rest) and the two transverse ones
+    K (l - L) / l^2 (the geometric stiffness, negative under compression). Projected
+    onto the positive semi-definite cone, its largest eigenvalue is
+    k_e = K max(L / l^2, (l - L) / l^2) = K max(L, l - L) / l^2. The pair's 6 x 6
+    block is [[H, -H], [-H, H]].
+
+    Bound: the projection only adds positive semi-definite terms, so it does not
+    lower the largest eigenvalue. Block Gershgorin on M^-1 K (M = diag(m_i I),
+    m_i = density * A_i from the rest areas): the diagonal block of vertex i has
+    largest eigenvalue at most sum_e k_e / m_i and its off-diagonal blocks norms
+    k_e / m_i, so omega_max^2 <= max_i 2 sum_{e at i} k_e / m_i. The springs are the
+    elastic edges (K_c, L_e) and the bending flaps (K_b, B_e). Returned:
+    sqrt(2 / gamma) / sqrt(that bound). For an equilateral triangle at rest the
+    bound is 4 K / (L m) against the exact 3 K / (L m), and it stays within a small
+    factor of omega_max on regular meshes.
+
+    Returns ``inf`` when no spring acts (both stiffnesses 0) and NaN for a
+    non-finite state. Vectorised NumPy on host copies of the state.
+
+    Args:
+        model: the :class:`~cortexwarp.model.Model`.
+        state: positions and rest state to linearise at.
+        gamma: Newmark gamma of the explicit integrator, in [1/2, 1].
+    """
+    if not 0.5 <= gamma <= 1.0:
+        raise ValueError(f"gamma {gamma!r}: valid: 0.5 <= gamma <= 1")
+    t = model.topology
+    V = model.num_vertices
+    x = state.x.numpy().astype(np.float64)
+    area = np.bincount(
+        t.faces.reshape(-1), weights=np.repeat(state.rest_area.numpy().astype(np.float64) / 3.0, 3), minlength=V
+    )
+    rate = np.zeros(V)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        if model.elastic_stiffness != 0.0:
+            rest = state.rest_length.numpy().astype(np.float64)
+            rate += _spring_rates(x, t.edges, rest, model.elastic_stiffness, V)
+        if model.bending_stiffness != 0.0:
+            interior = t.flaps[:, 0] >= 0
+            bend = state.bending_rest_length.numpy().astype(np.float64)[interior]
+            rate += _spring_rates(x, t.flaps[interior], bend, model.bending_stiffness, V)
+        ratio = 2.0 * rate / (model.density * area)
+        if not np.all(np.isfinite(x)) or np.any(np.isnan(ratio)):
+            return math.nan
+        omega2 = float(np.max(ratio)) if V else 0.0
+    if omega2 == 0.0:
+        return math.inf
+    return math.sqrt(2.0 / gamma) / math.sqrt(omega2)
+
+
+def _round_down(value: float) -> str:
+    # ``value`` rounded down to 2 significant digits, as plain decimal text.
+    exponent = math.floor(math.log10(value)) - 1
+    digits = math.floor(value / 10.0**exponent * (1.0 + 1e-12))
+    return format(Decimal(digits).scaleb(exponent).normalize(), "f")
+
+
+def _smaller_dt(dt: float, stable_dt: float, integrator: str) -> str:
+    # The dt to suggest: half the estimate for the explicit integrator, never above half the current dt.
+    target = 0.5 * dt
+    if integrator == _EXPLICIT and math.isfinite(stable_dt) and stable_dt > 0.0:
+        target = min(target, 0.5 * stable_dt)
+    return _round_down(target)
+
+
+def _options(dt: float, stable_dt: float, integrator: str, check: str | None) -> str:
+    parts = [f"a smaller dt (-o solver.dt={_smaller_dt(dt, stable_dt, integrator)})"]
+    if integrator == _EXPLICIT:
+        parts.append(f"the implicit integrator (-o solver.integrator={_IMPLICIT})")
+    elif check == "newton":
+        parts.append("more Newton iterations (a larger solver.newton_max_iterations)")
+    parts.append("adaptive sub-stepping (-o solver.adaptive=true)")
+    return ", ".join(parts[:-1]) + " or " + parts[-1]
+
+
+def _check_integrator(integrator: str) -> None:
+    if integrator not in (_EXPLICIT, _IMPLICIT):
+        raise ValueError(f"integrator {integrator!r}: valid: {_EXPLICIT}, {_IMPLICIT}")
+
+
+def _stable_dt_text(stable_dt: float) -> str:
+    if math.isnan(stable_dt):
+        return "the stable dt of the explicit integrator could not be estimated (non-finite state)"
+    if math.isinf(stable_dt):
+        return "the explicit integrator has no stable-dt limit here (no spring acts)"
+    return (
+        f"the estimated stable dt of the explicit integrator is {stable_dt:.3g} "
+        "(from the largest stiffness-to-mass ratio)"
+    )
+
+
+def instability_message(
+    *,
+    check: str,
+    step: int,
+    frame: int | None,
+    dt: float,
+    stable_dt: float,
+    integrator: str,
+    detail: str,
+) -> str:
+    """The one-paragraph (single-line) message of a run stopped by the stability monitor.
+
+    Args:
+        check: which check fired, one of :data:`CHECKS`.
+        step: the first bad step (1-based).
+        frame: the output frame that step belongs to; None outside a run.
+        dt: the run's time step [time].
+        stable_dt: :func:`estimate_stable_dt` at the last good state [time].
+        integrator: "newmark-explicit" or "newmark-implicit".
+        detail: the measured quantity against its bound, e.g. "energy grew 35.2x in
+            one frame, bound 10x" or "0.61 mm in one step, bound 0.25 mm".
+
+    Names the frame and step, the check and its detail, the explicit integrator's
+    estimated stable dt, and the options: a smaller dt (half the estimate, rounded
+    down to 2 significant digits, for the explicit integrator; half the current dt
+    for the implicit one), the implicit integrator (for explicit runs), more Newton
+    iterations (for an implicit run whose Newton solve failed), adaptive sub-stepping.
+    """
+    if check not in CHECKS:
+        raise ValueError(f"check {check!r}: valid: {', '.join(CHECKS)}")
+    _check_integrator(integrator)
+    where = f"frame {frame}, step {step}" if frame is not None else f"step {step}"
+    detail = " ".join(str(detail).split())
+    message = (
+        f"numerical instability at {where}: the {check} check fired, {_CHECK_WHAT[check]}"
+        + (f" ({detail})" if detail else "")
+        + f"; {integrator} with dt = {dt:g}, and {_stable_dt_text(stable_dt)}. "
+        + f"Options: {_options(dt, stable_dt, integrator, check)}."
+    )
+    return message
+
+
+def stable_dt_warning(dt: float, stable_dt: float, integrator: str) -> str | None:
+    """The warning before an explicit run whose dt exceeds the estimated stable dt (one line, no prefix).
+
+    None for the implicit integrator, when dt <= ``stable_dt`` and when the
+    estimate is not finite.
+    """
+    _check_integrator(integrator)
+    if integrator != _EXPLICIT or not math.isfinite(stable_dt) or not dt > stable_dt:
+        return None
+    return (
+        f"dt = {dt:g} exceeds the estimated stable dt of the explicit integrator, {stable_dt:.3g} "
+        "(from the largest stiffness-to-mass ratio); the run will likely become unstable. "
+        f"Options: {_options(dt, stable_dt, integrator, None)}."
+    )

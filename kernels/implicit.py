@@ -1,0 +1,477 @@
+"""Implicit Newmark (beta > 0): Newton iterations on a_{n+1}, each linear solve by matrix-free PCG.
+
+The step solves R(a) = M a - F_s(x~ + beta dt^2 a) + c M (v~ + gamma dt a) = 0 by Newton's
+method from a = a_n. The tangent is
+
+    J = (1 + c gamma dt) M + beta dt^2 K,
+
+with K the spring stiffness, each spring's 3x3 block made positive semi-definite:
+for a spring with u = d / l, H = K_s [max(l - L, 0) / l^2 (I - u u^T) + L / l^2 u u^T]
+(the transverse eigenvalue (l - L) / l^2 is negative for a compressed spring and is
+clamped to 0; the axial one, L / l^2, is always positive). J p is applied without a
+matrix: per edge y = H (p_i - p_j), then per vertex a fixed-order gather. The
+preconditioner is block Jacobi (the inverse of each vertex's 3x3 diagonal block).
+
+All loop control lives on the device: one-thread kernels update the scalars and the
+loop flags read by ``wp.capture_while``, so a whole step (and a frame of steps) is
+one captured graph without host synchronisation. Dot products use
+``wp.utils.array_inner`` (a fixed-order tree reduction: repeatable bit for bit).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import warp as wp
+
+from .explicit import StepTerms, gather
+from .growth import grow_edge_triangles
+from .springs import relax, spring_force
+
+# Indices into the float scalars array of the solver.
+RZ = wp.constant(0)  # r . z of the current CG iterate
+RZ0 = wp.constant(1)  # r . z at the start of the linear solve
+BETA_CG = wp.constant(2)  # CG direction coefficient for the next p = z + beta p
+ALPHA = wp.constant(3)  # CG step length
+RESIDUAL = wp.constant(4)  # relative Newton residual of the current iterate
+MAX_RESIDUAL = wp.constant(5)  # largest final relative residual of any step since the last reset
+NUM_SCALARS = wp.constant(6)
+
+# Indices into the int counters array.
+NEWTON_ITERATION = wp.constant(0)  # Newton iterations done in this step
+CG_ITERATION = wp.constant(1)  # CG iterations done in this linear solve
+FAILED_STEPS = wp.constant(2)  # steps whose Newton solve stopped above its tolerance, since the last reset
+MAX_NEWTON = wp.constant(3)  # most Newton iterations of any step since the last reset
+CG_TOTAL = wp.constant(4)  # CG iterations since the last reset
+STEPS = wp.constant(5)  # steps since the last reset
+NUM_COUNTERS = wp.constant(6)
+
+
+@wp.func
+def psd_spring_apply(d: wp.vec3, rest: float, stiffness: float, p: wp.vec3):
+    """H p for the PSD-projected stiffness block of a spring with end difference d."""
+    l2 = wp.dot(d, d)
+    length = wp.sqrt(l2)
+    u = d / length
+    along = wp.dot(u, p)
+    transverse = wp.max(length - rest, 0.0) / l2
+    return stiffness * (transverse * (p - along * u) + (rest / l2) * along * u)
+
+
+@wp.func
+def psd_spring_block(d: wp.vec3, rest: float, stiffness: float):
+    """The PSD-projected 3x3 stiffness block of a spring with end difference d."""
+    l2 = wp.dot(d, d)
+    length = wp.sqrt(l2)
+    u = d / length
+    uu = wp.outer(u, u)
+    transverse = wp.max(length - rest, 0.0) / l2
+    return stiffness * (transverse * (wp.identity(n=3, dtype=float) - uu) + (rest / l2) * uu)
+
+
+@wp.kernel(enable_backward=False)
+def implicit_predict(
+    # Model:
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    density: float,
+    dt: float,
+    beta: float,
+    gamma: float,
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    a: wp.array(dtype=wp.vec3),
+    rest_area: wp.array(dtype=wp.float32),
+    # Out:
+    x_pred: wp.array(dtype=wp.vec3),
+    v_pred: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=wp.float32),
+    a_out: wp.array(dtype=wp.vec3),
+):
+    """Newmark predictor, the vertex masses of this step, and the first Newton guess a = a_n."""
+    i = wp.tid()
+    ai = a[i]
+    x_pred[i] = x[i] + dt * v[i] + (dt * dt * (0.5 - beta)) * ai
+    v_pred[i] = v[i] + (dt * (1.0 - gamma)) * ai
+    area = float(0.0)
+    for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
+        area += rest_area[vertex_triangles[k] // 3]
+    mass[i] = density * area / 3.0
+    a_out[i] = ai
+
+
+@functools.cache
+def newton_kernels(terms: StepTerms):
+    """The per-edge and per-vertex kernels of one Newton iteration, compiled for ``terms``."""
+    ELASTIC = terms.elastic
+    BENDING = terms.bending
+    DAMPING = terms.damping
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def implicit_forces(
+        # Model:
+        edges: wp.array(dtype=wp.vec2i),
+        flaps: wp.array(dtype=wp.vec2i),
+        elastic_stiffness: float,
+        bending_stiffness: float,
+        h: float,
+        # In:
+        x_pred: wp.array(dtype=wp.vec3),
+        a: wp.array(dtype=wp.vec3),
+        rest_length: wp.array(dtype=wp.float32),
+        bending_rest_length: wp.array(dtype=wp.float32),
+        # Out:
+        elastic_force: wp.array(dtype=wp.vec3),
+        bending_force: wp.array(dtype=wp.vec3),
+    ):
+        """Spring forces at x = x~ + h a, h = beta dt^2."""
+        e = wp.tid()
+        if wp.static(ELASTIC):
+            ij = edges[e]
+            d = (x_pred[ij[0]] + h * a[ij[0]]) - (x_pred[ij[1]] + h * a[ij[1]])
+            elastic_force[e] = spring_force(d, wp.length(d), rest_length[e], elastic_stiffness)
+        if wp.static(BENDING):
+            pq = flaps[e]
+            if pq[0] >= 0:
+                d = (x_pred[pq[0]] + h * a[pq[0]]) - (x_pred[pq[1]] + h * a[pq[1]])
+                bending_force[e] = spring_force(d, wp.length(d), bending_rest_length[e], bending_stiffness)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def implicit_residual(
+        # Model:
+        edges: wp.array(dtype=wp.vec2i),
+        flaps: wp.array(dtype=wp.vec2i),
+        vertex_edge_start: wp.array(dtype=wp.int32),
+        vertex_edges: wp.array(dtype=wp.int32),
+        vertex_flap_start: wp.array(dtype=wp.int32),
+        vertex_flaps: wp.array(dtype=wp.int32),
+        elastic_stiffness: float,
+        bending_stiffness: float,
+        damping: float,
+        h: float,
+        gamma_dt: float,
+        # In:
+        x_pred: wp.array(dtype=wp.vec3),
+        v_pred: wp.array(dtype=wp.vec3),
+        mass: wp.array(dtype=wp.float32),
+        a: wp.array(dtype=wp.vec3),
+        rest_length: wp.array(dtype=wp.float32),
+        bending_rest_length: wp.array(dtype=wp.float32),
+        elastic_force: wp.array(dtype=wp.vec3),
+        bending_force: wp.array(dtype=wp.vec3),
+        # Out:
+        residual: wp.array(dtype=wp.vec3),
+        force: wp.array(dtype=wp.vec3),
+        inertia: wp.array(dtype=wp.vec3),
+        preconditioner: wp.array(dtype=wp.mat33),
+        r: wp.array(dtype=wp.vec3),
+        z: wp.array(dtype=wp.vec3),
+        p: wp.array(dtype=wp.vec3),
+        delta: wp.array(dtype=wp.vec3),
+    ):
+        """R = M a - F_s + c M v, the CG start r = -R, z = P^-1 r, and the block-Jacobi P^-1."""
+        i = wp.tid()
+        m = mass[i]
+        ai = a[i]
+        xi = x_pred[i] + h * ai
+        f = wp.vec3(0.0)
+        block = wp.mat33(0.0)
+        if wp.static(ELASTIC):
+            f += gather(vertex_edge_start, vertex_edges, elastic_force, i)
+            for k in range(vertex_edge_start[i], vertex_edge_start[i + 1]):
+                code = vertex_edges[k]
+                e = code >> 1
+                j = edges[e][1 - (code & 1)]
+                block += psd_spring_block(xi - (x_pred[j] + h * a[j]), rest_length[e], elastic_stiffness)
+        if wp.static(BENDING):
+            f += gather(vertex_flap_start, vertex_flaps, bending_force, i)
+            for k in range(vertex_flap_start[i], vertex_flap_start[i + 1]):
+                code = vertex_flaps[k]
+                e = code >> 1
+                j = flaps[e][1 - (code & 1)]
+                block += psd_spring_block(xi - (x_pred[j] + h * a[j]), bending_rest_length[e], bending_stiffness)
+        ma = m * ai
+        res = ma - f
+        mass_scale = float(1.0)
+        if wp.static(DAMPING):
+            res += (damping * m) * (v_pred[i] + gamma_dt * ai)
+            mass_scale = 1.0 + damping * gamma_dt
+        residual[i] = res
+        force[i] = f
+        inertia[i] = ma
+        pinv = wp.inverse(h * block + (mass_scale * m) * wp.identity(n=3, dtype=float))
+        preconditioner[i] = pinv
+        r[i] = -res
+        z[i] = pinv * (-res)
+        p[i] = wp.vec3(0.0)
+        delta[i] = wp.vec3(0.0)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def hessian_apply(
+        # Model:
+        edges: wp.array(dtype=wp.vec2i),
+        flaps: wp.array(dtype=wp.vec2i),
+        elastic_stiffness: float,
+        bending_stiffness: float,
+        h: float,
+        # In:
+        x_pred: wp.array(dtype=wp.vec3),
+        a: wp.array(dtype=wp.vec3),
+        rest_length: wp.array(dtype=wp.float32),
+        bending_rest_length: wp.array(dtype=wp.float32),
+        z: wp.array(dtype=wp.vec3),
+        p_old: wp.array(dtype=wp.vec3),
+        scalars: wp.array(dtype=wp.float32),
+        # Out:
+        elastic_y: wp.array(dtype=wp.vec3),
+        bending_y: wp.array(dtype=wp.vec3),
+    ):
+        """y = H (p_i - p_j) per spring, with the new direction p = z + beta_cg p_old formed on the fly."""
+        e = wp.tid()
+        b = scalars[BETA_CG]
+        if wp.static(ELASTIC):
+            ij = edges[e]
+            d = (x_pred[ij[0]] + h * a[ij[0]]) - (x_pred[ij[1]] + h * a[ij[1]])
+            dp = (z[ij[0]] + b * p_old[ij[0]]) - (z[ij[1]] + b * p_old[ij[1]])
+            elastic_y[e] = psd_spring_apply(d, rest_length[e], elastic_stiffness, dp)
+        if wp.static(BENDING):
+            pq = flaps[e]
+            if pq[0] >= 0:
+                d = (x_pred[pq[0]] + h * a[pq[0]]) - (x_pred[pq[1]] + h * a[pq[1]])
+                dp = (z[pq[0]] + b * p_old[pq[0]]) - (z[pq[1]] + b * p_old[pq[1]])
+                bending_y[e] = psd_spring_apply(d, bending_rest_length[e], bending_stiffness, dp)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def tangent_apply(
+        # Model:
+        vertex_edge_start: wp.array(dtype=wp.int32),
+        vertex_edges: wp.array(dtype=wp.int32),
+        vertex_flap_start: wp.array(dtype=wp.int32),
+        vertex_flaps: wp.array(dtype=wp.int32),
+        mass_scale: float,
+        h: float,
+        # In:
+        mass: wp.array(dtype=wp.float32),
+        z: wp.array(dtype=wp.vec3),
+        elastic_y: wp.array(dtype=wp.vec3),
+        bending_y: wp.array(dtype=wp.vec3),
+        scalars: wp.array(dtype=wp.float32),
+        # In and out:
+        p: wp.array(dtype=wp.vec3),
+        # Out:
+        q: wp.array(dtype=wp.vec3),
+    ):
+        """p = z + beta_cg p (in place, own vertex only) and q = J p."""
+        i = wp.tid()
+        pi = z[i] + scalars[BETA_CG] * p[i]
+        p[i] = pi
+        kp = wp.vec3(0.0)
+        if wp.static(ELASTIC):
+            kp += gather(vertex_edge_start, vertex_edges, elastic_y, i)
+        if wp.static(BENDING):
+            kp += gather(vertex_flap_start, vertex_flaps, bending_y, i)
+        q[i] = (mass_scale * mass[i]) * pi + h * kp
+
+    return implicit_forces, implicit_residual, hessian_apply, tangent_apply
+
+
+@wp.kernel(enable_backward=False)
+def cg_update(
+    # In:
+    preconditioner: wp.array(dtype=wp.mat33),
+    p: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.vec3),
+    scalars: wp.array(dtype=wp.float32),
+    # In and out:
+    delta: wp.array(dtype=wp.vec3),
+    r: wp.array(dtype=wp.vec3),
+    # Out:
+    z: wp.array(dtype=wp.vec3),
+):
+    """delta += alpha p, r -= alpha q, z = P^-1 r."""
+    i = wp.tid()
+    alpha = scalars[ALPHA]
+    delta[i] = delta[i] + alpha * p[i]
+    ri = r[i] - alpha * q[i]
+    r[i] = ri
+    z[i] = preconditioner[i] * ri
+
+
+@wp.kernel(enable_backward=False)
+def cg_step_length(pq: wp.array(dtype=wp.float32), scalars: wp.array(dtype=wp.float32)):
+    """alpha = (r . z) / (p . J p), 0 for a degenerate direction (one thread)."""
+    alpha = float(0.0)
+    if pq[0] > 0.0:
+        alpha = scalars[RZ] / pq[0]
+    scalars[ALPHA] = alpha
+
+
+@wp.kernel(enable_backward=False)
+def cg_check(
+    rz_new: wp.array(dtype=wp.float32),
+    tolerance_squared: float,
+    max_iterations: int,
+    scalars: wp.array(dtype=wp.float32),
+    counters: wp.array(dtype=wp.int32),
+    cg_active: wp.array(dtype=wp.int32),
+):
+    """After a CG iteration: beta_cg, the convergence test, the loop flag (one thread)."""
+    rz = scalars[RZ]
+    b = float(0.0)
+    if rz > 0.0:
+        b = rz_new[0] / rz
+    scalars[BETA_CG] = b
+    scalars[RZ] = rz_new[0]
+    it = counters[CG_ITERATION] + 1
+    counters[CG_ITERATION] = it
+    counters[CG_TOTAL] = counters[CG_TOTAL] + 1
+    active = int(1)
+    if rz_new[0] <= tolerance_squared * scalars[RZ0] or it >= max_iterations or not wp.isfinite(rz_new[0]):
+        active = 0
+    cg_active[0] = active
+
+
+@wp.kernel(enable_backward=False)
+def newton_check(
+    rr: wp.array(dtype=wp.float32),
+    ff: wp.array(dtype=wp.float32),
+    mm: wp.array(dtype=wp.float32),
+    rz: wp.array(dtype=wp.float32),
+    dd: wp.array(dtype=wp.float32),
+    xx: wp.array(dtype=wp.float32),
+    h: float,
+    tolerance: float,
+    max_iterations: int,
+    scalars: wp.array(dtype=wp.float32),
+    counters: wp.array(dtype=wp.int32),
+    newton_active: wp.array(dtype=wp.int32),
+    cg_active: wp.array(dtype=wp.int32),
+):
+    """After a residual evaluation: convergence, whether to iterate, the CG start (one thread).
+
+    Converged when the relative residual |R| / (|F_s| + |M a|) (2-norms over all vertices;
+    0 for a state at rest) is at most ``tolerance``, or when the last Newton correction
+    moved the positions by at most ``tolerance`` times their size (|beta dt^2 delta| <=
+    tolerance |x~|): there the float32 forces cannot resolve a smaller residual, so the
+    solve is as accurate as float32 positions allow.
+    """
+    scale = wp.sqrt(ff[0]) + wp.sqrt(mm[0])
+    rel = float(0.0)
+    if scale > 0.0:
+        rel = wp.sqrt(rr[0]) / scale
+    if not wp.isfinite(rr[0]):
+        rel = rr[0]
+    scalars[RESIDUAL] = rel
+    it = counters[NEWTON_ITERATION]
+    converged = rel <= tolerance
+    if it > 0 and h * wp.sqrt(dd[0]) <= tolerance * wp.sqrt(xx[0]):
+        converged = True
+    active = int(1)
+    if converged or it >= max_iterations or not wp.isfinite(rel):
+        active = 0
+        if not converged:
+            counters[FAILED_STEPS] = counters[FAILED_STEPS] + 1
+        if not (rel <= scalars[MAX_RESIDUAL]):
+            scalars[MAX_RESIDUAL] = rel
+        if it > counters[MAX_NEWTON]:
+            counters[MAX_NEWTON] = it
+        counters[STEPS] = counters[STEPS] + 1
+    else:
+        counters[NEWTON_ITERATION] = it + 1
+    newton_active[0] = active
+    scalars[RZ] = rz[0]
+    scalars[RZ0] = rz[0]
+    scalars[BETA_CG] = 0.0
+    counters[CG_ITERATION] = 0
+    go = int(0)
+    if active == 1 and rz[0] > 0.0:
+        go = 1
+    cg_active[0] = go
+
+
+@wp.kernel(enable_backward=False)
+def newton_start(counters: wp.array(dtype=wp.int32), newton_active: wp.array(dtype=wp.int32)):
+    """Start a step's Newton loop (one thread)."""
+    counters[NEWTON_ITERATION] = 0
+    newton_active[0] = 1
+
+
+@wp.kernel(enable_backward=False)
+def newton_apply(delta: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3)):
+    """a += delta."""
+    i = wp.tid()
+    a[i] = a[i] + delta[i]
+
+
+@wp.kernel(enable_backward=False)
+def implicit_finish(
+    h: float,
+    gamma_dt: float,
+    # In:
+    x_pred: wp.array(dtype=wp.vec3),
+    v_pred: wp.array(dtype=wp.vec3),
+    a: wp.array(dtype=wp.vec3),
+    # Out:
+    x_out: wp.array(dtype=wp.vec3),
+    v_out: wp.array(dtype=wp.vec3),
+):
+    """x_{n+1} = x~ + beta dt^2 a_{n+1}, v_{n+1} = v~ + gamma dt a_{n+1}."""
+    i = wp.tid()
+    ai = a[i]
+    x_out[i] = x_pred[i] + h * ai
+    v_out[i] = v_pred[i] + gamma_dt * ai
+
+
+@functools.cache
+def rest_update_kernel(terms: StepTerms) -> wp.Kernel:
+    """Rest-state update (growth, rest-length growth, plasticity) at the positions after the step."""
+    GROWTH = terms.growth
+    EL_PLASTIC = terms.elastic_plasticity
+    BEND_PLASTIC = terms.bending_plasticity
+    L_CHANGES = terms.rest_length_changes
+    B_CHANGES = terms.bending_rest_length_changes
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def rest_update(
+        # Model:
+        edges: wp.array(dtype=wp.vec2i),
+        flaps: wp.array(dtype=wp.vec2i),
+        edge_triangles: wp.array(dtype=wp.vec2i),
+        edge_owns: wp.array(dtype=wp.int32),
+        growth_rate: wp.array(dtype=wp.float32),
+        carrying_capacity: wp.array(dtype=wp.float32),
+        elastic_decay: float,
+        bending_decay: float,
+        dt: float,
+        # State in:
+        x: wp.array(dtype=wp.vec3),
+        rest_length: wp.array(dtype=wp.float32),
+        bending_rest_length: wp.array(dtype=wp.float32),
+        rest_area: wp.array(dtype=wp.float32),
+        # State out:
+        rest_length_out: wp.array(dtype=wp.float32),
+        bending_rest_length_out: wp.array(dtype=wp.float32),
+        rest_area_out: wp.array(dtype=wp.float32),
+    ):
+        e = wp.tid()
+        scale = float(1.0)
+        if wp.static(GROWTH):
+            scale = grow_edge_triangles(
+                e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
+            )
+        if wp.static(L_CHANGES):
+            ij = edges[e]
+            rest = scale * rest_length[e]
+            if wp.static(EL_PLASTIC):
+                rest = relax(rest, wp.length(x[ij[0]] - x[ij[1]]), elastic_decay)
+            rest_length_out[e] = rest
+        if wp.static(B_CHANGES):
+            pq = flaps[e]
+            if pq[0] >= 0:
+                rest = scale * bending_rest_length[e]
+                if wp.static(BEND_PLASTIC):
+                    rest = relax(rest, wp.length(x[pq[0]] - x[pq[1]]), bending_decay)
+                bending_rest_length_out[e] = rest
+
+    return rest_update
