@@ -31,17 +31,20 @@ class SceneError(CortexwarpError):
 
 
 class NumericalError(CortexwarpError):
-    """The state became NaN or infinite.
+    """The run became numerically unstable: the stability monitor fired.
 
     Attributes:
-        step: index of the first step whose result is not finite (1-based:
-            the state after ``step`` steps is bad, the one after ``step - 1`` is good).
-        frame: output frame the failing step belongs to (``None`` outside a run).
+        step: the failing step (1-based: the state after ``step`` steps is bad). For the
+            energy check, which runs once per frame, the last step of the frame.
+        frame: output frame the failing step belongs to.
+        check: which check fired: "non-finite" (NaN or infinity), "displacement" (a vertex
+            moved too far in one step) or "energy" (the energy grew beyond its bound).
     """
 
     exit_code = 3
 
-    def __init__(self, message: str, *, step: int, frame: int | None = None):
+    def __init__(self, message: str, *, step: int, frame: int | None = None, check: str = "non-finite"):
         self.step = step
         self.frame = frame
+        self.check = check
         super().__init__(message)

@@ -115,17 +115,22 @@ def run(
     Raises:
         CortexwarpError: bad input (scene, mesh, device, unwritable folder); nothing is
             written when the scene or its mesh is bad.
-        NumericalError: the state became NaN or infinite; its message names the step and
-            frame, ``frame`` is set, and every frame before it stays in the run folder
-            (``run.json`` status ``"failed: <message>"``).
+        NumericalError: the stability monitor fired (NaN or infinity, a too large step,
+            energy growth; see :meth:`Simulation.step`); its message names the frame, the
+            step, the check, the estimated stable dt and the options, and every frame before
+            it stays in the run folder (``run.json`` status ``"failed: <message>"``).
         KeyboardInterrupt: passed on after the files are closed (status ``"interrupted"``).
     """
     from .output import RunWriter
     from .simulation import Simulation
+    from .stability import stable_dt_warning
 
     started = _time.perf_counter()
     folder = resolve_out(scene, out)
     sim = Simulation(scene, device=device)
+    warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
+    if warning and not quiet:
+        print(f"cortexwarp: warning: {warning}", file=sys.stderr)
     frames = int(scene.solver.frames)
     bar = None
     if progress is None and not quiet:
@@ -164,9 +169,7 @@ def run(
                 sim.step(sim.steps_per_frame, check=True)
             except NumericalError as e:
                 raise NumericalError(
-                    f"numerical failure in frame {frame}: {e}; every frame up to {frame - 1} is in {folder}",
-                    step=e.step,
-                    frame=frame,
+                    f"{e} Every frame up to {frame - 1} is in {folder}.", step=e.step, frame=frame, check=e.check
                 ) from e
             t1, c1 = _time.perf_counter(), sim.compile_time
             stepping += (t1 - t0) - (c1 - c0)

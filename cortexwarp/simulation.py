@@ -7,11 +7,15 @@ import time
 import numpy as np
 import warp as wp
 
+from . import stability
 from .errors import CortexwarpError, NumericalError
 from .kernels.monitor import flag_non_finite
 from .measure import MeasureEvaluator
 from .model import Model, State
 from .solver import make_solver
+
+MAX_SUBSTEP_LEVEL = 6
+"""Adaptive sub-stepping halves dt at most this many times (to dt / 64)."""
 
 __all__ = ["Simulation", "resolve_device"]
 
@@ -82,16 +86,27 @@ class Simulation:
             damping=params.damping,
             device=self.device,
         )
-        self.solver = make_solver(self.model, solver)
+        initial = self.model.state()
+        shortest_edge = float(np.min(initial.rest_length.numpy())) if self.model.num_edges else 0.0
+        self.solver = make_solver(
+            self.model, solver, displacement_limit=float(solver.max_step_displacement) * shortest_edge
+        )
         self._solver_stats = {k: 0 for k in self.solver.stats()}
-        self._states = [self.model.state()]
-        self._states.append(self._states[0].clone(share=self.solver.constant_fields))
+        self._states = [initial, initial.clone(share=self.solver.constant_fields)]
         self._current = 0
         self._measure = MeasureEvaluator(self.model)
         self._flag = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._use_graph = graph
-        self._graphs: dict[int, object] = {}
+        self._graphs: dict[tuple[int, int], object] = {}
         self.step_count = 0
+        self.max_energy_growth = float(solver.max_energy_growth)
+        self.adaptive = bool(solver.adaptive)
+        self._level = 0  # sub-steps of dt / 2**level
+        self.dt_history: list[tuple[int, float]] = []
+        """(step count after a checked call, sub-step size it used) for every ``step(check=True)``."""
+        self._energy = stability.energy(self.model, initial)["total"]
+        self.stable_dt = stability.estimate_stable_dt(self.model, initial, gamma=self.solver.gamma)
+        """Estimated stability limit of the explicit integrator at the initial state [time]."""
         compile_started = time.perf_counter()
         for kernel in self.solver.kernels + (flag_non_finite,):
             wp.load_module(kernel.module, device=self.device)
@@ -120,79 +135,141 @@ class Simulation:
         """Model time [time units] reached: step_count * dt."""
         return self.step_count * self.dt
 
-    def _launch_steps(self, n: int) -> None:
+    def _launch_steps(self, n: int, dt: float) -> None:
         for _ in range(n):
             src, dst = self._states[self._current], self._states[1 - self._current]
-            self.solver.step(src, dst, self.dt)
+            self.solver.step(src, dst, dt)
             self._current = 1 - self._current
 
-    def _frame_graph(self):
-        graph = self._graphs.get(self._current)
+    def _frame_graph(self, level: int):
+        key = (level, self._current)
+        graph = self._graphs.get(key)
         if graph is None:
             started = time.perf_counter()
             start = self._current
             wp.capture_begin(device=self.device)
             try:
-                self._launch_steps(self.steps_per_frame)
+                self._launch_steps(self.steps_per_frame * 2**level, self.dt / 2**level)
             finally:
                 graph = wp.capture_end(device=self.device)
             self._current = start  # capture recorded the launches without running them
-            self._graphs[start] = graph
+            self._graphs[key] = graph
             self.compile_time += time.perf_counter() - started
         return graph
 
-    def _advance(self, n: int) -> None:
+    def _advance(self, n: int, level: int = 0) -> None:
+        """n steps of dt, each as 2**level sub-steps of dt / 2**level."""
+        substeps = 2**level
         while self._use_graph and n >= self.steps_per_frame:
-            graph = self._frame_graph()
-            wp.capture_launch(graph)
-            if self.steps_per_frame % 2:
+            wp.capture_launch(self._frame_graph(level))
+            if (self.steps_per_frame * substeps) % 2:
                 self._current = 1 - self._current
             n -= self.steps_per_frame
-        self._launch_steps(n)
+        self._launch_steps(n * substeps, self.dt / substeps)
 
-    def _is_finite(self) -> bool:
+    def _problem(self, *, energy: bool = True) -> tuple[str, str] | None:
+        """The first monitor check that fails for the current state, as (check, detail), or None.
+
+        A state that passes the energy check becomes the energy reference of the next check.
+        """
         self._flag.zero_()
         s = self.state
         wp.launch(flag_non_finite, dim=self.model.num_vertices, inputs=[s.x, s.v], outputs=[self._flag], device=self.device)
-        return int(self._flag.numpy()[0]) == 0
+        if int(self._flag.numpy()[0]):
+            return "non-finite", "positions or velocities became NaN or infinite"
+        if int(self.solver.moved_too_far.numpy()[0]):
+            limit = self.solver.displacement_limit
+            return "displacement", f"more than {limit:.3g} mm, solver.max_step_displacement of the shortest edge"
+        if not energy:
+            return None
+        total = stability.energy(self.model, s)["total"]
+        bound = self.max_energy_growth * max(self._energy, stability.energy_floor(self.model, s))
+        if not total <= bound:
+            return "energy", (
+                f"{total:.4g} against a bound of {bound:.4g}: solver.max_energy_growth times the larger of "
+                "the energy at the last check and the energy floor"
+            )
+        self._energy = total
+        return None
+
+    def _restore(self, state: State, parity: int) -> None:
+        self._current = parity
+        self.state.assign(state)
+        self.solver.moved_too_far.zero_()
+        self.solver.stats()
+
+    def _locate(self, start: State, parity: int, n: int, level: int) -> tuple[int, State]:
+        """Replay from ``start`` one step at a time; the number of good steps and the last good state."""
+        self._restore(start, parity)
+        for k in range(n):
+            good = self.state.clone()
+            self._advance(1, level)
+            if self._problem(energy=False) is not None:
+                return k, good
+        return n, self.state.clone()
 
     def step(self, n: int = 1, *, check: bool = False) -> None:
         """Advance ``n`` steps of size dt.
 
-        With ``check``, the state is tested for NaN and infinity afterwards (one
-        host synchronisation); on failure the steps are replayed one by one from a
-        copy to find the first bad step, the state is left after the last good
-        one, and :class:`~cortexwarp.errors.NumericalError` is raised.
+        With ``check``, the stability monitor runs afterwards (one host synchronisation):
+        NaN or infinity, a vertex that moved more than ``solver.max_step_displacement`` of
+        the shortest edge in one step, and the total energy against
+        ``solver.max_energy_growth`` times the larger of its value at the last check and
+        the energy floor (:mod:`cortexwarp.stability`). If a check fails and
+        ``solver.adaptive`` is on, the ``n`` steps are redone from a copy as sub-steps of
+        half the size (down to dt / 64); each checked call that succeeds lets the next
+        one try a sub-step twice as large. Otherwise the state is left after the last good
+        step and :class:`~cortexwarp.errors.NumericalError` is raised, naming the step,
+        the check, the estimated stable dt and the options.
         """
         n = int(n)
         if n < 0:
             raise ValueError("n must be >= 0")
         if not check:
-            self._advance(n)
+            self._advance(n, self._level)
             self.step_count += n
             return
-        start_state = self.state.clone()
-        start_parity, start_count = self._current, self.step_count
-        self._advance(n)
-        if self._is_finite():
-            self.step_count += n
-            self._solver_stats = self.solver.stats()
-            return
-        self._current = start_parity
-        self.state.assign(start_state)
-        for k in range(1, n + 1):
-            good = self.state.clone()
-            self._launch_steps(1)
-            if not self._is_finite():
-                self._current = 1 - self._current
-                self.state.assign(good)
-                self.step_count = start_count + k - 1
-                raise NumericalError(
-                    f"positions or velocities became NaN or infinite at step {self.step_count + 1} "
-                    f"(t = {(self.step_count + 1) * self.dt:g})",
-                    step=self.step_count + 1,
-                )
-        raise CortexwarpError("internal: a non-finite state did not reproduce on replay")
+        start_state, start_parity = self.state.clone(), self._current
+        level = self._level
+        while True:
+            self.solver.moved_too_far.zero_()
+            self._advance(n, level)
+            problem = self._problem()
+            if problem is None:
+                break
+            if self.adaptive and level < MAX_SUBSTEP_LEVEL:
+                self._restore(start_state, start_parity)
+                level += 1
+                continue
+            self._fail(problem, start_state, start_parity, n, level)
+        self.step_count += n
+        self._solver_stats = self.solver.stats()
+        self.dt_history.append((self.step_count, self.dt / 2**level))
+        self._level = max(level - 1, 0)
+
+    def _fail(self, problem: tuple[str, str], start: State, parity: int, n: int, level: int):
+        check, detail = problem
+        if check == "energy":
+            good, bad_step = start, self.step_count + n  # checked once per call: the call's last step
+            self._restore(start, parity)
+        else:
+            done, good = self._locate(start, parity, n, level)
+            if done == n:
+                raise CortexwarpError(f"internal: a {check} failure did not reproduce when replayed step by step")
+            bad_step = self.step_count + done + 1
+            self._restore(good, self._current)
+            self.step_count += done
+        frame = (bad_step - 1) // self.steps_per_frame + 1
+        message = stability.instability_message(
+            check=check,
+            step=bad_step,
+            frame=frame,
+            dt=self.dt,
+            stable_dt=stability.estimate_stable_dt(self.model, good, gamma=self.solver.gamma),
+            integrator=self.solver.name,
+            detail=detail,
+        )
+        raise NumericalError(message, step=bad_step, frame=frame, check=check)
 
     # -- reading the state ------------------------------------------------------------
 
@@ -248,8 +325,11 @@ class Simulation:
         of the last ``step(..., check=True)`` call (0 before the first): ``newton_residual``
         (the largest final relative residual of a step), ``newton_failed_steps`` (steps whose
         Newton solve stopped above its tolerance), ``newton_iterations`` (the most of a step)
-        and ``cg_iterations`` (all of them).
+        and ``cg_iterations`` (all of them). With ``solver.adaptive`` they hold ``dt``, the
+        sub-step size the last checked call used.
         """
         result = self._measure(self.state.x, per_vertex=per_vertex)
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
+        if self.adaptive:
+            result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt
         return result

@@ -30,9 +30,13 @@ class _NewmarkSolver:
 
     name = ""
 
-    def __init__(self, model: Model, *, gamma: float):
+    def __init__(self, model: Model, *, gamma: float, displacement_limit: float):
         self.model = model
         self.gamma = float(gamma)
+        self.displacement_limit = float(displacement_limit)
+        """A vertex moving further than this in one step [mm] raises :attr:`moved_too_far`."""
+        self.moved_too_far = wp.zeros(1, dtype=wp.int32, device=model.device)
+        """(1,) int32 monitor flag, 1 once some step moved a vertex further than the limit; reset by the caller."""
         self.terms = StepTerms(
             elastic=model.elastic_stiffness != 0.0,
             bending=model.bending_stiffness != 0.0,
@@ -139,8 +143,8 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
 
     name = "newmark-explicit"
 
-    def __init__(self, model: Model, *, gamma: float):
-        super().__init__(model, gamma=gamma)
+    def __init__(self, model: Model, *, gamma: float, displacement_limit: float):
+        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit)
         self._vertex_kernel = vertex_kernel(self.terms)
 
     @property
@@ -165,6 +169,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 m.damping,
                 dt,
                 self.gamma,
+                self.displacement_limit,
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -172,7 +177,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 self._elastic_force,
                 self._bending_force,
             ],
-            outputs=[state_out.x, state_out.v, state_out.a],
+            outputs=[state_out.x, state_out.v, state_out.a, self.moved_too_far],
             device=m.device,
         )
 
@@ -212,8 +217,9 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         newton_max_iterations: int,
         cg_tolerance: float,
         cg_max_iterations: int,
+        displacement_limit: float,
     ):
-        super().__init__(model, gamma=gamma)
+        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit)
         self.beta = float(beta)
         self.newton_tolerance = float(newton_tolerance)
         self.newton_max_iterations = int(newton_max_iterations)
@@ -420,8 +426,8 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         wp.launch(
             K.implicit_finish,
             dim=m.num_vertices,
-            inputs=[h, gamma_dt, self._x_pred, self._v_pred, a],
-            outputs=[state_out.x, state_out.v],
+            inputs=[h, gamma_dt, self.displacement_limit, state_in.x, self._x_pred, self._v_pred, a],
+            outputs=[state_out.x, state_out.v, self.moved_too_far],
             device=d,
         )
         if self._updates_rest_state:
@@ -448,8 +454,11 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             )
 
 
-def make_solver(model: Model, solver) -> _NewmarkSolver:
-    """The solver a scene's ``[solver]`` section asks for (``solver`` has its keys as attributes)."""
+def make_solver(model: Model, solver, *, displacement_limit: float) -> _NewmarkSolver:
+    """The solver a scene's ``[solver]`` section asks for (``solver`` has its keys as attributes).
+
+    ``displacement_limit`` [mm] is the step monitor's bound on how far a vertex may move in one step.
+    """
     if solver.integrator == "newmark-implicit":
         return ImplicitNewmarkSolver(
             model,
@@ -459,5 +468,6 @@ def make_solver(model: Model, solver) -> _NewmarkSolver:
             newton_max_iterations=solver.newton_max_iterations,
             cg_tolerance=solver.cg_tolerance,
             cg_max_iterations=solver.cg_max_iterations,
+            displacement_limit=displacement_limit,
         )
-    return ExplicitNewmarkSolver(model, gamma=solver.gamma)
+    return ExplicitNewmarkSolver(model, gamma=solver.gamma, displacement_limit=displacement_limit)

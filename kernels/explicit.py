@@ -9,8 +9,9 @@ One step from state n to n+1 is
    triangles, rest-length growth, plasticity) into the output state.
 2. :func:`vertex_kernel`, one thread per vertex: gathers the spring forces of
    its edges and flaps in a fixed order (no atomics, so a run repeats bit for
-   bit), takes its mass from the rest areas of its triangles, and finishes the
-   Newmark update of x, v and a.
+   bit), takes its mass from the rest areas of its triangles, finishes the
+   Newmark update of x, v and a, and raises the monitor flag if the vertex
+   moved further than the displacement limit in this step.
 
 Rest-state updates are fused into the edge kernel because, without
 constraints, the lengths after the step are the lengths the springs were
@@ -171,6 +172,7 @@ def vertex_kernel(terms: StepTerms) -> wp.Kernel:
         damping: float,
         dt: float,
         gamma: float,
+        displacement_limit: float,
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -183,6 +185,8 @@ def vertex_kernel(terms: StepTerms) -> wp.Kernel:
         x_out: wp.array(dtype=wp.vec3),
         v_out: wp.array(dtype=wp.vec3),
         a_out: wp.array(dtype=wp.vec3),
+        # Monitor out:
+        moved_too_far: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         xi = x[i]
@@ -203,9 +207,12 @@ def vertex_kernel(terms: StepTerms) -> wp.Kernel:
             a_new = damped_acceleration(force, mass, v_pred, damping, dt, gamma)
         else:
             a_new = force / mass
-        x_out[i] = predict_position(xi, vi, ai, dt, 0.0)
+        x_new = predict_position(xi, vi, ai, dt, 0.0)
+        x_out[i] = x_new
         v_out[i] = v_pred + (gamma * dt) * a_new
         a_out[i] = a_new
+        if wp.length(x_new - xi) > displacement_limit:
+            moved_too_far[0] = 1
 
     return explicit_vertices
 

@@ -408,19 +408,25 @@ def newton_apply(delta: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3)):
 def implicit_finish(
     h: float,
     gamma_dt: float,
+    displacement_limit: float,
     # In:
+    x: wp.array(dtype=wp.vec3),
     x_pred: wp.array(dtype=wp.vec3),
     v_pred: wp.array(dtype=wp.vec3),
     a: wp.array(dtype=wp.vec3),
     # Out:
     x_out: wp.array(dtype=wp.vec3),
     v_out: wp.array(dtype=wp.vec3),
+    moved_too_far: wp.array(dtype=wp.int32),
 ):
-    """x_{n+1} = x~ + beta dt^2 a_{n+1}, v_{n+1} = v~ + gamma dt a_{n+1}."""
+    """x_{n+1} = x~ + beta dt^2 a_{n+1}, v_{n+1} = v~ + gamma dt a_{n+1}; the displacement monitor."""
     i = wp.tid()
     ai = a[i]
-    x_out[i] = x_pred[i] + h * ai
+    x_new = x_pred[i] + h * ai
+    x_out[i] = x_new
     v_out[i] = v_pred[i] + gamma_dt * ai
+    if wp.length(x_new - x[i]) > displacement_limit:
+        moved_too_far[0] = 1
 
 
 @functools.cache

@@ -437,3 +437,140 @@ def edge_permutation(topo: RefTopology, edges: np.ndarray) -> np.ndarray:
     if len(edges) != len(ref_key) or not np.array_equal(key[order][pos], ref_key):
         raise ValueError("the two edge lists are not the same set of edges")
     return order[pos]
+
+
+# --------------------------------------------------------------------------- implicit Newmark
+
+
+def spring_stiffness_matrix(x, topo: RefTopology, rest_lengths, bending_rest_lengths, elastic_stiffness, bending_stiffness):
+    """(3V, 3V) scipy CSR matrix K = -dF/dx of the spring forces at ``x``, exact (not projected).
+
+    For a spring with d = x_i - x_j, l = |d|, u = d / l the block is
+    H = K_s [(l - L) / l^2 (I - u u^T) + L / l^2 u u^T], placed as [[H, -H], [-H, H]].
+    """
+    import scipy.sparse as sp
+
+    x = np.asarray(x, dtype=np.float64)
+    n = 3 * len(x)
+    rows, cols, vals = [], [], []
+    groups = [(topo.edges, rest_lengths, elastic_stiffness)]
+    if len(topo.flaps):
+        groups.append((topo.flaps, bending_rest_lengths, bending_stiffness))
+    eye = np.eye(3)
+    for pairs, rest, stiffness in groups:
+        if stiffness == 0.0:
+            continue
+        d = x[pairs[:, 0]] - x[pairs[:, 1]]
+        length = np.linalg.norm(d, axis=1)
+        u = d / length[:, None]
+        uu = u[:, :, None] * u[:, None, :]
+        H = stiffness * (
+            ((length - rest) / length**2)[:, None, None] * (eye - uu) + (rest / length**2)[:, None, None] * uu
+        )
+        k3 = np.arange(3)
+        for a, sa in ((0, 1.0), (1, -1.0)):
+            for b, sb in ((0, 1.0), (1, -1.0)):
+                r = 3 * pairs[:, a][:, None, None] + k3[None, :, None]
+                c = 3 * pairs[:, b][:, None, None] + k3[None, None, :]
+                rows.append(np.broadcast_to(r, H.shape).reshape(-1))
+                cols.append(np.broadcast_to(c, H.shape).reshape(-1))
+                vals.append((sa * sb * H).reshape(-1))
+    if not rows:
+        return sp.csr_matrix((n, n))
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
+class ImplicitReferenceSimulation(ReferenceSimulation):
+    """The model stepped in float64 with implicit Newmark (any beta > 0, any gamma) and damping.
+
+    Each step solves R(a) = M a - F_s(x~ + beta dt^2 a) + c M (v~ + gamma dt a) = 0 for
+    a = a_{n+1} by Newton's method from a = a_n, with the exact Jacobian
+    J = (1 + c gamma dt) M + beta dt^2 K(x) (K from :func:`spring_stiffness_matrix`)
+    and a sparse direct solve (a full step unless |R| fails to decrease, then halved until
+    it does), until a full correction moves the positions by at most
+    ``newton_tolerance`` (default 1e-13) times their size, |beta dt^2 delta| <= tol |x~|
+    (2-norms over all vertices): with the exact Jacobian Newton converges quadratically,
+    so the solve is then exact to float64 round-off. (A relative residual test cannot
+    serve here: near equilibrium F_s and M a are both small and the float64 round-off of
+    the spring forces, of order 1e-16 K |x| / L, dominates them.) The rest-state update
+    is the explicit reference's. Parameters and state as :class:`ReferenceSimulation`,
+    plus ``beta`` and ``newton_max_iterations``; ``newton_iterations`` counts the Newton
+    iterations of the last step.
+    """
+
+    def __init__(self, vertices, faces, *, beta=0.25, newton_tolerance=1e-13, newton_max_iterations=50, **params):
+        super().__init__(vertices, faces, **params)
+        if not beta > 0.0:
+            raise ValueError("implicit Newmark needs beta > 0")
+        self.beta = float(beta)
+        self.newton_tolerance = float(newton_tolerance)
+        self.newton_max_iterations = int(newton_max_iterations)
+        self.newton_iterations = 0
+
+    def _solve_acceleration(self, x_pred, v_pred):
+        from scipy.sparse import diags
+        from scipy.sparse.linalg import spsolve
+
+        h = self.beta * self.dt**2
+        gamma_dt = self.gamma * self.dt
+        mass = np.repeat(self.masses, 3)
+        a = self.a.reshape(-1).copy()
+        position_scale = np.linalg.norm(x_pred)
+
+        def residual_at(acceleration):
+            x = x_pred + h * acceleration.reshape(-1, 3)
+            force = self.spring_forces(x).reshape(-1)
+            return x, mass * acceleration - force + self.c * mass * (v_pred.reshape(-1) + gamma_dt * acceleration)
+
+        x, residual = residual_at(a)
+        for iteration in range(1, self.newton_max_iterations + 1):
+            stiffness = spring_stiffness_matrix(
+                x, self.topo, self.rest_lengths, self.bending_rest_lengths, self.Kc, self.Kb
+            )
+            jacobian = diags((1.0 + self.c * gamma_dt) * mass) + h * stiffness
+            delta = spsolve(jacobian.tocsc(), residual)
+            if h * np.linalg.norm(delta) <= self.newton_tolerance * position_scale:
+                self.newton_iterations = iteration
+                return (a - delta).reshape(-1, 3)
+            # Backtracking on |R|: the Newton direction descends |R|^2 wherever J is regular.
+            norm, step = np.linalg.norm(residual), 1.0
+            while True:
+                x_try, residual_try = residual_at(a - step * delta)
+                if np.linalg.norm(residual_try) <= (1.0 - 1e-4 * step) * norm or step < 1e-3:
+                    break
+                step *= 0.5
+            a, x, residual = a - step * delta, x_try, residual_try
+        raise RuntimeError(f"reference Newton solve did not converge in {self.newton_max_iterations} iterations")
+
+    def _update_rest_state(self, x_new) -> None:
+        dt = self.dt
+        old = self.rest_areas
+        new = self.k / (1.0 + (self.k / old - 1.0) * np.exp(-self.m * dt))
+        g = new / old
+        et = self.topo.edge_triangles
+        has_two = et[:, 1] >= 0
+        g_sum = g[et[:, 0]] + np.where(has_two, g[np.maximum(et[:, 1], 0)], 0.0)
+        s = np.sqrt(g_sum / np.where(has_two, 2.0, 1.0))
+        rest = self.rest_lengths * s
+        bending = self.bending_rest_lengths * s[self.topo.flap_edges]
+        lengths = self._edge_lengths(x_new)
+        self.rest_lengths = lengths + (rest - lengths) * np.exp(-dt / self.tau_c)
+        flap_lengths = self._flap_lengths(x_new)
+        self.bending_rest_lengths = flap_lengths + (bending - flap_lengths) * np.exp(-dt / self.tau_b)
+        self.rest_areas = new
+        self.masses = self._masses()
+
+    def _step(self) -> None:
+        dt, beta, gamma = self.dt, self.beta, self.gamma
+        x_pred = self.x + dt * self.v + dt * dt * (0.5 - beta) * self.a
+        v_pred = self.v + dt * (1.0 - gamma) * self.a
+        a_new = self._solve_acceleration(x_pred, v_pred)
+        x_new = x_pred + beta * dt * dt * a_new
+        self.v = v_pred + gamma * dt * a_new
+        self.x, self.a = x_new, a_new
+        self._update_rest_state(x_new)
+        self.step_count += 1
+        self.time = self.step_count * dt
+
+
+__all__ += ["ImplicitReferenceSimulation", "spring_stiffness_matrix"]

@@ -36,8 +36,8 @@ steps_per_frame = {STEPS_PER_FRAME}
 mesh_every = {MESH_EVERY}
 formats = ["vtu", "ply"]
 """
-# A spring constant so large that the explicit step overflows to inf/NaN within a few steps.
-BLOW_UP = ["-o", "model.elastic_stiffness=1e30", "-o", "solver.dt=1.0", "-o", "solver.steps_per_frame=1"]
+# Stiff springs at twice the explicit stability limit: the run goes unstable in frame 2.
+BLOW_UP = ["-o", "model.elastic_stiffness=1e3", "-o", "solver.dt=2.0"]
 
 
 @pytest.fixture
@@ -248,12 +248,14 @@ def test_bad_input_exits_2_with_one_line(tiny, tmp_path, device, case, expect):
 
 
 def first_bad_step(scene, device):
-    """The first non-finite step of ``scene`` on ``device`` as the library finds it, and its frame."""
+    """The failing step of ``scene`` on ``device`` as the library finds it frame by frame, and its frame."""
     sim = cw.Simulation(scene, device=device)
     with pytest.raises(cw.NumericalError) as caught:
-        sim.step(FRAMES * scene.solver.steps_per_frame, check=True)
+        for _ in range(FRAMES):
+            sim.step(scene.solver.steps_per_frame, check=True)
     step = caught.value.step
     frame = math.ceil(step / scene.solver.steps_per_frame)
+    assert caught.value.frame == frame
     assert 2 <= frame <= FRAMES  # at least two finished frames to keep
     return step, frame
 
@@ -267,7 +269,7 @@ def test_numerical_failure_exits_3_and_keeps_frames(tiny, tmp_path, device):
     assert result.returncode == 3, result.stderr
     lines = own_lines(result.stderr)
     assert len(lines) == 1 and "Traceback" not in result.stderr
-    assert lines[0].startswith("cortexwarp: error: numerical failure")
+    assert lines[0].startswith("cortexwarp: error: numerical instability at frame")
     assert f"step {bad_step}" in lines[0] and f"frame {bad_frame}" in lines[0] and str(out) in lines[0]
 
     with h5py.File(out / "frames.h5", "r") as f:
@@ -278,7 +280,7 @@ def test_numerical_failure_exits_3_and_keeps_frames(tiny, tmp_path, device):
     with open(out / "measures.csv", newline="") as fh:
         assert len(list(csv.DictReader(fh))) == bad_frame
     info = strict_json(out / "run.json")
-    assert info["status"].startswith("failed: numerical failure") and f"step {bad_step}" in info["status"]
+    assert info["status"].startswith("failed: numerical instability") and f"step {bad_step}" in info["status"]
     assert info["frames_written"] == bad_frame
     assert not (out / "final.ply").exists()
     assert [d.get("file") for d in ET.parse(out / "series.pvd").getroot().iter("DataSet")] == ["vtu/frame_00000.vtu"]
@@ -356,7 +358,7 @@ def test_library_run(tiny, tmp_path, device):
         cw.run(failing, out=tmp_path / "nan", device=device)
     assert (caught.value.step, caught.value.frame) == (bad_step, bad_frame)
     assert f"step {bad_step}" in str(caught.value) and f"frame {bad_frame}" in str(caught.value)
-    assert strict_json(tmp_path / "nan" / "run.json")["status"].startswith("failed: numerical failure")
+    assert strict_json(tmp_path / "nan" / "run.json")["status"].startswith("failed: numerical instability")
 
 
 def test_run_folder_resolution(tiny, tmp_path, monkeypatch):
