@@ -157,6 +157,7 @@ def run(
         return compile_time, wall - compile_time, wall
 
     frame = 0
+    warned_newton = False
     try:
         stepping = 0.0  # wall seconds inside sim.step, compiling left out
         framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
@@ -174,6 +175,14 @@ def run(
             t1, c1 = _time.perf_counter(), sim.compile_time
             stepping += (t1 - t0) - (c1 - c0)
             measures = _write_frame(writer, sim)
+            if measures.get("newton_failed_steps") and not quiet and not warned_newton:
+                warned_newton = True
+                print(
+                    f"cortexwarp: warning: frame {frame}: {measures['newton_failed_steps']:.0f} implicit steps stopped "
+                    f"above solver.newton_tolerance (largest relative residual {measures['newton_residual']:.3g}); "
+                    "later frames may too: see newton_failed_steps in measures.csv",
+                    file=sys.stderr,
+                )
             framing += (_time.perf_counter() - t0) - (sim.compile_time - c0)
             if progress is not None:
                 rate = frame * sim.steps_per_frame / stepping if stepping > 0 else math.inf

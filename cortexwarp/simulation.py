@@ -105,6 +105,7 @@ class Simulation:
         self.dt_history: list[tuple[int, float]] = []
         """(step count after a checked call, sub-step size it used) for every ``step(check=True)``."""
         self._energy = stability.energy(self.model, initial)["total"]
+        self._checked_energy = self._energy
         self.stable_dt = stability.estimate_stable_dt(self.model, initial, gamma=self.solver.gamma)
         """Estimated stability limit of the explicit integrator at the initial state [time]."""
         compile_started = time.perf_counter()
@@ -170,7 +171,8 @@ class Simulation:
     def _problem(self, *, energy: bool = True) -> tuple[str, str] | None:
         """The first monitor check that fails for the current state, as (check, detail), or None.
 
-        A state that passes the energy check becomes the energy reference of the next check.
+        The energy of a state that passes is kept as ``_checked_energy``; the caller makes
+        it the reference of the next check once it accepts the state.
         """
         self._flag.zero_()
         s = self.state
@@ -189,7 +191,7 @@ class Simulation:
                 f"{total:.4g} against a bound of {bound:.4g}: solver.max_energy_growth times the larger of "
                 "the energy at the last check and the energy floor"
             )
-        self._energy = total
+        self._checked_energy = total
         return None
 
     def _restore(self, state: State, parity: int) -> None:
@@ -215,10 +217,11 @@ class Simulation:
         NaN or infinity, a vertex that moved more than ``solver.max_step_displacement`` of
         the shortest edge in one step, and the total energy against
         ``solver.max_energy_growth`` times the larger of its value at the last check and
-        the energy floor (:mod:`cortexwarp.stability`). If a check fails and
-        ``solver.adaptive`` is on, the ``n`` steps are redone from a copy as sub-steps of
-        half the size (down to dt / 64); each checked call that succeeds lets the next
-        one try a sub-step twice as large. Otherwise the state is left after the last good
+        the energy floor (:mod:`cortexwarp.stability`). If a check fails, or an implicit
+        Newton solve stops above its tolerance, and ``solver.adaptive`` is on, the ``n``
+        steps are redone from a copy as sub-steps of half the size (down to dt / 64;
+        there, unconverged Newton solves are accepted and counted); each checked call
+        that succeeds lets the next one try a sub-step twice as large. Otherwise the state is left after the last good
         step and :class:`~cortexwarp.errors.NumericalError` is raised, naming the step,
         the check, the estimated stable dt and the options.
         """
@@ -236,14 +239,16 @@ class Simulation:
             self._advance(n, level)
             problem = self._problem()
             if problem is None:
-                break
-            if self.adaptive and level < MAX_SUBSTEP_LEVEL:
-                self._restore(start_state, start_parity)
-                level += 1
-                continue
-            self._fail(problem, start_state, start_parity, n, level)
+                stats = self.solver.stats()
+                if not (self.adaptive and stats.get("newton_failed_steps") and level < MAX_SUBSTEP_LEVEL):
+                    break
+            elif not (self.adaptive and level < MAX_SUBSTEP_LEVEL):
+                self._fail(problem, start_state, start_parity, n, level)
+            self._restore(start_state, start_parity)
+            level += 1
         self.step_count += n
-        self._solver_stats = self.solver.stats()
+        self._energy = self._checked_energy
+        self._solver_stats = stats
         self.dt_history.append((self.step_count, self.dt / 2**level))
         self._level = max(level - 1, 0)
 
@@ -268,6 +273,7 @@ class Simulation:
             stable_dt=stability.estimate_stable_dt(self.model, good, gamma=self.solver.gamma),
             integrator=self.solver.name,
             detail=detail,
+            adaptive=self.adaptive,
         )
         raise NumericalError(message, step=bad_step, frame=frame, check=check)
 

@@ -31,7 +31,7 @@ __all__ = [
     "stable_dt_warning",
 ]
 
-CHECKS = ("non-finite", "energy", "displacement", "newton")
+CHECKS = ("non-finite", "energy", "displacement")
 """Names of the stability monitor's checks, as :attr:`NumericalError.check` carries them."""
 
 _EXPLICIT = "newmark-explicit"
@@ -43,7 +43,6 @@ _CHECK_WHAT = {
     "non-finite": "positions or velocities became NaN or infinite",
     "energy": "the total energy grew faster than its bound",
     "displacement": "a vertex moved farther in one step than its bound",
-    "newton": "the implicit step's Newton solve did not converge",
 }
 
 
@@ -205,14 +204,13 @@ def _smaller_dt(dt: float, stable_dt: float, integrator: str) -> str:
     return _round_down(target)
 
 
-def _options(dt: float, stable_dt: float, integrator: str, check: str | None) -> str:
+def _options(dt: float, stable_dt: float, integrator: str, adaptive: bool) -> str:
     parts = [f"a smaller dt (-o solver.dt={_smaller_dt(dt, stable_dt, integrator)})"]
     if integrator == _EXPLICIT:
         parts.append(f"the implicit integrator (-o solver.integrator={_IMPLICIT})")
-    elif check == "newton":
-        parts.append("more Newton iterations (a larger solver.newton_max_iterations)")
-    parts.append("adaptive sub-stepping (-o solver.adaptive=true)")
-    return ", ".join(parts[:-1]) + " or " + parts[-1]
+    if not adaptive:
+        parts.append("adaptive sub-stepping (-o solver.adaptive=true)")
+    return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " or " + parts[-1]
 
 
 def _check_integrator(integrator: str) -> None:
@@ -240,6 +238,7 @@ def instability_message(
     stable_dt: float,
     integrator: str,
     detail: str,
+    adaptive: bool = False,
 ) -> str:
     """The one-paragraph (single-line) message of a run stopped by the stability monitor.
 
@@ -252,12 +251,13 @@ def instability_message(
         integrator: "newmark-explicit" or "newmark-implicit".
         detail: the measured quantity against its bound, e.g. "energy grew 35.2x in
             one frame, bound 10x" or "0.61 mm in one step, bound 0.25 mm".
+        adaptive: the run had adaptive sub-stepping on.
 
     Names the frame and step, the check and its detail, the explicit integrator's
     estimated stable dt, and the options: a smaller dt (half the estimate, rounded
     down to 2 significant digits, for the explicit integrator; half the current dt
-    for the implicit one), the implicit integrator (for explicit runs), more Newton
-    iterations (for an implicit run whose Newton solve failed), adaptive sub-stepping.
+    for the implicit one), the implicit integrator (for explicit runs) and adaptive
+    sub-stepping (unless ``adaptive``: the run already had it, down to its finest sub-step).
     """
     if check not in CHECKS:
         raise ValueError(f"check {check!r}: valid: {', '.join(CHECKS)}")
@@ -268,7 +268,7 @@ def instability_message(
         f"numerical instability at {where}: the {check} check fired, {_CHECK_WHAT[check]}"
         + (f" ({detail})" if detail else "")
         + f"; {integrator} with dt = {dt:g}, and {_stable_dt_text(stable_dt)}. "
-        + f"Options: {_options(dt, stable_dt, integrator, check)}."
+        + f"Options: {_options(dt, stable_dt, integrator, adaptive)}."
     )
     return message
 
@@ -285,5 +285,5 @@ def stable_dt_warning(dt: float, stable_dt: float, integrator: str) -> str | Non
     return (
         f"dt = {dt:g} exceeds the estimated stable dt of the explicit integrator, {stable_dt:.3g} "
         "(from the largest stiffness-to-mass ratio); the run will likely become unstable. "
-        f"Options: {_options(dt, stable_dt, integrator, None)}."
+        f"Options: {_options(dt, stable_dt, integrator, False)}."
     )

@@ -442,11 +442,15 @@ def edge_permutation(topo: RefTopology, edges: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- implicit Newmark
 
 
-def spring_stiffness_matrix(x, topo: RefTopology, rest_lengths, bending_rest_lengths, elastic_stiffness, bending_stiffness):
-    """(3V, 3V) scipy CSR matrix K = -dF/dx of the spring forces at ``x``, exact (not projected).
+def spring_stiffness_matrix(
+    x, topo: RefTopology, rest_lengths, bending_rest_lengths, elastic_stiffness, bending_stiffness, *, projected=False
+):
+    """(3V, 3V) scipy CSR matrix K = -dF/dx of the spring forces at ``x``.
 
     For a spring with d = x_i - x_j, l = |d|, u = d / l the block is
     H = K_s [(l - L) / l^2 (I - u u^T) + L / l^2 u u^T], placed as [[H, -H], [-H, H]].
+    Exact by default; ``projected`` clamps the transverse eigenvalue (l - L) / l^2 of a
+    compressed spring to 0, making each block positive semi-definite.
     """
     import scipy.sparse as sp
 
@@ -464,9 +468,8 @@ def spring_stiffness_matrix(x, topo: RefTopology, rest_lengths, bending_rest_len
         length = np.linalg.norm(d, axis=1)
         u = d / length[:, None]
         uu = u[:, :, None] * u[:, None, :]
-        H = stiffness * (
-            ((length - rest) / length**2)[:, None, None] * (eye - uu) + (rest / length**2)[:, None, None] * uu
-        )
+        transverse = (np.maximum(length - rest, 0.0) if projected else length - rest) / length**2
+        H = stiffness * (transverse[:, None, None] * (eye - uu) + (rest / length**2)[:, None, None] * uu)
         k3 = np.arange(3)
         for a, sa in ((0, 1.0), (1, -1.0)):
             for b, sb in ((0, 1.0), (1, -1.0)):
@@ -484,18 +487,24 @@ class ImplicitReferenceSimulation(ReferenceSimulation):
     """The model stepped in float64 with implicit Newmark (any beta > 0, any gamma) and damping.
 
     Each step solves R(a) = M a - F_s(x~ + beta dt^2 a) + c M (v~ + gamma dt a) = 0 for
-    a = a_{n+1} by Newton's method from a = a_n, with the exact Jacobian
-    J = (1 + c gamma dt) M + beta dt^2 K(x) (K from :func:`spring_stiffness_matrix`)
-    and a sparse direct solve (a full step unless |R| fails to decrease, then halved until
-    it does), until a full correction moves the positions by at most
-    ``newton_tolerance`` (default 1e-13) times their size, |beta dt^2 delta| <= tol |x~|
-    (2-norms over all vertices): with the exact Jacobian Newton converges quadratically,
-    so the solve is then exact to float64 round-off. (A relative residual test cannot
-    serve here: near equilibrium F_s and M a are both small and the float64 round-off of
-    the spring forces, of order 1e-16 K |x| / L, dominates them.) The rest-state update
-    is the explicit reference's. Parameters and state as :class:`ReferenceSimulation`,
-    plus ``beta`` and ``newton_max_iterations``; ``newton_iterations`` counts the Newton
-    iterations of the last step.
+    a = a_{n+1}, starting from a = a_n, by Newton's method with the exact Jacobian
+    J = (1 + c gamma dt) M + beta dt^2 K(x) (K from :func:`spring_stiffness_matrix`, not
+    projected) and a sparse direct solve (``scipy.sparse.linalg.spsolve``). R is the
+    gradient of the incremental potential
+    Phi(a) = 1/2 (1 + c gamma dt) a.M a + c a.M v~ + E(x~ + beta dt^2 a) / (beta dt^2)
+    (E: :func:`spring_energy`, bounded below), so Newton is globalised on Phi: a
+    backtracking line search, and where the exact step does not get half its length
+    (far from the root, J not positive definite) a step of the projected tangent
+    (``projected=True``, positive definite) instead. The solve stops when an exact
+    Newton correction moves the positions by at most ``newton_tolerance`` (default
+    1e-13) times their size, |beta dt^2 delta| <= tol |x~| (2-norms over all vertices);
+    that last correction is applied, and Newton converging quadratically there, the
+    root is exact to float64 round-off. (A relative residual test cannot serve: near equilibrium F_s and M a are
+    both small and the round-off of the spring forces, of order 1e-16 K |x| / L,
+    dominates them.) The rest-state update is the explicit reference's. Parameters and
+    state as :class:`ReferenceSimulation`, plus ``beta``, ``newton_tolerance`` and
+    ``newton_max_iterations``; ``newton_iterations`` counts the Newton iterations of the
+    last step.
     """
 
     def __init__(self, vertices, faces, *, beta=0.25, newton_tolerance=1e-13, newton_max_iterations=50, **params):
@@ -508,38 +517,62 @@ class ImplicitReferenceSimulation(ReferenceSimulation):
         self.newton_iterations = 0
 
     def _solve_acceleration(self, x_pred, v_pred):
+        """a_{n+1} from the predictor (x~, v~): Newton on R(a) = grad Phi(a), see the class docstring."""
         from scipy.sparse import diags
         from scipy.sparse.linalg import spsolve
 
         h = self.beta * self.dt**2
         gamma_dt = self.gamma * self.dt
         mass = np.repeat(self.masses, 3)
-        a = self.a.reshape(-1).copy()
+        inertia = diags((1.0 + self.c * gamma_dt) * mass)
+        drag = self.c * mass * v_pred.reshape(-1)
         position_scale = np.linalg.norm(x_pred)
 
-        def residual_at(acceleration):
-            x = x_pred + h * acceleration.reshape(-1, 3)
-            force = self.spring_forces(x).reshape(-1)
-            return x, mass * acceleration - force + self.c * mass * (v_pred.reshape(-1) + gamma_dt * acceleration)
+        def positions(acceleration):
+            return x_pred + h * acceleration.reshape(-1, 3)
 
-        x, residual = residual_at(a)
+        def potential(acceleration):
+            x = positions(acceleration)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                energy = spring_energy(x, self.topo, self.rest_lengths, self.bending_rest_lengths, self.Kc, self.Kb)
+            value = 0.5 * acceleration @ (inertia @ acceleration) + drag @ acceleration + energy / h
+            return value if np.isfinite(value) else np.inf
+
+        def residual(acceleration):
+            return inertia @ acceleration + drag - self.spring_forces(positions(acceleration)).reshape(-1)
+
+        def line_search(a, r, delta):
+            """Armijo backtracking on Phi along -delta (0 if -delta does not descend); a full step
+            that lowers |R| is taken as well, since near the root the decrease of Phi drowns in
+            its round-off."""
+            slope = r @ delta
+            if not slope > 0.0:
+                return 0.0
+            phi, step = potential(a), 1.0
+            while potential(a - step * delta) > phi - 1e-4 * step * slope:
+                if step == 1.0 and np.linalg.norm(residual(a - delta)) < np.linalg.norm(r):
+                    break
+                step *= 0.5
+                if step < 1e-10:
+                    return 0.0
+            return step
+
+        a = self.a.reshape(-1).copy()
         for iteration in range(1, self.newton_max_iterations + 1):
-            stiffness = spring_stiffness_matrix(
-                x, self.topo, self.rest_lengths, self.bending_rest_lengths, self.Kc, self.Kb
-            )
-            jacobian = diags((1.0 + self.c * gamma_dt) * mass) + h * stiffness
-            delta = spsolve(jacobian.tocsc(), residual)
+            r = residual(a)
+            x = positions(a)
+            springs = (x, self.topo, self.rest_lengths, self.bending_rest_lengths, self.Kc, self.Kb)
+            delta = spsolve((inertia + h * spring_stiffness_matrix(*springs)).tocsc(), r)
             if h * np.linalg.norm(delta) <= self.newton_tolerance * position_scale:
                 self.newton_iterations = iteration
                 return (a - delta).reshape(-1, 3)
-            # Backtracking on |R|: the Newton direction descends |R|^2 wherever J is regular.
-            norm, step = np.linalg.norm(residual), 1.0
-            while True:
-                x_try, residual_try = residual_at(a - step * delta)
-                if np.linalg.norm(residual_try) <= (1.0 - 1e-4 * step) * norm or step < 1e-3:
-                    break
-                step *= 0.5
-            a, x, residual = a - step * delta, x_try, residual_try
+            step = line_search(a, r, delta)
+            if step < 0.5:
+                # Far from the root (J not positive definite, or a poor model of R): a step of
+                # the projected tangent, which is positive definite, so always descends Phi.
+                delta = spsolve((inertia + h * spring_stiffness_matrix(*springs, projected=True)).tocsc(), r)
+                step = line_search(a, r, delta)
+            a = a - step * delta
         raise RuntimeError(f"reference Newton solve did not converge in {self.newton_max_iterations} iterations")
 
     def _update_rest_state(self, x_new) -> None:

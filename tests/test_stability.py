@@ -357,9 +357,11 @@ def test_instability_message_suggested_dt():
     assert "-o solver.dt=120)" in _message(dt=1000.0, stable_dt=241.0)
     assert "-o solver.dt=0.0061)" in _message(stable_dt=0.0122)  # 0.0061 exactly, not 0.006
     # Implicit runs: half the current dt, and no suggestion to switch to the implicit integrator.
-    text = _message(integrator="newmark-implicit", check="newton", dt=0.8, detail="residual 3e-3 after 8 iterations")
-    assert "-o solver.dt=0.4)" in text and "solver.integrator" not in text
-    assert "newton_max_iterations" in text and "-o solver.adaptive=true" in text
+    text = _message(integrator="newmark-implicit", check="displacement", dt=0.8, detail="0.9 mm, bound 0.5 mm")
+    assert "-o solver.dt=0.4) or adaptive" in text and "solver.integrator" not in text
+    assert "-o solver.adaptive=true" in text
+    # A run that already sub-stepped adaptively is not offered it again.
+    assert "adaptive" not in _message(adaptive=True).split("Options:")[1]
     assert "0.0123" in text  # the explicit estimate is still reported
     assert "could not be estimated" in _message(stable_dt=math.nan)
     assert "no stable-dt limit" in _message(stable_dt=math.inf)
