@@ -264,7 +264,7 @@ def main(argv=None) -> int:
     parser.add_argument("--cases", default=None,
                         help="comma-separated case names, or parts of names ending in '*' (default: all)")
     parser.add_argument("--integrators", default=f"{EXPLICIT},{IMPLICIT}", help="comma-separated integrators")
-    parser.add_argument("--no-exact", action="store_true", help="skip the exact stable dt (a Lanczos solve per run)")
+    parser.add_argument("--no-exact", action="store_true", help="skip the exact stable dt (a Lanczos eigenvalue solve per case)")
     parser.add_argument("--json", default=None, help="append one JSON object per run to this file")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING

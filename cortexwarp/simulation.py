@@ -104,7 +104,7 @@ class Simulation:
         self._level = 0  # sub-steps of dt / 2**level
         self.dt_history: list[tuple[int, float]] = []
         """(step count after a checked call, sub-step size it used) for every ``step(check=True)``."""
-        self._energy = stability.energy(self.model, initial)["total"]
+        self._energy = stability.energy(self.model, initial)["kinetic"]
         self._checked_energy = self._energy
         self.stable_dt = stability.estimate_stable_dt(self.model, initial, gamma=self.solver.gamma)
         """Estimated stability limit of the explicit integrator at the initial state [time]."""
@@ -184,14 +184,14 @@ class Simulation:
             return "displacement", f"more than {limit:.3g} mm, solver.max_step_displacement of the shortest edge"
         if not energy:
             return None
-        total = stability.energy(self.model, s)["total"]
+        kinetic = stability.energy(self.model, s)["kinetic"]
         bound = self.max_energy_growth * max(self._energy, stability.energy_floor(self.model, s))
-        if not total <= bound:
+        if not kinetic <= bound:
             return "energy", (
-                f"{total:.4g} against a bound of {bound:.4g}: solver.max_energy_growth times the larger of "
-                "the energy at the last check and the energy floor"
+                f"kinetic energy {kinetic:.4g} against a bound of {bound:.4g}: solver.max_energy_growth times "
+                "the larger of its value at the last check and the energy floor"
             )
-        self._checked_energy = total
+        self._checked_energy = kinetic
         return None
 
     def _restore(self, state: State, parity: int) -> None:
@@ -215,9 +215,11 @@ class Simulation:
 
         With ``check``, the stability monitor runs afterwards (one host synchronisation):
         NaN or infinity, a vertex that moved more than ``solver.max_step_displacement`` of
-        the shortest edge in one step, and the total energy against
+        the shortest edge in one step, and the kinetic energy against
         ``solver.max_energy_growth`` times the larger of its value at the last check and
-        the energy floor (:mod:`cortexwarp.stability`). If a check fails, or an implicit
+        the energy floor (:mod:`cortexwarp.stability`). Kinetic, not total: growth and
+        plasticity legitimately pump spring energy into the surface, while an unstable
+        step shows as runaway motion. If a check fails, or an implicit
         Newton solve stops above its tolerance, and ``solver.adaptive`` is on, the ``n``
         steps are redone from a copy as sub-steps of half the size (down to dt / 64;
         there, unconverged Newton solves are accepted and counted); each checked call

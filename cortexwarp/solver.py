@@ -193,8 +193,8 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             (trapezoidal) method: unconditionally stable, no numerical damping.
         gamma: Newmark gamma in [1/2, 1].
         newton_tolerance: the Newton solve stops when |R| <= tolerance * (|F_s| + |M a|), or
-            when its last correction moved the positions by at most tolerance * |x|
-            (the float32 limit; see ``kernels/implicit.py``).
+            when its last correction moved no vertex by more than float32 rounding of its
+            coordinates (see ``kernels/implicit.py``).
         newton_max_iterations: Newton iterations at most per step; a step that stops above
             its tolerance is counted in :meth:`stats`.
         cg_tolerance: each linear solve stops when its preconditioned residual has fallen
@@ -238,7 +238,8 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self._elastic_y = wp.zeros_like(self._elastic_force)
         self._bending_y = wp.zeros_like(self._bending_force)
         one = lambda dtype: wp.zeros(1, dtype=dtype, device=d)  # noqa: E731
-        self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new, self._dd, self._xx = (one(wp.float32) for _ in range(8))
+        self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (one(wp.float32) for _ in range(6))
+        self._correction_above_rounding = one(wp.int32)
         self._newton_active, self._cg_active = one(wp.int32), one(wp.int32)
         self._scalars = wp.zeros(K.NUM_SCALARS, dtype=wp.float32, device=d)
         self._counters = wp.zeros(K.NUM_COUNTERS, dtype=wp.int32, device=d)
@@ -405,22 +406,24 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
                     self._ff,
                     self._mm,
                     self._rz,
-                    self._dd,
-                    self._xx,
-                    h,
                     self.newton_tolerance,
                     self.newton_max_iterations,
                     self._scalars,
                     self._counters,
+                    self._correction_above_rounding,
                 ],
                 outputs=[self._newton_active, self._cg_active],
                 device=d,
             )
             wp.capture_while(self._cg_active, cg_iteration)
-            inner(self._delta, self._delta, out=self._dd)
-            wp.launch(K.newton_apply, dim=m.num_vertices, inputs=[self._delta], outputs=[a], device=d)
+            wp.launch(
+                K.newton_apply,
+                dim=m.num_vertices,
+                inputs=[h, self._x_pred, self._delta],
+                outputs=[a, self._correction_above_rounding],
+                device=d,
+            )
 
-        inner(self._x_pred, self._x_pred, out=self._xx)
         wp.launch(K.newton_start, dim=1, inputs=[self._counters], outputs=[self._newton_active], device=d)
         wp.capture_while(self._newton_active, newton_iteration)
         wp.launch(

@@ -41,7 +41,7 @@ _FLOOR_FRACTION = 1.0e-3
 
 _CHECK_WHAT = {
     "non-finite": "positions or velocities became NaN or infinite",
-    "energy": "the total energy grew faster than its bound",
+    "energy": "the kinetic energy grew faster than its bound",
     "displacement": "a vertex moved farther in one step than its bound",
 }
 

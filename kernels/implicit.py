@@ -338,13 +338,11 @@ def newton_check(
     ff: wp.array(dtype=wp.float32),
     mm: wp.array(dtype=wp.float32),
     rz: wp.array(dtype=wp.float32),
-    dd: wp.array(dtype=wp.float32),
-    xx: wp.array(dtype=wp.float32),
-    h: float,
     tolerance: float,
     max_iterations: int,
     scalars: wp.array(dtype=wp.float32),
     counters: wp.array(dtype=wp.int32),
+    correction_above_rounding: wp.array(dtype=wp.int32),
     newton_active: wp.array(dtype=wp.int32),
     cg_active: wp.array(dtype=wp.int32),
 ):
@@ -352,9 +350,9 @@ def newton_check(
 
     Converged when the relative residual |R| / (|F_s| + |M a|) (2-norms over all vertices;
     0 for a state at rest) is at most ``tolerance``, or when the last Newton correction
-    moved the positions by at most ``tolerance`` times their size (|beta dt^2 delta| <=
-    tolerance |x~|): there the float32 forces cannot resolve a smaller residual, so the
-    solve is as accurate as float32 positions allow.
+    moved no vertex by more than :data:`ROUNDING_ULPS` float32 units of its own coordinates
+    (flagged per vertex by :func:`newton_apply`): there the float32 forces cannot resolve a
+    smaller residual, and the positions are as accurate as float32 allows.
     """
     scale = wp.sqrt(ff[0]) + wp.sqrt(mm[0])
     rel = float(0.0)
@@ -365,8 +363,9 @@ def newton_check(
     scalars[RESIDUAL] = rel
     it = counters[NEWTON_ITERATION]
     converged = rel <= tolerance
-    if it > 0 and h * wp.sqrt(dd[0]) <= tolerance * wp.sqrt(xx[0]):
+    if it > 0 and correction_above_rounding[0] == 0:
         converged = True
+    correction_above_rounding[0] = 0
     active = int(1)
     if converged or it >= max_iterations or not wp.isfinite(rel):
         active = 0
@@ -397,11 +396,28 @@ def newton_start(counters: wp.array(dtype=wp.int32), newton_active: wp.array(dty
     newton_active[0] = 1
 
 
+ROUNDING_ULPS = wp.constant(4.0)
+"""A Newton correction this many float32 units of a vertex's coordinates or less is rounding."""
+
+
 @wp.kernel(enable_backward=False)
-def newton_apply(delta: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3)):
-    """a += delta."""
+def newton_apply(
+    h: float,
+    x_pred: wp.array(dtype=wp.vec3),
+    delta: wp.array(dtype=wp.vec3),
+    a: wp.array(dtype=wp.vec3),
+    correction_above_rounding: wp.array(dtype=wp.int32),
+):
+    """a += delta; flags a vertex whose position moves by more than float32 rounding."""
     i = wp.tid()
-    a[i] = a[i] + delta[i]
+    d = delta[i]
+    a_new = a[i] + d
+    a[i] = a_new
+    x = x_pred[i] + h * a_new
+    size = wp.max(wp.max(wp.abs(x[0]), wp.abs(x[1])), wp.abs(x[2]))
+    move = h * wp.max(wp.max(wp.abs(d[0]), wp.abs(d[1])), wp.abs(d[2]))
+    if move > ROUNDING_ULPS * 1.1920929e-07 * size:
+        correction_above_rounding[0] = 1
 
 
 @wp.kernel(enable_backward=False)

@@ -242,7 +242,8 @@ def assert_stopped(outcome: Outcome, *, check: str = "displacement") -> None:
     assert f"{sim.solver.name} with dt = {sim.dt:g}" in message
     estimate = stability.estimate_stable_dt(sim.model, sim.state, gamma=sim.solver.gamma)
     assert f"the estimated stable dt of the explicit integrator is {estimate:.3g}" in message
-    assert "-o solver.dt=" in message and "-o solver.adaptive=true" in message
+    assert "-o solver.dt=" in message
+    assert ("-o solver.adaptive=true" in message) == (not sim.adaptive)  # not offered to a run that has it
     if sim.solver.name == EXPLICIT:
         assert f"-o solver.integrator={IMPLICIT}" in message
 
@@ -289,25 +290,20 @@ def test_adaptive_substeps_carry_the_stiffest_case_and_stop_where_they_cannot(de
     assert_stopped(out)
 
 
-@pytest.mark.xfail(strict=True, reason="the stopping message offers adaptive sub-stepping to a run that has it on")
-def test_adaptive_run_that_still_fails_is_not_offered_adaptive_substepping(device):
-    out = simulate(small_phantom(), device, model={"elastic_stiffness": 1e4}, solver={"dt": 0.5, "adaptive": True})
-    assert out.error is not None
-    assert "-o solver.adaptive=true" not in str(out.error)
-
-
-@pytest.mark.xfail(strict=True, reason="the monitor does not act on newton_failed_steps: no 'newton' check fires")
-def test_unconverged_newton_solve_stops_the_run(device):
-    # One Newton iteration of one CG iteration leaves the stiff step's residual near 1 (100 %).
-    out = simulate(
-        small_phantom(),
-        device,
-        model={"elastic_stiffness": 1e4},
-        solver={"integrator": IMPLICIT, "dt": 0.5, "newton_max_iterations": 1, "cg_max_iterations": 1},
-        frames=2,
-        steps_per_frame=5,
-    )
-    assert out.error is not None and out.error.check == "newton", out.error
+def test_unconverged_newton_solves_are_counted_and_retried_adaptively(device):
+    # One Newton iteration of one CG iteration leaves the stiff step far from converged. Without
+    # adaptive sub-stepping the run goes on and counts the steps; with it the frame is redone with
+    # smaller sub-steps.
+    solver = {"integrator": IMPLICIT, "dt": 0.5, "newton_max_iterations": 1, "cg_max_iterations": 1,
+              "newton_tolerance": 1e-9}
+    scene = cw.Scene(mesh=small_phantom(), model={"elastic_stiffness": 1e4}, solver={**solver, "steps_per_frame": 5})
+    sim = cw.Simulation(scene, device=device)
+    sim.step(5, check=True)
+    m = sim.measures()
+    assert m["newton_failed_steps"] >= 1 and m["newton_residual"] > 1e-9
+    adaptive = cw.Simulation(scene.with_overrides({"solver.adaptive": True}), device=device)
+    adaptive.step(5, check=True)
+    assert adaptive.measures()["dt"] < 0.5
 
 
 # --------------------------------------------------------------------------- slivers and near-degenerate triangles
@@ -318,7 +314,7 @@ def test_aspect_ratio_100_strips(device, kind):
     # Explicit at the paper's dt is far above the strips' exact limits (0.0067 needle, 0.0052 cap):
     # stopped. It completes at 0.9 times the exact limit and stops at 1.2 times. Implicit completes.
     # Their trajectories are ill conditioned (a thin strip buckling under growth): explicit runs at
-    # limit / 5 and limit / 40 differ by 20 % of the motion, so no reference agreement is asked.
+    # limit / 5 ... limit / 40 differ by 8 to 23 % of the motion, so no reference agreement is asked.
     mesh = strip_mesh(kind)
     assert np.all(np.abs(aspect_ratios(mesh) / 100.0 - 1.0) < 0.01)
     assert_stopped(simulate(mesh, device, solver={"dt": 0.05}))
@@ -327,6 +323,14 @@ def test_aspect_ratio_100_strips(device, kind):
     assert_completed(simulate(mesh, device, solver={"dt": 0.9 * limit}))
     assert_stopped(simulate(mesh, device, solver={"dt": 1.2 * limit}))
     assert_completed(simulate(mesh, device, solver={"integrator": IMPLICIT, "dt": 0.05}))
+
+
+def test_implicit_on_a_long_cap_strip_completes(device):
+    # 200 x 4 cells (1,600 triangles, 200 mm long). A Newton solve may stop early only where its last
+    # correction is float32 rounding at every vertex; a rule on whole-mesh norms, which grow with the
+    # strip's length, once ended every step here after one iteration and the run diverged.
+    out = simulate(strip_mesh("cap", cells=200), device, solver={"integrator": IMPLICIT}, frames=8)
+    assert_completed(out, frames=8)
 
 
 # --------------------------------------------------------------------------- refinement at fixed dt
