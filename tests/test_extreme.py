@@ -291,19 +291,20 @@ def test_adaptive_substeps_carry_the_stiffest_case_and_stop_where_they_cannot(de
 
 
 def test_unconverged_newton_solves_are_counted_and_retried_adaptively(device):
-    # One Newton iteration of one CG iteration leaves the stiff step far from converged. Without
-    # adaptive sub-stepping the run goes on and counts the steps; with it the frame is redone with
-    # smaller sub-steps.
-    solver = {"integrator": IMPLICIT, "dt": 0.5, "newton_max_iterations": 1, "cg_max_iterations": 1,
-              "newton_tolerance": 1e-9}
-    scene = cw.Scene(mesh=small_phantom(), model={"elastic_stiffness": 1e4}, solver={**solver, "steps_per_frame": 5})
+    # Two Newton iterations of two CG iterations, to a tolerance of 1e-9, leave the stiff step
+    # unconverged. Without adaptive sub-stepping the run goes on and counts the steps; with it the
+    # frame is redone with smaller sub-steps, where the same caps do converge.
+    solver = {"integrator": IMPLICIT, "dt": 0.5, "newton_max_iterations": 2, "cg_max_iterations": 2,
+              "newton_tolerance": 1e-9, "steps_per_frame": 5}
+    scene = cw.Scene(mesh=small_phantom(), model={"elastic_stiffness": 1e4}, solver=solver)
     sim = cw.Simulation(scene, device=device)
     sim.step(5, check=True)
     m = sim.measures()
     assert m["newton_failed_steps"] >= 1 and m["newton_residual"] > 1e-9
     adaptive = cw.Simulation(scene.with_overrides({"solver.adaptive": True}), device=device)
     adaptive.step(5, check=True)
-    assert adaptive.measures()["dt"] < 0.5
+    m = adaptive.measures()
+    assert m["dt"] < 0.5 and m["newton_failed_steps"] == 0
 
 
 # --------------------------------------------------------------------------- slivers and near-degenerate triangles
