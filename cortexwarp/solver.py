@@ -12,6 +12,8 @@ import numpy as np
 import warp as wp
 
 from .kernels import implicit as K
+from .kernels import reduce as R
+from .kernels.reduce import Dot
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .model import Model, State
 
@@ -240,6 +242,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         one = lambda dtype: wp.zeros(1, dtype=dtype, device=d)  # noqa: E731
         self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (one(wp.float32) for _ in range(6))
         self._correction_above_rounding = one(wp.int32)
+        self._dot = Dot(d)
         self._newton_active, self._cg_active = one(wp.int32), one(wp.int32)
         self._scalars = wp.zeros(K.NUM_SCALARS, dtype=wp.float32, device=d)
         self._counters = wp.zeros(K.NUM_COUNTERS, dtype=wp.int32, device=d)
@@ -260,6 +263,9 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             K.newton_apply,
             K.implicit_finish,
             self._rest_update,
+            R.dot_partials,
+            R.sum_groups,
+            R.sum_final,
         )
 
     def stats(self) -> dict:
@@ -304,7 +310,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         )
         springs = [m.edges, m.flaps, m.elastic_stiffness, m.bending_stiffness, h]
         lengths = [state_in.rest_length, state_in.bending_rest_length]
-        inner = wp.utils.array_inner
+        inner = self._dot
 
         def cg_iteration():
             wp.launch(
@@ -334,7 +340,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
                 outputs=[self._q],
                 device=d,
             )
-            inner(self._p, self._q, out=self._pq)
+            inner(self._p, self._q, self._pq)
             wp.launch(K.cg_step_length, dim=1, inputs=[self._pq, self._scalars], device=d)
             wp.launch(
                 K.cg_update,
@@ -343,7 +349,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
                 outputs=[self._z],
                 device=d,
             )
-            inner(self._r, self._z, out=self._rz_new)
+            inner(self._r, self._z, self._rz_new)
             wp.launch(
                 K.cg_check,
                 dim=1,
@@ -394,10 +400,10 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
                 ],
                 device=d,
             )
-            inner(self._residual_vec, self._residual_vec, out=self._rr)
-            inner(self._force, self._force, out=self._ff)
-            inner(self._inertia, self._inertia, out=self._mm)
-            inner(self._r, self._z, out=self._rz)
+            inner(self._residual_vec, self._residual_vec, self._rr)
+            inner(self._force, self._force, self._ff)
+            inner(self._inertia, self._inertia, self._mm)
+            inner(self._r, self._z, self._rz)
             wp.launch(
                 K.newton_check,
                 dim=1,

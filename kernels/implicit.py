@@ -14,8 +14,9 @@ preconditioner is block Jacobi (the inverse of each vertex's 3x3 diagonal block)
 
 All loop control lives on the device: one-thread kernels update the scalars and the
 loop flags read by ``wp.capture_while``, so a whole step (and a frame of steps) is
-one captured graph without host synchronisation. Dot products use
-``wp.utils.array_inner`` (a fixed-order tree reduction: repeatable bit for bit).
+one captured graph without host synchronisation. Dot products use the
+fixed-order, allocation-free reduction of :mod:`cortexwarp.kernels.reduce`
+(repeatable bit for bit, and allowed inside conditional graph bodies).
 """
 
 from __future__ import annotations
