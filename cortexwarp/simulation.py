@@ -9,6 +9,8 @@ import warp as wp
 
 from . import stability
 from .errors import CortexwarpError, NumericalError
+from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
+from .kernels.measures import vertex_curvature
 from .kernels.monitor import flag_non_finite
 from .measure import MeasureEvaluator
 from .model import Model, State
@@ -104,18 +106,16 @@ class Simulation:
         self._level = 0  # sub-steps of dt / 2**level
         self.dt_history: list[tuple[int, float]] = []
         """(step count after a checked call, sub-step size it used) for every ``step(check=True)``."""
+        compile_started = time.perf_counter()
+        monitor_kernels = (flag_non_finite, vertex_curvature, vertex_kinetic_energy, edge_spring_energy)
+        for kernel in self.solver.kernels + monitor_kernels:
+            wp.load_module(kernel.module, device=self.device)
+        self.compile_time = time.perf_counter() - compile_started
+        """Seconds spent compiling or loading kernels and capturing graphs so far."""
         self._energy = stability.energy(self.model, initial)["kinetic"]
         self._checked_energy = self._energy
         self.stable_dt = stability.estimate_stable_dt(self.model, initial, gamma=self.solver.gamma)
         """Estimated stability limit of the explicit integrator at the initial state [time]."""
-        compile_started = time.perf_counter()
-        for kernel in self.solver.kernels + (flag_non_finite,):
-            wp.load_module(kernel.module, device=self.device)
-        from .kernels.measures import vertex_curvature
-
-        wp.load_module(vertex_curvature.module, device=self.device)
-        self.compile_time = time.perf_counter() - compile_started
-        """Seconds spent compiling or loading kernels and capturing graphs so far."""
         self.setup_time = time.perf_counter() - started - self.compile_time
         """Seconds spent building the model and moving it to the device."""
 

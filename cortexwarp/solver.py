@@ -187,7 +187,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
 class ImplicitNewmarkSolver(_NewmarkSolver):
     """Implicit Newmark (beta > 0): Newton iterations on a_{n+1}, matrix-free PCG for each solve.
 
-    The defaults of every argument are the scene's (``cortexwarp.scene.SolverParams``).
+    Every argument is required; the defaults live in the scene (``cortexwarp.scene.SolverParams``).
 
     Args:
         model: the :class:`~cortexwarp.model.Model` to integrate.
