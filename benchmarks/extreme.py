@@ -30,51 +30,19 @@ import platform
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
-import scipy.sparse
-import scipy.sparse.linalg
 import warp as wp
 
 import cortexwarp as cw
-from cortexwarp import stability
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from extreme_cases import energy_ratio, exact_stable_dt, max_strain, strip_mesh  # noqa: E402
 
 EXPLICIT, IMPLICIT = "newmark-explicit", "newmark-implicit"
 OFFSET = 1.0e4
 """[mm] added to every coordinate in the "offset 1e4" case."""
-
-
-def strip_mesh(kind: str, *, cells: int, rows: int, length: float = 1.0, aspect: float = 100.0,
-               radius: float = 1000.0) -> cw.TriangleMesh:
-    """``rows`` rows of ``cells`` triangles of aspect ratio ``aspect`` (longest edge over its
-    altitude), bent along the strip onto a cylinder of ``radius`` [mm].
-
-    ``"needle"``: rectangles ``length`` x ``length / aspect`` cut along a diagonal (shortest edge
-    ``length / aspect``). ``"cap"``: a flattened triangular lattice of isosceles triangles of base
-    ``length`` and height ``length / aspect`` (largest angle 177.7 degrees, no short edge).
-    """
-    h = length / aspect
-    faces = []
-    if kind == "needle":
-        u, v = np.meshgrid(np.arange(cells + 1) * length, np.arange(rows + 1) * h, indexing="ij")
-        uv = np.column_stack([u.ravel(), v.ravel()])
-        for i in range(cells):
-            for j in range(rows):
-                a, b, c, d = i * (rows + 1) + j, (i + 1) * (rows + 1) + j, (i + 1) * (rows + 1) + j + 1, i * (rows + 1) + j + 1
-                faces += [[a, b, c], [a, c, d]]
-    else:
-        n = cells + 1
-        uv = np.array([((i + 0.5 * (j % 2)) * length, j * h) for j in range(rows + 1) for i in range(n)])
-        for j in range(rows):
-            lo, hi = j * n, (j + 1) * n
-            for i in range(cells):
-                if j % 2 == 0:
-                    faces += [[lo + i, lo + i + 1, hi + i], [lo + i + 1, hi + i + 1, hi + i]]
-                else:
-                    faces += [[lo + i, hi + i + 1, hi + i], [lo + i, lo + i + 1, hi + i + 1]]
-    u, v = uv[:, 0], uv[:, 1]
-    x = np.column_stack([radius * np.sin(u / radius), v, radius * (1.0 - np.cos(u / radius))])
-    return cw.TriangleMesh(x, np.array(faces), name=f"{kind} strip")
 
 
 @dataclass(frozen=True)
@@ -120,50 +88,6 @@ def build_mesh(kind: str) -> cw.TriangleMesh:
         return cw.make_phantom(subdivisions=int(kind[7:] or 5))
     base = cw.make_phantom(subdivisions=5)
     return cw.TriangleMesh(base.vertices + OFFSET, base.faces, name="phantom + 1e4 mm")
-
-
-def exact_stable_dt(sim: cw.Simulation) -> float:
-    """2 / omega_max of the explicit step linearised at the stress-free initial state (float64).
-
-    At rest every spring's Hessian is K_s / L n n^T; omega_max^2 is the largest eigenvalue
-    of M^-1/2 K M^-1/2 (Lanczos).
-    """
-    t = sim.mesh.topology
-    x = sim.mesh.vertices
-    V = len(x)
-    parts = []
-    model = sim.scene.model
-    interior = t.flaps[:, 0] >= 0
-    for pairs, k in ((t.edges, model.elastic_stiffness), (t.flaps[interior], model.bending_stiffness)):
-        if k == 0.0 or len(pairs) == 0:
-            continue
-        d = x[pairs[:, 0]] - x[pairs[:, 1]]
-        length = np.linalg.norm(d, axis=1)
-        n = d / length[:, None]
-        block = (k / length)[:, None, None] * n[:, :, None] * n[:, None, :]
-        for a, b, sign in ((0, 0, 1.0), (1, 1, 1.0), (0, 1, -1.0), (1, 0, -1.0)):
-            r = (3 * pairs[:, a])[:, None, None] + np.arange(3)[None, :, None]
-            c = (3 * pairs[:, b])[:, None, None] + np.arange(3)[None, None, :]
-            parts.append((np.broadcast_to(r, block.shape).ravel(), np.broadcast_to(c, block.shape).ravel(),
-                          (sign * block).ravel()))
-    if not parts:
-        return math.inf
-    rows, cols, vals = (np.concatenate(p) for p in zip(*parts))
-    stiffness = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(3 * V, 3 * V))
-    scale = scipy.sparse.diags(1.0 / np.sqrt(np.repeat(sim.masses(), 3)))
-    omega2 = scipy.sparse.linalg.eigsh(scale @ stiffness @ scale, k=1, which="LA", v0=np.ones(3 * V), tol=1e-8)[0][0]
-    return 2.0 / math.sqrt(omega2)
-
-
-def energy_ratio(sim: cw.Simulation) -> float:
-    return stability.energy(sim.model, sim.state)["total"] / stability.energy_floor(sim.model, sim.state)
-
-
-def max_strain(sim: cw.Simulation) -> float:
-    edges = sim.mesh.topology.edges
-    x = sim.positions()
-    lengths = np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)
-    return float(np.max(np.abs(lengths / sim.rest_lengths() - 1.0)))
 
 
 _exact_cache: dict[tuple[str, float], float] = {}
