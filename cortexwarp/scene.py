@@ -441,8 +441,8 @@ class SolverParams:
     """Most CG iterations per linear solve."""
 
     max_energy_growth: float = _key(10.0, _Number(lo=1, lo_open=True))
-    """Stability monitor [1]: the run stops when the total energy (kinetic + spring) at the end
-    of a frame exceeds this factor times max(energy at the end of the previous frame, an energy floor)."""
+    """Stability monitor [1]: the run stops when the kinetic energy at the end of a frame exceeds
+    this factor times max(its value at the end of the previous frame, an energy floor)."""
 
     max_step_displacement: float = _key(0.5, _Number(lo=0, lo_open=True))
     """Stability monitor [1]: the run stops when a vertex moves more than this fraction of the

@@ -1,8 +1,9 @@
 """Stability of a run: its energy, the explicit step's stable dt and the messages a run prints.
 
-The stability monitor compares the total energy (kinetic plus spring) from one
-output frame to the next; :func:`energy` evaluates it on the device, one value
-per vertex and edge, summed on the host in float64 (repeatable bit for bit).
+The stability monitor compares the kinetic energy from one output frame to the
+next, against a floor set by the springs' energy scale; :func:`energy` evaluates
+kinetic and spring energies on the device, one value per vertex and edge, summed
+on the host in float64 (repeatable bit for bit).
 :func:`estimate_stable_dt` bounds the explicit integrator's stability limit
 from the largest stiffness-to-mass ratio, for the warning before a run and the
 message when a run fails (:func:`stable_dt_warning`, :func:`instability_message`).
