@@ -22,7 +22,7 @@ class State:
     """Everything a step changes. V vertices, E edges, T triangles."""
 
     x: wp.array
-    """(V,) vec3 positions [mm]."""
+    """(V,) vec3 positions [mm], relative to the model's ``origin``."""
     v: wp.array
     """(V,) vec3 velocities [mm / time]."""
     a: wp.array
@@ -81,7 +81,8 @@ class Model:
     ):
         """
         Args:
-            vertices: (V, 3) initial positions [mm]; the initial mesh is stress-free.
+            vertices: (V, 3) initial positions [mm]; the initial mesh is stress-free. Stored on
+                the device relative to their centroid (:attr:`origin`).
             topology: the mesh's :class:`~cortexwarp.topology.Topology`.
             elastic_stiffness: K_c [force].
             elastic_relaxation_time: tau_ce [time]; ``inf`` turns elastic plasticity off.
@@ -106,7 +107,13 @@ class Model:
         self.damping = float(damping)
         self.growth_rate_host = _per_triangle(growth_rate, self.num_triangles)
         self.carrying_capacity_host = _per_triangle(carrying_capacity, self.num_triangles)
-        self.initial_vertices = np.ascontiguousarray(vertices, dtype=np.float32)
+        vertices = np.asarray(vertices, dtype=np.float64)
+        self.origin = vertices.mean(axis=0) if len(vertices) else np.zeros(3)
+        """(3,) float64 [mm]: device positions are stored relative to this point, the initial
+        centroid, so that float32 keeps its resolution for a mesh far from the coordinate
+        origin (scanner coordinates); :meth:`Simulation.positions` adds it back."""
+        self.initial_vertices = np.ascontiguousarray(vertices - self.origin, dtype=np.float32)
+        """(V, 3) float32 initial positions relative to :attr:`origin` [mm]."""
 
         t = topology
         arr = lambda data, dtype: wp.array(data, dtype=dtype, device=device)  # noqa: E731

@@ -282,8 +282,8 @@ class Simulation:
     # -- reading the state ------------------------------------------------------------
 
     def positions(self) -> np.ndarray:
-        """(V, 3) float64 current positions [mm]."""
-        return self.state.x.numpy().astype(np.float64)
+        """(V, 3) float64 current positions [mm], in the mesh's coordinates."""
+        return self.state.x.numpy().astype(np.float64) + self.model.origin
 
     def velocities(self) -> np.ndarray:
         """(V, 3) float64 current velocities [mm / time]."""

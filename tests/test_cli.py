@@ -98,7 +98,9 @@ def test_command_end_to_end(tiny, tmp_path, device):
         assert f["mesh/faces"].dtype == np.int32
         pos = f["frames/positions"][()]
         assert pos.dtype == np.float32 and pos.shape == (FRAMES + 1, nv, 3)
-        np.testing.assert_array_equal(pos[0], initial.vertices.astype(np.float32))
+        # frame 0 is the initial mesh, to the float32 rounding of positions stored relative to its centroid
+        ulp = np.spacing(np.float32(np.abs(initial.vertices).max()))
+        np.testing.assert_allclose(pos[0], initial.vertices, rtol=0, atol=2 * ulp)
         np.testing.assert_array_equal(f["frames/step"][()], np.arange(FRAMES + 1) * STEPS_PER_FRAME)
         assert f["frames/step"].dtype == np.int64 and f["frames/time"].dtype == np.float64
         np.testing.assert_allclose(f["frames/time"][()], np.arange(FRAMES + 1) * STEPS_PER_FRAME * scene.solver.dt, rtol=1e-12)

@@ -228,7 +228,8 @@ def test_aspect_ratio_100_strips(device, kind):
     limit = exact_stable_dt(cw.Simulation(cw.Scene(mesh=mesh), device=device))
     assert 0.004 < limit < 0.01
     assert_completed(simulate(mesh, device, solver={"dt": 0.9 * limit}))
-    assert_stopped(simulate(mesh, device, solver={"dt": 1.2 * limit}))
+    # Seeded only by rounding, the unstable mode at 1.2 times the limit needs several hundred steps.
+    assert_stopped(simulate(mesh, device, solver={"dt": 1.2 * limit}, frames=60))
     assert_completed(simulate(mesh, device, solver={"integrator": IMPLICIT, "dt": 0.05}))
 
 
@@ -380,15 +381,12 @@ OFFSET = 1e4
 
 @pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_coordinates_far_from_the_origin(device, integrator):
-    # float32 spacing at 1e4 is u = 2^-10 mm, 4096 times the 2^-22 mm at the small phantom's own
-    # largest coordinates (2.1 mm). Each step rounds every coordinate by at most u / 2, uniformly
-    # distributed: rms u / sqrt(12). The damping forgets a displacement error in N = 2 / (c dt) = 80
-    # steps (amplitude e-folding time 2 / c), so independent roundings add up to about
-    # sqrt(N) u / sqrt(12) = 2.6 u rms; allowed: twice that rms, and N u / 2 (all N roundings in
-    # one direction) for the largest error. The measures are allowed 3 times the change that random
-    # displacements of the allowed rms cause on the unshifted result, and at least 8 float32 ulps.
-    # How much worse than at the origin: a control run whose initial coordinates are perturbed by
-    # rounding at their own spacing deviates from the unshifted run about 4096 times less.
+    # The device stores positions relative to the initial centroid, so a mesh 1e4 mm out is simulated
+    # with the float32 resolution of one at the origin: its run must agree with the unshifted run at
+    # least as well as a control run whose initial coordinates are perturbed by rounding at their own
+    # spacing (about 4096 times finer than the float32 spacing at 1e4 mm, u = 2^-10 mm). The bounds
+    # derived for float32 at 1e4 (rounding of u / 2 per step, remembered over N = 2 / (c dt) = 80
+    # steps: rms 2 sqrt(N) u / sqrt(12), largest N u / 2) hold a fortiori.
     mesh = small_phantom()
     shifted = cw.TriangleMesh(mesh.vertices + OFFSET, mesh.faces)
     own = float(np.spacing(np.float32(np.max(np.abs(mesh.vertices)))))
@@ -409,7 +407,7 @@ def test_coordinates_far_from_the_origin(device, integrator):
     assert rms <= rms_bound
     assert np.max(np.abs(error)) <= memory * u / 2.0
     control_rms = float(np.sqrt(np.mean((near.sim.positions() - x) ** 2)))
-    assert 0.25 < (rms / control_rms) / (u / own) < 4.0
+    assert rms <= control_rms
     exact = base.sim.measures()
     noisy = [cw.measures(x + rng.normal(scale=rms_bound, size=x.shape), mesh.faces, device=device) for _ in range(4)]
     got = far.sim.measures()  # evaluated where the surface is, 1e4 mm out
