@@ -264,6 +264,25 @@ class ReferenceSimulation:
         for _ in range(n):
             self._step()
 
+    def _update_rest_state(self, x_new) -> None:
+        """Spec step 5 at the positions after the step: growth, rest-length growth, plasticity, masses."""
+        dt = self.dt
+        old = self.rest_areas
+        new = self.k / (1.0 + (self.k / old - 1.0) * np.exp(-self.m * dt))
+        g = new / old
+        et = self.topo.edge_triangles
+        has_two = et[:, 1] >= 0
+        g_sum = g[et[:, 0]] + np.where(has_two, g[np.maximum(et[:, 1], 0)], 0.0)
+        s = np.sqrt(g_sum / np.where(has_two, 2.0, 1.0))
+        rest = self.rest_lengths * s
+        bending = self.bending_rest_lengths * s[self.topo.flap_edges]
+        lengths = self._edge_lengths(x_new)
+        self.rest_lengths = lengths + (rest - lengths) * np.exp(-dt / self.tau_c)
+        flap_lengths = self._flap_lengths(x_new)
+        self.bending_rest_lengths = flap_lengths + (bending - flap_lengths) * np.exp(-dt / self.tau_b)
+        self.rest_areas = new
+        self.masses = self._masses()
+
     def _step(self) -> None:
         dt, gamma, c = self.dt, self.gamma, self.c
         # 1. predictor (beta = 0)
@@ -276,23 +295,7 @@ class ReferenceSimulation:
         v_new = v_pred + gamma * dt * a_new
         self.x, self.v, self.a = x_new, v_new, a_new
         # 5. rest state: growth, rest-length growth, plasticity, masses
-        old = self.rest_areas
-        new = self.k / (1.0 + (self.k / old - 1.0) * np.exp(-self.m * dt))
-        g = new / old
-        et = self.topo.edge_triangles
-        has_two = et[:, 1] >= 0
-        g_sum = g[et[:, 0]] + np.where(has_two, g[np.maximum(et[:, 1], 0)], 0.0)
-        s = np.sqrt(g_sum / np.where(has_two, 2.0, 1.0))
-        self.rest_lengths = self.rest_lengths * s
-        self.bending_rest_lengths = self.bending_rest_lengths * s[self.topo.flap_edges]
-        lengths = self._edge_lengths(x_new)
-        self.rest_lengths = lengths + (self.rest_lengths - lengths) * np.exp(-dt / self.tau_c)
-        flap_lengths = self._flap_lengths(x_new)
-        self.bending_rest_lengths = flap_lengths + (self.bending_rest_lengths - flap_lengths) * np.exp(
-            -dt / self.tau_b
-        )
-        self.rest_areas = new
-        self.masses = self._masses()
+        self._update_rest_state(x_new)
         self.step_count += 1
         self.time = self.step_count * dt
 
@@ -574,24 +577,6 @@ class ImplicitReferenceSimulation(ReferenceSimulation):
                 step = line_search(a, r, delta)
             a = a - step * delta
         raise RuntimeError(f"reference Newton solve did not converge in {self.newton_max_iterations} iterations")
-
-    def _update_rest_state(self, x_new) -> None:
-        dt = self.dt
-        old = self.rest_areas
-        new = self.k / (1.0 + (self.k / old - 1.0) * np.exp(-self.m * dt))
-        g = new / old
-        et = self.topo.edge_triangles
-        has_two = et[:, 1] >= 0
-        g_sum = g[et[:, 0]] + np.where(has_two, g[np.maximum(et[:, 1], 0)], 0.0)
-        s = np.sqrt(g_sum / np.where(has_two, 2.0, 1.0))
-        rest = self.rest_lengths * s
-        bending = self.bending_rest_lengths * s[self.topo.flap_edges]
-        lengths = self._edge_lengths(x_new)
-        self.rest_lengths = lengths + (rest - lengths) * np.exp(-dt / self.tau_c)
-        flap_lengths = self._flap_lengths(x_new)
-        self.bending_rest_lengths = flap_lengths + (bending - flap_lengths) * np.exp(-dt / self.tau_b)
-        self.rest_areas = new
-        self.masses = self._masses()
 
     def _step(self) -> None:
         dt, beta, gamma = self.dt, self.beta, self.gamma
