@@ -98,6 +98,16 @@ def simulate(mesh, device, *, model=None, solver=None, frames=4, steps_per_frame
     return Outcome(sim, None, ratios, steps_per_frame)
 
 
+def jiggle(sim: cw.Simulation, *, fraction: float = 1e-4, seed: int = 0) -> None:
+    """Displace every vertex by ``fraction`` of the shortest edge in a random direction (seeded)."""
+    x = sim.mesh.vertices
+    edges = sim.model.edges.numpy()
+    shortest = np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1).min()
+    direction = np.random.default_rng(seed).normal(size=x.shape)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    sim.state.x.assign(sim.state.x.numpy() + (fraction * shortest * direction).astype(np.float32))
+
+
 _references: dict = {}
 
 
@@ -228,8 +238,11 @@ def test_aspect_ratio_100_strips(device, kind):
     limit = exact_stable_dt(cw.Simulation(cw.Scene(mesh=mesh), device=device))
     assert 0.004 < limit < 0.01
     assert_completed(simulate(mesh, device, solver={"dt": 0.9 * limit}))
-    # Seeded only by rounding, the unstable mode at 1.2 times the limit needs several hundred steps.
-    assert_stopped(simulate(mesh, device, solver={"dt": 1.2 * limit}, frames=60))
+    # Seeded by a displacement of 1e-4 of the shortest edge (not by device-dependent rounding), the
+    # unstable mode stops the run within a frame at 1.5 times the limit. At 1.2 times, on the cap strip,
+    # the springs' nonlinearity saturates it at about 6 % strain and the monitor may not fire
+    # (docs/extreme-cases.md, Findings).
+    assert_stopped(simulate(mesh, device, solver={"dt": 1.5 * limit}, frames=2, start=jiggle))
     assert_completed(simulate(mesh, device, solver={"integrator": IMPLICIT, "dt": 0.05}))
 
 
