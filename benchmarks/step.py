@@ -7,6 +7,17 @@ appended to ``--json FILE``) and a table at the end.
 
     python benchmarks/step.py                        # 20k, 330k and 1.3M triangles on every device
     python benchmarks/step.py --sizes 5 --devices cpu
+    python benchmarks/step.py --variants none,ellipsoid,mask,ellipsoid+self   # constrained steps
+
+Variants (``--variants``, default ``none``): ``none`` is the unconstrained
+step; ``ellipsoid`` adds the phantom's ellipsoid skull with an inner forbidden
+ellipsoid, as in ``scenes/phantom-skull.toml``; ``mask`` the same region as a
+voxel mask of 1 mm voxels (the route MRI segmentations take); ``+self`` adds
+self-intersection, ``+thick`` self-intersection with a thickness of 0.2 mm.
+For self-intersection the split is measured too: the broad phase (triangle
+boxes and the BVH refit), the narrow phase (the BVH queries and the triangle
+tests of one search), each timed alone as a captured graph of repeats, and the
+rest of the constrained step.
 
 The bytes a step must move are counted from the arrays it reads and writes
 (each read once, each written once); ``GB/s`` is that count over the measured
@@ -19,7 +30,9 @@ import argparse
 import json
 import platform
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -47,10 +60,78 @@ def compulsory_bytes(sim: cw.Simulation) -> int:
     return total
 
 
-def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int) -> dict:
+VARIANTS = ("none", "ellipsoid", "mask", "ellipsoid+self", "mask+self", "ellipsoid+thick")
+
+
+def skull_sections(variant: str, mesh: cw.TriangleMesh, folder: Path) -> dict:
+    """The scene sections of a benchmark variant for the phantom ``mesh``."""
+    sections = {}
+    centre = mesh.vertices.mean(axis=0)
+    reach = np.abs(mesh.vertices - centre).max(axis=0)
+    outer, inner = 1.12 * reach, 0.35 * reach
+    if variant.startswith("ellipsoid"):
+        sections["skull"] = {
+            "ellipsoid": {"center": list(centre), "radii": list(outer)},
+            "inner_ellipsoid": {"center": list(centre), "radii": list(inner)},
+        }
+    elif variant.startswith("mask"):
+        shape = np.ceil(2.3 * outer).astype(int)
+        affine = np.eye(4)
+        affine[:3, 3] = centre - (shape - 1) / 2.0
+        index = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1)
+        q = index @ affine[:3, :3].T + affine[:3, 3] - centre
+        forbidden = (np.sum((q / outer) ** 2, axis=-1) > 1.0) | (np.sum((q / inner) ** 2, axis=-1) < 1.0)
+        path = folder / f"mask-{len(mesh.faces)}.npz"
+        np.savez(path, mask=forbidden, affine=affine)
+        sections["skull"] = {"mask": str(path)}
+    if variant.endswith("+self"):
+        sections["self_intersection"] = {}
+    elif variant.endswith("+thick"):
+        sections["self_intersection"] = {"thickness": 0.2}
+    return sections
+
+
+def _graph_seconds(device: str, body, repeats: int = 50) -> float:
+    """Seconds per call of ``body`` (launches only), replayed as one captured graph of ``repeats`` calls."""
+    wp.capture_begin(device=device)
+    try:
+        for _ in range(repeats):
+            body()
+    finally:
+        graph = wp.capture_end(device=device)
+    wp.capture_launch(graph)
+    wp.synchronize_device(device)
+    t = time.perf_counter()
+    wp.capture_launch(graph)
+    wp.synchronize_device(device)
+    return (time.perf_counter() - t) / repeats
+
+
+def self_intersection_split(sim: cw.Simulation) -> dict:
+    """Microseconds of the broad phase (boxes and refit) and the narrow phase (queries and tests) of one search."""
+    from cortexwarp.kernels import collision as C
+
+    si = sim.constraints.self_intersection
+    x, T, d = sim.state.x, len(si.faces), sim.device
+
+    def broad():
+        wp.launch(C.triangle_bounds, dim=T, inputs=[si.faces, x], outputs=[si.lowers, si.uppers], device=d)
+        si.bvh.refit()
+
+    def narrow():
+        wp.launch(
+            C.find_intersections, dim=T, inputs=[si.bvh.id, si.faces, x, si.lowers, si.uppers],
+            outputs=[si.marked, si.pair_count, si.found], device=d,
+        )
+
+    broad()
+    return {"broad_phase_us": _graph_seconds(d, broad) * 1e6, "narrow_phase_us": _graph_seconds(d, narrow) * 1e6}
+
+
+def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, variant: str = "none", folder: Path = Path(".")) -> dict:
     t0 = time.perf_counter()
     mesh = cw.make_phantom(subdivisions=subdivisions)
-    scene = cw.Scene(mesh=mesh, solver={"steps_per_frame": steps_per_frame})
+    scene = cw.Scene(mesh=mesh, solver={"steps_per_frame": steps_per_frame}, **skull_sections(variant, mesh, folder))
     sim = cw.Simulation(scene, device=device)
     setup = time.perf_counter() - t0
     compile_before = sim.compile_time
@@ -64,8 +145,11 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int) -
         times.append(time.perf_counter() - t)
     per_step = float(np.median(times)) / steps_per_frame
     nbytes = compulsory_bytes(sim)
+    split = self_intersection_split(sim) if sim.constraints and sim.constraints.self_intersection else {}
     return {
         "benchmark": "step",
+        "variant": variant,
+        **split,
         "device": device,
         "device_name": sim.device_name,
         "triangles": mesh.num_triangles,
@@ -95,7 +179,13 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=None, help="timed frames (default 20 on GPU, 3 on CPU)")
     parser.add_argument("--steps-per-frame", type=int, default=None, help="steps per graph (default 100 on GPU, 10 on CPU)")
     parser.add_argument("--json", default=None, help="append JSON lines to this file instead of stdout")
+    parser.add_argument("--variants", default="none", help=f"comma-separated constraint variants: {', '.join(VARIANTS)}")
     args = parser.parse_args(argv)
+    variants = args.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}")
+    folder = Path(tempfile.mkdtemp(prefix="cortexwarp-bench-"))
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     devices = args.devices.split(",") if args.devices else ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
@@ -105,19 +195,27 @@ def main(argv=None) -> int:
         for size in (int(s) for s in args.sizes.split(",")):
             frames = args.frames or (20 if gpu else 3)
             spf = args.steps_per_frame or (100 if gpu else 10)
-            row = measure(size, device, frames, spf)
-            rows.append(row)
-            line = json.dumps(row)
-            if args.json:
-                with open(args.json, "a") as f:
-                    f.write(line + "\n")
-            else:
-                print(line, flush=True)
-    print(f"\n{'device':28s} {'triangles':>10s} {'us/step':>10s} {'ns/tri-step':>12s} {'GB/s':>8s} {'compile s':>10s}", file=sys.stderr)
+            for variant in variants:
+                row = measure(size, device, frames, spf, variant, folder)
+                rows.append(row)
+                line = json.dumps(row)
+                if args.json:
+                    with open(args.json, "a") as f:
+                        f.write(line + "\n")
+                else:
+                    print(line, flush=True)
+    print(
+        f"\n{'device':28s} {'variant':16s} {'triangles':>10s} {'us/step':>10s} {'x none':>7s} {'ns/tri-step':>12s} "
+        f"{'GB/s':>8s} {'broad us':>9s} {'narrow us':>9s} {'compile s':>10s}",
+        file=sys.stderr,
+    )
+    base = {(r["device"], r["triangles"]): r["us_per_step"] for r in rows if r["variant"] == "none"}
     for r in rows:
+        ratio = r["us_per_step"] / base[(r["device"], r["triangles"])] if (r["device"], r["triangles"]) in base else float("nan")
         print(
-            f"{r['device'] + ' ' + r['device_name']:28.28s} {r['triangles']:10d} {r['us_per_step']:10.2f} "
-            f"{r['ns_per_triangle_step']:12.4f} {r['gb_per_s']:8.1f} {r['compile_s']:10.2f}",
+            f"{r['device'] + ' ' + r['device_name']:28.28s} {r['variant']:16s} {r['triangles']:10d} {r['us_per_step']:10.2f} "
+            f"{ratio:7.2f} {r['ns_per_triangle_step']:12.4f} {r['gb_per_s']:8.1f} {r.get('broad_phase_us', float('nan')):9.2f} "
+            f"{r.get('narrow_phase_us', float('nan')):9.2f} {r['compile_s']:10.2f}",
             file=sys.stderr,
         )
     return 0

@@ -1,7 +1,9 @@
 """Scenes: what to simulate, read from a TOML file or given from Python.
 
 A scene has the sections ``[mesh]`` (with ``[mesh.phantom]``), ``[model]``,
-``[solver]`` and ``[output]``; ``docs/scene-format.md`` is the full reference.
+``[solver]`` and ``[output]``, and the optional constraint sections ``[skull]``
+(with ``[skull.ellipsoid]`` and ``[skull.inner_ellipsoid]``) and
+``[self_intersection]``; ``docs/scene-format.md`` is the full reference.
 The schema is strict: unknown sections and keys, wrong types and values out of
 range are all collected and raised together as one :class:`SceneError`, one
 line per problem, ``"<file>: <dotted.key>: <what is wrong; what is valid>"``.
@@ -10,7 +12,10 @@ The schema is the registry ``_SECTIONS`` (dotted section name -> parameter
 dataclass). Each dataclass field is one key: its default is the key's default,
 its ``metadata["check"]`` validates and converts a value, and the docstring
 under it gives unit and meaning. A section ``"a.b"`` is the field ``b`` of
-section ``"a"``. Adding a section is adding a dataclass and its registry entry.
+section ``"a"``. A key without a default is required. A section named in
+``_OPTIONAL`` is None unless given (in the file, the Python call or an
+override); every other section is always built. Adding a section is adding a
+dataclass and its registry entry.
 
 Units: length is the unit of the mesh coordinates (millimetres for the
 phantom), time is the model's time unit (one step advances it by ``dt``) and
@@ -34,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from .errors import SceneError
+from .masks import MASK_SUFFIXES, _affine_problem, _mask_suffix
 
 __all__ = [
     "Scene",
@@ -43,6 +49,9 @@ __all__ = [
     "ModelParams",
     "SolverParams",
     "OutputParams",
+    "SkullParams",
+    "EllipsoidParams",
+    "SelfIntersectionParams",
 ]
 
 #: ``mesh.source`` value that selects the built-in phantom instead of a file.
@@ -221,7 +230,8 @@ class _Vector:
     item: _Number
 
     def describe(self) -> str:
-        return f"a list of {self.length} numbers, each {self.item.describe().removeprefix('a number ')}"
+        rule = self.item.describe().removeprefix("a number")
+        return f"a list of {self.length} numbers" + (f", each{rule}" if rule else "")
 
     def check(self, value: Any, origin: _Origin) -> tuple[float, ...]:
         if isinstance(value, np.ndarray):
@@ -244,6 +254,15 @@ def _path(value: Any, origin: _Origin, expected: str) -> Path:
     return Path(os.path.abspath(origin.base / Path(value).expanduser()))
 
 
+def _existing_file(path: Path, origin: _Origin, expected: str) -> Path:
+    """``path`` if it names an existing file, else _Invalid saying where it was looked for."""
+    if not path.exists():
+        raise _Invalid(f"file not found: {path} (a relative path is relative to {origin.base_text}); valid: {expected}")
+    if not path.is_file():
+        raise _Invalid(f"not a file: {path}; valid: {expected}")
+    return path
+
+
 @dataclass(frozen=True)
 class _MeshSource:
     """``"phantom"`` or the path of an existing mesh file (stored as an absolute Path)."""
@@ -254,12 +273,70 @@ class _MeshSource:
     def check(self, value: Any, origin: _Origin) -> str | Path:
         if isinstance(value, str) and value == _PHANTOM:
             return _PHANTOM
+        return _existing_file(_path(value, origin, self.describe()), origin, self.describe())
+
+
+@dataclass(frozen=True)
+class _File:
+    """The path of an existing file (stored as an absolute Path); with ``suffixes``, one of those
+    file types (name endings, case-insensitive)."""
+
+    what: str
+    suffixes: tuple[str, ...] = ()
+
+    def describe(self) -> str:
+        kinds = f" ({', '.join(self.suffixes)})" if self.suffixes else ""
+        return f"the path of {self.what}{kinds}"
+
+    def check(self, value: Any, origin: _Origin) -> Path:
         path = _path(value, origin, self.describe())
-        if not path.exists():
-            raise _Invalid(f"file not found: {path} (a relative path is relative to {origin.base_text}); valid: {self.describe()}")
-        if not path.is_file():
-            raise _Invalid(f"not a file: {path}; valid: {self.describe()}")
-        return path
+        if self.suffixes and not path.name.lower().endswith(self.suffixes):
+            raise _Invalid(f"unknown file type: {path.name}; valid: {self.describe()}")
+        return _existing_file(path, origin, self.describe())
+
+
+@dataclass(frozen=True)
+class _Affine:
+    """A 4 x 4 voxel index -> world matrix, a list of 4 rows (from Python also a (4, 4) array);
+    stored as a tuple of 4 tuples of floats."""
+
+    def describe(self) -> str:
+        return "a 4 x 4 matrix, a list of 4 rows of 4 numbers (voxel index -> world [mm])"
+
+    def check(self, value: Any, origin: _Origin) -> tuple[tuple[float, ...], ...]:
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        if not (
+            isinstance(value, (list, tuple))
+            and len(value) == 4
+            and all(isinstance(row, (list, tuple)) and len(row) == 4 and all(_is_real(x) for x in row) for row in value)
+        ):
+            raise _Invalid(f"must be {self.describe()}, got {_show(value)}")
+        matrix = np.array([[_float(x) for x in row] for row in value], dtype=np.float64)
+        problem = _affine_problem(matrix)
+        if problem:
+            raise _Invalid(problem)
+        return tuple(tuple(float(x) for x in row) for row in matrix)
+
+
+@dataclass(frozen=True)
+class _Integers:
+    """A non-empty list of distinct integers; stored as a tuple of ints."""
+
+    def describe(self) -> str:
+        return "a non-empty list of distinct integers"
+
+    def check(self, value: Any, origin: _Origin) -> tuple[int, ...]:
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        if (
+            not isinstance(value, (list, tuple))
+            or not value
+            or not all(_is_integer(v) for v in value)
+            or len(set(int(v) for v in value)) != len(value)
+        ):
+            raise _Invalid(f"must be {self.describe()}, got {_show(value)}")
+        return tuple(int(v) for v in value)
 
 
 @dataclass(frozen=True)
@@ -304,6 +381,15 @@ class _OrUnset:
 def _key(default: Any, check: Any) -> Any:
     """A dataclass field that is a scene key: its default and its check."""
     return field(default=default, metadata={"check": check})
+
+
+def _required(check: Any) -> Any:
+    """A dataclass field that is a scene key without a default: it must be given."""
+    return field(metadata={"check": check})
+
+
+def _is_required(f: dataclasses.Field) -> bool:
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
 
 
 # ---------------------------------------------------------------------------
@@ -478,6 +564,95 @@ class OutputParams:
     """Snapshot formats: ``"vtu"`` (ParaView series) and/or ``"ply"``; empty: no snapshots."""
 
 
+@dataclass(frozen=True)
+class EllipsoidParams:
+    """``[skull.ellipsoid]`` / ``[skull.inner_ellipsoid]``: an ellipsoid with its axes along x, y, z.
+
+    Its inside is the points p with sum(((p - center) / radii)²) <= 1. Both keys are required.
+    """
+
+    center: tuple[float, float, float] = _required(_Vector(3, _Number()))
+    """Centre [length]."""
+
+    radii: tuple[float, float, float] = _required(_Vector(3, _Number(lo=0, lo_open=True)))
+    """Semi-axes along x, y, z [length]."""
+
+
+#: ``skull.fit`` values: what an initial mesh that breaks the skull rule means.
+_FITS = ("error", "shrink")
+
+
+@dataclass(frozen=True)
+class SkullParams:
+    """``[skull]``: forbidden space that no vertex may enter (``shared/spec/model.md``, Constraints).
+
+    The skull is one of ``mask``, ``surface`` or ``ellipsoid``; ``inner_ellipsoid``
+    adds a forbidden inner region, with any of them or alone. ``affine`` goes
+    with a ``.npy`` mask (and only there), ``labels`` with a mask.
+    """
+
+    mask: Path | None = _key(None, _OrUnset(_File("a voxel mask file", MASK_SUFFIXES)))
+    """Voxel image (absolute path; in a scene file relative to that file's folder): its non-zero
+    voxels (or those of ``labels``) are forbidden, and so is everything outside the image."""
+
+    affine: tuple[tuple[float, ...], ...] | None = _key(None, _OrUnset(_Affine()))
+    """4 x 4 matrix, voxel index (i, j, k, 1) -> world [length]; required for a ``.npy`` mask
+    (the other formats carry their own), None otherwise."""
+
+    labels: tuple[int, ...] | None = _key(None, _OrUnset(_Integers()))
+    """Label values of the mask whose voxels are forbidden; None: every non-zero voxel."""
+
+    surface: Path | None = _key(None, _OrUnset(_File("a closed surface file")))
+    """Closed surface, the skull's inner side (absolute path; any mesh format): outside it is forbidden."""
+
+    ellipsoid: EllipsoidParams | None = None
+    """Analytic skull: outside the ellipsoid is forbidden."""
+
+    inner_ellipsoid: EllipsoidParams | None = None
+    """Analytic forbidden inner region (ventricles): inside the ellipsoid is forbidden."""
+
+    margin: float = _key(0.0, _Number(lo=0))
+    """Distance from the forbidden region at which vertices are kept [length]."""
+
+    fit: str = _key("error", _Choice(_FITS))
+    """``"error"``: an initial mesh with vertices in forbidden space is an input error;
+    ``"shrink"``: the initial mesh is scaled about its centroid until it fits."""
+
+    def _cross_check(self, given: Any) -> list[tuple[str, str]]:
+        """Problems between keys, as (key, message); key "" is the section itself."""
+        problems = []
+        skulls = [key for key in ("mask", "surface", "ellipsoid") if getattr(self, key) is not None]
+        for key in skulls[1:]:
+            problems.append((key, f"cannot be given with skull.{skulls[0]}: the skull is one of mask, surface or ellipsoid"))
+        if not skulls and self.inner_ellipsoid is None:
+            problems.append(("", "no forbidden region; give one of mask, surface or ellipsoid, and/or inner_ellipsoid"))
+        suffix = _mask_suffix(self.mask) if self.mask is not None else None
+        if suffix == ".npy" and self.affine is None:
+            problems.append(("affine", f"required with a .npy mask; give {_Affine().describe()}"))
+        elif suffix is None and self.affine is not None:
+            problems.append(("affine", "only valid with a .npy mask, but there is no mask"))
+        elif suffix != ".npy" and self.affine is not None:
+            problems.append(("affine", f"only valid with a .npy mask; a {suffix} mask carries its own affine"))
+        if self.labels is not None and self.mask is None:
+            problems.append(("labels", "only valid with a mask (skull.mask)"))
+        return problems
+
+
+@dataclass(frozen=True)
+class SelfIntersectionParams:
+    """``[self_intersection]``: no two triangles that share no vertex may intersect."""
+
+    enabled: bool = _key(True, _Flag())
+    """Whether the rule is enforced; a given section is on unless it says ``enabled = false``."""
+
+    thickness: float = _key(0.0, _Number(lo=0))
+    """Range of the repulsion between non-adjacent parts of the surface [length]; 0: none."""
+
+    max_passes: int = _key(8, _Number(lo=1, integer=True))
+    """Correction passes per step; then every moved vertex of a triangle pair that still
+    intersects is put back to its position at the previous step."""
+
+
 #: The schema: dotted section name -> parameter dataclass, in the order sections are written.
 _SECTIONS: dict[str, type] = {
     "mesh": MeshParams,
@@ -485,7 +660,14 @@ _SECTIONS: dict[str, type] = {
     "model": ModelParams,
     "solver": SolverParams,
     "output": OutputParams,
+    "skull": SkullParams,
+    "skull.ellipsoid": EllipsoidParams,
+    "skull.inner_ellipsoid": EllipsoidParams,
+    "self_intersection": SelfIntersectionParams,
 }
+
+#: Sections that are None unless given; the others are built, from defaults if need be.
+_OPTIONAL: frozenset[str] = frozenset({"skull", "skull.ellipsoid", "skull.inner_ellipsoid", "self_intersection"})
 
 
 def _top_sections() -> list[str]:
@@ -524,6 +706,8 @@ class _Resolver:
                 self._add_table(name, table, origin)
 
     def _add_table(self, section: str, table: Any, origin: _Origin) -> None:
+        if origin.library and isinstance(table, _SECTIONS[section]):
+            table = _raw(table, section)
         if not isinstance(table, Mapping):
             self.problems.append(origin.problem(section, f"must be a table ([{section}]), got {_show(table)}"))
             return
@@ -576,10 +760,14 @@ class _Resolver:
             del self.entries["solver.beta"]
 
     def build(self, section: str) -> Any:
-        """The parameter object of ``section``: given values checked, defaults for the rest."""
+        """The parameter object of ``section``: given values checked, defaults for the rest;
+        None for an optional section not given, or one whose required keys are missing."""
+        if section in _OPTIONAL and section not in self.tables:
+            return None
         cls = _SECTIONS[section]
         values: dict[str, Any] = {}
         before = len(self.problems)
+        missing = False
         for f in dataclasses.fields(cls):
             dotted = f"{section}.{f.name}"
             if dotted in _SECTIONS:
@@ -590,6 +778,12 @@ class _Resolver:
                     values[f.name] = f.metadata["check"].check(value, origin)
                 except _Invalid as e:
                     self.problems.append(origin.problem(dotted, str(e)))
+                    missing |= _is_required(f)
+            elif _is_required(f):
+                self.problems.append(self.origin_of(dotted).problem(dotted, f"required: give {f.metadata['check'].describe()}"))
+                missing = True
+        if missing:
+            return None
         params = cls(**values)
         if len(self.problems) == before and hasattr(params, "_cross_check"):
 
@@ -597,7 +791,8 @@ class _Resolver:
                 return self.entries.get(f"{section}.{key}", (getattr(params, key),))[0]
 
             for key, message in params._cross_check(given):
-                self.problems.append(self.origin_of(f"{section}.{key}").problem(f"{section}.{key}", message))
+                dotted = f"{section}.{key}" if key else section
+                self.problems.append(self.origin_of(dotted).problem(dotted, message))
         return params
 
     def origin_of(self, dotted: str) -> _Origin:
@@ -607,16 +802,18 @@ class _Resolver:
         return self.tables.get(dotted.rsplit(".", 1)[0], self.layers)[-1]
 
 
-def _raw(params: Any) -> dict[str, Any]:
-    """A parameter object as a nested dict of its values (building it from this gives it back);
-    ``[mesh.phantom]`` is left out when the mesh source is a file."""
+def _raw(params: Any, section: str) -> dict[str, Any]:
+    """The parameter object of ``section`` as a nested dict of its values (building it from this
+    gives it back); sub-sections that are None, and ``[mesh.phantom]`` when the mesh source is a
+    file, are left out."""
     out: dict[str, Any] = {}
     for f in dataclasses.fields(params):
         value = getattr(params, f.name)
-        if not dataclasses.is_dataclass(value):
+        dotted = f"{section}.{f.name}"
+        if dotted not in _SECTIONS:
             out[f.name] = value
-        elif not (isinstance(params, MeshParams) and params.source != _PHANTOM):
-            out[f.name] = _raw(value)
+        elif value is not None and not (isinstance(params, MeshParams) and params.source != _PHANTOM):
+            out[f.name] = _raw(value, dotted)
     return out
 
 
@@ -705,6 +902,9 @@ class Scene:
         model: :class:`ModelParams`.
         solver: :class:`SolverParams`.
         output: :class:`OutputParams`.
+        skull: :class:`SkullParams`, or None when ``[skull]`` is not given (no skull constraint).
+        self_intersection: :class:`SelfIntersectionParams`, or None when ``[self_intersection]``
+            is not given (no self-intersection constraint; so is ``enabled = false``).
         path: the scene file, or None.
 
     Two scenes are equal when all their sections are; path and name are not compared.
@@ -714,6 +914,8 @@ class Scene:
     model: ModelParams
     solver: SolverParams
     output: OutputParams
+    skull: SkullParams | None
+    self_intersection: SelfIntersectionParams | None
     path: Path | None
 
     def __init__(self, *, path: str | os.PathLike | None = None, **sections: Any):
@@ -729,10 +931,8 @@ class Scene:
             if value is None:
                 continue
             cls = _SECTIONS.get(name) if "." not in name else None
-            if isinstance(value, Mapping):
+            if isinstance(value, Mapping) or (cls is not None and isinstance(value, cls)):
                 layer[name] = value
-            elif cls is not None and isinstance(value, cls):
-                layer[name] = _raw(value)
             elif name == "mesh" and _is_triangle_mesh(value):
                 ready = value
             elif cls is None:
@@ -819,7 +1019,7 @@ class Scene:
         are relative to the current directory)."""
         resolver = _Resolver()
         base = _Origin(self._label, Path.cwd(), "the current directory", True, 0)
-        resolver.add({name: _raw(p) for name, p in self._sections().items() if dataclasses.is_dataclass(p)}, base)
+        resolver.add({name: _raw(p, name) for name, p in self._sections().items() if dataclasses.is_dataclass(p)}, base)
         layer, problems = _parse_overrides(overrides)
         resolver.problems.extend(problems)
         resolver.add(layer, _cwd_origin("-o", 1, library=isinstance(overrides, Mapping)))
@@ -835,12 +1035,15 @@ class Scene:
         Paths are absolute strings; ``output.dir`` is None when not set; tuples are
         lists; a per-triangle array is the string ``"<array of T values in [lo, hi]>"``;
         a ready TriangleMesh is ``{"source": "<TriangleMesh NAME: V vertices, T triangles>"}``;
-        ``[mesh.phantom]`` is left out when the source is a file.
+        ``[mesh.phantom]`` is left out when the source is a file, and sections that are
+        None (``skull``, ``self_intersection``, ``skull.ellipsoid``, ... not given) are left out.
         """
         out: dict[str, Any] = {}
         for name, params in self._sections().items():
+            if params is None:
+                continue
             if dataclasses.is_dataclass(params):
-                out[name] = _plain(_raw(params))
+                out[name] = _plain(_raw(params, name))
             else:
                 out[name] = {"source": f"<TriangleMesh {params.name}: {len(params.vertices)} vertices, {len(params.faces)} triangles>"}
         return out
@@ -902,7 +1105,7 @@ def _plain(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
     if isinstance(value, tuple):
-        return list(value)
+        return [_plain(v) for v in value]
     return value
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import warp as wp
 
 from . import stability
+from .constraints import build_constraints
 from .errors import CortexwarpError, NumericalError
 from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
 from .kernels.measures import vertex_curvature
@@ -75,6 +76,11 @@ class Simulation:
         self.dt = float(solver.dt)
         self.steps_per_frame = int(solver.steps_per_frame)
         started = time.perf_counter()
+        self.constraints, self.mesh = build_constraints(
+            scene, self.mesh, origin=self.mesh.vertices.mean(axis=0), device=self.device
+        )
+        """The scene's :class:`~cortexwarp.constraints.Constraints` (None without [skull] and
+        [self_intersection]); ``mesh`` is the initial mesh, shrunk if ``skull.fit = "shrink"`` had to."""
         self.model = Model(
             self.mesh.vertices,
             self.mesh.topology,
@@ -91,7 +97,10 @@ class Simulation:
         initial = self.model.state()
         shortest_edge = float(np.min(initial.rest_length.numpy())) if self.model.num_edges else 0.0
         self.solver = make_solver(
-            self.model, solver, displacement_limit=float(solver.max_step_displacement) * shortest_edge
+            self.model,
+            solver,
+            displacement_limit=float(solver.max_step_displacement) * shortest_edge,
+            constraints=self.constraints,
         )
         self._solver_stats = {k: 0 for k in self.solver.stats()}
         self._states = [initial, initial.clone(share=self.solver.constant_fields)]
@@ -128,8 +137,8 @@ class Simulation:
 
     @property
     def terms(self) -> tuple[str, ...]:
-        """Names of the physics terms the step runs, in step order."""
-        return self.solver.terms.names()
+        """Names of the physics terms and constraints the step runs, in step order."""
+        return self.solver.terms.names() + (self.constraints.names() if self.constraints else ())
 
     @property
     def time(self) -> float:
@@ -198,6 +207,8 @@ class Simulation:
         self._current = parity
         self.state.assign(state)
         self.solver.moved_too_far.zero_()
+        if self.constraints is not None:
+            self.constraints.reset()
         self.solver.stats()
 
     def _locate(self, start: State, parity: int, n: int, level: int) -> tuple[int, State]:
@@ -230,6 +241,8 @@ class Simulation:
         n = int(n)
         if n < 0:
             raise ValueError("n must be >= 0")
+        if self.constraints is not None:
+            self.constraints.reset()
         if not check:
             self._advance(n, self._level)
             self.step_count += n
@@ -334,9 +347,15 @@ class Simulation:
         (the largest final relative residual of a step), ``newton_failed_steps`` (steps whose
         Newton solve stopped above its tolerance), ``newton_iterations`` (the most of a step)
         and ``cg_iterations`` (all of them). With ``solver.adaptive`` they hold ``dt``, the
-        sub-step size the last checked call used.
+        sub-step size the last checked call used. With constraints they hold
+        ``skull_violations`` (vertices in the forbidden region, with ``[skull]``),
+        ``self_intersections`` (intersecting pairs of triangles that share no vertex, with
+        ``[self_intersection]``), both 0 after every step, and ``constrained_vertices``
+        (vertices a constraint moved or held during the last ``step`` call).
         """
         result = self._measure(self.state.x, per_vertex=per_vertex)
+        if self.constraints is not None:
+            result.update(self.constraints.measures(self.state.x))
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt

@@ -14,7 +14,9 @@ import warp as wp
 from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
+from .constraints import Constraints
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
+from .kernels.growth import rest_update_kernel
 from .model import Model, State
 
 __all__ = ["ExplicitNewmarkSolver", "ImplicitNewmarkSolver", "make_solver"]
@@ -32,8 +34,11 @@ class _NewmarkSolver:
 
     name = ""
 
-    def __init__(self, model: Model, *, gamma: float, displacement_limit: float):
+    def __init__(self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None):
         self.model = model
+        self.constraints = constraints
+        """The scene's :class:`~cortexwarp.constraints.Constraints`, applied after the update and
+        before the rest-state update; None: an unconstrained step."""
         self.gamma = float(gamma)
         self.displacement_limit = float(displacement_limit)
         """A vertex moving further than this in one step [mm] raises :attr:`moved_too_far`."""
@@ -56,7 +61,9 @@ class _NewmarkSolver:
             "rest_area": self.terms.growth,
         }
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
-        self._edge_kernel = edge_kernel(self.terms)
+        self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
+        self._rest_update = rest_update_kernel(self.terms)
+        self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None)
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
         self._elastic_force = wp.empty(model.num_edges if self.terms.elastic else 0, dtype=wp.vec3, device=d)
@@ -74,6 +81,38 @@ class _NewmarkSolver:
     @staticmethod
     def _decay(dt: float, tau: float) -> float:
         return math.exp(-dt / tau) if math.isfinite(tau) else 1.0
+
+    def _constrain_and_update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
+        """The step's end after the update: constraints (if any), then the rest-state update at the final positions."""
+        m = self.model
+        if self.constraints is not None:
+            self.constraints.apply(state_in.x, state_out.x, state_out.v)
+        if not self._updates_rest_state:
+            return
+        wp.launch(
+            self._rest_update,
+            dim=m.num_edges,
+            inputs=[
+                m.edges,
+                m.flaps,
+                m.edge_triangles,
+                m.edge_owns,
+                m.growth_rate,
+                m.carrying_capacity,
+                self._decay(dt, m.elastic_relaxation_time),
+                self._decay(dt, m.bending_relaxation_time),
+                dt,
+                state_out.x,
+                state_in.rest_length,
+                state_in.bending_rest_length,
+                state_in.rest_area,
+            ],
+            outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
+            device=m.device,
+        )
+
+    def _constraint_kernels(self) -> tuple[wp.Kernel, ...]:
+        return () if self.constraints is None else self.constraints.kernels
 
     def _launch_edges(self, state_in: State, rest_out: State, dt: float) -> None:
         m = self.model
@@ -145,13 +184,14 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
 
     name = "newmark-explicit"
 
-    def __init__(self, model: Model, *, gamma: float, displacement_limit: float):
-        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit)
+    def __init__(self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None = None):
+        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints)
         self._vertex_kernel = vertex_kernel(self.terms)
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        return (self._edge_kernel, self._vertex_kernel)
+        constrained = (self._rest_update, *self._constraint_kernels()) if self.constraints is not None else ()
+        return (self._edge_kernel, self._vertex_kernel, *constrained)
 
     def step(self, state_in: State, state_out: State, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` into ``state_out`` (two launches, no host synchronisation)."""
@@ -182,6 +222,8 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
             outputs=[state_out.x, state_out.v, state_out.a, self.moved_too_far],
             device=m.device,
         )
+        if self.constraints is not None:
+            self._constrain_and_update_rest_state(state_in, state_out, dt)
 
 
 class ImplicitNewmarkSolver(_NewmarkSolver):
@@ -220,16 +262,15 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         cg_tolerance: float,
         cg_max_iterations: int,
         displacement_limit: float,
+        constraints: Constraints | None = None,
     ):
-        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit)
+        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints)
         self.beta = float(beta)
         self.newton_tolerance = float(newton_tolerance)
         self.newton_max_iterations = int(newton_max_iterations)
         self.cg_tolerance = float(cg_tolerance)
         self.cg_max_iterations = int(cg_max_iterations)
         self._forces, self._residual, self._hessian, self._tangent = K.newton_kernels(self.terms)
-        self._rest_update = K.rest_update_kernel(self.terms)
-        self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
         d, V = model.device, model.num_vertices
         vec = lambda: wp.zeros(V, dtype=wp.vec3, device=d)  # noqa: E731
         self._x_pred, self._v_pred = vec(), vec()
@@ -263,6 +304,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             K.newton_apply,
             K.implicit_finish,
             self._rest_update,
+            *self._constraint_kernels(),
             R.dot_partials,
             R.sum_groups,
             R.sum_final,
@@ -439,34 +481,14 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             outputs=[state_out.x, state_out.v, self.moved_too_far],
             device=d,
         )
-        if self._updates_rest_state:
-            wp.launch(
-                self._rest_update,
-                dim=m.num_edges,
-                inputs=[
-                    m.edges,
-                    m.flaps,
-                    m.edge_triangles,
-                    m.edge_owns,
-                    m.growth_rate,
-                    m.carrying_capacity,
-                    self._decay(dt, m.elastic_relaxation_time),
-                    self._decay(dt, m.bending_relaxation_time),
-                    dt,
-                    state_out.x,
-                    state_in.rest_length,
-                    state_in.bending_rest_length,
-                    state_in.rest_area,
-                ],
-                outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
-                device=d,
-            )
+        self._constrain_and_update_rest_state(state_in, state_out, dt)
 
 
-def make_solver(model: Model, solver, *, displacement_limit: float) -> _NewmarkSolver:
+def make_solver(model: Model, solver, *, displacement_limit: float, constraints: Constraints | None = None) -> _NewmarkSolver:
     """The solver a scene's ``[solver]`` section asks for (``solver`` has its keys as attributes).
 
-    ``displacement_limit`` [mm] is the step monitor's bound on how far a vertex may move in one step.
+    ``displacement_limit`` [mm] is the step monitor's bound on how far a vertex may move in one step;
+    ``constraints`` the scene's :class:`~cortexwarp.constraints.Constraints` (None: none).
     """
     if solver.integrator == "newmark-implicit":
         return ImplicitNewmarkSolver(
@@ -478,5 +500,6 @@ def make_solver(model: Model, solver, *, displacement_limit: float) -> _NewmarkS
             cg_tolerance=solver.cg_tolerance,
             cg_max_iterations=solver.cg_max_iterations,
             displacement_limit=displacement_limit,
+            constraints=constraints,
         )
-    return ExplicitNewmarkSolver(model, gamma=solver.gamma, displacement_limit=displacement_limit)
+    return ExplicitNewmarkSolver(model, gamma=solver.gamma, displacement_limit=displacement_limit, constraints=constraints)

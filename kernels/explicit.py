@@ -15,7 +15,7 @@ One step from state n to n+1 is
 
 Rest-state updates are fused into the edge kernel because, without
 constraints, the lengths after the step are the lengths the springs were
-evaluated at. Every term is a compile-time switch: a term switched off is not
+evaluated at; a constrained step runs them after its constraints instead. Every term is a compile-time switch: a term switched off is not
 in the generated code at all.
 """
 
@@ -74,15 +74,19 @@ def gather(
 
 
 @functools.cache
-def edge_kernel(terms: StepTerms) -> wp.Kernel:
-    """Spring forces at x_{n+1} and the rest-state update, one thread per edge."""
+def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
+    """Spring forces at x_{n+1} and, with ``rest_update``, the rest-state update, one thread per edge.
+
+    A constrained step updates the rest state after the constraints have moved vertices
+    (``kernels/growth.py``, :func:`rest_update_kernel`), so it compiles this without it.
+    """
     ELASTIC = terms.elastic
     BENDING = terms.bending
-    GROWTH = terms.growth
+    GROWTH = terms.growth and rest_update
     EL_PLASTIC = terms.elastic_plasticity
     BEND_PLASTIC = terms.bending_plasticity
-    L_CHANGES = terms.rest_length_changes
-    B_CHANGES = terms.bending_rest_length_changes
+    L_CHANGES = terms.rest_length_changes and rest_update
+    B_CHANGES = terms.bending_rest_length_changes and rest_update
 
     @wp.kernel(enable_backward=False, module="unique")
     def explicit_edges(

@@ -26,8 +26,7 @@ import functools
 import warp as wp
 
 from .explicit import StepTerms, gather
-from .growth import grow_edge_triangles
-from .springs import relax, spring_force
+from .springs import spring_force
 
 # Indices into the float scalars array of the solver.
 RZ = wp.constant(0)  # r . z of the current CG iterate
@@ -444,57 +443,3 @@ def implicit_finish(
     v_out[i] = v_pred[i] + gamma_dt * ai
     if wp.length(x_new - x[i]) > displacement_limit:
         moved_too_far[0] = 1
-
-
-@functools.cache
-def rest_update_kernel(terms: StepTerms) -> wp.Kernel:
-    """Rest-state update (growth, rest-length growth, plasticity) at the positions after the step."""
-    GROWTH = terms.growth
-    EL_PLASTIC = terms.elastic_plasticity
-    BEND_PLASTIC = terms.bending_plasticity
-    L_CHANGES = terms.rest_length_changes
-    B_CHANGES = terms.bending_rest_length_changes
-
-    @wp.kernel(enable_backward=False, module="unique")
-    def rest_update(
-        # Model:
-        edges: wp.array(dtype=wp.vec2i),
-        flaps: wp.array(dtype=wp.vec2i),
-        edge_triangles: wp.array(dtype=wp.vec2i),
-        edge_owns: wp.array(dtype=wp.int32),
-        growth_rate: wp.array(dtype=wp.float32),
-        carrying_capacity: wp.array(dtype=wp.float32),
-        elastic_decay: float,
-        bending_decay: float,
-        dt: float,
-        # State in:
-        x: wp.array(dtype=wp.vec3),
-        rest_length: wp.array(dtype=wp.float32),
-        bending_rest_length: wp.array(dtype=wp.float32),
-        rest_area: wp.array(dtype=wp.float32),
-        # State out:
-        rest_length_out: wp.array(dtype=wp.float32),
-        bending_rest_length_out: wp.array(dtype=wp.float32),
-        rest_area_out: wp.array(dtype=wp.float32),
-    ):
-        e = wp.tid()
-        scale = float(1.0)
-        if wp.static(GROWTH):
-            scale = grow_edge_triangles(
-                e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
-            )
-        if wp.static(L_CHANGES):
-            ij = edges[e]
-            rest = scale * rest_length[e]
-            if wp.static(EL_PLASTIC):
-                rest = relax(rest, wp.length(x[ij[0]] - x[ij[1]]), elastic_decay)
-            rest_length_out[e] = rest
-        if wp.static(B_CHANGES):
-            pq = flaps[e]
-            if pq[0] >= 0:
-                rest = scale * bending_rest_length[e]
-                if wp.static(BEND_PLASTIC):
-                    rest = relax(rest, wp.length(x[pq[0]] - x[pq[1]]), bending_decay)
-                bending_rest_length_out[e] = rest
-
-    return rest_update

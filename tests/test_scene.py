@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cortexwarp.errors import SceneError
-from cortexwarp.scene import ModelParams, Scene, SolverParams, load_scene
+from cortexwarp.scene import EllipsoidParams, ModelParams, Scene, SelfIntersectionParams, SkullParams, SolverParams, load_scene
 
 REPO = Path(__file__).resolve().parents[1]
 PHANTOM_TOML = REPO / "scenes" / "phantom.toml"
@@ -95,7 +95,7 @@ def test_scene_equality_sees_every_section():
 
 def test_signature_lists_the_sections():
     params = inspect.signature(Scene).parameters
-    assert list(params) == ["mesh", "model", "solver", "output", "path"]
+    assert list(params) == ["mesh", "model", "solver", "output", "skull", "self_intersection", "path"]
     assert all(p.kind is inspect.Parameter.KEYWORD_ONLY and p.default is None for p in params.values())
 
 
@@ -337,7 +337,7 @@ def test_unknown_names_without_a_close_match_list_the_valid_ones(tmp_path):
     f = write(tmp_path / "s.toml", "[model]\nzzz = 1\n[qqq]\na = 1\n")
     problems = problems_of(lambda: load_scene(f))
     assert f"{f}: model.zzz: unknown key; valid: " + ", ".join(ModelParams.__dataclass_fields__) in problems
-    assert f"{f}: qqq: unknown section; valid: mesh, model, solver, output" in problems
+    assert f"{f}: qqq: unknown section; valid: mesh, model, solver, output, skull, self_intersection" in problems
 
 
 def test_did_you_mean_for_subsections_and_non_tables(tmp_path):
@@ -583,13 +583,13 @@ def test_to_toml_round_trip_of_the_implicit_solver_keys(tmp_path):
 
 
 def test_library_scene_validates_like_a_file():
-    problems = problems_of(lambda: Scene(model={"growth_rat": 1, "density": "heavy"}, solver={"beta": 0.5}, skull={}))
+    problems = problems_of(lambda: Scene(model={"growth_rat": 1, "density": "heavy"}, solver={"beta": 0.5}, tissue={}))
     assert sorted(problems) == sorted(
         [
             '<scene>: model.growth_rat: unknown key; did you mean "growth_rate"?',
             '<scene>: model.density: must be a number > 0, got "heavy"',
             "<scene>: solver.beta: " + EXPLICIT_BETA.format("0.5"),
-            "<scene>: skull: unknown section; valid: mesh, model, solver, output",
+            "<scene>: tissue: unknown section; valid: mesh, model, solver, output, skull, self_intersection",
         ]
     )
     (problem,) = problems_of(lambda: Scene(model=3))
@@ -695,3 +695,302 @@ def test_build_mesh_phantom_and_ready_mesh():
     (problem,) = problems_of(lambda: s.with_overrides({"mesh.scale": 2}))
     assert problem == "-o mesh.scale: the scene's mesh is a TriangleMesh given in Python; set mesh.source to replace it"
     assert s.with_overrides({"mesh.source": "phantom", "model.growth_rate": 0.002}) == Scene()
+
+
+# --------------------------------------------------------------------------- constraint sections
+
+PHANTOM_SKULL_TOML = REPO / "scenes" / "phantom-skull.toml"
+BALL = {"center": [0, 0, 0], "radii": [40, 40, 40]}
+BALL_TOML = "{center = [0, 0, 0], radii = [40, 40, 40]}"
+IDENTITY = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+ROTATED = [[0, -0.5, 0, -4], [0.5, 0, 0, 2.5], [0, 0, 2, 0], [0, 0, 0, 1]]  # 90 degrees about z, anisotropic
+
+
+def test_constraint_sections_are_none_unless_given(tmp_path):
+    for scene in (Scene(), load_scene(PHANTOM_TOML), load_scene(write(tmp_path / "e.toml", ""))):
+        assert scene.skull is None and scene.self_intersection is None
+        assert "skull" not in scene.to_dict() and "self_intersection" not in scene.to_dict()
+        assert "[skull" not in scene.to_toml() and "[self_intersection]" not in scene.to_toml()
+    s = Scene(skull={"ellipsoid": BALL}, self_intersection={})
+    assert s != Scene()
+    k = s.skull
+    assert isinstance(k, SkullParams) and k.ellipsoid == EllipsoidParams(center=(0.0, 0.0, 0.0), radii=(40.0, 40.0, 40.0))
+    assert (k.mask, k.affine, k.labels, k.surface, k.inner_ellipsoid, k.margin, k.fit) == (None, None, None, None, None, 0.0, "error")
+    assert s.self_intersection == SelfIntersectionParams() == SelfIntersectionParams(enabled=True, thickness=0.0, max_passes=8)
+    # A section given with enabled = false is still there (and the constraint is off).
+    off = load_scene(write(tmp_path / "off.toml", "[self_intersection]\nenabled = false\n")).self_intersection
+    assert off is not None and off.enabled is False
+    assert Scene(skull=None, self_intersection=None) == Scene()
+
+
+def test_ellipsoids_as_subtables_or_inline_tables(tmp_path):
+    sub = write(tmp_path / "sub.toml", "[skull.ellipsoid]\ncenter = [1, 2, 3]\nradii = [30, 20.5, 10]\n[skull.inner_ellipsoid]\ncenter = [1, 2, 3]\nradii = [3, 2, 1]\n")
+    inline = write(
+        tmp_path / "inline.toml",
+        "[skull]\nellipsoid = {center = [1, 2, 3], radii = [30, 20.5, 10]}\ninner_ellipsoid = {center = [1, 2, 3], radii = [3, 2, 1]}\n",
+    )
+    a, b = load_scene(sub).skull, load_scene(inline).skull
+    assert a == b and a.ellipsoid.radii == (30.0, 20.5, 10.0) and a.inner_ellipsoid.center == (1.0, 2.0, 3.0)
+    # Either shape alone is a skull section; the inner one is the ventricles without a skull.
+    assert load_scene(write(tmp_path / "in.toml", "[skull.inner_ellipsoid]\ncenter = [0, 0, 0]\nradii = [1, 1, 1]\n")).skull.ellipsoid is None
+
+
+def test_skull_and_self_intersection_problems_are_reported_at_once(tmp_path):
+    f = write(
+        tmp_path / "bad.toml",
+        '[skull]\nmargin = -1\nfit = "squeeze"\nlabels = [1, 1]\naffine = [[1, 0], [0, 1]]\nmask = "seg.png"\n'
+        'surface = "none.ply"\nmargn = 1\n'
+        "[skull.ellipsoid]\nradii = [1, 0, 1]\n"
+        "[skull.inner_ellipsoid]\ncenter = [0, 0]\n"
+        '[self_intersection]\nenabled = "yes"\nthickness = -0.1\nmax_passes = 0\nmax_pass = 3\n',
+    )
+    assert sorted(problems_of(lambda: load_scene(f))) == sorted(
+        f"{f}: {line}"
+        for line in [
+            "skull.margin: must be a number >= 0, got -1",
+            'skull.fit: must be one of "error", "shrink", got "squeeze"',
+            "skull.labels: must be a non-empty list of distinct integers, got [1, 1]",
+            "skull.affine: must be a 4 x 4 matrix, a list of 4 rows of 4 numbers (voxel index -> world [mm]), got [[1, 0], [0, 1]]",
+            "skull.mask: unknown file type: seg.png; valid: the path of a voxel mask file (.npy, .npz, .h5, .hdf5, .nii, .nii.gz)",
+            f"skull.surface: file not found: {tmp_path / 'none.ply'} (a relative path is relative to the folder of the scene file); "
+            "valid: the path of a closed surface file",
+            'skull.margn: unknown key; did you mean "margin"?',
+            "skull.ellipsoid.center: required: give a list of 3 numbers",
+            "skull.ellipsoid.radii: must be a list of 3 numbers, each > 0, got [1, 0, 1]",
+            "skull.inner_ellipsoid.center: must be a list of 3 numbers, got [0, 0]",
+            "skull.inner_ellipsoid.radii: required: give a list of 3 numbers, each > 0",
+            'self_intersection.enabled: must be true or false, got "yes"',
+            "self_intersection.thickness: must be a number >= 0, got -0.1",
+            "self_intersection.max_passes: must be an integer >= 1, got 0",
+            'self_intersection.max_pass: unknown key; did you mean "max_passes"?',
+        ]
+    )
+
+
+@pytest.mark.parametrize(
+    "key, good, bad",
+    [
+        ("margin", [0, 0.25, 3], [-0.1, "inf", "nan", "true", '"1"']),
+        ("fit", ['"error"', '"shrink"'], ['"grow"', "1", "true"]),
+        ("ellipsoid.center", ["[0, 0, 0]", "[-1.5, 2, 1e3]"], ["[0, 0]", "[0, 0, inf]", '["0", 0, 0]', "0"]),
+        ("ellipsoid.radii", ["[1, 2, 3]", "[1e-3, 1e-3, 1e-3]"], ["[1, 2, 0]", "[1, 2, -3]", "[1, 2, inf]", "[1, 2]"]),
+    ],
+)
+def test_skull_ranges_and_types(tmp_path, key, good, bad):
+    base = {"ellipsoid.center": "[0, 0, 0]", "ellipsoid.radii": "[5, 5, 5]"}
+    base[key] = None
+    for i, value in enumerate(good + bad):
+        lines = [f"{k} = {v}" for k, v in {**base, key: value}.items()]
+        scalars = "\n".join(line for line in lines if not line.startswith("ellipsoid."))
+        shape = "\n".join(line.removeprefix("ellipsoid.") for line in lines if line.startswith("ellipsoid."))
+        f = write(tmp_path / f"s{i}.toml", f"[skull]\n{scalars}\n[skull.ellipsoid]\n{shape}\n")
+        if i < len(good):
+            load_scene(f)
+        else:
+            problems = problems_of(lambda: load_scene(f))
+            assert len(problems) == 1 and problems[0].startswith(f"{f}: skull.{key}: must be "), problems
+
+
+@pytest.mark.parametrize(
+    "key, good, bad",
+    [
+        ("enabled", ["true", "false"], ["1", '"true"', "[true]"]),
+        ("thickness", [0, 0.5, 2], [-0.5, "inf", "nan", "false"]),
+        ("max_passes", [1, 8, 100], [0, -1, 2.5, "true", '"8"']),
+    ],
+)
+def test_self_intersection_ranges_and_types(tmp_path, key, good, bad):
+    for i, value in enumerate(good + bad):
+        f = write(tmp_path / f"s{i}.toml", f"[self_intersection]\n{key} = {value}\n")
+        if i < len(good):
+            assert load_scene(f).self_intersection is not None
+        else:
+            problems = problems_of(lambda: load_scene(f))
+            assert len(problems) == 1 and problems[0].startswith(f"{f}: self_intersection.{key}: must be "), problems
+
+
+def test_skull_cross_checks(tmp_path):
+    for name in ("seg.npy", "seg.npz", "seg.h5", "seg.hdf5", "seg.nii", "seg.nii.gz", "SEG.NPY", "skull.off"):
+        write(tmp_path / name, "stand-in: the scene checks the name and that the file exists")
+    cases = [
+        ("[skull]", "skull: no forbidden region; give one of mask, surface or ellipsoid, and/or inner_ellipsoid"),
+        ('[skull]\nmargin = 1\nfit = "shrink"', "skull: no forbidden region; give one of mask, surface or ellipsoid, and/or inner_ellipsoid"),
+        ('[skull]\nmask = "seg.npz"\nsurface = "skull.off"', "skull.surface: cannot be given with skull.mask: the skull is one of mask, surface or ellipsoid"),
+        (
+            '[skull]\nsurface = "skull.off"\nellipsoid = {center = [0, 0, 0], radii = [1, 1, 1]}',
+            "skull.ellipsoid: cannot be given with skull.surface: the skull is one of mask, surface or ellipsoid",
+        ),
+        (
+            '[skull]\nmask = "seg.npy"',
+            "skull.affine: required with a .npy mask; give a 4 x 4 matrix, a list of 4 rows of 4 numbers (voxel index -> world [mm])",
+        ),
+        (f'[skull]\nmask = "seg.npz"\naffine = {IDENTITY}', "skull.affine: only valid with a .npy mask; a .npz mask carries its own affine"),
+        (f'[skull]\nmask = "seg.nii.gz"\naffine = {IDENTITY}', "skull.affine: only valid with a .npy mask; a .nii.gz mask carries its own affine"),
+        (f'[skull]\nsurface = "skull.off"\naffine = {IDENTITY}', "skull.affine: only valid with a .npy mask, but there is no mask"),
+        ('[skull]\nsurface = "skull.off"\nlabels = [1, 2]', "skull.labels: only valid with a mask (skull.mask)"),
+    ]
+    for i, (text, expected) in enumerate(cases):
+        f = write(tmp_path / f"c{i}.toml", text + "\n")
+        assert problems_of(lambda: load_scene(f)) == [f"{f}: {expected}"], text
+    # All of the skull's cross-key problems come at once.
+    f = write(tmp_path / "all.toml", f'[skull]\nmask = "seg.h5"\nsurface = "skull.off"\nellipsoid = {BALL_TOML}\naffine = {IDENTITY}\n')
+    assert sorted(problems_of(lambda: load_scene(f))) == sorted(
+        [
+            f"{f}: skull.surface: cannot be given with skull.mask: the skull is one of mask, surface or ellipsoid",
+            f"{f}: skull.ellipsoid: cannot be given with skull.mask: the skull is one of mask, surface or ellipsoid",
+            f"{f}: skull.affine: only valid with a .npy mask; a .h5 mask carries its own affine",
+        ]
+    )
+    # The valid combinations.
+    npy = load_scene(write(tmp_path / "npy.toml", f'[skull]\nmask = "SEG.NPY"\naffine = {ROTATED}\nlabels = [2, 5]\nmargin = 0.5\n')).skull
+    assert npy.mask == tmp_path / "SEG.NPY" and npy.labels == (2, 5) and type(npy.labels[0]) is int
+    assert npy.affine == tuple(tuple(float(x) for x in row) for row in ROTATED) and type(npy.affine[0][0]) is float
+    for name in ("seg.npz", "seg.h5", "seg.hdf5", "seg.nii", "seg.nii.gz"):
+        s = load_scene(write(tmp_path / "m.toml", f'[skull]\nmask = "{name}"\ninner_ellipsoid = {BALL_TOML}\n')).skull
+        assert s.mask == tmp_path / name and s.affine is None and s.inner_ellipsoid.radii == (40.0, 40.0, 40.0)
+    surface = load_scene(write(tmp_path / "s.toml", '[skull]\nsurface = "skull.off"\n')).skull
+    assert surface.surface == tmp_path / "skull.off" and surface.mask is None
+
+
+def test_skull_affine_values(tmp_path):
+    write(tmp_path / "seg.npy", "stand-in")
+    bad = {
+        "[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]": "must have the last row 0 0 0 1, got 0 0 1 1",
+        "[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1]]": "must have an invertible 3 x 3 part",
+        "[[1, 2, 0, 0], [2, 4, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]": "must have an invertible 3 x 3 part",
+        "[[1, 0, 0, nan], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]": "must be finite",
+        "[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, true, 1]]": "must be a 4 x 4 matrix",
+        "[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]": "must be a 4 x 4 matrix",
+        "[1, 0, 0, 0]": "must be a 4 x 4 matrix",
+    }
+    for i, (value, expected) in enumerate(bad.items()):
+        f = write(tmp_path / f"a{i}.toml", f'[skull]\nmask = "seg.npy"\naffine = {value}\n')
+        (problem,) = problems_of(lambda: load_scene(f))
+        assert problem.startswith(f"{f}: skull.affine: {expected}"), (value, problem)
+    # From Python, a (4, 4) array; the same checks.
+    s = Scene(skull={"mask": tmp_path / "seg.npy", "affine": np.array(ROTATED), "labels": np.array([3, 1])})
+    assert s.skull.affine[0] == (0.0, -0.5, 0.0, -4.0) and s.skull.labels == (3, 1)
+    (problem,) = problems_of(lambda: Scene(skull={"mask": tmp_path / "seg.npy", "affine": np.zeros((4, 4))}))
+    assert problem == "<scene>: skull.affine: must have the last row 0 0 0 1, got 0 0 0 0"
+
+
+def test_mask_and_surface_paths_resolve_against_the_scene_file(tmp_path, monkeypatch):
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    monkeypatch.chdir(other)
+    write(tmp_path / "data" / "seg.npz", "stand-in")
+    write(tmp_path / "data" / "skull.off", TETRA_OFF)
+    f = write(tmp_path / "scenes" / "s.toml", '[skull]\nmask = "../data/seg.npz"\n')
+    assert load_scene(f).skull.mask == tmp_path / "data" / "seg.npz"
+    g = write(tmp_path / "scenes" / "g.toml", '[skull]\nmask = "seg.npz"\n')  # not next to the scene
+    (problem,) = problems_of(lambda: load_scene(g))
+    assert problem.startswith(f"{g}: skull.mask: file not found: {tmp_path / 'scenes' / 'seg.npz'} (a relative path is relative to the folder of the scene file)")
+    h = write(tmp_path / "scenes" / "h.toml", '[skull]\nsurface = "../data"\n')
+    (problem,) = problems_of(lambda: load_scene(h))
+    assert problem.startswith(f"{h}: skull.surface: not a file: {tmp_path / 'data'}")
+    # Overrides are relative to the current directory.
+    write(other / "here.off", TETRA_OFF)
+    s = load_scene(h, overrides=["skull.surface=here.off"])
+    assert s.skull.surface == other / "here.off"
+    # From Python: relative to the path argument's folder.
+    assert Scene(skull={"surface": "../data/skull.off"}, path=tmp_path / "scenes" / "x.toml").skull.surface == tmp_path / "data" / "skull.off"
+
+
+def test_constraint_overrides(tmp_path):
+    s = load_scene(PHANTOM_SKULL_TOML, overrides=["skull.margin=1", "self_intersection.enabled=false", "skull.ellipsoid.radii=[40, 32, 28]"])
+    base = load_scene(PHANTOM_SKULL_TOML)
+    assert (s.skull.margin, s.self_intersection.enabled, s.skull.ellipsoid.radii) == (1.0, False, (40.0, 32.0, 28.0))
+    assert s.skull.ellipsoid.center == base.skull.ellipsoid.center and s.skull.inner_ellipsoid == base.skull.inner_ellipsoid
+    assert type(s.skull.margin) is float
+    # Overrides add a constraint to a scene without one, in either form.
+    t = load_scene(PHANTOM_TOML, overrides=["skull.ellipsoid={center = [0, 0, 0], radii = [40, 40, 40]}", "self_intersection.enabled=true"])
+    assert t.skull.ellipsoid.radii == (40.0, 40.0, 40.0) and t.self_intersection == SelfIntersectionParams()
+    u = Scene().with_overrides({"skull.inner_ellipsoid.center": [0, 0, 0], "skull.inner_ellipsoid.radii": [1, 2, 3]})
+    assert u.skull.inner_ellipsoid.radii == (1.0, 2.0, 3.0) and u.skull.ellipsoid is None
+    assert base.with_overrides(["skull.margin=1", "self_intersection.enabled=false"]) == s.with_overrides(["skull.ellipsoid.radii=[38, 31, 27]"])
+    problems = problems_of(lambda: load_scene(PHANTOM_SKULL_TOML, overrides=["skull.margin=-1", "self_intersection.max_passes=0", "skull.elipsoid.radii=[1, 1, 1]"]))
+    assert sorted(problems) == sorted(
+        [
+            "-o skull.margin: must be a number >= 0, got -1",
+            "-o self_intersection.max_passes: must be an integer >= 1, got 0",
+            '-o skull.elipsoid: unknown key; did you mean "ellipsoid"?',
+        ]
+    )
+    # A key alone makes a skull section without a forbidden region.
+    assert problems_of(lambda: load_scene(PHANTOM_TOML, overrides=["skull.margin=1"])) == [
+        "-o skull: no forbidden region; give one of mask, surface or ellipsoid, and/or inner_ellipsoid"
+    ]
+
+
+def test_constraint_sections_round_trip(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write(tmp_path / "data" / "seg.npy", "stand-in")
+    scene = Scene(
+        skull={"mask": "data/seg.npy", "affine": ROTATED, "labels": [4, 2], "inner_ellipsoid": BALL, "margin": 0.75, "fit": "shrink"},
+        self_intersection={"enabled": False, "thickness": 0.2, "max_passes": 3},
+    )
+    d = scene.to_dict()
+    assert d["skull"] == {
+        "mask": str(tmp_path / "data" / "seg.npy"),
+        "affine": [[float(x) for x in row] for row in ROTATED],
+        "labels": [4, 2],
+        "surface": None,
+        "inner_ellipsoid": {"center": [0.0, 0.0, 0.0], "radii": [40.0, 40.0, 40.0]},
+        "margin": 0.75,
+        "fit": "shrink",
+    }
+    assert d["self_intersection"] == {"enabled": False, "thickness": 0.2, "max_passes": 3}
+    assert list(d) == ["mesh", "model", "solver", "output", "skull", "self_intersection"]
+    import json
+
+    assert json.loads(json.dumps(d)) == d
+    text = scene.to_toml()
+    assert "[skull.ellipsoid]" not in text and "[skull.inner_ellipsoid]" in text and "surface" not in text
+    again = load_scene(write(tmp_path / "x" / "y" / "resolved.toml", text))
+    assert again == scene and again.to_dict() == d
+    assert again.with_overrides({}) == scene and scene.with_overrides(["solver.frames=2"]).skull == scene.skull
+    shapes = Scene(skull={"ellipsoid": {"center": [0.1, -2, 3], "radii": [30, 20, 10]}, "inner_ellipsoid": BALL})
+    assert load_scene(write(tmp_path / "shapes.toml", shapes.to_toml())) == shapes
+    assert shapes != Scene(skull={"ellipsoid": {"center": [0.1, -2, 3], "radii": [30, 20, 10]}})
+
+
+def test_library_constraint_sections_take_parameter_objects():
+    ellipsoid = EllipsoidParams(center=(0.0, 0.0, 0.0), radii=(9.0, 8.0, 7.0))
+    skull = SkullParams(ellipsoid=ellipsoid, margin=0.5)
+    assert Scene(skull=skull).skull == skull
+    assert Scene(skull={"ellipsoid": ellipsoid, "margin": 0.5}).skull == skull
+    assert Scene(self_intersection=SelfIntersectionParams(thickness=0.1)).self_intersection.thickness == 0.1
+    (problem,) = problems_of(lambda: Scene(skull=SkullParams(margin=0.5)))
+    assert problem == "<scene>: skull: no forbidden region; give one of mask, surface or ellipsoid, and/or inner_ellipsoid"
+    (problem,) = problems_of(lambda: Scene(skull=SkullParams(ellipsoid=EllipsoidParams(center=(0, 0, 0), radii=(1, -1, 1)))))
+    assert problem == "<scene>: skull.ellipsoid.radii: must be a list of 3 numbers, each > 0, got [1, -1, 1]"
+    (problem,) = problems_of(lambda: Scene(self_intersection=3))
+    assert problem == "<scene>: self_intersection: must be a dict of [self_intersection] keys, a SelfIntersectionParams, got 3"
+
+
+def test_phantom_skull_scene_starts_inside_the_skull_and_outside_the_ventricles(tmp_path):
+    scene = load_scene(PHANTOM_SKULL_TOML)
+    assert scene.name == "phantom-skull"
+    assert scene.self_intersection == SelfIntersectionParams(enabled=True)
+    skull = scene.skull
+    assert skull.ellipsoid is not None and skull.inner_ellipsoid is not None and skull.mask is None and skull.surface is None
+    # The rest is the default scene.
+    assert (scene.mesh, scene.model, scene.solver) == (Scene().mesh, Scene().model, Scene().solver)
+    vertices = scene.build_mesh().vertices
+    assert np.allclose(skull.ellipsoid.center, vertices.mean(axis=0), atol=0.01)
+
+    def level(shape):
+        """sqrt(sum(((x - c) / r)²)) per vertex: < 1 inside, > 1 outside."""
+        return np.sqrt((((vertices - np.array(shape.center)) / np.array(shape.radii)) ** 2).sum(axis=1))
+
+    # With q = level < 1, the ball of radius (1 - q) min(radii) about the vertex lies inside the
+    # ellipsoid; with q > 1, the ball of radius (q - 1) min(radii) misses it: lower bounds of the
+    # distance to the forbidden side, to be compared with the margin.
+    outer, inner = level(skull.ellipsoid), level(skull.inner_ellipsoid)
+    assert outer.max() < 1 and inner.min() > 1
+    gap_to_skull = (1 - outer.max()) * min(skull.ellipsoid.radii)
+    gap_to_ventricles = (inner.min() - 1) * min(skull.inner_ellipsoid.radii)
+    assert gap_to_skull > skull.margin + 1.0 and gap_to_ventricles > skull.margin + 5.0
+    # A few mm, not a loose box: the phantom reaches past 80 % of the skull's radii.
+    assert outer.max() > 0.8
+    assert load_scene(write(tmp_path / "resolved.toml", scene.to_toml())) == scene

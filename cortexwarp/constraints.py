@@ -1,0 +1,386 @@
+"""The constraints of a scene (spec: Constraints), built once on the device.
+
+A :class:`Constraints` holds what a scene asks for, in the spec's order:
+the :class:`Skull` (``[skull]``) and the :class:`SelfIntersection`
+(``[self_intersection]``). The solver calls :meth:`Constraints.apply` after
+the integrator's update and before the rest-state update; a scene without a
+section builds nothing for it, so its step holds no constraint code.
+
+Each constraint also answers, for the per-frame measures and the initial
+check, which vertices break its rule (:meth:`Skull.forbidden`) or which
+triangle pairs intersect (:meth:`SelfIntersection.pairs`), with the same
+predicates the step uses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .errors import CortexwarpError, MeshError
+from .kernels import collision as C
+from .kernels import skull as S
+
+__all__ = ["Constraints", "SelfIntersection", "Skull", "build_constraints"]
+
+SHRINK_FACTOR = 0.99
+"""``skull.fit = "shrink"`` scales the mesh about its centroid by this factor until it fits."""
+SHRINK_LIMIT = 0.5
+"""... and gives up below this overall factor."""
+
+
+def _vec3(values) -> wp.vec3:
+    return wp.vec3(*[float(v) for v in values])
+
+
+def _mat33(matrix: np.ndarray) -> wp.mat33:
+    return wp.mat33(*[float(v) for v in np.asarray(matrix, dtype=np.float64).reshape(-1)])
+
+
+class Skull:
+    """The ``[skull]`` constraint on one device, in device coordinates (relative to ``origin``).
+
+    Args:
+        params: the scene's :class:`~cortexwarp.scene.SkullParams`.
+        origin: (3,) float64 [mm], the model's origin (device positions are relative to it).
+        device: Warp device alias.
+    """
+
+    def __init__(self, params, *, origin: np.ndarray, device: str):
+        from .masks import load_mask, load_skull_surface
+
+        self.params = params
+        self.device = device
+        self.margin = float(params.margin)
+        """Distance from the forbidden region a corrected vertex is put at [mm]."""
+        self.kind = "mask" if params.mask is not None else "surface" if params.surface is not None else "ellipsoid"
+        """Which source holds the region: ``"mask"``, ``"surface"`` or ``"ellipsoid"`` (outer and/or inner)."""
+        origin = np.asarray(origin, dtype=np.float64)
+        self._launches = []
+        self._checks = []
+        self.kernels: tuple[wp.Kernel, ...] = ()
+        """The kernels this skull launches (only those of its sources)."""
+        if self.kind == "mask":
+            self._build_mask(load_mask(params.mask, affine=params.affine, labels=params.labels), origin)
+        elif self.kind == "surface":
+            self._build_surface(load_skull_surface(params.surface), origin)
+        if params.inner_ellipsoid is not None or params.ellipsoid is not None:
+            self._build_ellipsoids(params.ellipsoid, params.inner_ellipsoid, origin)
+
+    # -- building -----------------------------------------------------------------
+
+    def _build_mask(self, mask, origin: np.ndarray) -> None:
+        from scipy.ndimage import distance_transform_edt
+
+        linear, translation = mask.affine[:3, :3], mask.affine[:3, 3]
+        inverse = np.linalg.inv(linear)
+        spacing = np.linalg.norm(linear, axis=0)
+        padded = np.pad(mask.forbidden, 1, constant_values=True)
+        outside = distance_transform_edt(~padded, sampling=spacing)
+        inside = distance_transform_edt(padded, sampling=spacing)
+        half = 0.5 * float(spacing.min())
+        phi = np.where(padded, -(inside - half), outside - half)
+        d = self.device
+        self.voxels = wp.array(mask.forbidden.astype(np.uint8), dtype=wp.uint8, device=d)
+        """(I, J, K) uint8 forbidden voxels."""
+        self.distance = wp.array(phi.astype(np.float32), dtype=wp.float32, device=d)
+        """(I + 2, J + 2, K + 2) float32 signed distance to the forbidden region [mm] at voxel centres,
+        padded by one forbidden voxel; positive in free space."""
+        self._to_index = _mat33(inverse)
+        self._index_offset = _vec3(inverse @ (origin - translation))
+        gradient_to_world = _mat33(inverse.T)
+        step_out = 0.1 * float(spacing.min())
+        self._launches.append(
+            lambda x_prev, x, v, flags: wp.launch(
+                S.project_mask,
+                dim=len(x),
+                inputs=[self.voxels, self.distance, self._to_index, self._index_offset, gradient_to_world,
+                        self.margin, step_out, 0.45 * float(spacing.min()), x_prev],
+                outputs=[x, v, flags],
+                device=d,
+            )
+        )
+        self.kernels += (S.project_mask, S.flag_mask_violations)
+        self._checks.append(
+            lambda x, out: wp.launch(
+                S.flag_mask_violations, dim=len(x), inputs=[self.voxels, self._to_index, self._index_offset, x],
+                outputs=[out], device=d,
+            )
+        )
+
+    def _build_surface(self, surface, origin: np.ndarray) -> None:
+        d = self.device
+        points = wp.array((surface.vertices - origin).astype(np.float32), dtype=wp.vec3, device=d)
+        indices = wp.array(surface.faces.reshape(-1).astype(np.int32), dtype=wp.int32, device=d)
+        self.surface = wp.Mesh(points=points, indices=indices)
+        """The skull's inner surface as a ``wp.Mesh`` (its BVH serves the queries)."""
+        max_distance = 1.0e6
+        step_out = 1.0e-5 * surface.bounding_box_diagonal
+        self._launches.append(
+            lambda x_prev, x, v, flags: wp.launch(
+                S.project_surface, dim=len(x),
+                inputs=[self.surface.id, max_distance, self.margin, step_out, x_prev],
+                outputs=[x, v, flags], device=d,
+            )
+        )
+        self.kernels += (S.project_surface, S.flag_surface_violations)
+        self._checks.append(
+            lambda x, out: wp.launch(
+                S.flag_surface_violations, dim=len(x), inputs=[self.surface.id, max_distance, x],
+                outputs=[out], device=d,
+            )
+        )
+
+    def _build_ellipsoids(self, outer, inner, origin: np.ndarray) -> None:
+        d = self.device
+        none = (_vec3((0.0, 0.0, 0.0)), _vec3((0.0, 0.0, 0.0)))
+        outer_cr = (_vec3(np.asarray(outer.center) - origin), _vec3(outer.radii)) if outer is not None else none
+        inner_cr = (_vec3(np.asarray(inner.center) - origin), _vec3(inner.radii)) if inner is not None else none
+        if outer is not None and self.margin >= min(outer.radii):
+            raise CortexwarpError(
+                f"skull.margin {self.margin:g} mm must be below the ellipsoid's smallest radius {min(outer.radii):g} mm"
+            )
+        self._launches.append(
+            lambda x_prev, x, v, flags: wp.launch(
+                S.project_ellipsoids, dim=len(x), inputs=[*outer_cr, *inner_cr, self.margin, x_prev],
+                outputs=[x, v, flags], device=d,
+            )
+        )
+        check = lambda x, out: wp.launch(  # noqa: E731
+            S.flag_ellipsoid_violations, dim=len(x), inputs=[*outer_cr, *inner_cr, x], outputs=[out], device=d
+        )
+        self._checks.append(check)
+        self.kernels += (S.project_ellipsoids, S.flag_ellipsoid_violations)
+
+    # -- stepping and checking ----------------------------------------------------
+
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
+        """Move the vertices of ``x`` that break the rule back to the free side (see ``kernels/skull.py``)."""
+        for launch in self._launches:
+            launch(x_prev, x, v, constrained)
+
+    def forbidden(self, x: wp.array) -> np.ndarray:
+        """(V,) bool: which positions of ``x`` break the rule (a host synchronisation)."""
+        out = wp.zeros(len(x), dtype=wp.int32, device=self.device)
+        for check in self._checks:
+            check(x, out)
+        return out.numpy().astype(bool)
+
+
+class SelfIntersection:
+    """The ``[self_intersection]`` constraint on one device: a BVH over the triangles, refitted each pass.
+
+    Args:
+        params: the scene's :class:`~cortexwarp.scene.SelfIntersectionParams`.
+        faces: (T,) vec3i device array of the triangles.
+        x: (V,) vec3 device positions to build the BVH at.
+    """
+
+    REPORTED_PAIRS = 16
+    """Intersecting pairs recorded for messages (all are counted)."""
+    kernels = (C.triangle_bounds, C.find_intersections, C.revert_marked, C.pass_control, C.revert_all_moved)
+
+    def __init__(self, params, *, mesh, x: wp.array):
+        self.params = params
+        self.max_passes = int(params.max_passes)
+        self.thickness = float(params.thickness)
+        """Repulsion range [mm]; 0: no repulsion."""
+        d = self.device = x.device
+        self.faces = wp.array(mesh.faces.astype(np.int32), dtype=wp.vec3i, device=d)
+        T, V = len(self.faces), len(x)
+        self.lowers = wp.empty(T, dtype=wp.vec3, device=d)
+        """(T,) vec3 lower corners of the triangles' boxes [mm] (the BVH's primitives)."""
+        self.uppers = wp.empty(T, dtype=wp.vec3, device=d)
+        """(T,) vec3 upper corners [mm]."""
+        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
+        self.bvh = wp.Bvh(self.lowers, self.uppers)
+        if self.thickness > 0.0:
+            topology = mesh.topology
+            self._vertex_triangle_start = wp.array(topology.vertex_triangle_start, dtype=wp.int32, device=d)
+            self._vertex_triangles = wp.array(topology.vertex_triangles, dtype=wp.int32, device=d)
+            self._normals = wp.zeros(V, dtype=wp.vec3, device=d)
+            self._x_copy = wp.zeros(V, dtype=wp.vec3, device=d)
+            self.kernels = self.kernels + (C.vertex_normals, C.repel)
+        self.marked = wp.zeros(V, dtype=wp.int32, device=d)
+        """(V,) int32 vertices of intersecting pairs found by the last search (cleared by the step)."""
+        self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
+        self.passes = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 searches run by the last step (1 when nothing intersected)."""
+        self.again = wp.zeros(1, dtype=wp.int32, device=d)
+        self.found = wp.zeros(self.REPORTED_PAIRS, dtype=wp.vec2i, device=d)
+
+    def _search(self, x: wp.array) -> None:
+        d = self.device
+        T = len(self.faces)
+        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
+        self.bvh.refit()
+        wp.launch(
+            C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers],
+            outputs=[self.marked, self.pair_count, self.found], device=d,
+        )
+
+    def repel(self, x: wp.array, v: wp.array, constrained: wp.array) -> None:
+        """With a thickness: push vertices off facing surface parts nearer than it (``kernels/collision.py``, :func:`repel`)."""
+        if self.thickness <= 0.0:
+            return
+        d = self.device
+        wp.copy(self._x_copy, x)
+        T, V = len(self.faces), len(x)
+        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, self._x_copy], outputs=[self.lowers, self.uppers], device=d)
+        self.bvh.refit()
+        wp.launch(
+            C.vertex_normals, dim=V, inputs=[self.faces, self._vertex_triangle_start, self._vertex_triangles, self._x_copy],
+            outputs=[self._normals], device=d,
+        )
+        wp.launch(
+            C.repel, dim=V, inputs=[self.bvh.id, self.faces, self.thickness, self._x_copy, self._normals],
+            outputs=[x, v, constrained], device=d,
+        )
+
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
+        """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation."""
+        d = self.device
+        V = len(x)
+        self.pair_count.zero_()
+        self.passes.zero_()
+
+        def search():
+            self._search(x)
+            wp.launch(C.pass_control, dim=1, inputs=[self.max_passes], outputs=[self.pair_count, self.passes, self.again], device=d)
+
+        def correction_pass():
+            wp.launch(C.revert_marked, dim=V, inputs=[x_prev], outputs=[x, v, self.marked, constrained], device=d)
+            search()
+
+        search()
+        wp.capture_while(self.again, correction_pass)
+        wp.launch(C.revert_all_moved, dim=V, inputs=[self.pair_count, x_prev], outputs=[x, v, self.marked, constrained], device=d)
+
+    def pairs(self, x: wp.array) -> tuple[int, np.ndarray]:
+        """The number of intersecting pairs at ``x`` and up to :attr:`REPORTED_PAIRS` of them, sorted
+        ((P, 2) int array); a host synchronisation."""
+        self.pair_count.zero_()
+        self._search(x)
+        self.marked.zero_()
+        count = int(self.pair_count.numpy()[0])
+        found = self.found.numpy()[: min(count, self.REPORTED_PAIRS)]
+        return count, found[np.lexsort((found[:, 1], found[:, 0]))] if len(found) else found.reshape(0, 2)
+
+
+class Constraints:
+    """A scene's constraints in the spec's order (skull, then self-intersection).
+
+    The optional thickness repulsion, a soft correction, runs first, so that the skull and
+    the intersection rule have the last word.
+
+    Attributes:
+        skull: the :class:`Skull`, or None.
+        self_intersection: the :class:`SelfIntersection`, or None.
+        constrained: (V,) int32 device flags, 1 for each vertex a constraint moved or held since
+            :meth:`reset` (the ``constrained_vertices`` measure counts them).
+    """
+
+    def __init__(self, *, skull: Skull | None, self_intersection: SelfIntersection | None, num_vertices: int, device: str):
+        self.skull = skull
+        self.self_intersection = self_intersection
+        self.constrained = wp.zeros(num_vertices, dtype=wp.int32, device=device)
+
+    @property
+    def kernels(self) -> tuple[wp.Kernel, ...]:
+        """Every kernel the constraints launch."""
+        return (self.skull.kernels if self.skull else ()) + (self.self_intersection.kernels if self.self_intersection else ())
+
+    def names(self) -> tuple[str, ...]:
+        """The constraint terms the step runs, in step order."""
+        return tuple(n for n, c in (("skull", self.skull), ("self_intersection", self.self_intersection)) if c)
+
+    def reset(self) -> None:
+        self.constrained.zero_()
+
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array) -> None:
+        """Enforce every constraint on the step's new positions ``x`` and velocities ``v``;
+        ``x_prev``, the positions at the start of the step, satisfy them all."""
+        si = self.self_intersection
+        if si is not None:
+            si.repel(x, v, self.constrained)  # soft, so before the hard rules
+        if self.skull is not None:
+            self.skull.apply(x_prev, x, v, self.constrained)
+        if si is not None:
+            si.apply(x_prev, x, v, self.constrained)
+
+    def measures(self, x: wp.array) -> dict:
+        """``skull_violations`` and ``self_intersections`` at ``x`` (both 0 after every step) and
+        ``constrained_vertices``, for the constraints the scene has."""
+        out = {}
+        if self.skull is not None:
+            out["skull_violations"] = int(self.skull.forbidden(x).sum())
+        if self.self_intersection is not None:
+            out["self_intersections"] = self.self_intersection.pairs(x)[0]
+        out["constrained_vertices"] = int(self.constrained.numpy().sum())
+        return out
+
+
+def _shrink_to_fit(skull: Skull, vertices: np.ndarray, origin: np.ndarray, device: str) -> tuple[np.ndarray, float]:
+    """Scale (V, 3) ``vertices`` about ``origin`` by powers of SHRINK_FACTOR until none is forbidden."""
+    factor = 1.0
+    while factor >= SHRINK_LIMIT:
+        x = wp.array(((vertices - origin) * factor).astype(np.float32), dtype=wp.vec3, device=device)
+        if not skull.forbidden(x).any():
+            return origin + (vertices - origin) * factor, factor
+        factor *= SHRINK_FACTOR
+    return vertices, 0.0
+
+
+def _where(scene) -> str:
+    return scene.path.name if scene.path is not None else "<scene>"
+
+
+def build_constraints(scene, mesh, *, origin: np.ndarray, device: str):
+    """The scene's constraints for ``mesh``, and the mesh to simulate (shrunk with ``skull.fit = "shrink"``).
+
+    Returns ``(constraints or None, mesh)``. An initial mesh that breaks a rule raises
+    :class:`~cortexwarp.errors.CortexwarpError` (skull) or :class:`~cortexwarp.errors.MeshError`
+    (self-intersection) naming how many vertices or pairs, and the first ones.
+    """
+    skull_params = getattr(scene, "skull", None)
+    si_params = getattr(scene, "self_intersection", None)
+    if si_params is not None and not si_params.enabled:
+        si_params = None
+    if skull_params is None and si_params is None:
+        return None, mesh
+    where = _where(scene)
+    skull = None
+    if skull_params is not None:
+        skull = Skull(skull_params, origin=origin, device=device)
+        x = wp.array((mesh.vertices - origin).astype(np.float32), dtype=wp.vec3, device=device)
+        bad = np.flatnonzero(skull.forbidden(x))
+        if len(bad) and skull_params.fit == "shrink":
+            vertices, factor = _shrink_to_fit(skull, mesh.vertices, origin, device)
+            if factor == 0.0:
+                raise CortexwarpError(
+                    f"{where}: skull.fit: the initial mesh does not fit the free region even scaled by "
+                    f"{SHRINK_LIMIT:g} about its centroid ({len(bad)} vertices forbidden at scale 1)"
+                )
+            from .mesh import TriangleMesh
+
+            shrunk = TriangleMesh(vertices, mesh.faces, name=mesh.name)
+            shrunk.notes = [*mesh.notes, f"scaled by {factor:.4g} about its centroid to fit the skull (skull.fit = \"shrink\")"]
+            mesh = shrunk
+        elif len(bad):
+            first = ", ".join(f"vertex {i} at ({', '.join(f'{c:.4g}' for c in mesh.vertices[i])})" for i in bad[:3])
+            raise CortexwarpError(
+                f"{where}: skull: {len(bad)} of {mesh.num_vertices} vertices of the initial mesh lie in the forbidden "
+                f"region (first: {first} mm); move or scale the mesh, or set skull.fit = \"shrink\""
+            )
+    self_intersection = None
+    if si_params is not None:
+        x = wp.array((mesh.vertices - origin).astype(np.float32), dtype=wp.vec3, device=device)
+        self_intersection = SelfIntersection(si_params, mesh=mesh, x=x)
+        count, pairs = self_intersection.pairs(x)
+        if count:
+            listed = ", ".join(f"({t}, {u})" for t, u in pairs[:5])
+            raise MeshError(
+                f"{mesh.name}: the initial mesh intersects itself: {count} pairs of triangles that share no vertex "
+                f"intersect (first: {listed}); valid: a surface without self-intersections"
+            )
+    return Constraints(skull=skull, self_intersection=self_intersection, num_vertices=mesh.num_vertices, device=device), mesh

@@ -1,0 +1,311 @@
+"""Self-intersection: no two triangles that share no vertex may intersect.
+
+One step's correction, after the integrator and the skull (see
+``cortexwarp/constraints.py`` for the loop):
+
+1. :func:`triangle_bounds` writes each triangle's bounding box at the new
+   positions; the BVH over those boxes is refitted (``wp.Bvh.refit``).
+2. :func:`find_intersections`, one thread per triangle t: the BVH query
+   returns the triangles u whose boxes overlap t's; for u > t sharing no
+   vertex with t, a float32 test rejects pairs with one triangle clearly on
+   one side of the other's plane, and ``wp.intersect_tri_tri`` on the float64
+   copies of the six float32 vertices decides the rest. Each intersecting pair is counted once and
+   every vertex of both triangles is marked.
+3. :func:`revert_marked`: every marked vertex goes back to its position at
+   the start of the step (valid: the previous step ended without an
+   intersection) with zero velocity.
+
+2 and 3 repeat until no pair is left or the pass budget is spent; then
+:func:`revert_all_moved` puts every vertex back, which is the valid state
+of the start of the step. Each pass that finds a pair puts back at least one
+vertex that had moved (a pair whose six vertices are all back intersected at
+the start of the step, which cannot be), so the loop always ends.
+"""
+
+import warp as wp
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def triangle_bounds(
+    # Model:
+    faces: wp.array(dtype=wp.vec3i),
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    # Out:
+    lowers: wp.array(dtype=wp.vec3),
+    uppers: wp.array(dtype=wp.vec3),
+):
+    """Axis-aligned bounding box of each triangle [mm]."""
+    t = wp.tid()
+    f = faces[t]
+    a = x[f[0]]
+    b = x[f[1]]
+    c = x[f[2]]
+    lowers[t] = wp.min(wp.min(a, b), c)
+    uppers[t] = wp.max(wp.max(a, b), c)
+
+
+@wp.func
+def share_vertex(f: wp.vec3i, g: wp.vec3i):
+    for r in range(3):
+        for s in range(3):
+            if f[r] == g[s]:
+                return True
+    return False
+
+
+@wp.func
+def to_double(p: wp.vec3):
+    return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+
+
+@wp.func
+def strictly_one_side(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """True if p, q, r all lie on one side of the plane of (a, b, c), each clear of it by far more
+    than float32 rounding (1e-5 relative): the pair cannot intersect. A cheap float32 rejection."""
+    n = wp.cross(b - a, c - a)
+    scale = 1.0e-5 * wp.length(n)
+    dp = wp.dot(n, p - a)
+    dq = wp.dot(n, q - a)
+    dr = wp.dot(n, r - a)
+    tp = scale * wp.length(p - a)
+    tq = scale * wp.length(q - a)
+    tr = scale * wp.length(r - a)
+    if dp > tp and dq > tq and dr > tr:
+        return True
+    return dp < -tp and dq < -tq and dr < -tr
+
+
+@wp.func
+def triangles_intersect(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
+    """Whether triangles f and g intersect: a float32 plane rejection, then Moller's test in float64."""
+    a = x[f[0]]
+    b = x[f[1]]
+    c = x[f[2]]
+    p = x[g[0]]
+    q = x[g[1]]
+    r = x[g[2]]
+    if strictly_one_side(a, b, c, p, q, r) or strictly_one_side(p, q, r, a, b, c):
+        return False
+    return (
+        wp.intersect_tri_tri(
+            to_double(a), to_double(b), to_double(c), to_double(p), to_double(q), to_double(r)
+        )
+        != 0
+    )
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def find_intersections(
+    # Model:
+    bvh: wp.uint64,
+    faces: wp.array(dtype=wp.vec3i),
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    lowers: wp.array(dtype=wp.vec3),
+    uppers: wp.array(dtype=wp.vec3),
+    # Out:
+    marked: wp.array(dtype=wp.int32),
+    pair_count: wp.array(dtype=wp.int32),
+    pairs: wp.array(dtype=wp.vec2i),
+):
+    """Count the intersecting pairs into ``pair_count[0]``, mark their vertices; the first
+    ``len(pairs)`` pairs found are written to ``pairs`` (in no fixed order)."""
+    t = wp.tid()
+    f = faces[t]
+    query = wp.bvh_query_aabb(bvh, lowers[t], uppers[t])
+    u = int(0)
+    while wp.bvh_query_next(query, u):
+        if u <= t:
+            continue
+        g = faces[u]
+        if share_vertex(f, g):
+            continue
+        if triangles_intersect(x, f, g):
+            slot = wp.atomic_add(pair_count, 0, 1)
+            if slot < pairs.shape[0]:
+                pairs[slot] = wp.vec2i(t, u)
+            for r in range(3):
+                marked[f[r]] = 1
+                marked[g[r]] = 1
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def revert_marked(
+    # State in:
+    x_prev: wp.array(dtype=wp.vec3),
+    # State in and out:
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    marked: wp.array(dtype=wp.int32),
+    # Out:
+    constrained: wp.array(dtype=wp.int32),
+):
+    """Put every marked vertex back to its previous position, at rest; clear the marks."""
+    i = wp.tid()
+    if marked[i] == 0:
+        return
+    marked[i] = 0
+    constrained[i] = 1
+    x[i] = x_prev[i]
+    v[i] = wp.vec3(0.0)
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def pass_control(
+    max_passes: int,
+    # In and out:
+    pair_count: wp.array(dtype=wp.int32),
+    passes: wp.array(dtype=wp.int32),
+    again: wp.array(dtype=wp.int32),
+):
+    """After a search: go on (``again[0] = 1``) while pairs remain and passes are left; count the pass.
+
+    ``pair_count`` is kept for :func:`revert_all_moved` when the budget is spent, else cleared
+    for the next search.
+    """
+    passes[0] = passes[0] + 1
+    if pair_count[0] > 0 and passes[0] < max_passes:
+        again[0] = 1
+        pair_count[0] = 0
+    else:
+        again[0] = 0
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def revert_all_moved(
+    # In:
+    pair_count: wp.array(dtype=wp.int32),
+    x_prev: wp.array(dtype=wp.vec3),
+    # State in and out:
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    marked: wp.array(dtype=wp.int32),
+    # Out:
+    constrained: wp.array(dtype=wp.int32),
+):
+    """The fallback: if pairs remain after the last pass, every vertex that moved goes back, at rest."""
+    i = wp.tid()
+    marked[i] = 0
+    if pair_count[0] == 0:
+        return
+    p = x[i]
+    q = x_prev[i]
+    if p[0] != q[0] or p[1] != q[1] or p[2] != q[2]:
+        x[i] = q
+        v[i] = wp.vec3(0.0)
+        constrained[i] = 1
+
+
+# --------------------------------------------------------------------------- thickness repulsion
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def vertex_normals(
+    # Model:
+    faces: wp.array(dtype=wp.vec3i),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    # Out:
+    normals: wp.array(dtype=wp.vec3),
+):
+    """Area-weighted unit vertex normals (fixed summation order)."""
+    i = wp.tid()
+    n = wp.vec3(0.0)
+    for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
+        f = faces[vertex_triangles[k] // 3]
+        n += wp.cross(x[f[1]] - x[f[0]], x[f[2]] - x[f[0]])
+    normals[i] = wp.normalize(n)
+
+
+@wp.func
+def closest_point_on_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """The point of the closed triangle (a, b, c) nearest to p (by its Voronoi regions)."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return a
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return b
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        return a + ab * (d1 / (d1 - d3))
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return c
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        return a + ac * (d2 / (d2 - d6))
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)))
+    denominator = 1.0 / (va + vb + vc)
+    return a + ab * (vb * denominator) + ac * (vc * denominator)
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def repel(
+    # Model:
+    bvh: wp.uint64,
+    faces: wp.array(dtype=wp.vec3i),
+    thickness: float,
+    # State in:
+    x_in: wp.array(dtype=wp.vec3),
+    normals: wp.array(dtype=wp.vec3),
+    # State out:
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    constrained: wp.array(dtype=wp.int32),
+):
+    """Push each vertex off facing surface parts nearer than ``thickness``.
+
+    For vertex i, every triangle u not containing i whose box overlaps i's box of half-width
+    ``thickness`` and that faces i (the vertex normal and the triangle normal opposed), at a
+    distance d < thickness from i, asks for a move of (thickness - d) / 2 away from u's
+    closest point (the other side asks for the other half); the largest request is applied,
+    and the velocity component toward u is removed. Reads ``x_in`` (a copy of the
+    positions), writes ``x``.
+    """
+    i = wp.tid()
+    p = x_in[i]
+    ni = normals[i]
+    h = wp.vec3(thickness)
+    query = wp.bvh_query_aabb(bvh, p - h, p + h)
+    u = int(0)
+    best = float(0.0)
+    direction = wp.vec3(0.0)
+    while wp.bvh_query_next(query, u):
+        g = faces[u]
+        if g[0] == i or g[1] == i or g[2] == i:
+            continue
+        a = x_in[g[0]]
+        b = x_in[g[1]]
+        c = x_in[g[2]]
+        if wp.dot(wp.cross(b - a, c - a), ni) >= 0.0:
+            continue
+        offset = p - closest_point_on_triangle(p, a, b, c)
+        distance = wp.length(offset)
+        if distance >= thickness or distance == 0.0:
+            continue
+        push = 0.5 * (thickness - distance)
+        if push > best:
+            best = push
+            direction = offset / distance
+    if best == 0.0:
+        return
+    x[i] = p + direction * best
+    vi = v[i]
+    vn = wp.dot(vi, direction)
+    if vn < 0.0:
+        v[i] = vi - direction * vn
+    constrained[i] = 1

@@ -1,0 +1,135 @@
+"""Self-intersection ([self_intersection]): no two triangles that share no vertex intersect after
+any step, checked on every frame by the independent float64 checker of tests/constraint_checks.py."""
+
+import numpy as np
+import pytest
+import trimesh
+
+import cortexwarp as cw
+from constraint_checks import intersecting_pairs
+
+SPEED = 2.0  # mm / time, each part toward the other
+
+
+def two_spheres(gap: float = 0.6, radius: float = 5.0, subdivisions: int = 2) -> cw.TriangleMesh:
+    """Two icospheres side by side along x, ``gap`` apart, as one mesh of two components."""
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    shift = radius + gap / 2
+    vertices = np.vstack([s.vertices - [shift, 0, 0], s.vertices + [shift, 0, 0]])
+    faces = np.vstack([s.faces, s.faces + len(s.vertices)])
+    return cw.TriangleMesh(vertices, faces, name="two-spheres")
+
+
+def peanut(subdivisions: int = 3) -> cw.TriangleMesh:
+    """One closed surface with two lobes joined by a narrow waist at x = 0 (a connected mesh)."""
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    x, y, z = s.vertices.T
+    waist = 1.0 - 0.75 * np.exp(-((x / 0.35) ** 2))
+    vertices = np.stack([6.0 * x, 4.0 * y * waist, 4.0 * z * waist], axis=1)
+    return cw.TriangleMesh(vertices, s.faces, name="peanut")
+
+
+def approach(sim: cw.Simulation) -> None:
+    """Drive the parts x < 0 and x > 0 toward each other at SPEED."""
+    x = sim.mesh.vertices
+    velocity = np.zeros_like(x)
+    velocity[:, 0] = np.where(x[:, 0] < 0.0, SPEED, -SPEED)
+    sim.state.v.assign(velocity.astype(np.float32))
+
+
+def simulate(mesh, device, *, frames=6, steps=20, section=None, solver=None, model=None, start=approach):
+    """Run and return (sim, per-frame list of float64-checked intersecting pairs, per-frame measures)."""
+    scene = cw.Scene(
+        mesh=mesh,
+        model={"growth_rate": 0.0, **(model or {})},
+        solver={"steps_per_frame": steps, **(solver or {})},
+        self_intersection=section,
+    )
+    sim = cw.Simulation(scene, device=device)
+    start(sim)
+    pairs, measures = [], []
+    for _ in range(frames):
+        sim.step(steps)  # unchecked: the kick would trip the energy check, which is not under test
+        pairs.append(intersecting_pairs(sim.positions(), sim.faces))
+        measures.append(sim.measures())
+    return sim, pairs, measures
+
+
+def assert_never_intersects(pairs, measures):
+    assert all(len(p) == 0 for p in pairs), [len(p) for p in pairs]
+    assert all(m["self_intersections"] == 0 for m in measures)
+    assert max(m["constrained_vertices"] for m in measures) > 0  # the rule had work to do
+
+
+@pytest.mark.parametrize("make", [two_spheres, peanut], ids=["two-spheres", "peanut-lobes"])
+def test_parts_driven_into_each_other_never_intersect(device, make):
+    # Without the constraint the same run does intersect: the scene is a real test of the rule.
+    _, free_pairs, _ = simulate(make(), device, section=None)
+    assert max(len(p) for p in free_pairs) > 0
+    sim, pairs, measures = simulate(make(), device, section={})
+    assert_never_intersects(pairs, measures)
+    assert "self_intersection" in sim.terms
+
+
+def test_implicit_integrator_keeps_the_rule(device):
+    _, pairs, measures = simulate(two_spheres(), device, section={}, solver={"integrator": "newmark-implicit"})
+    assert_never_intersects(pairs, measures)
+
+
+def test_one_pass_then_the_fallback_still_keeps_the_rule(device):
+    # With a single search per step, any pair found is resolved by the fallback (every moved
+    # vertex back to its previous position), which is valid by construction.
+    sim, pairs, measures = simulate(two_spheres(), device, section={"max_passes": 1})
+    assert_never_intersects(pairs, measures)
+
+
+def test_thickness_keeps_facing_parts_apart(device):
+    thickness = 0.4
+
+    def gap(sim):
+        x = sim.positions()
+        left = x[: len(x) // 2, 0].max()
+        right = x[len(x) // 2:, 0].min()
+        return right - left
+
+    plain, _, _ = simulate(two_spheres(gap=1.0), device, section={})
+    padded, pairs, measures = simulate(two_spheres(gap=1.0), device, section={"thickness": thickness})
+    assert_never_intersects(pairs, measures)
+    # Closest approach of the two spheres' poles: in contact without, held near the thickness with.
+    assert gap(plain) < 0.25 * thickness
+    assert gap(padded) > 0.5 * thickness
+
+
+def test_graph_replay_matches_plain_launches_bit_for_bit(device):
+    runs = []
+    for graph in (True, False):
+        scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, solver={"steps_per_frame": 10}, self_intersection={})
+        sim = cw.Simulation(scene, device=device, graph=graph)
+        approach(sim)
+        sim.step(40)
+        runs.append(sim.positions())
+    assert np.array_equal(runs[0], runs[1])
+
+
+def test_initial_self_intersection_is_an_input_error(device):
+    s = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
+    vertices = s.vertices.copy()
+    vertices[0] = -1.2 * vertices[0]  # pushed through the far side
+    mesh = cw.TriangleMesh(vertices, s.faces, name="dented.ply")
+    expected = intersecting_pairs(vertices, s.faces)
+    assert len(expected) > 0
+    with pytest.raises(cw.MeshError) as caught:
+        cw.Simulation(cw.Scene(mesh=mesh, self_intersection={}), device=device)
+    text = str(caught.value)
+    assert "dented.ply" in text and "intersects itself" in text and "\n" not in text
+    assert f"{len(expected)} pairs" in text
+    t, u = expected[0]
+    assert f"({t}, {u})" in text
+
+
+def test_disabled_or_absent_builds_nothing(device):
+    for section in (None, {"enabled": False}):
+        sim = cw.Simulation(cw.Scene(mesh=two_spheres(), self_intersection=section), device=device)
+        assert sim.constraints is None
+        assert "self_intersection" not in sim.terms
+        assert "self_intersections" not in sim.measures()
