@@ -21,7 +21,7 @@ from .errors import CortexwarpError, MeshError
 from .kernels import collision as C
 from .kernels import skull as S
 
-__all__ = ["Constraints", "SelfIntersection", "Skull", "build_constraints"]
+__all__ = ["Constraints", "SelfIntersection", "Skull", "build_constraints", "fit_note"]
 
 SHRINK_FACTOR = 0.99
 """``skull.fit = "shrink"`` scales the mesh about its centroid by this factor until it fits."""
@@ -331,6 +331,11 @@ def _shrink_to_fit(skull: Skull, vertices: np.ndarray, origin: np.ndarray, devic
     return vertices, 0.0
 
 
+def fit_note(factor: float) -> str:
+    """The note recorded (and printed by the command) when ``skull.fit = "shrink"`` scaled the mesh."""
+    return f"scaled by {factor:.4g} about its centroid to fit the skull (skull.fit = \"shrink\")"
+
+
 def _where(scene) -> str:
     return scene.path.name if scene.path is not None else "<scene>"
 
@@ -338,7 +343,8 @@ def _where(scene) -> str:
 def build_constraints(scene, mesh, *, origin: np.ndarray, device: str):
     """The scene's constraints for ``mesh``, and the mesh to simulate (shrunk with ``skull.fit = "shrink"``).
 
-    Returns ``(constraints or None, mesh)``. An initial mesh that breaks a rule raises
+    Returns ``(constraints or None, mesh, fit factor or None)``; the factor is the scale
+    ``skull.fit = "shrink"`` applied about the centroid (None: the mesh is unchanged). An initial mesh that breaks a rule raises
     :class:`~cortexwarp.errors.CortexwarpError` (skull) or :class:`~cortexwarp.errors.MeshError`
     (self-intersection) naming how many vertices or pairs, and the first ones.
     """
@@ -347,9 +353,10 @@ def build_constraints(scene, mesh, *, origin: np.ndarray, device: str):
     if si_params is not None and not si_params.enabled:
         si_params = None
     if skull_params is None and si_params is None:
-        return None, mesh
+        return None, mesh, None
     where = _where(scene)
     skull = None
+    fit_factor = None
     if skull_params is not None:
         skull = Skull(skull_params, origin=origin, device=device)
         x = wp.array((mesh.vertices - origin).astype(np.float32), dtype=wp.vec3, device=device)
@@ -364,8 +371,9 @@ def build_constraints(scene, mesh, *, origin: np.ndarray, device: str):
             from .mesh import TriangleMesh
 
             shrunk = TriangleMesh(vertices, mesh.faces, name=mesh.name)
-            shrunk.notes = [*mesh.notes, f"scaled by {factor:.4g} about its centroid to fit the skull (skull.fit = \"shrink\")"]
+            shrunk.notes = [*mesh.notes, fit_note(factor)]
             mesh = shrunk
+            fit_factor = factor
         elif len(bad):
             first = ", ".join(f"vertex {i} at ({', '.join(f'{c:.4g}' for c in mesh.vertices[i])})" for i in bad[:3])
             raise CortexwarpError(
@@ -383,4 +391,5 @@ def build_constraints(scene, mesh, *, origin: np.ndarray, device: str):
                 f"{mesh.name}: the initial mesh intersects itself: {count} pairs of triangles that share no vertex "
                 f"intersect (first: {listed}); valid: a surface without self-intersections"
             )
-    return Constraints(skull=skull, self_intersection=self_intersection, num_vertices=mesh.num_vertices, device=device), mesh
+    constraints = Constraints(skull=skull, self_intersection=self_intersection, num_vertices=mesh.num_vertices, device=device)
+    return constraints, mesh, fit_factor

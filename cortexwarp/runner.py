@@ -121,6 +121,7 @@ def run(
             it stays in the run folder (``run.json`` status ``"failed: <message>"``).
         KeyboardInterrupt: passed on after the files are closed (status ``"interrupted"``).
     """
+    from .constraints import fit_note
     from .output import RunWriter
     from .simulation import Simulation
     from .stability import stable_dt_warning
@@ -131,6 +132,8 @@ def run(
     warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
     if warning and not quiet:
         print(f"cortexwarp: warning: {warning}", file=sys.stderr)
+    if sim.fit_factor is not None and not quiet:
+        print(f"cortexwarp: note: {sim.mesh.name}: {fit_note(sim.fit_factor)}", file=sys.stderr)
     frames = int(scene.solver.frames)
     bar = None
     if progress is None and not quiet:

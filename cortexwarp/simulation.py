@@ -76,11 +76,12 @@ class Simulation:
         self.dt = float(solver.dt)
         self.steps_per_frame = int(solver.steps_per_frame)
         started = time.perf_counter()
-        self.constraints, self.mesh = build_constraints(
+        self.constraints, self.mesh, self.fit_factor = build_constraints(
             scene, self.mesh, origin=self.mesh.vertices.mean(axis=0), device=self.device
         )
         """The scene's :class:`~cortexwarp.constraints.Constraints` (None without [skull] and
         [self_intersection]); ``mesh`` is the initial mesh, shrunk if ``skull.fit = "shrink"`` had to."""
+        # fit_factor: the scale ``skull.fit = "shrink"`` applied about the centroid, or None.
         self.model = Model(
             self.mesh.vertices,
             self.mesh.topology,

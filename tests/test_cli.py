@@ -225,6 +225,8 @@ def bad_mesh(tmp_path):
         ("bad mesh file", ["broken.ply"]),
         ("bad device", ["cuda:7", "cpu"]),
         ("malformed override", ["KEY=VALUE"]),
+        ("mesh outside the skull", ["tiny.toml", "skull", "vertices", 'skull.fit = "shrink"']),
+        ("missing mask", ["skull.mask", "nomask.npz"]),
     ],
 )
 def test_bad_input_exits_2_with_one_line(tiny, tmp_path, device, case, expect):
@@ -236,6 +238,8 @@ def test_bad_input_exits_2_with_one_line(tiny, tmp_path, device, case, expect):
         "bad mesh file": [tiny, "-o", f"mesh.source={bad_mesh(tmp_path)}"],
         "bad device": [tiny, "--device", "cuda:7"],
         "malformed override": [tiny, "-o", "solver.dt"],
+        "mesh outside the skull": [tiny, "-o", "skull.ellipsoid.center=[0, 0, 0]", "-o", "skull.ellipsoid.radii=[20, 20, 20]"],
+        "missing mask": [tiny, "-o", f"skull.mask={tmp_path / 'nomask.npz'}"],
     }[case]
     if case != "bad device":
         args += ["--device", device]

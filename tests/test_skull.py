@@ -1,6 +1,8 @@
 """The skull and tissue constraint ([skull]): after every step no vertex is in the forbidden region,
 checked on every frame by the independent float64 checkers of tests/constraint_checks.py."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -114,6 +116,7 @@ def test_initial_mesh_outside_the_skull_is_an_input_error_or_is_shrunk(device):
     assert not ellipsoid_outside(x, c, 0.9 * r).any()
     factor = np.linalg.norm(x - c) / np.linalg.norm(mesh.vertices - c)
     assert 0.8 < factor < 0.9
+    assert sim.fit_factor == pytest.approx(factor, rel=1e-6)
     assert any(f"scaled by {factor:.4g}" in note for note in sim.mesh.notes)
 
 
@@ -215,3 +218,24 @@ def test_a_scene_runs_only_the_constraint_code_it_needs(device):
     names = {k.key for k in sim.solver.kernels}
     assert "project_ellipsoids" in names and "project_mask" not in names and "find_intersections" not in names
     assert sim.constraints.self_intersection is None
+
+
+def test_a_run_records_the_constraint_measures_per_frame(device, tmp_path):
+    import csv
+
+    import h5py
+
+    scene = cw.load_scene(
+        Path(__file__).parent.parent / "scenes" / "phantom-skull.toml",
+        overrides={"mesh.phantom.subdivisions": 2, "solver.frames": 2, "solver.steps_per_frame": 10},
+    )
+    result = cw.run(scene, out=tmp_path / "run", device=device)
+    with h5py.File(result.out / "frames.h5", "r") as f:
+        for name in ("skull_violations", "self_intersections", "constrained_vertices"):
+            values = f[f"measures/{name}"][()]
+            assert values.shape == (3,)
+            if name != "constrained_vertices":
+                assert not values.any()
+    with open(result.out / "measures.csv", newline="") as f:
+        header = next(csv.reader(f))
+    assert {"skull_violations", "self_intersections", "constrained_vertices"} <= set(header)
