@@ -13,7 +13,11 @@ Variants (``--variants``, default ``none``): ``none`` is the unconstrained
 step; ``ellipsoid`` adds the phantom's ellipsoid skull with an inner forbidden
 ellipsoid, as in ``scenes/phantom-skull.toml``; ``mask`` the same region as a
 voxel mask of 1 mm voxels (the route MRI segmentations take); ``+self`` adds
-self-intersection, ``+thick`` self-intersection with a thickness of 0.2 mm.
+self-intersection, ``+thick`` self-intersection with a thickness of 0.2 mm,
+``+self-every`` self-intersection searching every step: the cost once the
+folds are in contact, where no search can be skipped (``+self`` skips the
+searches of steps that cannot create a pair, as a run does; its
+``searches_per_step`` says how many ran).
 For self-intersection the split is measured too: the broad phase (triangle
 boxes and the BVH refit), the narrow phase (the BVH queries and the triangle
 tests of one search), each timed alone as a captured graph of repeats, and the
@@ -60,7 +64,7 @@ def compulsory_bytes(sim: cw.Simulation) -> int:
     return total
 
 
-VARIANTS = ("none", "ellipsoid", "mask", "ellipsoid+self", "mask+self", "ellipsoid+thick")
+VARIANTS = ("none", "ellipsoid", "mask", "ellipsoid+self", "ellipsoid+self-every", "mask+self", "ellipsoid+thick")
 
 
 def skull_sections(variant: str, mesh: cw.TriangleMesh, folder: Path) -> dict:
@@ -84,7 +88,7 @@ def skull_sections(variant: str, mesh: cw.TriangleMesh, folder: Path) -> dict:
         path = folder / f"mask-{len(mesh.faces)}.npz"
         np.savez(path, mask=forbidden, affine=affine)
         sections["skull"] = {"mask": str(path)}
-    if variant.endswith("+self"):
+    if variant.endswith(("+self", "+self-every")):
         sections["self_intersection"] = {}
     elif variant.endswith("+thick"):
         sections["self_intersection"] = {"thickness": 0.2}
@@ -133,6 +137,9 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
     mesh = cw.make_phantom(subdivisions=subdivisions)
     scene = cw.Scene(mesh=mesh, solver={"steps_per_frame": steps_per_frame}, **skull_sections(variant, mesh, folder))
     sim = cw.Simulation(scene, device=device)
+    si = sim.constraints.self_intersection if sim.constraints else None
+    if variant.endswith("-every"):
+        si.skip_safe_searches = False
     setup = time.perf_counter() - t0
     compile_before = sim.compile_time
     sim.step(steps_per_frame)  # captures the frame graph
@@ -143,12 +150,14 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         sim.step(steps_per_frame)
         wp.synchronize_device(device)
         times.append(time.perf_counter() - t)
+    searches = int(si.searches.numpy()[0]) / (steps_per_frame * (frames + 1)) if si else None
     per_step = float(np.median(times)) / steps_per_frame
     nbytes = compulsory_bytes(sim)
-    split = self_intersection_split(sim) if sim.constraints and sim.constraints.self_intersection else {}
+    split = self_intersection_split(sim) if si else {}
     return {
         "benchmark": "step",
         "variant": variant,
+        "searches_per_step": searches,
         **split,
         "device": device,
         "device_name": sim.device_name,

@@ -178,7 +178,12 @@ class SelfIntersection:
 
     REPORTED_PAIRS = 16
     """Intersecting pairs recorded for messages (all are counted)."""
-    kernels = (C.triangle_bounds, C.find_intersections, C.revert_marked, C.pass_control, C.revert_all_moved)
+    CLEARANCE_SAFETY = 0.01
+    """Fraction of a measured clearance left unspent, a margin for float32 rounding of distances."""
+    kernels = (
+        C.triangle_bounds, C.find_intersections, C.revert_marked, C.pass_control, C.revert_all_moved,
+        C.step_motion, C.spend_clearance, C.find_clearance, C.settle_clearance, C.count_search,
+    )
 
     def __init__(self, params, *, mesh, x: wp.array):
         self.params = params
@@ -208,6 +213,17 @@ class SelfIntersection:
         """(1,) int32 searches run by the last step (1 when nothing intersected)."""
         self.again = wp.zeros(1, dtype=wp.int32, device=d)
         self.found = wp.zeros(self.REPORTED_PAIRS, dtype=wp.vec2i, device=d)
+        edges = mesh.topology.edges
+        self.reach = 0.5 * float(np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).mean())
+        """Distance up to which the clearance is measured [mm]: half the mean initial edge length."""
+        self.skip_safe_searches = True
+        """Skip the search in steps that cannot create a pair (see :meth:`apply`); set before the first step."""
+        self.clearance = wp.zeros(1, dtype=wp.float32, device=d)
+        """(1,) float32 distance budget [mm] left before a search is needed (0: search next step)."""
+        self._motion = wp.zeros(1, dtype=wp.float32, device=d)
+        self._search_flag = wp.zeros(1, dtype=wp.int32, device=d)
+        self.searches = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 searches run (a statistic; steps that skipped theirs do not count)."""
 
     def _search(self, x: wp.array) -> None:
         d = self.device
@@ -238,11 +254,40 @@ class SelfIntersection:
         )
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
-        """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation."""
+        """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation.
+
+        A step whose motion cannot have created a pair skips the search: after each search that
+        ends valid, the least distance between two triangles that share no vertex (up to
+        :attr:`reach`) is measured, and each step spends twice its largest vertex motion from it;
+        the search runs when nothing is left (and in the first step of every ``Simulation.step``
+        call).
+        """
+        d = self.device
+        if not self.skip_safe_searches:
+            self._correct(x_prev, x, v, constrained)
+            return
+        wp.launch(C.step_motion, dim=len(x), inputs=[x_prev, x], outputs=[self._motion], device=d)
+        wp.launch(C.spend_clearance, dim=1, inputs=[], outputs=[self._motion, self.clearance, self._search_flag], device=d)
+
+        def search_and_measure():
+            self._correct(x_prev, x, v, constrained)
+            self.clearance.fill_(self.reach)
+            wp.launch(
+                C.find_clearance, dim=len(self.faces),
+                inputs=[self.bvh.id, self.faces, self.reach, x, self.lowers, self.uppers, self.pair_count],
+                outputs=[self.clearance], device=d,
+            )
+            wp.launch(C.settle_clearance, dim=1, inputs=[self.CLEARANCE_SAFETY], outputs=[self.clearance], device=d)
+
+        wp.capture_if(self._search_flag, search_and_measure)
+
+    def _correct(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
+        """The search-and-put-back loop and its fallback."""
         d = self.device
         V = len(x)
         self.pair_count.zero_()
         self.passes.zero_()
+        wp.launch(C.count_search, dim=1, inputs=[], outputs=[self.searches], device=d)
 
         def search():
             self._search(x)
@@ -295,7 +340,10 @@ class Constraints:
         return tuple(n for n, c in (("skull", self.skull), ("self_intersection", self.self_intersection)) if c)
 
     def reset(self) -> None:
+        """Clear the ``constrained`` flags, and make the next step search for intersections."""
         self.constrained.zero_()
+        if self.self_intersection is not None:
+            self.self_intersection.clearance.zero_()
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array) -> None:
         """Enforce every constraint on the step's new positions ``x`` and velocities ``v``;

@@ -309,3 +309,114 @@ def repel(
     if vn < 0.0:
         v[i] = vi - direction * vn
     constrained[i] = 1
+
+
+# --------------------------------------------------------------------------- skipping searches that cannot find a pair
+
+
+@wp.func
+def triangle_distance(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """Distance between two disjoint closed triangles [mm]: the least of the six vertex-triangle
+    and nine edge-edge distances (0 is never reported for intersecting ones, which are not asked)."""
+    d = wp.length(p - closest_point_on_triangle(p, a, b, c))
+    d = wp.min(d, wp.length(q - closest_point_on_triangle(q, a, b, c)))
+    d = wp.min(d, wp.length(r - closest_point_on_triangle(r, a, b, c)))
+    d = wp.min(d, wp.length(a - closest_point_on_triangle(a, p, q, r)))
+    d = wp.min(d, wp.length(b - closest_point_on_triangle(b, p, q, r)))
+    d = wp.min(d, wp.length(c - closest_point_on_triangle(c, p, q, r)))
+    for s in range(3):
+        e0 = a
+        e1 = b
+        if s == 1:
+            e0 = b
+            e1 = c
+        elif s == 2:
+            e0 = c
+            e1 = a
+        d = wp.min(d, wp.closest_point_edge_edge(e0, e1, p, q, 0.0)[2])
+        d = wp.min(d, wp.closest_point_edge_edge(e0, e1, q, r, 0.0)[2])
+        d = wp.min(d, wp.closest_point_edge_edge(e0, e1, r, p, 0.0)[2])
+    return d
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def find_clearance(
+    # Model:
+    bvh: wp.uint64,
+    faces: wp.array(dtype=wp.vec3i),
+    reach: float,
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    lowers: wp.array(dtype=wp.vec3),
+    uppers: wp.array(dtype=wp.vec3),
+    pair_count: wp.array(dtype=wp.int32),
+    # Out:
+    clearance: wp.array(dtype=wp.float32),
+):
+    """``clearance[0]`` = min(reach, least distance between two triangles that share no vertex), at
+    positions the last search found valid (its boxes are current); 0 if that search still found pairs."""
+    t = wp.tid()
+    if pair_count[0] != 0:
+        clearance[0] = 0.0
+        return
+    f = faces[t]
+    h = wp.vec3(reach)
+    query = wp.bvh_query_aabb(bvh, lowers[t] - h, uppers[t] + h)
+    u = int(0)
+    a = x[f[0]]
+    b = x[f[1]]
+    c = x[f[2]]
+    while wp.bvh_query_next(query, u):
+        if u <= t:
+            continue
+        g = faces[u]
+        if share_vertex(f, g):
+            continue
+        wp.atomic_min(clearance, 0, triangle_distance(a, b, c, x[g[0]], x[g[1]], x[g[2]]))
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def step_motion(
+    # State in:
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    # Out:
+    motion: wp.array(dtype=wp.float32),
+):
+    """``motion[0]`` = the largest distance a vertex moved in this step [mm] (a max: order-independent)."""
+    i = wp.tid()
+    wp.atomic_max(motion, 0, wp.length(x[i] - x_prev[i]))
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def spend_clearance(
+    # In and out:
+    motion: wp.array(dtype=wp.float32),
+    clearance: wp.array(dtype=wp.float32),
+    search: wp.array(dtype=wp.int32),
+):
+    """Take twice this step's largest motion off the clearance; search if none is left (reset ``motion``).
+
+    Two triangles that share no vertex were at least ``clearance`` apart at the last valid
+    search; as no point of a triangle moves further than its farthest vertex, their distance has
+    shrunk by at most twice the largest motion since.
+    """
+    remaining = clearance[0] - 2.0 * motion[0]
+    motion[0] = 0.0
+    if remaining > 0.0:
+        clearance[0] = remaining
+        search[0] = 0
+    else:
+        search[0] = 1
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def settle_clearance(safety: float, clearance: wp.array(dtype=wp.float32)):
+    """Keep ``1 - safety`` of the measured clearance (a margin for float32 rounding of distances)."""
+    clearance[0] = clearance[0] * (1.0 - safety)
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def count_search(searches: wp.array(dtype=wp.int32)):
+    """One more search run (a statistic)."""
+    searches[0] = searches[0] + 1

@@ -343,34 +343,35 @@ def project_ellipsoids(
     """
     i = wp.tid()
     p = x[i]
-    moved = int(0)
-    vi = v[i]
+    shrunk = outer_radii - wp.vec3(margin)
+    grown = inner_radii + wp.vec3(margin)
+    outer_level = float(0.0)
+    inner_level = float(2.0)
     if outer_radii[0] > 0.0:
-        shrunk = outer_radii - wp.vec3(margin)
-        level = ellipsoid_level(outer_center, shrunk, p)
-        if level > 1.0 - 1.0e-6:
-            p = outer_center + (p - outer_center) * ((1.0 - 1.0e-5) / wp.sqrt(level))
-            n = ellipsoid_normal(outer_center, shrunk, p)
-            vn = wp.dot(vi, n)
-            if vn > 0.0:
-                vi = vi - n * vn
-            moved = 1
+        outer_level = ellipsoid_level(outer_center, shrunk, p)
     if inner_radii[0] > 0.0:
-        grown = inner_radii + wp.vec3(margin)
-        level = ellipsoid_level(inner_center, grown, p)
-        if level < 1.0 + 1.0e-6:
-            offset = p - inner_center
-            if level > 0.0:
-                p = inner_center + offset * ((1.0 + 1.0e-5) / wp.sqrt(level))
-            else:
-                p = inner_center + wp.vec3(grown[0] * (1.0 + 1.0e-5), 0.0, 0.0)
-            n = ellipsoid_normal(inner_center, grown, p)
-            vn = wp.dot(vi, n)
-            if vn < 0.0:
-                vi = vi - n * vn
-            moved = 1
-    if moved == 0:
-        return
+        inner_level = ellipsoid_level(inner_center, grown, p)
+    if outer_level <= 1.0 - 1.0e-6 and inner_level >= 1.0 + 1.0e-6:
+        return  # the common case reads nothing but x
+    vi = v[i]
+    if outer_level > 1.0 - 1.0e-6:
+        p = outer_center + (p - outer_center) * ((1.0 - 1.0e-5) / wp.sqrt(outer_level))
+        n = ellipsoid_normal(outer_center, shrunk, p)
+        vn = wp.dot(vi, n)
+        if vn > 0.0:
+            vi = vi - n * vn
+        if inner_radii[0] > 0.0:
+            inner_level = ellipsoid_level(inner_center, grown, p)
+    if inner_level < 1.0 + 1.0e-6:
+        offset = p - inner_center
+        if inner_level > 0.0:
+            p = inner_center + offset * ((1.0 + 1.0e-5) / wp.sqrt(inner_level))
+        else:
+            p = inner_center + wp.vec3(grown[0] * (1.0 + 1.0e-5), 0.0, 0.0)
+        n = ellipsoid_normal(inner_center, grown, p)
+        vn = wp.dot(vi, n)
+        if vn < 0.0:
+            vi = vi - n * vn
     constrained[i] = 1
     if ellipsoid_forbidden(outer_center, outer_radii, inner_center, inner_radii, p):
         x[i] = x_prev[i]

@@ -133,3 +133,21 @@ def test_disabled_or_absent_builds_nothing(device):
         assert sim.constraints is None
         assert "self_intersection" not in sim.terms
         assert "self_intersections" not in sim.measures()
+
+
+def test_searches_are_skipped_only_while_no_pair_can_appear(device):
+    # Far apart, a step that moves no vertex more than half the clearance cannot create a pair, and
+    # its search is skipped; in contact every step searches.
+    scene = cw.Scene(mesh=two_spheres(gap=3.0), model={"growth_rate": 0.0}, solver={"steps_per_frame": 20}, self_intersection={})
+    sim = cw.Simulation(scene, device=device)
+    approach(sim)
+    si = sim.constraints.self_intersection
+    searches = []
+    for _ in range(10):
+        before = int(si.searches.numpy()[0])
+        sim.step(20)
+        searches.append(int(si.searches.numpy()[0]) - before)
+        assert len(intersecting_pairs(sim.positions(), sim.faces)) == 0
+    assert searches[0] < 20  # apart: most searches skipped
+    assert searches[-1] == 20  # in contact: every step searches
+    assert sim.measures()["constrained_vertices"] > 0
