@@ -268,5 +268,5 @@ def test_cpu_and_cuda_images_agree():
     for camera in CAMERAS:
         cpu = render(mesh.vertices, mesh.faces, values, camera=camera, width=320, height=240, device="cpu")
         gpu = render(mesh.vertices, mesh.faces, values, camera=camera, width=320, height=240, device="cuda:0")
-        differ = np.abs(cpu.astype(int) - gpu.astype(int)).max(axis=2) > 1
-        assert differ.mean() < 0.002
+        differ = np.abs(cpu.astype(int) - gpu.astype(int)).max(axis=2)
+        assert np.mean(differ > 0) < 0.001 and np.mean(differ > 1) < 0.001
