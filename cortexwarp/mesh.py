@@ -24,7 +24,7 @@ import numpy as np
 from .errors import MeshError
 from .topology import Topology, build_topology
 
-__all__ = ["TriangleMesh"]
+__all__ = ["TriangleMesh", "perturb_patch", "vertex_normals"]
 
 logger = logging.getLogger("cortexwarp")
 
@@ -572,3 +572,36 @@ def _read_freesurfer(path: Path, name: str):
     nibabel = _nibabel(name)
     vertices, faces = nibabel.freesurfer.read_geometry(path)
     return vertices, faces
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float64 area-weighted unit vertex normals (outward for an outward-oriented surface)."""
+    p = vertices[faces]
+    weighted = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    normals = np.zeros_like(vertices, dtype=np.float64)
+    for corner in range(3):
+        np.add.at(normals, faces[:, corner], weighted)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return normals / np.where(length > 0.0, length, 1.0)
+
+
+def perturb_patch(mesh: TriangleMesh, *, center, radius: float, depth: float) -> TriangleMesh:
+    """``mesh`` with a smooth patch pushed inward along the normal (the paper's third experiment).
+
+    Each vertex at distance d < ``radius`` [length] from ``center`` moves by
+    ``depth * (1 + cos(pi d / radius)) / 2`` against its area-weighted normal. Raises
+    ValueError when no vertex lies within ``radius`` of ``center``.
+    """
+    x = mesh.vertices
+    distance = np.linalg.norm(x - np.asarray(center, dtype=np.float64), axis=1)
+    inside = distance < radius
+    if not inside.any():
+        raise ValueError(
+            f"no vertex lies within radius {radius:g} of center {tuple(float(c) for c in center)}; "
+            f"the nearest is {distance.min():.4g} away: give a point on the surface"
+        )
+    weight = np.where(inside, 0.5 * (1.0 + np.cos(np.pi * np.minimum(distance / radius, 1.0))), 0.0)
+    moved = x - (depth * weight)[:, None] * vertex_normals(x, mesh.faces)
+    out = TriangleMesh(moved, mesh.faces, name=f"{mesh.name} perturbed")
+    out.notes = [*mesh.notes, f"a patch of radius {radius:g} at {tuple(float(c) for c in center)} pushed in by {depth:g}"]
+    return out

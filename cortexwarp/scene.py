@@ -414,6 +414,25 @@ class PhantomParams:
 
 
 @dataclass(frozen=True)
+class PerturbParams:
+    """``[mesh.perturb]``: push a smooth patch of the initial surface inward along the normal.
+
+    Each vertex within ``radius`` of ``center`` moves by ``depth * w(d / radius)`` against its
+    area-weighted normal, d its distance to ``center`` and w(r) = (1 + cos(pi r)) / 2 (1 at the
+    centre, 0 with zero slope at the rim). Applied after ``mesh.scale``. All keys are required.
+    """
+
+    center: tuple[float, float, float] = _required(_Vector(3, _Number()))
+    """Centre of the patch [length], a point on or near the surface."""
+
+    radius: float = _required(_Number(lo=0, lo_open=True))
+    """Radius of the patch [length]."""
+
+    depth: float = _required(_Number(lo=0))
+    """How far the centre of the patch is pushed in [length]."""
+
+
+@dataclass(frozen=True)
 class MeshParams:
     """``[mesh]``: the initial surface, stress-free at t = 0."""
 
@@ -426,6 +445,9 @@ class MeshParams:
 
     phantom: PhantomParams = field(default_factory=PhantomParams)
     """Options of the phantom (used only when ``source`` is ``"phantom"``)."""
+
+    perturb: PerturbParams | None = None
+    """A smooth patch pushed inward (``[mesh.perturb]``), for any source; None: none."""
 
 
 @dataclass(frozen=True)
@@ -657,6 +679,7 @@ class SelfIntersectionParams:
 _SECTIONS: dict[str, type] = {
     "mesh": MeshParams,
     "mesh.phantom": PhantomParams,
+    "mesh.perturb": PerturbParams,
     "model": ModelParams,
     "solver": SolverParams,
     "output": OutputParams,
@@ -667,7 +690,7 @@ _SECTIONS: dict[str, type] = {
 }
 
 #: Sections that are None unless given; the others are built, from defaults if need be.
-_OPTIONAL: frozenset[str] = frozenset({"skull", "skull.ellipsoid", "skull.inner_ellipsoid", "self_intersection"})
+_OPTIONAL: frozenset[str] = frozenset({"mesh.perturb", "skull", "skull.ellipsoid", "skull.inner_ellipsoid", "self_intersection"})
 
 
 def _top_sections() -> list[str]:
@@ -1009,6 +1032,14 @@ class Scene:
         else:
             mesh = TriangleMesh.from_file(self.mesh.source, scale=self.mesh.scale)
         label = _Origin(self._label, Path.cwd(), "", True, 0)
+        perturb = self.mesh.perturb if isinstance(self.mesh, MeshParams) else None
+        if perturb is not None:
+            from .mesh import perturb_patch
+
+            try:
+                mesh = perturb_patch(mesh, center=perturb.center, radius=perturb.radius, depth=perturb.depth)
+            except ValueError as e:
+                raise SceneError([label.problem("mesh.perturb", str(e))]) from None
         problems = _triangle_count_problems(self.model, len(mesh.faces), lambda key: label)
         if problems:
             raise SceneError(problems)
