@@ -134,7 +134,7 @@ def self_intersection_split(sim: cw.Simulation) -> dict:
 
 def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, variant: str = "none", folder: Path = Path(".")) -> dict:
     t0 = time.perf_counter()
-    mesh = cw.make_phantom(subdivisions=subdivisions)
+    mesh = cw.make_phantom(subdivisions=subdivisions, shape="ellipsoid")
     scene = cw.Scene(mesh=mesh, solver={"steps_per_frame": steps_per_frame}, **skull_sections(variant, mesh, folder))
     sim = cw.Simulation(scene, device=device)
     si = sim.constraints.self_intersection if sim.constraints else None

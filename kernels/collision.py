@@ -383,9 +383,15 @@ def step_motion(
     # Out:
     motion: wp.array(dtype=wp.float32),
 ):
-    """``motion[0]`` = the largest distance a vertex moved in this step [mm] (a max: order-independent)."""
+    """``motion[0]`` = the largest distance a vertex moved in this step [mm] (a max: order-independent).
+
+    Only a thread whose distance beats the value it reads does the atomic, so the threads do not
+    all queue on one address.
+    """
     i = wp.tid()
-    wp.atomic_max(motion, 0, wp.length(x[i] - x_prev[i]))
+    d = wp.length(x[i] - x_prev[i])
+    if d > motion[0]:
+        wp.atomic_max(motion, 0, d)
 
 
 @wp.kernel(enable_backward=False, module="unique")

@@ -14,7 +14,7 @@ FRAMES, STEPS = 6, 100
 
 
 def phantom(subdivisions: int = 2) -> cw.TriangleMesh:
-    return cw.make_phantom(subdivisions=subdivisions)
+    return cw.make_phantom(subdivisions=subdivisions, shape="ellipsoid")
 
 
 def fast_growth(mesh: cw.TriangleMesh) -> dict:
