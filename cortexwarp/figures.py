@@ -1,0 +1,580 @@
+"""The figures of the reproduction and each run's ``measures.png``, as PNG files.
+
+Every function reads run folders (``frames.h5``, see ``docs/outputs.md``), draws with
+matplotlib's Agg backend (the ``plot`` extra: ``pip install 'cortexwarp[plot]'``) and
+writes one PNG. Surface pictures come from :func:`cortexwarp.render.render`, coloured by
+mean curvature H [1/mm] through its diverging map. What each figure shows:
+``docs/figures.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Mapping, Sequence
+
+import h5py
+import numpy as np
+
+from .errors import CortexwarpError
+from .render import CAMERAS, Camera, colorbar, render
+
+__all__ = ["FramePositions", "Run", "figure3", "figure4", "figure5", "figure6", "load_run", "measures_figure"]
+
+_MEASURE_LABELS = {
+    # name -> (panel title, axis label with unit)
+    "area": ("total area", "area [mm²]"),
+    "mean_abs_gaussian_curvature": ("mean |K|", "mean |K| [1/mm²]"),
+    "mean_abs_mean_curvature": ("mean |H|", "mean |H| [1/mm]"),
+    "gyrification_index": ("gyrification index", "area / convex-hull area"),
+    "skull_violations": ("skull violations", "vertices"),
+    "self_intersections": ("self-intersections", "triangle pairs"),
+    "constrained_vertices": ("constrained vertices", "vertices"),
+    "newton_residual": ("largest Newton residual", "relative residual"),
+    "newton_failed_steps": ("Newton solves above tolerance", "steps"),
+    "newton_iterations": ("most Newton iterations", "iterations per step"),
+    "cg_iterations": ("CG iterations", "iterations per frame"),
+    "dt": ("sub-step size", "dt [model time]"),
+}
+
+PANEL_PIXELS = 420
+"""Longer side [pixels] of each rendered surface picture."""
+
+FRAME_MARGIN = 1.05
+"""Rendered pictures span this many times the largest half-extent of the surfaces they show."""
+
+DPI = 120
+"""Resolution of the PNG files [dots per inch]."""
+
+
+def _matplotlib() -> SimpleNamespace:
+    """The matplotlib pieces the figures use, imported on first use."""
+    try:
+        import matplotlib
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.cm import ScalarMappable
+        from matplotlib.colors import ListedColormap, Normalize
+        from matplotlib.figure import Figure
+        from matplotlib.ticker import MaxNLocator
+    except ImportError:
+        raise CortexwarpError("figures: drawing figures needs matplotlib: pip install 'cortexwarp[plot]'") from None
+    return SimpleNamespace(
+        Figure=Figure,
+        FigureCanvasAgg=FigureCanvasAgg,
+        ListedColormap=ListedColormap,
+        MaxNLocator=MaxNLocator,
+        Normalize=Normalize,
+        ScalarMappable=ScalarMappable,
+        colormaps=matplotlib.colormaps,
+    )
+
+
+class FramePositions:
+    """The (F, V, 3) vertex positions [mm] of a run, read from ``frames.h5`` only when indexed.
+
+    ``positions[f]`` is frame ``f``'s (V, 3) float64 positions (negative ``f`` counts from the
+    last frame); any other NumPy-style index of the first axis (a slice, a list) gives a
+    float64 array of those frames.
+    """
+
+    def __init__(self, path: Path, shape: tuple[int, int, int]):
+        self.path = path
+        self.shape = shape
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index) -> np.ndarray:
+        count = self.shape[0]
+        with h5py.File(self.path, "r", locking=False) as f:
+            dataset = f["frames/positions"]
+            if isinstance(index, (int, np.integer)) and not isinstance(index, bool):
+                if not -count <= index < count:
+                    raise CortexwarpError(f"{self.path.parent}: frame {index} is not in the run; it has frames 0 to {count - 1}")
+                return np.asarray(dataset[int(index) % count], dtype=np.float64)
+            # h5py reads a list of rows in increasing order, each once.
+            rows, order = np.unique(np.arange(count)[index], return_inverse=True)
+            data = dataset[rows.tolist()] if rows.size else np.empty((0, *self.shape[1:]))
+            return np.asarray(data, dtype=np.float64)[order]
+
+
+@dataclass(frozen=True, eq=False)
+class Run:
+    """One run folder's trajectory, read from its ``frames.h5``.
+
+    Attributes:
+        name: the folder's name (e.g. ``"skull-m0.002"``).
+        folder: the run folder.
+        faces: (T, 3) int32 vertex indices of each triangle.
+        frames: (F,) int64 frame numbers 0 .. F - 1; frame 0 is the initial mesh.
+        steps: (F,) int64 steps done at each frame.
+        positions: (F, V, 3) vertex positions [mm], a :class:`FramePositions` that reads a
+            frame from the file when indexed (``run.positions[-1]``: the last frame, float64).
+        mean_curvature: (F, V) float32 per-vertex mean curvature H [1/mm], NaN on boundary vertices.
+        measures: scalar measure name -> (F,) float64 value at each frame (units: ``docs/outputs.md``),
+            the four of :data:`cortexwarp.MEASURE_NAMES` first.
+    """
+
+    name: str
+    folder: Path
+    faces: np.ndarray
+    frames: np.ndarray
+    steps: np.ndarray
+    positions: FramePositions
+    mean_curvature: np.ndarray
+    measures: dict[str, np.ndarray]
+
+    @property
+    def num_vertices(self) -> int:
+        """V, the number of vertices."""
+        return self.mean_curvature.shape[1]
+
+
+def load_run(folder) -> Run:
+    """Read a run folder's ``frames.h5`` (every frame written so far) into a :class:`Run`."""
+    if isinstance(folder, Run):
+        return folder
+    folder = Path(folder)
+    path = folder / "frames.h5"
+    if not path.is_file():
+        raise CortexwarpError(f"{folder}: not a run folder: it has no frames.h5")
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            missing = [k for k in ("mesh/faces", "frames/step", "frames/positions", "frames/mean_curvature") if k not in f]
+            if missing:
+                raise CortexwarpError(f"{path}: lacks the datasets {', '.join('/' + k for k in missing)}")
+            steps = np.asarray(f["frames/step"][()], dtype=np.int64)
+            count = len(steps)
+            if count == 0:
+                raise CortexwarpError(f"{path}: holds no frames yet")
+            faces = np.asarray(f["mesh/faces"][()], dtype=np.int32)
+            mean_curvature = np.asarray(f["frames/mean_curvature"][:count], dtype=np.float32)
+            positions = FramePositions(path, (count, *f["frames/positions"].shape[1:]))
+            group = f.get("measures", {})
+            rank = {name: index for index, name in enumerate(_MEASURE_LABELS)}
+            order = sorted(group, key=lambda name: (rank.get(name, len(rank)), name))
+            measures = {name: np.asarray(group[name][:count], dtype=np.float64) for name in order}
+    except OSError as error:
+        raise CortexwarpError(f"{path}: cannot read the file: {error}") from None
+    return Run(folder.name, folder, faces, np.arange(count, dtype=np.int64), steps, positions, mean_curvature, measures)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _save(fig, path) -> Path:
+    mpl = _matplotlib()
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.set_dpi(DPI)
+        mpl.FigureCanvasAgg(fig).print_png(str(path), metadata={"Software": None})
+    except OSError as error:
+        raise CortexwarpError(f"{path}: cannot write the figure: {error.strerror or error}") from None
+    return path
+
+
+def _camera(camera) -> Camera:
+    if isinstance(camera, Camera):
+        return camera
+    if camera not in CAMERAS:
+        raise CortexwarpError(f"camera: unknown preset {camera!r}; valid: {', '.join(CAMERAS)} or a Camera")
+    return CAMERAS[camera]
+
+
+@dataclass(frozen=True)
+class _Framing:
+    """One view shared by several pictures: same scale, same centre, same image size."""
+
+    camera: Camera
+    center: np.ndarray
+    extent: float
+    width: int
+    height: int
+
+
+def _framing(surfaces: Sequence[np.ndarray], reference: np.ndarray, camera) -> _Framing:
+    """Centre on ``reference``'s bounding box; scale so every surface fits; the image's aspect follows the surfaces."""
+    camera = _camera(camera)
+    _, right, up = camera.basis()
+    center = 0.5 * (reference.min(axis=0) + reference.max(axis=0))
+    half_right = FRAME_MARGIN * max(float(np.abs((x - center) @ right).max()) for x in surfaces)
+    half_up = FRAME_MARGIN * max(float(np.abs((x - center) @ up).max()) for x in surfaces)
+    pixel = 2.0 * max(half_right, half_up, 1e-12) / PANEL_PIXELS
+    width = max(1, math.ceil(2.0 * half_right / pixel))
+    height = max(1, math.ceil(2.0 * half_up / pixel))
+    return _Framing(camera, center, pixel * min(width, height) / 2.0, width, height)
+
+
+def _largest(surfaces: Sequence[np.ndarray]) -> np.ndarray:
+    """The surface with the largest bounding sphere about its bounding-box centre."""
+
+    def radius(x):
+        return float(np.linalg.norm(x - 0.5 * (x.min(axis=0) + x.max(axis=0)), axis=1).max())
+
+    return max(surfaces, key=radius)
+
+
+def _draw(framing: _Framing, positions, faces, values, value_range, cmap="coolwarm", device="cpu") -> np.ndarray:
+    return render(
+        positions,
+        faces,
+        values,
+        camera=framing.camera,
+        width=framing.width,
+        height=framing.height,
+        extent=framing.extent,
+        center=framing.center,
+        value_range=value_range,
+        cmap=cmap,
+        device=device,
+    )
+
+
+def _symmetric_range(values: Sequence[np.ndarray]) -> tuple[float, float]:
+    """+- the 98th percentile of the finite |values| of all arrays together (the renderer's default, shared).
+
+    Each picture counts once: callers pass every distinct surface shown one time."""
+    magnitude = np.abs(np.concatenate([np.ravel(v) for v in values]).astype(np.float64))
+    magnitude = magnitude[np.isfinite(magnitude)]
+    half = float(np.percentile(magnitude, 98.0)) if magnitude.size else 0.0
+    if not half > 0.0:
+        half = float(magnitude.max()) if magnitude.size and magnitude.max() > 0.0 else 1.0
+    return -half, half
+
+
+def _coolwarm():
+    """The renderer's diverging map as a matplotlib colour map (for colour bars)."""
+    return _matplotlib().ListedColormap(colorbar(width=2, height=257)[::-1, 0] / 255.0, name="cortexwarp-coolwarm")
+
+
+def _colour_bar(fig, cax, cmap, value_range, label):
+    mpl = _matplotlib()
+    mappable = mpl.ScalarMappable(norm=mpl.Normalize(*value_range), cmap=cmap)
+    bar = fig.colorbar(mappable, cax=cax)
+    bar.set_label(label)
+    return bar
+
+
+def _image_axes(ax, image, title=None):
+    ax.imshow(image, interpolation="antialiased")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    for spine in ax.spines.values():
+        spine.set_visible(False)
+    if title is not None:
+        ax.set_title(title, fontsize=9)
+
+
+def _same_mesh(what: str, runs: Mapping[str, Run]) -> None:
+    """Raise unless every run is on the first run's mesh (same vertex count and triangles)."""
+    (first_label, first), *rest = runs.items()
+    for label, run in rest:
+        if run.num_vertices != first.num_vertices or not np.array_equal(run.faces, first.faces):
+            raise CortexwarpError(
+                f"{what}: runs {first_label} ({first.folder}: {first.num_vertices} vertices, {len(first.faces)} triangles) "
+                f"and {label} ({run.folder}: {run.num_vertices} vertices, {len(run.faces)} triangles) are not on the "
+                "same mesh; the figure compares runs of one initial mesh"
+            )
+
+
+def _nearest(run: Run, wanted: int) -> int:
+    """The frame of ``run`` nearest to frame number ``wanted`` (the earlier one on a tie)."""
+    return int(run.frames[np.argmin(np.abs(run.frames - wanted))])
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+def _measures_figure(run: Run):
+    Figure = _matplotlib().Figure
+    names = list(run.measures)
+    if not names:
+        raise CortexwarpError(f"{run.folder}: frames.h5 holds no scalar measures")
+    columns = min(len(names), 3)
+    rows = math.ceil(len(names) / columns)
+    fig = Figure(figsize=(3.6 * columns, 2.7 * rows + 0.4), layout="constrained")
+    fig.suptitle(f"{run.name}: measures against frame ({len(run.frames)} frames, {int(run.steps[-1])} steps)")
+    for index, name in enumerate(names):
+        ax = fig.add_subplot(rows, columns, index + 1)
+        title, label = _MEASURE_LABELS.get(name, (name.replace("_", " "), name.replace("_", " ")))
+        ax.plot(run.frames, run.measures[name], color="C0", linewidth=1.2)
+        ax.set_title(title, fontsize=10)
+        ax.xaxis.set_major_locator(_matplotlib().MaxNLocator(integer=True))
+        ax.set_xlabel("frame")
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    return fig
+
+
+def measures_figure(folder, path=None) -> Path:
+    """Write a run's ``measures.png``: every scalar measure of ``frames.h5`` against frame, one panel each.
+
+    Args:
+        folder: the run folder (or a :class:`Run`).
+        path: the PNG file to write. None: ``measures.png`` in the run folder.
+
+    Returns:
+        The path written.
+    """
+    run = load_run(folder)
+    return _save(_measures_figure(run), run.folder / "measures.png" if path is None else path)
+
+
+def _figure3(with_skull: Run, without_skull: Run, frames, camera, device):
+    Figure = _matplotlib().Figure
+    try:
+        wanted = [int(f) for f in frames]
+    except (TypeError, ValueError):
+        wanted = []
+    if not wanted or any(f < 0 for f in wanted):
+        raise CortexwarpError(f"frames: must be a non-empty list of frame numbers >= 0, got {frames!r}")
+    rows = {"with skull": with_skull, "without skull": without_skull}
+    shown = {label: [_nearest(run, f) for f in wanted] for label, run in rows.items()}
+    positions = {label: [run.positions[f] for f in shown[label]] for label, run in rows.items()}
+    framing = _framing(
+        [x for xs in positions.values() for x in xs],
+        _largest([with_skull.positions[-1], without_skull.positions[-1]]),
+        camera,
+    )
+    value_range = _symmetric_range([run.mean_curvature[sorted(set(shown[label]))] for label, run in rows.items()])
+
+    fig = Figure(figsize=(1.9 * len(wanted) + 1.2, 1.9 * 2 * framing.height / framing.width + 1.0), layout="constrained")
+    grid = fig.add_gridspec(2, len(wanted) + 1, width_ratios=[1.0] * len(wanted) + [0.06])
+    for row, (label, run) in enumerate(rows.items()):
+        for column, frame in enumerate(shown[label]):
+            ax = fig.add_subplot(grid[row, column])
+            image = _draw(framing, positions[label][column], run.faces, run.mean_curvature[frame], value_range, device=device)
+            asked = wanted[column]
+            _image_axes(ax, image, f"frame {frame}" if frame == asked else f"frame {frame} (nearest to {asked})")
+            if column == 0:
+                ax.set_ylabel(f"{label}\n({run.name})", fontsize=9)
+    _colour_bar(fig, fig.add_subplot(grid[:, -1]), _coolwarm(), value_range, "mean curvature H [1/mm]")
+    title = "Folding with and without the skull: surfaces coloured by mean curvature"
+    missing = sorted({f for label in rows for f, s in zip(wanted, shown[label]) if f != s})
+    if missing:
+        title += f"\nframes {', '.join(map(str, missing))} are not in every run: the nearest frames are shown"
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def figure3(
+    with_skull,
+    without_skull,
+    path,
+    *,
+    frames: Sequence[int] = (0, 40, 80, 120, 160, 200),
+    camera: str | Camera = "lateral",
+    device: str | None = "cpu",
+) -> Path:
+    """Figure 3: snapshots of two runs (with and without the skull) at the given frames.
+
+    Two rows of surfaces coloured by mean curvature H [1/mm], one shared symmetric colour
+    range with its colour bar, and one framing (scale and centre, from the larger final
+    surface) for every picture. A frame a run lacks is replaced by its nearest frame, and
+    the title says so.
+
+    Args:
+        with_skull, without_skull: run folders (or :class:`Run`).
+        path: the PNG file to write.
+        frames: frame numbers to show, one column each.
+        camera: a camera preset name of :data:`cortexwarp.render.CAMERAS` or a :class:`~cortexwarp.render.Camera`.
+        device: Warp device that renders ("cpu", "cuda:N"; None: CUDA if available).
+
+    Returns:
+        The path written.
+    """
+    return _save(_figure3(load_run(with_skull), load_run(without_skull), frames, camera, device), path)
+
+
+def _figure4(with_skull: Run, without_skull: Run):
+    mpl = _matplotlib()
+    fig = mpl.Figure(figsize=(9.0, 3.6), layout="constrained")
+    for index, name in enumerate(("area", "mean_abs_gaussian_curvature")):
+        title, label = _MEASURE_LABELS[name]
+        ax = fig.add_subplot(1, 2, index + 1)
+        for run, what, style in ((with_skull, "with skull", "-"), (without_skull, "without skull", "--")):
+            if name not in run.measures:
+                raise CortexwarpError(f"{run.folder}: frames.h5 lacks /measures/{name}")
+            ax.plot(run.frames, run.measures[name], style, linewidth=1.5, label=f"{what} ({run.name})")
+        ax.set_title(title)
+        ax.xaxis.set_major_locator(mpl.MaxNLocator(integer=True))
+        ax.set_xlabel("frame")
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Total area and mean |K| against frame, with and without the skull")
+    return fig
+
+
+def figure4(with_skull, without_skull, path) -> Path:
+    """Figure 4: total area [mm²] and mean |K| [1/mm²] against frame, both runs in each of the two panels.
+
+    Args:
+        with_skull, without_skull: run folders (or :class:`Run`).
+        path: the PNG file to write.
+
+    Returns:
+        The path written.
+    """
+    return _save(_figure4(load_run(with_skull), load_run(without_skull)), path)
+
+
+def _figure5(runs: Mapping[str, Run], camera, device):
+    Figure = _matplotlib().Figure
+    if not runs:
+        raise CortexwarpError("figure5: no runs given")
+    _same_mesh("figure5", runs)
+    finals = {label: run.positions[-1] for label, run in runs.items()}
+    framing = _framing(list(finals.values()), _largest(list(finals.values())), camera)
+    value_range = _symmetric_range([run.mean_curvature[-1] for run in runs.values()])
+    columns = min(len(runs), 2)
+    rows = math.ceil(len(runs) / columns)
+    panel = 3.6
+    fig = Figure(figsize=(panel * columns + 1.0, panel * rows * framing.height / framing.width + 0.9), layout="constrained")
+    grid = fig.add_gridspec(rows, columns + 1, width_ratios=[1.0] * columns + [0.05])
+    for index, (label, run) in enumerate(runs.items()):
+        if "mean_abs_mean_curvature" not in run.measures:
+            raise CortexwarpError(f"{run.folder}: frames.h5 lacks /measures/mean_abs_mean_curvature")
+        ax = fig.add_subplot(grid[index // columns, index % columns])
+        image = _draw(framing, finals[label], run.faces, run.mean_curvature[-1], value_range, device=device)
+        mean_h = float(run.measures["mean_abs_mean_curvature"][-1])
+        _image_axes(ax, image, f"{label}: mean |H| = {mean_h:.3f} 1/mm (frame {int(run.frames[-1])})")
+    _colour_bar(fig, fig.add_subplot(grid[:, -1]), _coolwarm(), value_range, "mean curvature H [1/mm]")
+    fig.suptitle("Final surfaces coloured by mean curvature", fontsize=11)
+    return fig
+
+
+def figure5(runs: Mapping, path, *, camera: str | Camera = "lateral", device: str | None = "cpu") -> Path:
+    """Figure 5: the final surfaces of several runs of one mesh in a grid of two columns.
+
+    Each picture is coloured by mean curvature H [1/mm] (one shared symmetric range and
+    colour bar, one framing) and titled with its key and its final area-weighted mean |H|
+    [1/mm] (``/measures/mean_abs_mean_curvature``).
+
+    Args:
+        runs: title -> run folder (or :class:`Run`), in reading order, e.g. "skull-m0.002",
+            "noskull-m0.002", "skull-m0.004", "noskull-m0.004". Every run must be on the same
+            mesh (vertex count and triangles), else :class:`CortexwarpError`.
+        path: the PNG file to write.
+        camera: a camera preset name or a :class:`~cortexwarp.render.Camera`.
+        device: Warp device that renders.
+
+    Returns:
+        The path written.
+    """
+    return _save(_figure5({str(k): load_run(v) for k, v in runs.items()}, camera, device), path)
+
+
+def _outline(ax, framing: _Framing, positions, faces, reach, radius, device) -> None:
+    """Draw the line ``reach == 0`` of the per-vertex ``reach`` ((V,), positive inside the patch) as it appears in the picture.
+
+    ``reach`` is rendered with a colour table whose red channel carries it (linear over
+    +- ``radius``) and whose green channel is constant, so red / green undoes the
+    shading; the outline is that ratio's 0.5 contour where the surface is seen.
+    """
+    table = np.array([[0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
+    picture = render(
+        positions,
+        faces,
+        reach,
+        camera=framing.camera,
+        width=framing.width,
+        height=framing.height,
+        extent=framing.extent,
+        center=framing.center,
+        value_range=(-radius, radius),
+        cmap=table,
+        background=(0.0, 0.0, 0.0),
+        device=device,
+    ).astype(np.float64)
+    seen = picture[..., 1] > 0.0
+    share = np.divide(picture[..., 0], picture[..., 1], out=np.zeros(seen.shape), where=seen)
+    if share.max() > 0.5 > share.min():
+        ax.contour(share, levels=[0.5], colors="black", linewidths=1.4)
+
+
+def _figure6(original: Run, perturbed: Run, patch_center, patch_radius, camera, device):
+    mpl = _matplotlib()
+    _same_mesh("figure6", {"original": original, "perturbed": perturbed})
+    center = np.asarray(patch_center, dtype=np.float64)
+    if center.shape != (3,) or not np.all(np.isfinite(center)):
+        raise CortexwarpError(f"patch_center: must be 3 finite coordinates [mm], got {patch_center!r}")
+    radius = float(patch_radius)
+    if not (math.isfinite(radius) and radius > 0.0):
+        raise CortexwarpError(f"patch_radius: must be a positive finite length [mm], got {patch_radius!r}")
+    reach = radius - np.linalg.norm(original.positions[0] - center, axis=1)  # [mm], >= 0 on the patch
+    if not np.any(reach >= 0.0):
+        raise CortexwarpError(
+            f"patch_center, patch_radius: no vertex of the initial surface of {original.folder} lies within "
+            f"{radius:g} mm of {tuple(center.tolist())}"
+        )
+    x_original, x_perturbed = original.positions[-1], perturbed.positions[-1]
+    h_original, h_perturbed = original.mean_curvature[-1], perturbed.mean_curvature[-1]
+    difference = np.abs(h_perturbed.astype(np.float64) - h_original)
+    framing = _framing([x_original, x_perturbed], _largest([x_original, x_perturbed]), camera)
+    value_range = _symmetric_range([h_original, h_perturbed])
+    finite = difference[np.isfinite(difference)]
+    largest = float(finite.max()) if finite.size else 0.0
+    difference_range = (0.0, largest if largest > 0.0 else 1.0)
+    sequential = mpl.colormaps["viridis"]
+    table = sequential(np.linspace(0.0, 1.0, 256))[:, :3]
+
+    panel = 3.4
+    fig = mpl.Figure(figsize=(3 * panel + 1.6, panel * framing.height / framing.width + 1.0), layout="constrained")
+    grid = fig.add_gridspec(1, 5, width_ratios=[1.0, 1.0, 0.05, 1.0, 0.05])
+    pictures = (
+        (grid[0, 0], x_original, h_original, value_range, "coolwarm",
+         f"original ({original.name})\nH, frame {int(original.frames[-1])}"),
+        (grid[0, 1], x_perturbed, h_perturbed, value_range, "coolwarm",
+         f"perturbed ({perturbed.name})\nH, frame {int(perturbed.frames[-1])}"),
+        (grid[0, 3], x_original, difference, difference_range, table, "|H perturbed - H original|\non the original surface"),
+    )
+    for cell, positions, values, span, cmap, title in pictures:
+        ax = fig.add_subplot(cell)
+        _image_axes(ax, _draw(framing, positions, original.faces, values, span, cmap=cmap, device=device), title)
+        _outline(ax, framing, positions, original.faces, reach, radius, device)
+    _colour_bar(fig, fig.add_subplot(grid[0, 2]), _coolwarm(), value_range, "mean curvature H [1/mm]")
+    _colour_bar(fig, fig.add_subplot(grid[0, 4]), sequential, difference_range, "|ΔH| [1/mm]")
+    note = "" if largest > 0.0 else " (the final H maps are identical)"
+    fig.suptitle(
+        f"Original against perturbed: patch of {radius:g} mm around ({', '.join(f'{c:g}' for c in center)}) mm outlined{note}",
+        fontsize=10,
+    )
+    return fig
+
+
+def figure6(
+    original,
+    perturbed,
+    path,
+    *,
+    patch_center,
+    patch_radius: float,
+    camera: str | Camera = "lateral",
+    device: str | None = "cpu",
+) -> Path:
+    """Figure 6: original against perturbed final surfaces and where their final H differs.
+
+    Three pictures in one framing: the original and the perturbed final surface coloured by
+    mean curvature H [1/mm] (shared symmetric range), and |H_perturbed - H_original| per
+    vertex on the original final surface (sequential map from 0 to its largest value). The
+    perturbed patch, the vertices within ``patch_radius`` of ``patch_center`` on the
+    original run's initial surface, is outlined in black on all three.
+
+    Args:
+        original, perturbed: run folders (or :class:`Run`) of the same mesh (vertex count
+            and triangles), else :class:`CortexwarpError`.
+        path: the PNG file to write.
+        patch_center: (3,) centre of the perturbed patch [mm], in initial positions.
+        patch_radius: radius of the patch [mm].
+        camera: a camera preset name or a :class:`~cortexwarp.render.Camera`.
+        device: Warp device that renders.
+
+    Returns:
+        The path written.
+    """
+    fig = _figure6(load_run(original), load_run(perturbed), patch_center, patch_radius, camera, device)
+    return _save(fig, path)
