@@ -1,7 +1,7 @@
 """The figures of the reproduction and each run's ``measures.png``, as PNG files.
 
 Every function reads run folders (``frames.h5``, see ``docs/outputs.md``), draws with
-matplotlib's Agg backend (the ``plot`` extra: ``pip install 'cortexwarp[plot]'``) and
+matplotlib's Agg backend (imported on first use) and
 writes one PNG. Surface pictures come from :func:`cortexwarp.render.render`, coloured by
 mean curvature H [1/mm] through its diverging map. What each figure shows:
 ``docs/figures.md``.
@@ -51,15 +51,13 @@ DPI = 120
 
 def _matplotlib() -> SimpleNamespace:
     """The matplotlib pieces the figures use, imported on first use."""
-    try:
-        import matplotlib
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.cm import ScalarMappable
-        from matplotlib.colors import ListedColormap, Normalize
-        from matplotlib.figure import Figure
-        from matplotlib.ticker import MaxNLocator
-    except ImportError:
-        raise CortexwarpError("figures: drawing figures needs matplotlib: pip install 'cortexwarp[plot]'") from None
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import ListedColormap, Normalize
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
     return SimpleNamespace(
         Figure=Figure,
         FigureCanvasAgg=FigureCanvasAgg,

@@ -155,6 +155,10 @@ def run(
         compile_time = sim.compile_time
         with _interrupt_after():
             writer.close(status, compile_time=compile_time, run_time=wall - compile_time, wall_time=wall)
+            if writer.frames_written:
+                from .figures import measures_figure
+
+                measures_figure(folder)
         if bar is not None:
             bar.finish()
         return compile_time, wall - compile_time, wall

@@ -1,13 +1,11 @@
 """The figures: PNG files from real run folders, what each panel holds, and the errors."""
 
 import shutil
-import sys
 
 import h5py
 import numpy as np
 import pytest
 
-pytest.importorskip("matplotlib")
 from matplotlib.image import imread  # noqa: E402
 
 import cortexwarp as cw  # noqa: E402
@@ -238,10 +236,3 @@ def test_figure6_outlines_the_patch_and_maps_the_difference(device, runs, tmp_pa
         figures.figure6(a, b, tmp_path / "bad.png", patch_center=(100.0, 0.0, 0.0), patch_radius=1.0, device=device)
     with pytest.raises(CortexwarpError, match="patch_radius: must be a positive"):
         figures.figure6(a, b, tmp_path / "bad.png", patch_center=near, patch_radius=0.0, device=device)
-
-
-def test_missing_matplotlib_names_the_extra(device, runs, monkeypatch):
-    folder = runs(device, "a")
-    monkeypatch.setitem(sys.modules, "matplotlib", None)
-    with pytest.raises(CortexwarpError, match=r"needs matplotlib: pip install 'cortexwarp\[plot\]'"):
-        figures.measures_figure(folder)
