@@ -88,7 +88,7 @@ def _model_value(text: str):
 
 @functools.cache
 def phantom(subdivisions: int) -> cw.TriangleMesh:
-    return cw.make_phantom(subdivisions=subdivisions)
+    return cw.make_phantom(subdivisions=subdivisions, shape="ellipsoid")
 
 
 def build_scene(args, integrator: str, dt: float, steps: int) -> cw.Scene:

@@ -85,8 +85,8 @@ def build_mesh(kind: str) -> cw.TriangleMesh:
     if kind in ("needle", "cap"):
         return strip_mesh(kind, cells=200, rows=20)  # 8,000 triangles, 200 mm x 0.2 mm
     if kind.startswith("phantom"):
-        return cw.make_phantom(subdivisions=int(kind[7:] or 5))
-    base = cw.make_phantom(subdivisions=5)
+        return cw.make_phantom(subdivisions=int(kind[7:] or 5), shape="ellipsoid")
+    base = cw.make_phantom(subdivisions=5, shape="ellipsoid")
     return cw.TriangleMesh(base.vertices + OFFSET, base.faces, name="phantom + 1e4 mm")
 
 

@@ -1,4 +1,6 @@
-"""The command: ``python -m cortexwarp [SCENE] [--device D] [--out DIR] [-o KEY=VALUE ...] [--quiet]``.
+"""The command: ``python -m cortexwarp [SCENE] [--device D] [--out DIR] [-o KEY=VALUE ...] [--quiet]``,
+and its subcommands ``phantom`` (write the phantom's surface and masks) and ``reproduce``
+(the paper's experiments and figures).
 
 Exit status: 0 the run completed, 2 bad input (scene, mesh, device, run folder),
 3 numerical failure (NaN or infinity; the frames before it are kept), 130 interrupted.
@@ -24,7 +26,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="cortexwarp",
         description="Simulate the folding of a growing cortical surface and write a run folder "
         "(frames.h5, measures.csv, series.pvd, final.ply, run.json).",
-        epilog="exit status: 0 done, 2 bad input, 3 numerical failure (NaN or inf), 130 interrupted",
+        epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help'. "
+        "exit status: 0 done, 2 bad input, 3 numerical failure (NaN or inf), 130 interrupted",
     )
     parser.add_argument("scene", nargs="?", metavar="SCENE", help="scene file (TOML); without it the built-in default scene runs")
     parser.add_argument("--device", metavar="DEVICE", help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
@@ -47,8 +50,24 @@ def _error(message: str) -> None:
         print(f"cortexwarp: error: {line}", file=sys.stderr)
 
 
+#: Subcommands: the first argument picks one; anything else is a scene file.
+SUBCOMMANDS = {
+    "phantom": "cortexwarp.phantom_command",
+    "reproduce": "cortexwarp.reproduce",
+}
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the command with ``argv`` (default: ``sys.argv[1:]``); return the exit status."""
+    """Run the command with ``argv`` (default: ``sys.argv[1:]``); return the exit status.
+
+    ``cortexwarp phantom ...`` and ``cortexwarp reproduce ...`` are subcommands (each has its
+    own ``--help``); a scene file named like one is given as ``./phantom``.
+    """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in SUBCOMMANDS:
+        import importlib
+
+        return importlib.import_module(SUBCOMMANDS[argv[0]]).main(argv[1:])
     args = _parser().parse_args(argv)
     # Ctrl-C (SIGINT) ends the run cleanly even where the parent started us with SIGINT ignored.
     signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -40,6 +40,7 @@ import numpy as np
 
 from .errors import SceneError
 from .masks import MASK_SUFFIXES, _affine_problem, _mask_suffix
+from .phantom import PHANTOM_SHAPES, SHAPE_DEFAULTS
 
 __all__ = [
     "Scene",
@@ -398,19 +399,36 @@ def _is_required(f: dataclasses.Field) -> bool:
 
 @dataclass(frozen=True)
 class PhantomParams:
-    """``[mesh.phantom]``: the built-in phantom (see :func:`cortexwarp.make_phantom`)."""
+    """``[mesh.phantom]``: the built-in phantom (see :func:`cortexwarp.make_phantom`).
+
+    ``radii`` and ``amplitude`` not given (None) take the shape's defaults
+    (:data:`cortexwarp.phantom.SHAPE_DEFAULTS`) when the object is made, so a
+    built PhantomParams always holds numbers.
+    """
+
+    shape: str = _key("fetal", _Choice(PHANTOM_SHAPES))
+    """``"fetal"``: the cortical plate of a fetal brain at about 22-26 gestational weeks
+    (``docs/phantom.md``); ``"ellipsoid"``: an ellipsoid with a smooth radial variation."""
 
     subdivisions: int = _key(5, _Number(lo=0, hi=9, integer=True))
     """Icosphere subdivision level; the phantom has ``20 * 4**subdivisions`` triangles (5: 20,480)."""
 
-    radii: tuple[float, float, float] = _key((34.0, 27.0, 23.0), _Vector(3, _Number(lo=0, lo_open=True)))
-    """Semi-axes of the ellipsoid, front-back, left-right, bottom-top [mm]."""
+    radii: tuple[float, float, float] | None = _key(None, _OrUnset(_Vector(3, _Number(lo=0, lo_open=True))))
+    """Size along front-back, left-right, bottom-top [mm]: for ``"fetal"`` half the length, width
+    and height (default (36.5, 28.75, 23.75)), for ``"ellipsoid"`` the semi-axes (default (34, 27, 23))."""
 
-    amplitude: float = _key(0.06, _Number(lo=0, hi=0.3))
-    """Relative size of the smooth radial shape variation [1] (0: the plain ellipsoid)."""
+    amplitude: float | None = _key(None, _OrUnset(_Number(lo=0, hi=0.3)))
+    """Relative size of the seed's smooth radial shape variation [1] (0: none);
+    default 0.03 for ``"fetal"``, 0.06 for ``"ellipsoid"``."""
 
     seed: int = _key(0, _Number(lo=0, integer=True))
     """Seed of the random shape variation; equal seeds give identical meshes."""
+
+    def __post_init__(self) -> None:
+        defaults = SHAPE_DEFAULTS.get(self.shape)
+        for name in ("radii", "amplitude"):
+            if getattr(self, name) is None and defaults is not None:
+                object.__setattr__(self, name, defaults[name])
 
 
 @dataclass(frozen=True)

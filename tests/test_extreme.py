@@ -55,7 +55,7 @@ AGREEMENT = 0.1
 
 
 def small_phantom(subdivisions: int = 1) -> cw.TriangleMesh:
-    return cw.make_phantom(subdivisions=subdivisions, radii=SMALL_RADII)
+    return cw.make_phantom(subdivisions=subdivisions, shape="ellipsoid", radii=SMALL_RADII)
 
 
 def aspect_ratios(mesh: cw.TriangleMesh) -> np.ndarray:

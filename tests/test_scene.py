@@ -50,7 +50,11 @@ def test_defaults_are_the_papers_parameters():
     assert s.name == "default" and s.path is None
     assert (s.mesh.source, s.mesh.scale) == ("phantom", 1.0)
     p = s.mesh.phantom
-    assert (p.subdivisions, p.radii, p.amplitude, p.seed) == (5, (34.0, 27.0, 23.0), 0.06, 0)
+    assert (p.shape, p.subdivisions, p.radii, p.amplitude, p.seed) == ("fetal", 5, (36.5, 28.75, 23.75), 0.03, 0)
+    e = Scene(mesh={"phantom": {"shape": "ellipsoid"}}).mesh.phantom  # radii and amplitude follow the shape
+    assert (e.shape, e.subdivisions, e.radii, e.amplitude, e.seed) == ("ellipsoid", 5, (34.0, 27.0, 23.0), 0.06, 0)
+    given = Scene(mesh={"phantom": {"shape": "ellipsoid", "radii": [3, 2, 1], "amplitude": 0}}).mesh.phantom
+    assert (given.radii, given.amplitude) == ((3.0, 2.0, 1.0), 0.0)
     m = s.model
     assert (
         m.elastic_stiffness,
@@ -529,7 +533,7 @@ def test_to_dict_is_the_resolved_scene():
     assert d["mesh"] == {
         "source": "phantom",
         "scale": 1.0,
-        "phantom": {"subdivisions": 5, "radii": [34.0, 27.0, 23.0], "amplitude": 0.06, "seed": 0},
+        "phantom": {"shape": "fetal", "subdivisions": 5, "radii": [36.5, 28.75, 23.75], "amplitude": 0.03, "seed": 0},
     }
     assert d["output"] == {"dir": None, "mesh_every": 10, "formats": ["vtu"]}
     assert list(d) == ["mesh", "model", "solver", "output"]
@@ -907,7 +911,7 @@ def test_constraint_overrides(tmp_path):
     assert t.skull.ellipsoid.radii == (40.0, 40.0, 40.0) and t.self_intersection == SelfIntersectionParams()
     u = Scene().with_overrides({"skull.inner_ellipsoid.center": [0, 0, 0], "skull.inner_ellipsoid.radii": [1, 2, 3]})
     assert u.skull.inner_ellipsoid.radii == (1.0, 2.0, 3.0) and u.skull.ellipsoid is None
-    assert base.with_overrides(["skull.margin=1", "self_intersection.enabled=false"]) == s.with_overrides(["skull.ellipsoid.radii=[38, 31, 27]"])
+    assert base.with_overrides(["skull.margin=1", "self_intersection.enabled=false"]) == s.with_overrides(["skull.ellipsoid.radii=[45.2, 36.9, 32.1]"])
     problems = problems_of(lambda: load_scene(PHANTOM_SKULL_TOML, overrides=["skull.margin=-1", "self_intersection.max_passes=0", "skull.elipsoid.radii=[1, 1, 1]"]))
     assert sorted(problems) == sorted(
         [

@@ -88,6 +88,6 @@ def test_phantom_is_deterministic_per_seed_and_smooth():
     c = cw.make_phantom(subdivisions=3, seed=8)
     assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
     assert not np.allclose(a.vertices, c.vertices)
-    plain = cw.make_phantom(subdivisions=3, amplitude=0.0)
+    plain = cw.make_phantom(subdivisions=3, shape="ellipsoid", amplitude=0.0)
     r = np.linalg.norm(plain.vertices / np.array([34.0, 27.0, 23.0]), axis=1)
     assert np.allclose(r, 1.0)
