@@ -1,6 +1,6 @@
 """``cortexwarp reproduce``: the paper's three experiments on the fetal phantom, their figures and verdicts.
 
-    python -m cortexwarp reproduce [--out DIR] [--device D] [-o KEY=VALUE ...] [--only NAMES] [--quiet]
+    python -m cortexwarp reproduce [--out DIR] [--device D] [-o KEY=VALUE ...] [--only NAMES] [--reuse] [--quiet]
 
 Runs every scene of ``scenes/paper/`` (the paper's parameters, with and without
 the skull, m = 0.002 and 0.004, original and perturbed), each into
@@ -112,8 +112,20 @@ def hypotheses(runs: dict, *, patch_center, patch_radius: float) -> list[dict]:
     return out
 
 
-def reproduce(out, *, device: str | None = None, overrides=None, only=None, quiet: bool = True) -> dict:
-    """Run the paper's scenes into ``out``, write the figures and ``summary.json``; return the summary."""
+def _completed(folder: Path) -> bool:
+    try:
+        return json.loads((folder / "run.json").read_text()).get("status") == "completed"
+    except (OSError, ValueError):
+        return False
+
+
+def reproduce(out, *, device: str | None = None, overrides=None, only=None, reuse: bool = False, quiet: bool = True) -> dict:
+    """Run the paper's scenes into ``out``, write the figures and ``summary.json``; return the summary.
+
+    ``only``: the run names to do (default all; the figures and hypotheses need all six).
+    ``reuse``: keep a run whose folder already holds a completed run (resuming, or runs made
+    by several processes side by side) instead of running it again.
+    """
     from . import figures
     from .runner import run
     from .scene import load_scene
@@ -128,12 +140,16 @@ def reproduce(out, *, device: str | None = None, overrides=None, only=None, quie
     scenes = {name: load_scene(folder / f"{name}.toml", overrides=overrides) for name in names}
     summary = {"runs": {}, "hypotheses": None, "device": None, "overrides": list(overrides or []), "date": time.strftime("%Y-%m-%d")}
     for name, scene in scenes.items():
-        if not quiet:
-            print(f"cortexwarp reproduce: {name}", file=sys.stderr)
-        result = run(scene, out=out / name, device=device, quiet=quiet)
-        figures.measures_figure(result.out)
-        summary["device"] = json.loads((result.out / "run.json").read_text()).get("device")
-        summary["runs"][name] = {"final_measures": result.measures, "wall_s": result.wall_time}
+        if not (reuse and _completed(out / name)):
+            if not quiet:
+                print(f"cortexwarp reproduce: {name}", file=sys.stderr)
+            run(scene, out=out / name, device=device, quiet=quiet)
+        record = json.loads((out / name / "run.json").read_text())
+        summary["device"] = record.get("device")
+        summary["runs"][name] = {
+            "final_measures": {k: float(v[-1]) for k, v in figures.load_run(out / name).measures.items()},
+            "wall_s": record.get("wall_time"),
+        }
     if set(names) == set(RUNS):
         loaded = {name: figures.load_run(out / name) for name in RUNS}
         perturb = scenes["skull-perturbed"].mesh.perturb
@@ -156,6 +172,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("-o", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a scene key in every run (repeatable)")
     parser.add_argument("--only", metavar="NAMES", help=f"comma-separated runs (default all: {', '.join(RUNS)})")
+    parser.add_argument("--reuse", action="store_true", help="keep runs already completed in DIR (resume)")
     parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     args = parser.parse_args(argv)
     try:
@@ -166,7 +183,8 @@ def main(argv: list[str]) -> int:
 
         device = resolve_device(args.device) if args.device else None
         summary = reproduce(
-            args.out, device=device, overrides=args.overrides, only=args.only.split(",") if args.only else None, quiet=args.quiet
+            args.out, device=device, overrides=args.overrides, only=args.only.split(",") if args.only else None,
+            reuse=args.reuse, quiet=args.quiet,
         )
     except CortexwarpError as e:
         print(f"cortexwarp: error: {e}", file=sys.stderr)

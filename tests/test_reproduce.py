@@ -26,6 +26,11 @@ def test_reproduce_writes_every_run_figure_and_verdict(device, tmp_path):
     for h in on_disk["hypotheses"]:
         assert h["claim"] and h["rule"] and h["verdict"] in ("reproduced", "not reproduced")
         assert all(isinstance(v, (int, float, str)) for v in h["ours"].values())
+    # --reuse keeps completed runs (resuming, or runs made side by side) and gives the same summary.
+    stamps = {name: (tmp_path / name / "frames.h5").stat().st_mtime_ns for name in R.RUNS}
+    again = R.reproduce(tmp_path, device=device, overrides=SMALL, reuse=True)
+    assert stamps == {name: (tmp_path / name / "frames.h5").stat().st_mtime_ns for name in R.RUNS}
+    assert again["hypotheses"] == summary["hypotheses"]
     # The skull runs kept the rules on every frame.
     for name in ("skull-m0.002", "skull-perturbed"):
         assert on_disk["runs"][name]["final_measures"]["skull_violations"] == 0
