@@ -20,6 +20,7 @@ import warp as wp
 
 from .errors import CortexwarpError
 from .kernels.render import cast_rays
+from .mesh import vertex_normals
 
 __all__ = ["CAMERAS", "Camera", "colorbar", "render", "write_png"]
 
@@ -149,17 +150,6 @@ def _colour_table(cmap) -> np.ndarray:
     return table
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) unit area-weighted vertex normals (zero where a vertex is in no triangle)."""
-    p = vertices[faces]
-    face_normals = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    normals = np.zeros_like(vertices)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], face_normals)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0.0)
-
-
 def _value_range(values: np.ndarray, value_range) -> tuple[float, float]:
     if value_range is not None:
         low, high = (float(v) for v in value_range)
@@ -286,7 +276,7 @@ def render(
             inputs=[
                 mesh.id,
                 mesh.indices,
-                wp.array(_vertex_normals(vertices, faces), dtype=wp.vec3),
+                wp.array(vertex_normals(vertices, faces), dtype=wp.vec3),
                 wp.array(values, dtype=wp.float32),
                 wp.vec3(*corner),
                 wp.vec3(*(right * pixel)),
