@@ -129,7 +129,9 @@ def reproduce(out, *, device: str | None = None, overrides=None, only=None, reus
     from . import figures
     from .runner import run
     from .scene import load_scene
+    from .simulation import resolve_device
 
+    device = resolve_device(device)
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     folder = _scene_dir()
@@ -153,12 +155,12 @@ def reproduce(out, *, device: str | None = None, overrides=None, only=None, reus
     if set(names) == set(RUNS):
         loaded = {name: figures.load_run(out / name) for name in RUNS}
         perturb = scenes["skull-perturbed"].mesh.perturb
-        figures.figure3(loaded["skull-m0.002"], loaded["noskull-m0.002"], out / "figure3.png", device=device or "cpu")
+        figures.figure3(loaded["skull-m0.002"], loaded["noskull-m0.002"], out / "figure3.png", device=device)
         figures.figure4(loaded["skull-m0.002"], loaded["noskull-m0.002"], out / "figure4.png")
-        figures.figure5({n: loaded[n] for n in RUNS[:4]}, out / "figure5.png", device=device or "cpu")
+        figures.figure5({n: loaded[n] for n in RUNS[:4]}, out / "figure5.png", device=device)
         figures.figure6(
             loaded["skull-m0.002"], loaded["skull-perturbed"], out / "figure6.png",
-            patch_center=perturb.center, patch_radius=perturb.radius, device=device or "cpu",
+            patch_center=perturb.center, patch_radius=perturb.radius, device=device,
         )
         summary["hypotheses"] = hypotheses(loaded, patch_center=perturb.center, patch_radius=perturb.radius)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -179,11 +181,8 @@ def main(argv: list[str]) -> int:
         import warp as wp
 
         wp.config.log_level = wp.LOG_WARNING
-        from .simulation import resolve_device
-
-        device = resolve_device(args.device) if args.device else None
         summary = reproduce(
-            args.out, device=device, overrides=args.overrides, only=args.only.split(",") if args.only else None,
+            args.out, device=args.device, overrides=args.overrides, only=args.only.split(",") if args.only else None,
             reuse=args.reuse, quiet=args.quiet,
         )
     except CortexwarpError as e:
