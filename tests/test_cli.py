@@ -408,3 +408,12 @@ def test_progress_bar_on_a_terminal_redraws_one_line():
     text = term.getvalue()
     assert text.count("\r") == 4 and text.endswith("\n") and text.count("\n") == 1
     assert text.rstrip().split("\r")[-1].startswith("frame 3/3 [####################] 100%")
+
+
+def test_subcommands_are_dispatched(tmp_path):
+    for sub in ("phantom", "reproduce"):
+        result = command([sub, "--help"], cwd=tmp_path)
+        assert result.returncode == 0 and f"cortexwarp {sub}" in result.stdout
+    bad = command(["reproduce", "--only", "skull-m0.003", "--out", tmp_path / "r", "--device", "cpu"], cwd=tmp_path)
+    lines = own_lines(bad.stderr)
+    assert bad.returncode == 2 and len(lines) == 1 and "skull-m0.003" in lines[0] and "Traceback" not in bad.stderr
