@@ -23,10 +23,7 @@ import numpy as np
 
 from .errors import CortexwarpError
 
-__all__ = ["RUNS", "SCENES", "hypotheses", "main", "reproduce"]
-
-SCENES = Path(__file__).resolve().parent.parent / "scenes" / "paper"
-"""The paper's scenes (a source checkout's ``scenes/paper/``)."""
+__all__ = ["RUNS", "hypotheses", "main", "reproduce", "scene_dir"]
 
 RUNS = ("skull-m0.002", "noskull-m0.002", "skull-m0.004", "noskull-m0.004", "skull-perturbed", "noskull-perturbed")
 """Run names, each ``scenes/paper/<name>.toml``."""
@@ -35,10 +32,14 @@ FAR_FROM_PATCH = 3.0
 """Hypothesis 3 compares H maps at vertices farther than this many patch radii from the patch."""
 
 
-def _scene_dir() -> Path:
-    if not SCENES.is_dir():
-        raise CortexwarpError(f"the paper's scenes are not at {SCENES}; run from a source checkout of cortexwarp")
-    return SCENES
+def scene_dir() -> Path:
+    """The paper's scenes: ``scenes/paper/``, installed with the package (``cortexwarp/scenes``)
+    or beside it in a source checkout."""
+    here = Path(__file__).resolve().parent
+    for folder in (here / "scenes" / "paper", here.parent / "scenes" / "paper"):
+        if folder.is_dir():
+            return folder
+    raise CortexwarpError(f"the paper's scenes are missing: neither {here / 'scenes' / 'paper'} nor {here.parent / 'scenes' / 'paper'} exists")
 
 
 def _final(run) -> dict:
@@ -134,7 +135,7 @@ def reproduce(out, *, device: str | None = None, overrides=None, only=None, reus
     device = resolve_device(device)
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    folder = _scene_dir()
+    folder = scene_dir()
     names = list(only) if only else list(RUNS)
     unknown = [n for n in names if n not in RUNS]
     if unknown:

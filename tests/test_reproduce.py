@@ -39,7 +39,7 @@ def test_reproduce_writes_every_run_figure_and_verdict(device, tmp_path):
 
 def test_every_paper_scene_has_the_papers_parameters():
     for name in R.RUNS:
-        scene = cw.load_scene(R.SCENES / f"{name}.toml")
+        scene = cw.load_scene(R.scene_dir() / f"{name}.toml")
         m, s = scene.model, scene.solver
         assert (m.elastic_stiffness, m.elastic_relaxation_time, m.bending_stiffness, m.bending_relaxation_time) == (1, 1000, 5, 1000)
         assert m.carrying_capacity == 3 and s.dt == 0.05 and s.frames == 200 and s.steps_per_frame == 100
