@@ -56,6 +56,25 @@ import numpy as np
 
 from .errors import CortexwarpError
 
+_LOCK = ".lock"
+"""The file a run holds locked in its folder while it writes there (removed when it ends)."""
+
+
+def _lock_folder(out: Path):
+    """Lock ``out`` for this run (an advisory lock the system drops if the process dies), or raise
+    CortexwarpError if another run is writing there. Where the platform has no ``fcntl``, no lock."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    handle = open(out / _LOCK, "a")  # "a": a refused run must not even touch it
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.close()
+        raise CortexwarpError(f"{out}: another run is writing to this folder; choose another run folder (--out)") from None
+    return handle
+
 __all__ = ["RunWriter", "PER_VERTEX_MEASURES"]
 
 #: Per-vertex entries of a frame's measures; every other entry is a scalar measure.
@@ -181,8 +200,10 @@ class RunWriter:
             "final_measures": None,
             "scene": _jsonable(scene),
         }
+        self._lock = None
         try:
             self.out.mkdir(parents=True, exist_ok=True)
+            self._lock = _lock_folder(self.out)
             self._remove_stale()
             self._write_info()
             self._h5 = h5py.File(self.out / "frames.h5", "w")
@@ -375,6 +396,10 @@ class RunWriter:
         if self._csv_file is not None:
             self._csv_file.close()
             self._csv_file = None
+        if self._lock is not None:
+            (self.out / _LOCK).unlink(missing_ok=True)
+            self._lock.close()
+            self._lock = None
 
     def _write_info(self) -> None:
         _replace_text(self.out / "run.json", json.dumps(_jsonable(self._info), indent=2) + "\n")

@@ -272,3 +272,18 @@ def test_measure_names_must_not_change(tmp_path):
         writer.write_frame(step=step, time=time, positions=positions, measures=measures)
     writer.close("failed: test")
     check_frames(tmp_path, 1)
+
+
+def test_a_second_run_into_a_folder_being_written_is_refused_and_touches_nothing(tmp_path):
+    out = tmp_path / "run"
+    first = make_writer(out)
+    write_frames(first, 3)
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    with pytest.raises(CortexwarpError) as caught:
+        make_writer(out)
+    assert "another run is writing" in str(caught.value) and str(out) in str(caught.value)
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    first.close("completed")  # the first run ends unharmed
+    check_frames(out, 3)
+    assert not (out / ".lock").exists()
+    make_writer(out).close("completed")  # free again once it is done
