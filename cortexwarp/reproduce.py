@@ -150,7 +150,7 @@ def reproduce(out, *, device: str | None = None, overrides=None, only=None, reus
         record = json.loads((out / name / "run.json").read_text())
         summary["device"] = record.get("device")
         summary["runs"][name] = {
-            "final_measures": {k: float(v[-1]) for k, v in figures.load_run(out / name).measures.items()},
+            "final_measures": _final(figures.load_run(out / name)),
             "wall_s": record.get("wall_time"),
         }
     if set(names) == set(RUNS):
