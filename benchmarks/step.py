@@ -13,15 +13,15 @@ Variants (``--variants``, default ``none``): ``none`` is the unconstrained
 step; ``ellipsoid`` adds the phantom's ellipsoid skull with an inner forbidden
 ellipsoid, as in ``scenes/phantom-skull.toml``; ``mask`` the same region as a
 voxel mask of 1 mm voxels (the route MRI segmentations take); ``+self`` adds
-self-intersection, ``+thick`` self-intersection with a thickness of 0.2 mm,
-``+self-every`` self-intersection searching every step: the cost once the
-folds are in contact, where no search can be skipped (``+self`` skips the
-searches of steps that cannot create a pair, as a run does; its
-``searches_per_step`` says how many ran).
-For self-intersection the split is measured too: the broad phase (triangle
-boxes and the BVH refit), the narrow phase (the BVH queries and the triangle
-tests of one search), each timed alone as a captured graph of repeats, and the
-rest of the constrained step.
+self-intersection as a run has it (the pair list rebuilt when a vertex has
+moved far enough; ``builds_per_step`` says how often), ``+self-every``
+rebuilds the list every step (the worst case), ``+self-contact`` grows the
+surface fast into the skull for ``CONTACT_WARMUP`` untimed frames first, so
+that it is pressed against the skull and against itself (``listed_per_triangle``
+says how crowded the list is), and ``+thick`` adds a thickness of 0.2 mm.
+For self-intersection the split is measured too: the list's build (triangle
+boxes, BVH refit, the BVH queries and distance tests) and one test of the
+listed pairs, each timed alone as a captured graph of repeats.
 
 The bytes a step must move are counted from the arrays it reads and writes
 (each read once, each written once); ``GB/s`` is that count over the measured
@@ -64,7 +64,11 @@ def compulsory_bytes(sim: cw.Simulation) -> int:
     return total
 
 
-VARIANTS = ("none", "ellipsoid", "mask", "ellipsoid+self", "ellipsoid+self-every", "mask+self", "ellipsoid+thick")
+VARIANTS = (
+    "none", "ellipsoid", "mask", "ellipsoid+self", "ellipsoid+self-every", "ellipsoid+self-contact", "mask+self", "ellipsoid+thick",
+)
+CONTACT_WARMUP = 10
+"""Untimed frames of fast growth before ``+self-contact`` is timed."""
 
 
 def skull_sections(variant: str, mesh: cw.TriangleMesh, folder: Path) -> dict:
@@ -88,7 +92,7 @@ def skull_sections(variant: str, mesh: cw.TriangleMesh, folder: Path) -> dict:
         path = folder / f"mask-{len(mesh.faces)}.npz"
         np.savez(path, mask=forbidden, affine=affine)
         sections["skull"] = {"mask": str(path)}
-    if variant.endswith(("+self", "+self-every")):
+    if variant.endswith(("+self", "+self-every", "+self-contact")):
         sections["self_intersection"] = {}
     elif variant.endswith("+thick"):
         sections["self_intersection"] = {"thickness": 0.2}
@@ -112,52 +116,60 @@ def _graph_seconds(device: str, body, repeats: int = 50) -> float:
 
 
 def self_intersection_split(sim: cw.Simulation) -> dict:
-    """Microseconds of the broad phase (boxes and refit) and the narrow phase (queries and tests) of one search."""
+    """Microseconds of one build of the pair list and of one test of the listed pairs, at the current state."""
     from cortexwarp.kernels import collision as C
 
     si = sim.constraints.self_intersection
     x, T, d = sim.state.x, len(si.faces), sim.device
 
-    def broad():
-        wp.launch(C.triangle_bounds, dim=T, inputs=[si.faces, x], outputs=[si.lowers, si.uppers], device=d)
-        si.bvh.refit()
+    def build():
+        si._build_list(x, x)
 
-    def narrow():
-        wp.launch(
-            C.find_intersections, dim=T, inputs=[si.bvh.id, si.faces, x, si.lowers, si.uppers],
-            outputs=[si.marked, si.pair_count, si.found], device=d,
-        )
+    def test():
+        wp.launch(C.test_pairs, dim=T, inputs=[T, si.faces, x, si.near_pairs, si.pair_total], outputs=[si.marked, si.pair_count], device=d)
 
-    broad()
-    return {"broad_phase_us": _graph_seconds(d, broad) * 1e6, "narrow_phase_us": _graph_seconds(d, narrow) * 1e6}
+    build()
+    split = {"build_us": _graph_seconds(d, build) * 1e6, "test_us": _graph_seconds(d, test) * 1e6}
+    si.marked.zero_()
+    return split
 
 
 def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, variant: str = "none", folder: Path = Path(".")) -> dict:
     t0 = time.perf_counter()
     mesh = cw.make_phantom(subdivisions=subdivisions, shape="ellipsoid")
-    scene = cw.Scene(mesh=mesh, solver={"steps_per_frame": steps_per_frame}, **skull_sections(variant, mesh, folder))
+    model = {}
+    if variant.endswith("-contact"):  # as tests/test_skull.py's fast growth: 100 x the paper's rate, toward 10 x the area
+        p = mesh.vertices[mesh.faces]
+        mean_area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).mean()
+        model = {"growth_rate": 0.2, "carrying_capacity": 10.0 * mean_area}
+    scene = cw.Scene(mesh=mesh, model=model, solver={"steps_per_frame": steps_per_frame}, **skull_sections(variant, mesh, folder))
     sim = cw.Simulation(scene, device=device)
     si = sim.constraints.self_intersection if sim.constraints else None
     if variant.endswith("-every"):
-        si.skip_safe_searches = False
+        si.rebuild_every_step = True
     setup = time.perf_counter() - t0
     compile_before = sim.compile_time
     sim.step(steps_per_frame)  # captures the frame graph
+    for _ in range(CONTACT_WARMUP if variant.endswith("-contact") else 0):
+        sim.step(steps_per_frame)
     wp.synchronize_device(device)
+    builds_before = int(si.builds.numpy()[0]) if si else 0
     times = []
     for _ in range(frames):
         t = time.perf_counter()
         sim.step(steps_per_frame)
         wp.synchronize_device(device)
         times.append(time.perf_counter() - t)
-    searches = int(si.searches.numpy()[0]) / (steps_per_frame * (frames + 1)) if si else None
+    builds = (int(si.builds.numpy()[0]) - builds_before) / (steps_per_frame * frames) if si else None
+    listed = int(si.pair_total.numpy()[0]) / mesh.num_triangles if si else None
     per_step = float(np.median(times)) / steps_per_frame
     nbytes = compulsory_bytes(sim)
     split = self_intersection_split(sim) if si else {}
     return {
         "benchmark": "step",
         "variant": variant,
-        "searches_per_step": searches,
+        "builds_per_step": builds,
+        "listed_per_triangle": listed,
         **split,
         "device": device,
         "device_name": sim.device_name,
@@ -215,7 +227,7 @@ def main(argv=None) -> int:
                     print(line, flush=True)
     print(
         f"\n{'device':28s} {'variant':16s} {'triangles':>10s} {'us/step':>10s} {'x none':>7s} {'ns/tri-step':>12s} "
-        f"{'GB/s':>8s} {'broad us':>9s} {'narrow us':>9s} {'compile s':>10s}",
+        f"{'GB/s':>8s} {'build us':>9s} {'test us':>9s} {'compile s':>10s}",
         file=sys.stderr,
     )
     base = {(r["device"], r["triangles"]): r["us_per_step"] for r in rows if r["variant"] == "none"}
@@ -223,8 +235,8 @@ def main(argv=None) -> int:
         ratio = r["us_per_step"] / base[(r["device"], r["triangles"])] if (r["device"], r["triangles"]) in base else float("nan")
         print(
             f"{r['device'] + ' ' + r['device_name']:28.28s} {r['variant']:16s} {r['triangles']:10d} {r['us_per_step']:10.2f} "
-            f"{ratio:7.2f} {r['ns_per_triangle_step']:12.4f} {r['gb_per_s']:8.1f} {r.get('broad_phase_us', float('nan')):9.2f} "
-            f"{r.get('narrow_phase_us', float('nan')):9.2f} {r['compile_s']:10.2f}",
+            f"{ratio:7.2f} {r['ns_per_triangle_step']:12.4f} {r['gb_per_s']:8.1f} {r.get('build_us', float('nan')):9.2f} "
+            f"{r.get('test_us', float('nan')):9.2f} {r['compile_s']:10.2f}",
             file=sys.stderr,
         )
     return 0

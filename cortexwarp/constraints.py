@@ -3,8 +3,9 @@
 A :class:`Constraints` holds what a scene asks for, in the spec's order:
 the :class:`Skull` (``[skull]``) and the :class:`SelfIntersection`
 (``[self_intersection]``). The solver calls :meth:`Constraints.apply` after
-the integrator's update and before the rest-state update; a scene without a
-section builds nothing for it, so its step holds no constraint code.
+the integrator's update and before the rest-state update (the explicit step
+applies the skull's rule inside its own kernels); a scene without a section
+builds nothing for it, so its step holds no constraint code.
 
 Each constraint also answers, for the per-frame measures and the initial
 check, which vertices break its rule (:meth:`Skull.forbidden`) or which
@@ -44,6 +45,10 @@ class Skull:
         params: the scene's :class:`~cortexwarp.scene.SkullParams`.
         origin: (3,) float64 [mm], the model's origin (device positions are relative to it).
         device: Warp device alias.
+
+    Attributes:
+        query: the :class:`~cortexwarp.kernels.skull.SkullQuery` its kernels read.
+        rule: the :class:`~cortexwarp.kernels.skull.SkullRule` of its sources (only their code is compiled).
     """
 
     def __init__(self, params, *, origin: np.ndarray, device: str):
@@ -56,16 +61,21 @@ class Skull:
         self.kind = "mask" if params.mask is not None else "surface" if params.surface is not None else "ellipsoid"
         """Which source holds the region: ``"mask"``, ``"surface"`` or ``"ellipsoid"`` (outer and/or inner)."""
         origin = np.asarray(origin, dtype=np.float64)
-        self._launches = []
-        self._checks = []
-        self.kernels: tuple[wp.Kernel, ...] = ()
-        """The kernels this skull launches (only those of its sources)."""
+        self.query = S.SkullQuery()
+        self.query.margin = self.margin
         if self.kind == "mask":
             self._build_mask(load_mask(params.mask, affine=params.affine, labels=params.labels), origin)
         elif self.kind == "surface":
             self._build_surface(load_skull_surface(params.surface), origin)
-        if params.inner_ellipsoid is not None or params.ellipsoid is not None:
+        ellipsoids = params.inner_ellipsoid is not None or params.ellipsoid is not None
+        if ellipsoids:
             self._build_ellipsoids(params.ellipsoid, params.inner_ellipsoid, origin)
+        self.rule = S.skull_rule(self.kind if self.kind != "ellipsoid" else "none", ellipsoids)
+
+    @property
+    def kernels(self) -> tuple[wp.Kernel, ...]:
+        """The kernels this skull launches on its own (the explicit step fuses its rule instead)."""
+        return (self.rule.project, self.rule.flag_violations)
 
     # -- building -----------------------------------------------------------------
 
@@ -80,112 +90,70 @@ class Skull:
         inside = distance_transform_edt(padded, sampling=spacing)
         half = 0.5 * float(spacing.min())
         phi = np.where(padded, -(inside - half), outside - half)
-        d = self.device
-        self.voxels = wp.array(mask.forbidden.astype(np.uint8), dtype=wp.uint8, device=d)
-        """(I, J, K) uint8 forbidden voxels."""
-        self.distance = wp.array(phi.astype(np.float32), dtype=wp.float32, device=d)
-        """(I + 2, J + 2, K + 2) float32 signed distance to the forbidden region [mm] at voxel centres,
-        padded by one forbidden voxel; positive in free space."""
-        self._to_index = _mat33(inverse)
-        self._index_offset = _vec3(inverse @ (origin - translation))
-        gradient_to_world = _mat33(inverse.T)
-        step_out = 0.1 * float(spacing.min())
-        self._launches.append(
-            lambda x_prev, x, v, flags: wp.launch(
-                S.project_mask,
-                dim=len(x),
-                inputs=[self.voxels, self.distance, self._to_index, self._index_offset, gradient_to_world,
-                        self.margin, step_out, 0.45 * float(spacing.min()), x_prev],
-                outputs=[x, v, flags],
-                device=d,
-            )
-        )
-        self.kernels += (S.project_mask, S.flag_mask_violations)
-        self._checks.append(
-            lambda x, out: wp.launch(
-                S.flag_mask_violations, dim=len(x), inputs=[self.voxels, self._to_index, self._index_offset, x],
-                outputs=[out], device=d,
-            )
-        )
+        q, d = self.query, self.device
+        q.forbidden = wp.array(mask.forbidden.astype(np.uint8), dtype=wp.uint8, device=d)
+        q.phi = wp.array(phi.astype(np.float32), dtype=wp.float32, device=d)
+        q.to_index = _mat33(inverse)
+        q.index_offset = _vec3(inverse @ (origin - translation))
+        q.gradient_to_world = _mat33(inverse.T)
+        q.mask_step_out = 0.1 * float(spacing.min())
+        q.sample_spacing = 0.45 * float(spacing.min())
 
     def _build_surface(self, surface, origin: np.ndarray) -> None:
         d = self.device
         points = wp.array((surface.vertices - origin).astype(np.float32), dtype=wp.vec3, device=d)
         indices = wp.array(surface.faces.reshape(-1).astype(np.int32), dtype=wp.int32, device=d)
         self.surface = wp.Mesh(points=points, indices=indices)
-        """The skull's inner surface as a ``wp.Mesh`` (its BVH serves the queries)."""
-        max_distance = 1.0e6
-        step_out = 1.0e-5 * surface.bounding_box_diagonal
-        self._launches.append(
-            lambda x_prev, x, v, flags: wp.launch(
-                S.project_surface, dim=len(x),
-                inputs=[self.surface.id, max_distance, self.margin, step_out, x_prev],
-                outputs=[x, v, flags], device=d,
-            )
-        )
-        self.kernels += (S.project_surface, S.flag_surface_violations)
-        self._checks.append(
-            lambda x, out: wp.launch(
-                S.flag_surface_violations, dim=len(x), inputs=[self.surface.id, max_distance, x],
-                outputs=[out], device=d,
-            )
-        )
+        """The skull's inner surface as a ``wp.Mesh`` (its BVH serves the queries); kept alive here."""
+        self.query.mesh = self.surface.id
+        self.query.max_distance = 1.0e6
+        self.query.surface_step_out = 1.0e-5 * surface.bounding_box_diagonal
 
     def _build_ellipsoids(self, outer, inner, origin: np.ndarray) -> None:
-        d = self.device
-        none = (_vec3((0.0, 0.0, 0.0)), _vec3((0.0, 0.0, 0.0)))
-        outer_cr = (_vec3(np.asarray(outer.center) - origin), _vec3(outer.radii)) if outer is not None else none
-        inner_cr = (_vec3(np.asarray(inner.center) - origin), _vec3(inner.radii)) if inner is not None else none
-        if outer is not None and self.margin >= min(outer.radii):
-            raise CortexwarpError(
-                f"skull.margin {self.margin:g} mm must be below the ellipsoid's smallest radius {min(outer.radii):g} mm"
-            )
-        self._launches.append(
-            lambda x_prev, x, v, flags: wp.launch(
-                S.project_ellipsoids, dim=len(x), inputs=[*outer_cr, *inner_cr, self.margin, x_prev],
-                outputs=[x, v, flags], device=d,
-            )
-        )
-        check = lambda x, out: wp.launch(  # noqa: E731
-            S.flag_ellipsoid_violations, dim=len(x), inputs=[*outer_cr, *inner_cr, x], outputs=[out], device=d
-        )
-        self._checks.append(check)
-        self.kernels += (S.project_ellipsoids, S.flag_ellipsoid_violations)
+        q = self.query
+        if outer is not None:
+            if self.margin >= min(outer.radii):
+                raise CortexwarpError(
+                    f"skull.margin {self.margin:g} mm must be below the ellipsoid's smallest radius {min(outer.radii):g} mm"
+                )
+            q.outer_center, q.outer_radii = _vec3(np.asarray(outer.center) - origin), _vec3(outer.radii)
+        if inner is not None:
+            q.inner_center, q.inner_radii = _vec3(np.asarray(inner.center) - origin), _vec3(inner.radii)
 
     # -- stepping and checking ----------------------------------------------------
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
         """Move the vertices of ``x`` that break the rule back to the free side (see ``kernels/skull.py``)."""
-        for launch in self._launches:
-            launch(x_prev, x, v, constrained)
+        wp.launch(self.rule.project, dim=len(x), inputs=[self.query, x_prev], outputs=[x, v, constrained], device=self.device)
 
     def forbidden(self, x: wp.array) -> np.ndarray:
         """(V,) bool: which positions of ``x`` break the rule (a host synchronisation)."""
         out = wp.zeros(len(x), dtype=wp.int32, device=self.device)
-        for check in self._checks:
-            check(x, out)
+        wp.launch(self.rule.flag_violations, dim=len(x), inputs=[self.query, x], outputs=[out], device=self.device)
         return out.numpy().astype(bool)
 
 
 class SelfIntersection:
-    """The ``[self_intersection]`` constraint on one device: a BVH over the triangles, refitted each pass.
+    """The ``[self_intersection]`` constraint on one device: a list of the near pairs of triangles,
+    rebuilt through a BVH when the surface has moved too far, and tested every step.
 
     Args:
         params: the scene's :class:`~cortexwarp.scene.SelfIntersectionParams`.
         faces: (T,) vec3i device array of the triangles.
         x: (V,) vec3 device positions to build the BVH at.
+        pairs_per_triangle: the list's capacity, in pairs per triangle (None: :attr:`PAIRS_PER_TRIANGLE`).
     """
 
     REPORTED_PAIRS = 16
     """Intersecting pairs recorded for messages (all are counted)."""
-    CLEARANCE_SAFETY = 0.01
-    """Fraction of a measured clearance left unspent, a margin for float32 rounding of distances."""
+    PAIRS_PER_TRIANGLE = 8
+    """Default capacity of the pair list, per triangle (a surface in contact lists about 1)."""
     kernels = (
         C.triangle_bounds, C.find_intersections, C.revert_marked, C.pass_control, C.revert_all_moved,
-        C.step_motion, C.spend_clearance, C.find_clearance, C.settle_clearance, C.count_search,
+        C.list_motion, C.step_motion, C.set_list_distance, C.find_near_pairs, C.test_pairs, C.count_build,
     )
 
-    def __init__(self, params, *, mesh, x: wp.array):
+    def __init__(self, params, *, mesh, x: wp.array, pairs_per_triangle: int | None = None):
         self.params = params
         self.max_passes = int(params.max_passes)
         self.thickness = float(params.thickness)
@@ -207,25 +175,36 @@ class SelfIntersection:
             self._x_copy = wp.zeros(V, dtype=wp.vec3, device=d)
             self.kernels = self.kernels + (C.vertex_normals, C.repel)
         self.marked = wp.zeros(V, dtype=wp.int32, device=d)
-        """(V,) int32 vertices of intersecting pairs found by the last search (cleared by the step)."""
+        """(V,) int32 vertices of intersecting pairs found by the last test (cleared by the step)."""
         self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
         self.passes = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 searches run by the last step (1 when nothing intersected)."""
+        """(1,) int32 tests run by the last step (1 when nothing intersected)."""
         self.again = wp.zeros(1, dtype=wp.int32, device=d)
+        self.reverted = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32, 1 if the last step put a vertex back."""
         self.found = wp.zeros(self.REPORTED_PAIRS, dtype=wp.vec2i, device=d)
         edges = mesh.topology.edges
         self.reach = 0.5 * float(np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).mean())
-        """Distance up to which the clearance is measured [mm]: half the mean initial edge length."""
-        self.skip_safe_searches = True
-        """Skip the search in steps that cannot create a pair (see :meth:`apply`); set before the first step."""
-        self.clearance = wp.zeros(1, dtype=wp.float32, device=d)
-        """(1,) float32 distance budget [mm] left before a search is needed (0: search next step)."""
+        """Least distance up to which the pair list reaches [mm]: half the mean initial edge length."""
+        per_triangle = self.PAIRS_PER_TRIANGLE if pairs_per_triangle is None else int(pairs_per_triangle)
+        self.near_pairs = wp.zeros(max(1, per_triangle * T), dtype=wp.vec2i, device=d)
+        """(P,) vec2i the listed pairs (t, u), t < u; the first ``min(pair_total, P)`` are valid."""
+        self.pair_total = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 pairs found by the last build (more than P: the list overflowed)."""
+        self.delta = wp.zeros(1, dtype=wp.float32, device=d)
+        """(1,) float32 the list's distance delta [mm]."""
+        self.anchor = wp.zeros(V, dtype=wp.vec3, device=d)
+        """(V,) vec3 positions at the list's build [mm]."""
+        self.rebuild = wp.ones(1, dtype=wp.int32, device=d)
+        """(1,) int32, 1: the next step rebuilds the list."""
+        self.rebuild_every_step = False
+        """Rebuild the list in every step (to measure the worst case); set before the first step."""
         self._motion = wp.zeros(1, dtype=wp.float32, device=d)
-        self._search_flag = wp.zeros(1, dtype=wp.int32, device=d)
-        self.searches = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 searches run (a statistic; steps that skipped theirs do not count)."""
+        self.builds = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 list builds run (a statistic)."""
 
     def _search(self, x: wp.array) -> None:
+        """A direct BVH search of the intersecting pairs at ``x`` (for measures and checks)."""
         d = self.device
         T = len(self.faces)
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
@@ -253,53 +232,62 @@ class SelfIntersection:
             outputs=[x, v, constrained], device=d,
         )
 
+    def _build_list(self, x_prev: wp.array, x: wp.array) -> None:
+        """List the pairs within delta at ``x`` (see ``kernels/collision.py``)."""
+        d = self.device
+        T, V = len(self.faces), len(x)
+        wp.launch(C.step_motion, dim=V, inputs=[x_prev, x], outputs=[self._motion], device=d)
+        wp.launch(
+            C.set_list_distance, dim=1, inputs=[self.reach], outputs=[self._motion, self.delta, self.pair_total, self.rebuild],
+            device=d,
+        )
+        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
+        self.bvh.refit()
+        wp.launch(
+            C.find_near_pairs, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers, self.delta],
+            outputs=[self.near_pairs, self.pair_total], device=d,
+        )
+        wp.copy(self.anchor, x)
+        wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
+
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
         """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation.
 
-        A step whose motion cannot have created a pair skips the search: after each search that
-        ends valid, the least distance between two triangles that share no vertex (up to
-        :attr:`reach`) is measured, and each step spends twice its largest vertex motion from it;
-        the search runs when nothing is left (and in the first step of every ``Simulation.step``
-        call).
+        The pair list is rebuilt when a vertex has moved too far from where it was at the last
+        build (and in the first step of every ``Simulation.step`` call); ``reverted`` tells
+        whether a vertex was put back.
         """
         d = self.device
-        if not self.skip_safe_searches:
-            self._correct(x_prev, x, v, constrained)
-            return
-        wp.launch(C.step_motion, dim=len(x), inputs=[x_prev, x], outputs=[self._motion], device=d)
-        wp.launch(C.spend_clearance, dim=1, inputs=[], outputs=[self._motion, self.clearance, self._search_flag], device=d)
-
-        def search_and_measure():
-            self._correct(x_prev, x, v, constrained)
-            self.clearance.fill_(self.reach)
-            wp.launch(
-                C.find_clearance, dim=len(self.faces),
-                inputs=[self.bvh.id, self.faces, self.reach, x, self.lowers, self.uppers, self.pair_count],
-                outputs=[self.clearance], device=d,
-            )
-            wp.launch(C.settle_clearance, dim=1, inputs=[self.CLEARANCE_SAFETY], outputs=[self.clearance], device=d)
-
-        wp.capture_if(self._search_flag, search_and_measure)
-
-    def _correct(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
-        """The search-and-put-back loop and its fallback."""
-        d = self.device
-        V = len(x)
+        T, V = len(self.faces), len(x)
+        capacity = len(self.near_pairs)
+        if self.rebuild_every_step:
+            self.rebuild.fill_(1)
+        wp.launch(C.list_motion, dim=V, inputs=[capacity, self.anchor, x, self.delta, self.pair_total], outputs=[self.rebuild], device=d)
+        wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
         self.pair_count.zero_()
         self.passes.zero_()
-        wp.launch(C.count_search, dim=1, inputs=[], outputs=[self.searches], device=d)
+        self.reverted.zero_()
 
-        def search():
-            self._search(x)
-            wp.launch(C.pass_control, dim=1, inputs=[self.max_passes], outputs=[self.pair_count, self.passes, self.again], device=d)
+        def test():
+            wp.launch(
+                C.test_pairs, dim=T, inputs=[T, self.faces, x, self.near_pairs, self.pair_total],
+                outputs=[self.marked, self.pair_count], device=d,
+            )
+            wp.launch(
+                C.pass_control, dim=1, inputs=[self.max_passes, capacity, self.pair_total],
+                outputs=[self.pair_count, self.passes, self.again], device=d,
+            )
 
         def correction_pass():
-            wp.launch(C.revert_marked, dim=V, inputs=[x_prev], outputs=[x, v, self.marked, constrained], device=d)
-            search()
+            wp.launch(C.revert_marked, dim=V, inputs=[x_prev], outputs=[x, v, self.marked, constrained, self.reverted], device=d)
+            test()
 
-        search()
+        test()
         wp.capture_while(self.again, correction_pass)
-        wp.launch(C.revert_all_moved, dim=V, inputs=[self.pair_count, x_prev], outputs=[x, v, self.marked, constrained], device=d)
+        wp.launch(
+            C.revert_all_moved, dim=V, inputs=[self.pair_count, x_prev],
+            outputs=[x, v, self.marked, constrained, self.reverted], device=d,
+        )
 
     def pairs(self, x: wp.array) -> tuple[int, np.ndarray]:
         """The number of intersecting pairs at ``x`` and up to :attr:`REPORTED_PAIRS` of them, sorted
@@ -340,18 +328,27 @@ class Constraints:
         return tuple(n for n, c in (("skull", self.skull), ("self_intersection", self.self_intersection)) if c)
 
     def reset(self) -> None:
-        """Clear the ``constrained`` flags, and make the next step search for intersections."""
+        """Clear the ``constrained`` flags, and make the next step rebuild the pair list."""
         self.constrained.zero_()
         if self.self_intersection is not None:
-            self.self_intersection.clearance.zero_()
+            self.self_intersection.rebuild.fill_(1)
 
-    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array) -> None:
+    @property
+    def repels(self) -> bool:
+        """Whether the thickness repulsion is on."""
+        return self.self_intersection is not None and self.self_intersection.thickness > 0.0
+
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, *, skull: bool = True) -> None:
         """Enforce every constraint on the step's new positions ``x`` and velocities ``v``;
-        ``x_prev``, the positions at the start of the step, satisfy them all."""
+        ``x_prev``, the positions at the start of the step, satisfy them all.
+
+        ``skull=False``: the step has applied the skull's rule itself (the explicit step fuses it
+        into its vertex kernel, which it does only without the repulsion, which must come first).
+        """
         si = self.self_intersection
         if si is not None:
             si.repel(x, v, self.constrained)  # soft, so before the hard rules
-        if self.skull is not None:
+        if self.skull is not None and skull:
             self.skull.apply(x_prev, x, v, self.constrained)
         if si is not None:
             si.apply(x_prev, x, v, self.constrained)

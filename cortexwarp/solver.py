@@ -34,11 +34,18 @@ class _NewmarkSolver:
 
     name = ""
 
-    def __init__(self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None):
+    def __init__(
+        self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None, fuse_skull: bool = False
+    ):
         self.model = model
         self.constraints = constraints
         """The scene's :class:`~cortexwarp.constraints.Constraints`, applied after the update and
         before the rest-state update; None: an unconstrained step."""
+        self.fuses_skull = constraints is not None and fuse_skull
+        """Whether the step's own kernels apply the skull's rule and update the rest state at the
+        final positions (the explicit step without the repulsion); a constraint that moves
+        vertices after them makes the step update the rest state again."""
+        self._skull_rule = constraints.skull.rule if self.fuses_skull and constraints.skull is not None else None
         self.gamma = float(gamma)
         self.displacement_limit = float(displacement_limit)
         """A vertex moving further than this in one step [mm] raises :attr:`moved_too_far`."""
@@ -63,7 +70,7 @@ class _NewmarkSolver:
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
         self._rest_update = rest_update_kernel(self.terms)
-        self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None)
+        self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None or self.fuses_skull, skull=self._skull_rule)
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
         self._elastic_force = wp.empty(model.num_edges if self.terms.elastic else 0, dtype=wp.vec3, device=d)
@@ -83,10 +90,28 @@ class _NewmarkSolver:
         return math.exp(-dt / tau) if math.isfinite(tau) else 1.0
 
     def _constrain_and_update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The step's end after the update: constraints (if any), then the rest-state update at the final positions."""
+        """The step's end after the update: constraints (if any), then the rest-state update at the final positions.
+
+        A step that fuses the skull has already updated the rest state at its final positions; it
+        updates it again only if the self-intersection rule put a vertex back.
+        """
+        c = self.constraints
+        if c is None:
+            self._update_rest_state(state_in, state_out, dt)
+            return
+        c.apply(state_in.x, state_out.x, state_out.v, skull=not self.fuses_skull)
+        if not self.fuses_skull:
+            self._update_rest_state(state_in, state_out, dt)
+        elif c.self_intersection is not None and self._updates_rest_state:
+            wp.capture_if(c.self_intersection.reverted, lambda: self._update_rest_state(state_in, state_out, dt))
+
+    def _skull_query(self):
+        """The skull's query struct for a fused kernel, or the int 0 its place holds without one."""
+        return self.constraints.skull.query if self._skull_rule is not None else 0
+
+    def _update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
+        """The rest-state update at ``state_out.x`` (``kernels/growth.py``)."""
         m = self.model
-        if self.constraints is not None:
-            self.constraints.apply(state_in.x, state_out.x, state_out.v)
         if not self._updates_rest_state:
             return
         wp.launch(
@@ -131,6 +156,7 @@ class _NewmarkSolver:
                 self._decay(dt, m.elastic_relaxation_time),
                 self._decay(dt, m.bending_relaxation_time),
                 dt,
+                self._skull_query(),
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -185,8 +211,11 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
     name = "newmark-explicit"
 
     def __init__(self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None = None):
-        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints)
-        self._vertex_kernel = vertex_kernel(self.terms)
+        super().__init__(
+            model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints,
+            fuse_skull=constraints is not None and not constraints.repels,
+        )
+        self._vertex_kernel = vertex_kernel(self.terms, skull=self._skull_rule)
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
@@ -194,7 +223,8 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
         return (self._edge_kernel, self._vertex_kernel, *constrained)
 
     def step(self, state_in: State, state_out: State, dt: float) -> None:
-        """Advance ``state_in`` by ``dt`` into ``state_out`` (two launches, no host synchronisation)."""
+        """Advance ``state_in`` by ``dt`` into ``state_out`` (two launches, and those of the
+        self-intersection rule or of the repulsion if the scene has them; no host synchronisation)."""
         m = self.model
         self._launch_edges(state_in, state_out, dt)
         wp.launch(
@@ -212,6 +242,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 dt,
                 self.gamma,
                 self.displacement_limit,
+                self._skull_query(),
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -219,7 +250,13 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 self._elastic_force,
                 self._bending_force,
             ],
-            outputs=[state_out.x, state_out.v, state_out.a, self.moved_too_far],
+            outputs=[
+                state_out.x,
+                state_out.v,
+                state_out.a,
+                self.moved_too_far,
+                self.constraints.constrained if self._skull_rule is not None else None,
+            ],
             device=m.device,
         )
         if self.constraints is not None:

@@ -1,25 +1,40 @@
 """Self-intersection: no two triangles that share no vertex may intersect.
 
 One step's correction, after the integrator and the skull (see
-``cortexwarp/constraints.py`` for the loop):
+``cortexwarp/constraints.py`` for the loop), works from a list of the pairs
+of triangles that share no vertex and lie within a distance delta of each
+other (a Verlet list):
 
-1. :func:`triangle_bounds` writes each triangle's bounding box at the new
-   positions; the BVH over those boxes is refitted (``wp.Bvh.refit``).
-2. :func:`find_intersections`, one thread per triangle t: the BVH query
-   returns the triangles u whose boxes overlap t's; for u > t sharing no
-   vertex with t, a float32 test rejects pairs with one triangle clearly on
-   one side of the other's plane, and ``wp.intersect_tri_tri`` on the float64
-   copies of the six float32 vertices decides the rest. Each intersecting pair is counted once and
-   every vertex of both triangles is marked.
-3. :func:`revert_marked`: every marked vertex goes back to its position at
+1. :func:`list_motion` flags a rebuild of the list when a vertex has moved
+   LIST_SLACK * delta or more from where it was when the list was built.
+   While none has, two triangles that were further apart than delta cannot
+   have met, so the list holds every pair that can intersect.
+2. To rebuild, :func:`triangle_bounds` writes each triangle's bounding box,
+   the BVH over those boxes is refitted (``wp.Bvh.refit``), and
+   :func:`find_near_pairs`, one thread per triangle, lists the pairs within
+   delta (or intersecting) among those its BVH query returns.
+   :func:`set_list_distance` picks delta: the larger of the reach (half the
+   mean edge length) and four times the step's largest motion, so that the
+   list also holds for the positions a correction puts vertices back to.
+3. :func:`test_pairs` tests every listed pair: a float32 test rejects pairs
+   with one triangle clearly on one side of the other's plane, and
+   ``wp.intersect_tri_tri`` on the float64 copies of the six float32
+   vertices decides the rest. Every vertex of an intersecting pair is
+   marked.
+4. :func:`revert_marked`: every marked vertex goes back to its position at
    the start of the step (valid: the previous step ended without an
    intersection) with zero velocity.
 
-2 and 3 repeat until no pair is left or the pass budget is spent; then
+3 and 4 repeat until no pair is left or the pass budget is spent; then
 :func:`revert_all_moved` puts every vertex back, which is the valid state
 of the start of the step. Each pass that finds a pair puts back at least one
 vertex that had moved (a pair whose six vertices are all back intersected at
-the start of the step, which cannot be), so the loop always ends.
+the start of the step, which cannot be), so the loop always ends. A list
+that outgrew its capacity cannot be trusted: its step goes straight to that
+fallback and the next step rebuilds.
+
+:func:`find_intersections` searches the BVH directly, for the measures and
+the check of an initial mesh.
 """
 
 import warp as wp
@@ -77,14 +92,33 @@ def strictly_one_side(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3
 
 
 @wp.func
+def boxes_apart(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """True if the bounding boxes of (a, b, c) and (p, q, r) do not touch (exact in float32)."""
+    lo = wp.min(wp.min(a, b), c)
+    hi = wp.max(wp.max(a, b), c)
+    lo2 = wp.min(wp.min(p, q), r)
+    hi2 = wp.max(wp.max(p, q), r)
+    for k in range(3):
+        if lo[k] > hi2[k] or lo2[k] > hi[k]:
+            return True
+    return False
+
+
+@wp.func
 def triangles_intersect(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
-    """Whether triangles f and g intersect: a float32 plane rejection, then Moller's test in float64."""
+    """Whether triangles f and g intersect: float32 box and plane rejections, then Moller's test in float64.
+
+    The box test must come first: ``wp.intersect_tri_tri`` reports some nearly coplanar, disjoint
+    triangles as intersecting (a false positive costs a needless put-back, never a missed pair).
+    """
     a = x[f[0]]
     b = x[f[1]]
     c = x[f[2]]
     p = x[g[0]]
     q = x[g[1]]
     r = x[g[2]]
+    if boxes_apart(a, b, c, p, q, r):
+        return False
     if strictly_one_side(a, b, c, p, q, r) or strictly_one_side(p, q, r, a, b, c):
         return False
     return (
@@ -140,6 +174,7 @@ def revert_marked(
     marked: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
+    reverted: wp.array(dtype=wp.int32),
 ):
     """Put every marked vertex back to its previous position, at rest; clear the marks."""
     i = wp.tid()
@@ -147,6 +182,7 @@ def revert_marked(
         return
     marked[i] = 0
     constrained[i] = 1
+    reverted[0] = 1
     x[i] = x_prev[i]
     v[i] = wp.vec3(0.0)
 
@@ -154,18 +190,24 @@ def revert_marked(
 @wp.kernel(enable_backward=False, module="unique")
 def pass_control(
     max_passes: int,
+    capacity: int,
+    # In:
+    pair_total: wp.array(dtype=wp.int32),
     # In and out:
     pair_count: wp.array(dtype=wp.int32),
     passes: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
-    """After a search: go on (``again[0] = 1``) while pairs remain and passes are left; count the pass.
+    """After a test: go on (``again[0] = 1``) while pairs remain and passes are left; count the pass.
 
     ``pair_count`` is kept for :func:`revert_all_moved` when the budget is spent, else cleared
-    for the next search.
+    for the next test. A list that outgrew its capacity counts as a pair left, with no pass.
     """
     passes[0] = passes[0] + 1
-    if pair_count[0] > 0 and passes[0] < max_passes:
+    if pair_total[0] > capacity:
+        pair_count[0] = 1
+        again[0] = 0
+    elif pair_count[0] > 0 and passes[0] < max_passes:
         again[0] = 1
         pair_count[0] = 0
     else:
@@ -183,6 +225,7 @@ def revert_all_moved(
     marked: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
+    reverted: wp.array(dtype=wp.int32),
 ):
     """The fallback: if pairs remain after the last pass, every vertex that moved goes back, at rest."""
     i = wp.tid()
@@ -195,6 +238,7 @@ def revert_all_moved(
         x[i] = q
         v[i] = wp.vec3(0.0)
         constrained[i] = 1
+        reverted[0] = 1
 
 
 # --------------------------------------------------------------------------- thickness repulsion
@@ -311,7 +355,7 @@ def repel(
     constrained[i] = 1
 
 
-# --------------------------------------------------------------------------- skipping searches that cannot find a pair
+# --------------------------------------------------------------------------- the pair list
 
 
 @wp.func
@@ -340,42 +384,6 @@ def triangle_distance(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3
 
 
 @wp.kernel(enable_backward=False, module="unique")
-def find_clearance(
-    # Model:
-    bvh: wp.uint64,
-    faces: wp.array(dtype=wp.vec3i),
-    reach: float,
-    # State in:
-    x: wp.array(dtype=wp.vec3),
-    lowers: wp.array(dtype=wp.vec3),
-    uppers: wp.array(dtype=wp.vec3),
-    pair_count: wp.array(dtype=wp.int32),
-    # Out:
-    clearance: wp.array(dtype=wp.float32),
-):
-    """``clearance[0]`` = min(reach, least distance between two triangles that share no vertex), at
-    positions the last search found valid (its boxes are current); 0 if that search still found pairs."""
-    t = wp.tid()
-    if pair_count[0] != 0:
-        clearance[0] = 0.0
-        return
-    f = faces[t]
-    h = wp.vec3(reach)
-    query = wp.bvh_query_aabb(bvh, lowers[t] - h, uppers[t] + h)
-    u = int(0)
-    a = x[f[0]]
-    b = x[f[1]]
-    c = x[f[2]]
-    while wp.bvh_query_next(query, u):
-        if u <= t:
-            continue
-        g = faces[u]
-        if share_vertex(f, g):
-            continue
-        wp.atomic_min(clearance, 0, triangle_distance(a, b, c, x[g[0]], x[g[1]], x[g[2]]))
-
-
-@wp.kernel(enable_backward=False, module="unique")
 def step_motion(
     # State in:
     x_prev: wp.array(dtype=wp.vec3),
@@ -394,35 +402,126 @@ def step_motion(
         wp.atomic_max(motion, 0, d)
 
 
+LIST_SLACK = 0.45
+"""A vertex may move this fraction of the list distance from its position at the list's build
+before the list is rebuilt; under 1/2, so that 10 % of the distance is left for rounding."""
+
+
 @wp.kernel(enable_backward=False, module="unique")
-def spend_clearance(
+def list_motion(
+    capacity: int,
+    # In:
+    anchor: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    delta: wp.array(dtype=wp.float32),
+    pair_total: wp.array(dtype=wp.int32),
+    # Out:
+    rebuild: wp.array(dtype=wp.int32),
+):
+    """``rebuild[0] = 1`` if a vertex of ``x`` is LIST_SLACK * delta or further from its ``anchor``
+    (its position at the list's build), or the list outgrew its capacity (others leave it as it is)."""
+    i = wp.tid()
+    if wp.length(x[i] - anchor[i]) >= LIST_SLACK * delta[0]:
+        rebuild[0] = 1
+    if i == 0 and pair_total[0] > capacity:
+        rebuild[0] = 1
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def set_list_distance(
+    reach: float,
     # In and out:
     motion: wp.array(dtype=wp.float32),
-    clearance: wp.array(dtype=wp.float32),
-    search: wp.array(dtype=wp.int32),
+    delta: wp.array(dtype=wp.float32),
+    pair_total: wp.array(dtype=wp.int32),
+    rebuild: wp.array(dtype=wp.int32),
 ):
-    """Take twice this step's largest motion off the clearance; search if none is left (reset ``motion``).
+    """Start a build: delta = max(reach, 4 x the step's largest motion) [mm]; reset the motion,
+    the list and the rebuild flag.
 
-    Two triangles that share no vertex were at least ``clearance`` apart at the last valid
-    search; as no point of a triangle moves further than its farthest vertex, their distance has
-    shrunk by at most twice the largest motion since.
+    A correction may put a vertex back to its start-of-step position, up to the step's motion
+    from where the list is built; four times the motion keeps that under LIST_SLACK * delta.
     """
-    remaining = clearance[0] - 2.0 * motion[0]
+    delta[0] = wp.max(reach, 4.0 * motion[0])
     motion[0] = 0.0
-    if remaining > 0.0:
-        clearance[0] = remaining
-        search[0] = 0
-    else:
-        search[0] = 1
+    pair_total[0] = 0
+    rebuild[0] = 0
 
 
 @wp.kernel(enable_backward=False, module="unique")
-def settle_clearance(safety: float, clearance: wp.array(dtype=wp.float32)):
-    """Keep ``1 - safety`` of the measured clearance (a margin for float32 rounding of distances)."""
-    clearance[0] = clearance[0] * (1.0 - safety)
+def find_near_pairs(
+    # Model:
+    bvh: wp.uint64,
+    faces: wp.array(dtype=wp.vec3i),
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    lowers: wp.array(dtype=wp.vec3),
+    uppers: wp.array(dtype=wp.vec3),
+    delta: wp.array(dtype=wp.float32),
+    # Out:
+    pairs: wp.array(dtype=wp.vec2i),
+    pair_total: wp.array(dtype=wp.int32),
+):
+    """List every pair (t, u), t < u, sharing no vertex, closer than delta or intersecting; all are
+    counted in ``pair_total[0]``, the first ``len(pairs)`` stored (in no fixed order).
+
+    The BVH query with t's box grown by delta returns every u whose box is within delta of t's
+    along each axis, so no pair closer than delta is missed.
+    """
+    t = wp.tid()
+    f = faces[t]
+    reach = delta[0]
+    h = wp.vec3(reach)
+    query = wp.bvh_query_aabb(bvh, lowers[t] - h, uppers[t] + h)
+    u = int(0)
+    a = x[f[0]]
+    b = x[f[1]]
+    c = x[f[2]]
+    while wp.bvh_query_next(query, u):
+        if u <= t:
+            continue
+        g = faces[u]
+        if share_vertex(f, g):
+            continue
+        near = triangles_intersect(x, f, g)
+        if not near:
+            near = triangle_distance(a, b, c, x[g[0]], x[g[1]], x[g[2]]) < reach
+        if near:
+            slot = wp.atomic_add(pair_total, 0, 1)
+            if slot < pairs.shape[0]:
+                pairs[slot] = wp.vec2i(t, u)
 
 
 @wp.kernel(enable_backward=False, module="unique")
-def count_search(searches: wp.array(dtype=wp.int32)):
-    """One more search run (a statistic)."""
-    searches[0] = searches[0] + 1
+def test_pairs(
+    threads: int,
+    # Model:
+    faces: wp.array(dtype=wp.vec3i),
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    pairs: wp.array(dtype=wp.vec2i),
+    pair_total: wp.array(dtype=wp.int32),
+    # Out:
+    marked: wp.array(dtype=wp.int32),
+    pair_count: wp.array(dtype=wp.int32),
+):
+    """Test the listed pairs at ``x`` (a grid-stride loop over ``threads`` threads: thread k takes
+    pairs k, k + threads, ...); count the intersecting ones into ``pair_count[0]`` and mark their
+    vertices."""
+    k = wp.tid()
+    listed = wp.min(pair_total[0], pairs.shape[0])
+    for slot in range(k, listed, threads):
+        tu = pairs[slot]
+        f = faces[tu[0]]
+        g = faces[tu[1]]
+        if triangles_intersect(x, f, g):
+            wp.atomic_add(pair_count, 0, 1)
+            for r in range(3):
+                marked[f[r]] = 1
+                marked[g[r]] = 1
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def count_build(builds: wp.array(dtype=wp.int32)):
+    """One more list build run (a statistic)."""
+    builds[0] = builds[0] + 1

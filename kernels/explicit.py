@@ -13,13 +13,21 @@ One step from state n to n+1 is
    Newmark update of x, v and a, and raises the monitor flag if the vertex
    moved further than the displacement limit in this step.
 
-Rest-state updates are fused into the edge kernel because, without
-constraints, the lengths after the step are the lengths the springs were
-evaluated at; a constrained step runs them after its constraints instead. Every term is a compile-time switch: a term switched off is not
-in the generated code at all.
-"""
+Rest-state updates are fused into the edge kernel because the lengths
+after the step are the lengths the springs were evaluated at. With a skull
+(``kernels/skull.py``) the vertex kernel also applies the skull's rule to the
+new position, and the edge kernel applies the same rule to its vertices'
+predicted positions before measuring the lengths the rest state relaxes to:
+with beta = 0 a vertex's new position depends only on its own state, and the
+skull's correction only on the vertex's start and new positions, so both
+kernels arrive at the same final positions and a skull costs no extra pass.
+A step whose constraints move vertices after this (self-intersection, the
+thickness repulsion) updates the rest state again once they are done.
 
-from __future__ import annotations
+Every term is a compile-time switch: a term switched off, or a skull a scene
+does not have, is not in the generated code at all; without a skull the
+``skull`` parameter is an unused int and ``constrained`` may be None.
+"""
 
 import functools
 from typing import NamedTuple
@@ -27,6 +35,7 @@ from typing import NamedTuple
 import warp as wp
 
 from .growth import grow_edge_triangles
+from .skull import SkullQuery, SkullRule
 from .newmark import damped_acceleration, predict_position, predict_velocity
 from .springs import relax, spring_force
 
@@ -74,12 +83,17 @@ def gather(
 
 
 @functools.cache
-def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
+def edge_kernel(terms: StepTerms, *, rest_update: bool = True, skull: SkullRule | None = None) -> wp.Kernel:
     """Spring forces at x_{n+1} and, with ``rest_update``, the rest-state update, one thread per edge.
 
-    A constrained step updates the rest state after the constraints have moved vertices
-    (``kernels/growth.py``, :func:`rest_update_kernel`), so it compiles this without it.
+    With ``skull``, the rest state relaxes to the lengths between the vertices' positions after
+    the skull's rule. A step whose constraints all act after its vertex kernel updates the rest
+    state after them (``kernels/growth.py``, :func:`rest_update_kernel`), so it compiles this
+    without it.
     """
+    SKULL = skull is not None
+    SkullArg = SkullQuery if SKULL else wp.int32
+    constrain = skull.constrain if SKULL else None
     ELASTIC = terms.elastic
     BENDING = terms.bending
     GROWTH = terms.growth and rest_update
@@ -102,6 +116,7 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
         elastic_decay: float,
         bending_decay: float,
         dt: float,
+        skull: SkullArg,
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -126,30 +141,42 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
 
         if wp.static(ELASTIC):
             ij = edges[e]
-            d = predict_position(x[ij[0]], v[ij[0]], a[ij[0]], dt, 0.0) - predict_position(
-                x[ij[1]], v[ij[1]], a[ij[1]], dt, 0.0
-            )
+            xi = x[ij[0]]
+            xj = x[ij[1]]
+            pi = predict_position(xi, v[ij[0]], a[ij[0]], dt, 0.0)
+            pj = predict_position(xj, v[ij[1]], a[ij[1]], dt, 0.0)
+            d = pi - pj
             length = wp.length(d)
             rest = rest_length[e]
             elastic_force[e] = spring_force(d, length, rest, elastic_stiffness)
             if wp.static(L_CHANGES):
                 rest = scale * rest
                 if wp.static(EL_PLASTIC):
+                    if wp.static(SKULL):
+                        fi, unused_v, unused_flag = wp.static(constrain)(skull, xi, pi, wp.vec3(0.0))
+                        fj, unused_v, unused_flag = wp.static(constrain)(skull, xj, pj, wp.vec3(0.0))
+                        length = wp.length(fi - fj)
                     rest = relax(rest, length, elastic_decay)
                 rest_length_out[e] = rest
 
         if wp.static(BENDING):
             pq = flaps[e]
             if pq[0] >= 0:
-                d = predict_position(x[pq[0]], v[pq[0]], a[pq[0]], dt, 0.0) - predict_position(
-                    x[pq[1]], v[pq[1]], a[pq[1]], dt, 0.0
-                )
+                xp = x[pq[0]]
+                xq = x[pq[1]]
+                pp = predict_position(xp, v[pq[0]], a[pq[0]], dt, 0.0)
+                pq_ = predict_position(xq, v[pq[1]], a[pq[1]], dt, 0.0)
+                d = pp - pq_
                 length = wp.length(d)
                 rest = bending_rest_length[e]
                 bending_force[e] = spring_force(d, length, rest, bending_stiffness)
                 if wp.static(B_CHANGES):
                     rest = scale * rest
                     if wp.static(BEND_PLASTIC):
+                        if wp.static(SKULL):
+                            fp, unused_v, unused_flag = wp.static(constrain)(skull, xp, pp, wp.vec3(0.0))
+                            fq, unused_v, unused_flag = wp.static(constrain)(skull, xq, pq_, wp.vec3(0.0))
+                            length = wp.length(fp - fq)
                         rest = relax(rest, length, bending_decay)
                     bending_rest_length_out[e] = rest
 
@@ -157,8 +184,13 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
 
 
 @functools.cache
-def vertex_kernel(terms: StepTerms) -> wp.Kernel:
-    """Fixed-order force gather and the Newmark update, one thread per vertex."""
+def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None) -> wp.Kernel:
+    """Fixed-order force gather and the Newmark update, one thread per vertex; with ``skull``,
+    its rule applied to the new position and velocity (moved or held vertices flagged in
+    ``constrained``)."""
+    SKULL = skull is not None
+    SkullArg = SkullQuery if SKULL else wp.int32
+    constrain = skull.constrain if SKULL else None
     ELASTIC = terms.elastic
     BENDING = terms.bending
     DAMPING = terms.damping
@@ -177,6 +209,7 @@ def vertex_kernel(terms: StepTerms) -> wp.Kernel:
         dt: float,
         gamma: float,
         displacement_limit: float,
+        skull: SkullArg,
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -189,8 +222,9 @@ def vertex_kernel(terms: StepTerms) -> wp.Kernel:
         x_out: wp.array(dtype=wp.vec3),
         v_out: wp.array(dtype=wp.vec3),
         a_out: wp.array(dtype=wp.vec3),
-        # Monitor out:
+        # Monitor and constraint out:
         moved_too_far: wp.array(dtype=wp.int32),
+        constrained: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         xi = x[i]
@@ -212,11 +246,16 @@ def vertex_kernel(terms: StepTerms) -> wp.Kernel:
         else:
             a_new = force / mass
         x_new = predict_position(xi, vi, ai, dt, 0.0)
-        x_out[i] = x_new
-        v_out[i] = v_pred + (gamma * dt) * a_new
-        a_out[i] = a_new
+        v_new = v_pred + (gamma * dt) * a_new
         if wp.length(x_new - xi) > displacement_limit:
             moved_too_far[0] = 1
+        if wp.static(SKULL):
+            x_new, v_new, flag = wp.static(constrain)(skull, xi, x_new, v_new)
+            if flag != 0:
+                constrained[i] = 1
+        x_out[i] = x_new
+        v_out[i] = v_new
+        a_out[i] = a_new
 
     return explicit_vertices
 

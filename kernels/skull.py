@@ -1,33 +1,44 @@
 """The skull and tissue constraint: keep every vertex out of the forbidden region.
 
-Three kinds of forbidden region, each with its own kernel:
+Three kinds of forbidden region:
 
-- a voxel mask (:func:`project_mask`): a vertex is forbidden iff the voxel
+- a voxel mask (:func:`mask_constrain`): a vertex is forbidden iff the voxel
   nearest to it (rounded index) is forbidden or lies outside the image. The
   projection follows a signed distance field phi [mm] (positive in free space),
   sampled trilinearly on a grid padded by one forbidden voxel all round;
-- a closed surface, forbidden outside (:func:`project_surface`): the sign and
+- a closed surface, forbidden outside (:func:`surface_constrain`): the sign and
   the closest point come from Warp's mesh BVH query;
-- ellipsoids (:func:`project_ellipsoids`): an outer one, forbidden outside, and
+- ellipsoids (:func:`ellipsoids_constrain`): an outer one, forbidden outside, and
   an inner one, forbidden inside (either may be absent).
 
-Each kernel takes the positions after the integrator's step, and for a vertex
-that is forbidden, or closer to the region than the margin, moves it back to
-the free side along the region's normal n (the gradient of phi, the direction
-to the closest surface point, the ellipsoid's normal) and removes the
-velocity component into the wall, v <- v - min(v . n, 0) n. If the moved
-position still breaks the rule (a projection can fail at a concave corner of
-a mask), the vertex goes back to its position at the start of the step, which
-was valid, with zero velocity. For a mask, a vertex that moved further than
-half a voxel in the step is also marched along its path from the previous
-position: if the path meets a forbidden voxel, the vertex stops at the last
-free sample before it, at rest, so that a forbidden layer one voxel thick
-cannot be crossed in one step. Every moved or held vertex is flagged in
-``constrained``.
+A skull is one of the three, the ellipsoids possibly with a mask or a surface;
+:func:`skull_rule` compiles the functions and kernels of exactly the sources a
+scene has, all reading one :class:`SkullQuery`.
+
+Each rule takes a vertex's position after the integrator's step, and if it is
+forbidden, or closer to the region than the margin, moves it back to the free
+side along the region's normal n (the gradient of phi, the direction to the
+closest surface point, the ellipsoid's normal) and removes the velocity
+component into the wall, v <- v - min(v . n, 0) n. If the moved position still
+breaks the rule (a projection can fail at a concave corner of a mask), the
+vertex goes back to its position at the start of the step, which was valid,
+with zero velocity. For a mask, a vertex that moved further than half a voxel
+in the step is also marched along its path from the previous position: if the
+path meets a forbidden voxel, the vertex stops at the last free sample before
+it, at rest, so that a forbidden layer one voxel thick cannot be crossed in one
+step. Every moved or held vertex is flagged.
+
+The corrected position depends only on the vertex's own start and predicted
+positions, never on its velocity; the explicit step relies on this to compute
+the final positions of an edge's vertices in its edge kernel
+(``kernels/explicit.py``).
 
 Positions are device positions (relative to the model's origin); the host
 transforms the region into those coordinates.
 """
+
+import functools
+from typing import NamedTuple
 
 import warp as wp
 
@@ -40,33 +51,65 @@ MAX_PATH_SAMPLES = 64
 """Samples at most along a vertex's path in one step; a vertex that moved further is held."""
 
 
+@wp.struct
+class SkullQuery:
+    """What the skull's rules read on the device; the fields of the sources a skull lacks stay unset."""
+
+    margin: float
+    """Distance from the forbidden region a corrected vertex is put at [mm]."""
+    # Voxel mask:
+    forbidden: wp.array3d(dtype=wp.uint8)
+    """(I, J, K) forbidden voxels."""
+    phi: wp.array3d(dtype=wp.float32)
+    """(I + 2, J + 2, K + 2) signed distance to the forbidden region at voxel centres [mm], padded
+    by one forbidden voxel; positive in free space."""
+    to_index: wp.mat33
+    """Device position -> voxel index, linear part [1 / mm]."""
+    index_offset: wp.vec3
+    """... and offset [1]."""
+    gradient_to_world: wp.mat33
+    """Index-space gradient of phi -> world gradient [1 / mm]."""
+    mask_step_out: float
+    """Extra distance past the margin a moved vertex is put at [mm]."""
+    sample_spacing: float
+    """Step of the march along a vertex's path [mm], under half the smallest voxel side."""
+    # Closed surface:
+    mesh: wp.uint64
+    """The surface's ``wp.Mesh`` id."""
+    max_distance: float
+    """Query range [mm]; a point with no face within it counts as outside."""
+    surface_step_out: float
+    """Extra distance past the margin a moved vertex is put at [mm]."""
+    # Ellipsoids (radii 0: absent):
+    outer_center: wp.vec3
+    outer_radii: wp.vec3
+    inner_center: wp.vec3
+    inner_radii: wp.vec3
+
+
 # --------------------------------------------------------------------------- voxel masks
 
 
 @wp.func
-def voxel_forbidden(
-    forbidden: wp.array3d(dtype=wp.uint8), to_index: wp.mat33, index_offset: wp.vec3, x: wp.vec3
-):
+def voxel_forbidden(s: SkullQuery, x: wp.vec3):
     """The spec's rule: the nearest voxel (index rounded half up) is forbidden or outside the image."""
-    q = to_index * x + index_offset
+    q = s.to_index * x + s.index_offset
     i = int(wp.floor(q[0] + 0.5))
     j = int(wp.floor(q[1] + 0.5))
     k = int(wp.floor(q[2] + 0.5))
     if i < 0 or j < 0 or k < 0:
         return True
-    if i >= forbidden.shape[0] or j >= forbidden.shape[1] or k >= forbidden.shape[2]:
+    if i >= s.forbidden.shape[0] or j >= s.forbidden.shape[1] or k >= s.forbidden.shape[2]:
         return True
-    return forbidden[i, j, k] != wp.uint8(0)
+    return s.forbidden[i, j, k] != wp.uint8(0)
 
 
 @wp.func
-def voxel_forbidden_near(
-    forbidden: wp.array3d(dtype=wp.uint8), to_index: wp.mat33, index_offset: wp.vec3, x: wp.vec3
-):
+def voxel_forbidden_near(s: SkullQuery, x: wp.vec3):
     """The rule, made safe against rounding: also forbidden if a forbidden voxel would be the
     nearest after moving x by ROUNDING_GUARD of a voxel along any axis (so that a position this
-    kernel accepts is free in exact arithmetic too)."""
-    q = to_index * x + index_offset
+    accepts is free in exact arithmetic too)."""
+    q = s.to_index * x + s.index_offset
     lo = wp.vec3i(
         int(wp.floor(q[0] + 0.5 - ROUNDING_GUARD)), int(wp.floor(q[1] + 0.5 - ROUNDING_GUARD)), int(wp.floor(q[2] + 0.5 - ROUNDING_GUARD))
     )
@@ -78,16 +121,18 @@ def voxel_forbidden_near(
             for k in range(lo[2], hi[2] + 1):
                 if i < 0 or j < 0 or k < 0:
                     return True
-                if i >= forbidden.shape[0] or j >= forbidden.shape[1] or k >= forbidden.shape[2]:
+                if i >= s.forbidden.shape[0] or j >= s.forbidden.shape[1] or k >= s.forbidden.shape[2]:
                     return True
-                if forbidden[i, j, k] != wp.uint8(0):
+                if s.forbidden[i, j, k] != wp.uint8(0):
                     return True
     return False
 
 
 @wp.func
-def sample_distance(phi: wp.array3d(dtype=wp.float32), q: wp.vec3):
-    """Trilinear phi and its index-space gradient at padded index coordinates q (clamped to the grid)."""
+def sample_distance(s: SkullQuery, x: wp.vec3):
+    """Trilinear phi and its index-space gradient at device position x (clamped to the grid)."""
+    phi = s.phi
+    q = s.to_index * x + s.index_offset + wp.vec3(1.0, 1.0, 1.0)  # the padding
     n0 = phi.shape[0] - 1
     n1 = phi.shape[1] - 1
     n2 = phi.shape[2] - 1
@@ -122,171 +167,85 @@ def sample_distance(phi: wp.array3d(dtype=wp.float32), q: wp.vec3):
     return value, grad
 
 
-@wp.kernel(enable_backward=False, module="unique")
-def project_mask(
-    # Model:
-    forbidden: wp.array3d(dtype=wp.uint8),
-    phi: wp.array3d(dtype=wp.float32),
-    to_index: wp.mat33,
-    index_offset: wp.vec3,
-    gradient_to_world: wp.mat33,
-    margin: float,
-    step_out: float,
-    sample_spacing: float,
-    # State in:
-    x_prev: wp.array(dtype=wp.vec3),
-    # State in and out:
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    # Out:
-    constrained: wp.array(dtype=wp.int32),
-):
-    """Mask projection; ``step_out`` [mm] is the extra distance past the margin a moved vertex is
-    put at; ``sample_spacing`` [mm] (under half the smallest voxel side) the step of the march
-    along a corrected vertex's path that keeps it from crossing a thin forbidden layer."""
-    i = wp.tid()
-    p = x[i]
-    start = x_prev[i]
-    pad = wp.vec3(1.0, 1.0, 1.0)
-    value, grad = sample_distance(phi, to_index * p + index_offset + pad)
-    project = value < margin or voxel_forbidden_near(forbidden, to_index, index_offset, p)
-    if not project and wp.length(p - start) < sample_spacing:
-        return
+@wp.func
+def mask_constrain(s: SkullQuery, start: wp.vec3, end: wp.vec3, v: wp.vec3):
+    """(position, velocity, 1 if moved or held else 0) of a vertex that moved from ``start`` to ``end``."""
+    p = end
+    value, grad = sample_distance(s, p)
+    project = value < s.margin or voxel_forbidden_near(s, p)
+    if not project and wp.length(p - start) < s.sample_spacing:
+        return p, v, 0
     n = wp.vec3(0.0)
     if project:
-        constrained[i] = 1
-        target = margin + step_out
+        target = s.margin + s.mask_step_out
         for attempt in range(PROJECTION_TRIES):
-            g = gradient_to_world * grad
+            g = s.gradient_to_world * grad
             length = wp.length(g)
             if length > 0.0:
                 n = g / length
                 p = p + n * ((target - value) / length)
-            value, grad = sample_distance(phi, to_index * p + index_offset + pad)
-            if value >= margin and not voxel_forbidden_near(forbidden, to_index, index_offset, p):
+            value, grad = sample_distance(s, p)
+            if value >= s.margin and not voxel_forbidden_near(s, p):
                 break
-            target = target + step_out
-        if voxel_forbidden_near(forbidden, to_index, index_offset, p):
-            x[i] = start
-            v[i] = wp.vec3(0.0)
-            return
+            target = target + s.mask_step_out
+        if voxel_forbidden_near(s, p):
+            return start, wp.vec3(0.0), 1
     # A thin forbidden layer must not be crossed: march from the previous position to the new
     # one in steps under half a voxel, and stop at the last free sample before a forbidden one.
     path = p - start
-    samples = int(wp.length(path) / sample_spacing)
+    samples = int(wp.length(path) / s.sample_spacing)
     if samples > MAX_PATH_SAMPLES:
-        constrained[i] = 1
-        x[i] = start
-        v[i] = wp.vec3(0.0)
-        return
-    for s in range(1, samples + 1):
-        q = start + path * (float(s) / float(samples + 1))
-        if voxel_forbidden_near(forbidden, to_index, index_offset, q):
-            constrained[i] = 1
-            x[i] = start + path * (float(s - 1) / float(samples + 1))
-            v[i] = wp.vec3(0.0)
-            return
-    if project:
-        x[i] = p
-        vi = v[i]
-        vn = wp.dot(vi, n)
-        if vn < 0.0:
-            v[i] = vi - n * vn
-
-
-@wp.kernel(enable_backward=False, module="unique")
-def flag_mask_violations(
-    # Model:
-    forbidden: wp.array3d(dtype=wp.uint8),
-    to_index: wp.mat33,
-    index_offset: wp.vec3,
-    # State in:
-    x: wp.array(dtype=wp.vec3),
-    # Out:
-    forbidden_out: wp.array(dtype=wp.int32),
-):
-    """``forbidden_out[i] = 1`` for vertices in forbidden voxels or outside the image (others left as they are)."""
-    i = wp.tid()
-    if voxel_forbidden(forbidden, to_index, index_offset, x[i]):
-        forbidden_out[i] = 1
+        return start, wp.vec3(0.0), 1
+    for k in range(1, samples + 1):
+        q = start + path * (float(k) / float(samples + 1))
+        if voxel_forbidden_near(s, q):
+            return start + path * (float(k - 1) / float(samples + 1)), wp.vec3(0.0), 1
+    if not project:
+        return p, v, 0
+    vn = wp.dot(v, n)
+    if vn < 0.0:
+        return p, v - n * vn, 1
+    return p, v, 1
 
 
 # --------------------------------------------------------------------------- closed surfaces
 
 
 @wp.func
-def surface_outside(mesh: wp.uint64, x: wp.vec3, max_distance: float):
+def surface_outside(s: SkullQuery, x: wp.vec3):
     """True outside the closed surface (no face within ``max_distance`` counts as outside)."""
-    query = wp.mesh_query_point_sign_winding_number(mesh, x, max_distance)
+    query = wp.mesh_query_point_sign_winding_number(s.mesh, x, s.max_distance)
     if not query.result:
         return True
     return query.sign > 0.0
 
 
-@wp.kernel(enable_backward=False, module="unique")
-def project_surface(
-    # Model:
-    mesh: wp.uint64,
-    max_distance: float,
-    margin: float,
-    step_out: float,
-    # State in:
-    x_prev: wp.array(dtype=wp.vec3),
-    # State in and out:
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    # Out:
-    constrained: wp.array(dtype=wp.int32),
-):
-    """Closed-surface projection: a vertex outside, or inside but nearer than the margin (plus
-    ``step_out / 2``, a guard against rounding), goes to ``margin + step_out`` inside along the
-    direction to its closest surface point."""
-    i = wp.tid()
-    p = x[i]
-    query = wp.mesh_query_point_sign_winding_number(mesh, p, max_distance)
+@wp.func
+def surface_constrain(s: SkullQuery, start: wp.vec3, p: wp.vec3, v: wp.vec3):
+    """A vertex outside, or inside but nearer than the margin (plus ``surface_step_out / 2``, a
+    guard against rounding), goes to ``margin + surface_step_out`` inside along the direction to
+    its closest surface point. Returns (position, velocity, 1 if moved or held else 0)."""
+    query = wp.mesh_query_point_sign_winding_number(s.mesh, p, s.max_distance)
     if not query.result:
-        constrained[i] = 1
-        x[i] = x_prev[i]
-        v[i] = wp.vec3(0.0)
-        return
-    closest = wp.mesh_eval_position(mesh, query.face, query.u, query.v)
+        return start, wp.vec3(0.0), 1
+    closest = wp.mesh_eval_position(s.mesh, query.face, query.u, query.v)
     offset = p - closest
     distance = wp.length(offset)
-    if query.sign < 0.0 and distance >= margin + 0.5 * step_out:
-        return
-    constrained[i] = 1
+    if query.sign < 0.0 and distance >= s.margin + 0.5 * s.surface_step_out:
+        return p, v, 0
     # Inward unit normal: from the point toward the closest point when outside, away from it when inside.
-    n = wp.mesh_eval_face_normal(mesh, query.face) * -1.0
+    n = wp.mesh_eval_face_normal(s.mesh, query.face) * -1.0
     if distance > 0.0:
         n = offset / distance
         if query.sign > 0.0:
             n = -n
-    p = closest + n * (margin + step_out)
-    if surface_outside(mesh, p, max_distance):
-        x[i] = x_prev[i]
-        v[i] = wp.vec3(0.0)
-        return
-    x[i] = p
-    vi = v[i]
-    vn = wp.dot(vi, n)
+    q = closest + n * (s.margin + s.surface_step_out)
+    if surface_outside(s, q):
+        return start, wp.vec3(0.0), 1
+    vn = wp.dot(v, n)
     if vn < 0.0:
-        v[i] = vi - n * vn
-
-
-@wp.kernel(enable_backward=False, module="unique")
-def flag_surface_violations(
-    # Model:
-    mesh: wp.uint64,
-    max_distance: float,
-    # State in:
-    x: wp.array(dtype=wp.vec3),
-    # Out:
-    forbidden_out: wp.array(dtype=wp.int32),
-):
-    """``forbidden_out[i] = 1`` for vertices outside the closed surface (others left as they are)."""
-    i = wp.tid()
-    if surface_outside(mesh, x[i], max_distance):
-        forbidden_out[i] = 1
+        return q, v - n * vn, 1
+    return q, v, 1
 
 
 # --------------------------------------------------------------------------- ellipsoids
@@ -307,93 +266,145 @@ def ellipsoid_normal(center: wp.vec3, radii: wp.vec3, x: wp.vec3):
 
 
 @wp.func
-def ellipsoid_forbidden(
-    outer_center: wp.vec3, outer_radii: wp.vec3, inner_center: wp.vec3, inner_radii: wp.vec3, x: wp.vec3
-):
+def ellipsoids_forbidden(s: SkullQuery, x: wp.vec3):
     """Outside the outer ellipsoid or inside the inner one (an absent one has radii 0 and is skipped)."""
-    if outer_radii[0] > 0.0 and ellipsoid_level(outer_center, outer_radii, x) > 1.0:
+    if s.outer_radii[0] > 0.0 and ellipsoid_level(s.outer_center, s.outer_radii, x) > 1.0:
         return True
-    if inner_radii[0] > 0.0 and ellipsoid_level(inner_center, inner_radii, x) < 1.0:
+    if s.inner_radii[0] > 0.0 and ellipsoid_level(s.inner_center, s.inner_radii, x) < 1.0:
         return True
     return False
 
 
-@wp.kernel(enable_backward=False, module="unique")
-def project_ellipsoids(
-    # Model:
-    outer_center: wp.vec3,
-    outer_radii: wp.vec3,
-    inner_center: wp.vec3,
-    inner_radii: wp.vec3,
-    margin: float,
-    # State in:
-    x_prev: wp.array(dtype=wp.vec3),
-    # State in and out:
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    # Out:
-    constrained: wp.array(dtype=wp.int32),
-):
-    """Ellipsoid projection, radially about each centre onto the ellipsoid with radii r -/+ margin.
+@wp.func
+def ellipsoids_constrain(s: SkullQuery, start: wp.vec3, end: wp.vec3, velocity: wp.vec3):
+    """Radially about each centre onto the ellipsoid with radii r -/+ margin.
 
     The outer ellipsoid keeps a vertex inside radii ``outer_radii - margin`` (a vertex beyond, or
     within 1e-6 of it in level, a guard against rounding, is scaled toward the centre onto it,
     1e-5 inside); the inner one keeps it outside radii ``inner_radii + margin``. The removed
-    velocity component is along that surface's normal.
+    velocity component is along that surface's normal. Returns (position, velocity, 1 if moved
+    or held else 0).
     """
-    i = wp.tid()
-    p = x[i]
-    shrunk = outer_radii - wp.vec3(margin)
-    grown = inner_radii + wp.vec3(margin)
+    p = end
+    v = velocity
+    shrunk = s.outer_radii - wp.vec3(s.margin)
+    grown = s.inner_radii + wp.vec3(s.margin)
     outer_level = float(0.0)
     inner_level = float(2.0)
-    if outer_radii[0] > 0.0:
-        outer_level = ellipsoid_level(outer_center, shrunk, p)
-    if inner_radii[0] > 0.0:
-        inner_level = ellipsoid_level(inner_center, grown, p)
+    if s.outer_radii[0] > 0.0:
+        outer_level = ellipsoid_level(s.outer_center, shrunk, p)
+    if s.inner_radii[0] > 0.0:
+        inner_level = ellipsoid_level(s.inner_center, grown, p)
     if outer_level <= 1.0 - 1.0e-6 and inner_level >= 1.0 + 1.0e-6:
-        return  # the common case reads nothing but x
-    vi = v[i]
+        return p, v, 0
     if outer_level > 1.0 - 1.0e-6:
-        p = outer_center + (p - outer_center) * ((1.0 - 1.0e-5) / wp.sqrt(outer_level))
-        n = ellipsoid_normal(outer_center, shrunk, p)
-        vn = wp.dot(vi, n)
+        p = s.outer_center + (p - s.outer_center) * ((1.0 - 1.0e-5) / wp.sqrt(outer_level))
+        n = ellipsoid_normal(s.outer_center, shrunk, p)
+        vn = wp.dot(v, n)
         if vn > 0.0:
-            vi = vi - n * vn
-        if inner_radii[0] > 0.0:
-            inner_level = ellipsoid_level(inner_center, grown, p)
+            v = v - n * vn
+        if s.inner_radii[0] > 0.0:
+            inner_level = ellipsoid_level(s.inner_center, grown, p)
     if inner_level < 1.0 + 1.0e-6:
-        offset = p - inner_center
+        offset = p - s.inner_center
         if inner_level > 0.0:
-            p = inner_center + offset * ((1.0 + 1.0e-5) / wp.sqrt(inner_level))
+            p = s.inner_center + offset * ((1.0 + 1.0e-5) / wp.sqrt(inner_level))
         else:
-            p = inner_center + wp.vec3(grown[0] * (1.0 + 1.0e-5), 0.0, 0.0)
-        n = ellipsoid_normal(inner_center, grown, p)
-        vn = wp.dot(vi, n)
+            p = s.inner_center + wp.vec3(grown[0] * (1.0 + 1.0e-5), 0.0, 0.0)
+        n = ellipsoid_normal(s.inner_center, grown, p)
+        vn = wp.dot(v, n)
         if vn < 0.0:
-            vi = vi - n * vn
-    constrained[i] = 1
-    if ellipsoid_forbidden(outer_center, outer_radii, inner_center, inner_radii, p):
-        x[i] = x_prev[i]
-        v[i] = wp.vec3(0.0)
-        return
-    x[i] = p
-    v[i] = vi
+            v = v - n * vn
+    if ellipsoids_forbidden(s, p):
+        return start, wp.vec3(0.0), 1
+    return p, v, 1
 
 
-@wp.kernel(enable_backward=False, module="unique")
-def flag_ellipsoid_violations(
-    # Model:
-    outer_center: wp.vec3,
-    outer_radii: wp.vec3,
-    inner_center: wp.vec3,
-    inner_radii: wp.vec3,
-    # State in:
-    x: wp.array(dtype=wp.vec3),
-    # Out:
-    forbidden_out: wp.array(dtype=wp.int32),
-):
-    """``forbidden_out[i] = 1`` for vertices outside the outer or inside the inner ellipsoid (others left as they are)."""
-    i = wp.tid()
-    if ellipsoid_forbidden(outer_center, outer_radii, inner_center, inner_radii, x[i]):
-        forbidden_out[i] = 1
+# --------------------------------------------------------------------------- one skull's rule
+
+
+class SkullRule(NamedTuple):
+    """The functions and kernels of one skull's sources (from :func:`skull_rule`).
+
+    ``constrain(s, start, p, v) -> (p, v, flag)`` corrects one vertex (flag 1: moved or held);
+    ``forbidden(s, x) -> bool`` is the spec's rule; ``project`` and ``flag_violations`` are
+    the per-vertex kernels around them.
+    """
+
+    source: str
+    ellipsoids: bool
+    constrain: wp.Function
+    forbidden: wp.Function
+    project: wp.Kernel
+    flag_violations: wp.Kernel
+
+
+@functools.cache
+def skull_rule(source: str, ellipsoids: bool) -> SkullRule:
+    """The rule of a skull with ``source`` (``"mask"``, ``"surface"`` or ``"none"``) and, with
+    ``ellipsoids``, an outer and/or inner ellipsoid applied after it. Only those sources' code
+    is compiled."""
+    MASK = source == "mask"
+    SURFACE = source == "surface"
+    ELLIPSOIDS = ellipsoids
+
+    @wp.func
+    def constrain(s: SkullQuery, start: wp.vec3, end: wp.vec3, velocity: wp.vec3):
+        p = end
+        v = velocity
+        flag = int(0)
+        if wp.static(MASK):
+            p, v, flag = mask_constrain(s, start, p, v)
+        if wp.static(SURFACE):
+            p, v, flag = surface_constrain(s, start, p, v)
+        if wp.static(ELLIPSOIDS):
+            p, v, moved = ellipsoids_constrain(s, start, p, v)
+            flag = flag | moved
+        return p, v, flag
+
+    @wp.func
+    def forbidden(s: SkullQuery, x: wp.vec3):
+        bad = False
+        if wp.static(MASK):
+            bad = voxel_forbidden(s, x)
+        if wp.static(SURFACE):
+            bad = surface_outside(s, x)
+        if wp.static(ELLIPSOIDS):
+            bad = bad or ellipsoids_forbidden(s, x)
+        return bad
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def project_skull(
+        # Model:
+        skull: SkullQuery,
+        # State in:
+        x_prev: wp.array(dtype=wp.vec3),
+        # State in and out:
+        x: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        # Out:
+        constrained: wp.array(dtype=wp.int32),
+    ):
+        """Correct every vertex of ``x`` that breaks the rule (and its velocity); flag it in ``constrained``."""
+        i = wp.tid()
+        p, vel, flag = constrain(skull, x_prev[i], x[i], v[i])
+        if flag != 0:
+            x[i] = p
+            v[i] = vel
+            constrained[i] = 1
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def flag_skull_violations(
+        # Model:
+        skull: SkullQuery,
+        # State in:
+        x: wp.array(dtype=wp.vec3),
+        # Out:
+        forbidden_out: wp.array(dtype=wp.int32),
+    ):
+        """``forbidden_out[i] = 1`` for vertices that break the rule (others left as they are)."""
+        i = wp.tid()
+        if forbidden(skull, x[i]):
+            forbidden_out[i] = 1
+
+    return SkullRule(source, ellipsoids, constrain, forbidden, project_skull, flag_skull_violations)

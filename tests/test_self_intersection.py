@@ -6,6 +6,7 @@ import pytest
 import trimesh
 
 import cortexwarp as cw
+from cortexwarp.constraints import SelfIntersection
 from constraint_checks import intersecting_pairs
 
 SPEED = 2.0  # mm / time, each part toward the other
@@ -135,19 +136,66 @@ def test_disabled_or_absent_builds_nothing(device):
         assert "self_intersections" not in sim.measures()
 
 
-def test_searches_are_skipped_only_while_no_pair_can_appear(device):
-    # Far apart, a step that moves no vertex more than half the clearance cannot create a pair, and
-    # its search is skipped; in contact every step searches.
-    scene = cw.Scene(mesh=two_spheres(gap=3.0), model={"growth_rate": 0.0}, solver={"steps_per_frame": 20}, self_intersection={})
+def test_the_pair_list_holds_every_near_pair(device):
+    # Brute force in float64: every pair of triangles sharing no vertex with two vertices closer than
+    # the list distance must be listed (a necessary condition of being within it), and every listed
+    # pair must have bounding boxes within that distance.
+    scene = cw.Scene(mesh=two_spheres(gap=0.3), model={"growth_rate": 0.0}, self_intersection={})
     sim = cw.Simulation(scene, device=device)
-    approach(sim)
+    sim.step(1)
     si = sim.constraints.self_intersection
-    searches = []
-    for _ in range(10):
-        before = int(si.searches.numpy()[0])
-        sim.step(20)
-        searches.append(int(si.searches.numpy()[0]) - before)
-        assert len(intersecting_pairs(sim.positions(), sim.faces)) == 0
-    assert searches[0] < 20  # apart: most searches skipped
-    assert searches[-1] == 20  # in contact: every step searches
-    assert sim.measures()["constrained_vertices"] > 0
+    x, faces = sim.positions() - sim.model.origin, sim.faces
+    delta = float(si.delta.numpy()[0])
+    total = int(si.pair_total.numpy()[0])
+    listed = {tuple(int(i) for i in p) for p in si.near_pairs.numpy()[:total]}
+    assert 0 < total <= len(si.near_pairs) and len(listed) == total
+    close = np.argwhere(np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2) < delta)
+    triangles_of = [[] for _ in range(len(x))]
+    for t, f in enumerate(faces):
+        for i in f:
+            triangles_of[i].append(t)
+    expected = set()
+    for i, j in close:
+        for t in triangles_of[i]:
+            for u in triangles_of[j]:
+                if t != u and not set(faces[t]) & set(faces[u]):
+                    expected.add((min(t, u), max(t, u)))
+    assert expected and expected <= listed
+    lo, hi = x[faces].min(axis=1), x[faces].max(axis=1)
+    for t, u in listed:
+        assert np.all(lo[t] - hi[u] <= delta * (1 + 1e-5)) and np.all(lo[u] - hi[t] <= delta * (1 + 1e-5))
+
+
+def test_the_list_is_rebuilt_only_after_a_vertex_moved_far(device):
+    # Approaching at a steady speed, a list lasts several steps (one build is forced per call);
+    # asked to rebuild every step, it does. The rule holds either way.
+    for every_step in (False, True):
+        scene = cw.Scene(mesh=two_spheres(gap=3.0), model={"growth_rate": 0.0}, self_intersection={})
+        sim = cw.Simulation(scene, device=device)
+        approach(sim)
+        si = sim.constraints.self_intersection
+        si.rebuild_every_step = every_step
+        builds = []
+        for _ in range(8):
+            before = int(si.builds.numpy()[0])
+            sim.step(20)
+            builds.append(int(si.builds.numpy()[0]) - before)
+            assert len(intersecting_pairs(sim.positions(), sim.faces)) == 0
+        if every_step:
+            assert builds == [20] * 8
+        else:
+            assert all(1 <= b < 10 for b in builds), builds
+        assert sim.measures()["constrained_vertices"] > 0
+
+
+def test_an_overflowing_list_falls_back_to_putting_moved_vertices_back(device, monkeypatch):
+    # With room for one pair, a list in contact overflows: its step puts every moved vertex back
+    # (the surface stops), which keeps the rule.
+    monkeypatch.setattr(SelfIntersection, "PAIRS_PER_TRIANGLE", 0)
+    sim, pairs, measures = simulate(two_spheres(), device, section={}, frames=4)
+    assert_never_intersects(pairs, measures)
+    si = sim.constraints.self_intersection
+    assert len(si.near_pairs) == 1 and int(si.pair_total.numpy()[0]) > 1
+    before = sim.positions()
+    sim.step(5)
+    assert np.array_equal(sim.positions(), before)

@@ -207,16 +207,69 @@ def test_closed_surface_skull(device, tmp_path):
 # --------------------------------------------------------------------------- only what the scene needs
 
 
+@pytest.mark.parametrize("source", ["ellipsoid", "mask"])
+def test_the_fused_step_relaxes_the_rest_state_to_the_constrained_lengths(device, tmp_path, source):
+    # The explicit step applies the skull's rule in both of its kernels; the rest state it writes
+    # must be the one the separate rest-state update computes at the final (constrained) positions.
+    mesh = phantom(2)
+    c, r = extent(mesh)
+    if source == "ellipsoid":
+        skull = {"ellipsoid": {"center": list(c), "radii": list(1.05 * r)}}
+    else:
+        shape = np.ceil(2.4 * r).astype(int) + 4
+        affine = np.eye(4)
+        affine[:3, 3] = c - (shape - 1) / 2.0
+        index = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1)
+        q = index + affine[:3, 3] - c
+        np.savez(tmp_path / "mask.npz", mask=np.sum((q / (1.05 * r)) ** 2, axis=-1) > 1.0, affine=affine)
+        skull = {"mask": str(tmp_path / "mask.npz")}
+    sim = cw.Simulation(cw.Scene(mesh=mesh, model=fast_growth(mesh), skull=skull), device=device, graph=False)
+    free = cw.Simulation(cw.Scene(mesh=mesh, model=fast_growth(mesh)), device=device, graph=False)
+    assert sim.solver.fuses_skull and sim.solver.terms.elastic_plasticity and sim.solver.terms.bending_plasticity
+    sim.step(800)
+    # The checked step relaxes in a few steps' time, so the rest lengths show which lengths they relaxed to.
+    for m in (sim.model, free.model):
+        m.elastic_relaxation_time = m.bending_relaxation_time = 0.2
+    state_in = sim.state
+    state_out = state_in.clone()
+    sim.constraints.reset()
+    sim.solver.step(state_in, state_out, sim.dt)
+    assert sim.constraints.constrained.numpy().sum() > 0  # the rule moved vertices in this step
+    expected = state_out.clone()
+    sim.solver._update_rest_state(state_in, expected, sim.dt)
+    for field in ("rest_length", "bending_rest_length", "rest_area"):
+        np.testing.assert_allclose(getattr(state_out, field).numpy(), getattr(expected, field).numpy(), rtol=1e-6, err_msg=field)
+    # ... and it differs from relaxing to the unconstrained lengths, so the check has teeth.
+    free_out = state_in.clone()
+    free.solver.step(state_in, free_out, sim.dt)
+    assert not np.allclose(free_out.rest_length.numpy(), state_out.rest_length.numpy(), rtol=1e-6)
+
+
+def compiled_functions(kernels) -> set[str]:
+    """Names of the Warp functions in the generated code of ``kernels`` (compile-time branches resolved)."""
+    from warp._src.context import ModuleBuilder  # the builder Warp compiles a module with (warp-lang 1.19)
+
+    names = set()
+    for kernel in kernels:
+        names |= {f.key for f in ModuleBuilder(kernel.module, kernel.module.options).functions}
+    return names
+
+
 def test_a_scene_runs_only_the_constraint_code_it_needs(device):
     mesh = phantom(1)
     c, r = extent(mesh)
     plain = cw.Simulation(cw.Scene(mesh=mesh), device=device)
     assert plain.constraints is None
-    assert not any(k.key.startswith(("project_", "find_intersections")) for k in plain.solver.kernels)
+    assert not any("skull" in k.key or "intersect" in k.key for k in plain.solver.kernels)
+    assert not any("constrain" in f or "forbidden" in f for f in compiled_functions(plain.solver.kernels))
     skull = {"ellipsoid": {"center": list(c), "radii": list(1.2 * r)}}
     sim = cw.Simulation(cw.Scene(mesh=mesh, skull=skull), device=device)
-    names = {k.key for k in sim.solver.kernels}
-    assert "project_ellipsoids" in names and "project_mask" not in names and "find_intersections" not in names
+    step = sim.solver._edge_kernel, sim.solver._vertex_kernel
+    assert sim.solver.fuses_skull and len(step) == 2
+    functions = compiled_functions(step)
+    assert "ellipsoids_constrain" in functions
+    assert not functions & {"mask_constrain", "surface_constrain", "triangles_intersect"}
+    assert "find_intersections" not in {k.key for k in sim.solver.kernels}
     assert sim.constraints.self_intersection is None
 
 
