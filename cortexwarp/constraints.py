@@ -147,9 +147,9 @@ class SelfIntersection:
     REPORTED_PAIRS = 16
     """Intersecting pairs recorded for messages (all are counted)."""
     PAIRS_PER_TRIANGLE = 8
-    """Default capacity of the pair list, per triangle (a surface in contact lists about 1)."""
+    """Default capacity of the pair list, per triangle (a surface pressed against its skull and itself lists about 3.5)."""
     kernels = (
-        C.triangle_bounds, C.find_intersections, C.revert_marked, C.pass_control, C.revert_all_moved,
+        C.triangle_bounds, C.find_intersections, C.revert_marked, C.revert_all_moved,
         C.list_motion, C.step_motion, C.set_list_distance, C.find_near_pairs, C.test_pairs, C.count_build,
     )
 
@@ -166,7 +166,10 @@ class SelfIntersection:
         self.uppers = wp.empty(T, dtype=wp.vec3, device=d)
         """(T,) vec3 upper corners [mm]."""
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
-        self.bvh = wp.Bvh(self.lowers, self.uppers)
+        self.bvh = wp.Bvh(self.lowers, self.uppers, constructor="median")
+        """The BVH over the boxes, built once (median splits: a balanced tree, whose depth stays
+        within the 32 entries of Warp's query stack on a million triangles, where the GPU's
+        default LBVH can go deeper) and refitted as the surface moves."""
         if self.thickness > 0.0:
             topology = mesh.topology
             self._vertex_triangle_start = wp.array(topology.vertex_triangle_start, dtype=wp.int32, device=d)
@@ -262,24 +265,23 @@ class SelfIntersection:
         capacity = len(self.near_pairs)
         if self.rebuild_every_step:
             self.rebuild.fill_(1)
-        wp.launch(C.list_motion, dim=V, inputs=[capacity, self.anchor, x, self.delta, self.pair_total], outputs=[self.rebuild], device=d)
+        wp.launch(
+            C.list_motion, dim=V, inputs=[capacity, self.anchor, x, self.delta, self.pair_total],
+            outputs=[self.rebuild, self.pair_count, self.passes, self.again, self.reverted], device=d,
+        )
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
-        self.pair_count.zero_()
-        self.passes.zero_()
-        self.reverted.zero_()
 
         def test():
             wp.launch(
-                C.test_pairs, dim=T, inputs=[T, self.faces, x, self.near_pairs, self.pair_total],
-                outputs=[self.marked, self.pair_count], device=d,
-            )
-            wp.launch(
-                C.pass_control, dim=1, inputs=[self.max_passes, capacity, self.pair_total],
-                outputs=[self.pair_count, self.passes, self.again], device=d,
+                C.test_pairs, dim=T, inputs=[T, self.max_passes, self.faces, x, self.near_pairs, self.pair_total, self.passes],
+                outputs=[self.marked, self.pair_count, self.again], device=d,
             )
 
         def correction_pass():
-            wp.launch(C.revert_marked, dim=V, inputs=[x_prev], outputs=[x, v, self.marked, constrained, self.reverted], device=d)
+            wp.launch(
+                C.revert_marked, dim=V, inputs=[x_prev],
+                outputs=[x, v, self.marked, self.passes, constrained, self.reverted, self.pair_count, self.again], device=d,
+            )
             test()
 
         test()

@@ -42,9 +42,9 @@ class _NewmarkSolver:
         """The scene's :class:`~cortexwarp.constraints.Constraints`, applied after the update and
         before the rest-state update; None: an unconstrained step."""
         self.fuses_skull = constraints is not None and fuse_skull
-        """Whether the step's own kernels apply the skull's rule and update the rest state at the
-        final positions (the explicit step without the repulsion); a constraint that moves
-        vertices after them makes the step update the rest state again."""
+        """Whether the step's own two kernels apply the skull's rule and update the rest state at
+        the final positions (the explicit step without the repulsion); a constraint that moves
+        vertices after them (self-intersection) makes the step update the rest state again."""
         self._skull_rule = constraints.skull.rule if self.fuses_skull and constraints.skull is not None else None
         self.gamma = float(gamma)
         self.displacement_limit = float(displacement_limit)
@@ -70,7 +70,7 @@ class _NewmarkSolver:
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
         self._rest_update = rest_update_kernel(self.terms)
-        self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None or self.fuses_skull, skull=self._skull_rule)
+        self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None or self.fuses_skull)
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
         self._elastic_force = wp.empty(model.num_edges if self.terms.elastic else 0, dtype=wp.vec3, device=d)
@@ -156,7 +156,6 @@ class _NewmarkSolver:
                 self._decay(dt, m.elastic_relaxation_time),
                 self._decay(dt, m.bending_relaxation_time),
                 dt,
-                self._skull_query(),
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -243,10 +242,17 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 self.gamma,
                 self.displacement_limit,
                 self._skull_query(),
+                m.edges,
+                m.flaps,
+                m.edge_triangles,
+                self._decay(dt, m.elastic_relaxation_time),
+                self._decay(dt, m.bending_relaxation_time),
                 state_in.x,
                 state_in.v,
                 state_in.a,
                 state_in.rest_area,
+                state_in.rest_length,
+                state_in.bending_rest_length,
                 self._elastic_force,
                 self._bending_force,
             ],
@@ -254,6 +260,9 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 state_out.x,
                 state_out.v,
                 state_out.a,
+                state_out.rest_area,
+                state_out.rest_length,
+                state_out.bending_rest_length,
                 self.moved_too_far,
                 self.constraints.constrained if self._skull_rule is not None else None,
             ],

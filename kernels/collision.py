@@ -172,12 +172,20 @@ def revert_marked(
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     marked: wp.array(dtype=wp.int32),
+    passes: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
     reverted: wp.array(dtype=wp.int32),
+    pair_count: wp.array(dtype=wp.int32),
+    again: wp.array(dtype=wp.int32),
 ):
-    """Put every marked vertex back to its previous position, at rest; clear the marks."""
+    """Put every marked vertex back to its previous position, at rest; clear the marks. Thread 0
+    starts the next pass: one test more, its pair count and loop flag cleared."""
     i = wp.tid()
+    if i == 0:
+        passes[0] = passes[0] + 1
+        pair_count[0] = 0
+        again[0] = 0
     if marked[i] == 0:
         return
     marked[i] = 0
@@ -185,33 +193,6 @@ def revert_marked(
     reverted[0] = 1
     x[i] = x_prev[i]
     v[i] = wp.vec3(0.0)
-
-
-@wp.kernel(enable_backward=False, module="unique")
-def pass_control(
-    max_passes: int,
-    capacity: int,
-    # In:
-    pair_total: wp.array(dtype=wp.int32),
-    # In and out:
-    pair_count: wp.array(dtype=wp.int32),
-    passes: wp.array(dtype=wp.int32),
-    again: wp.array(dtype=wp.int32),
-):
-    """After a test: go on (``again[0] = 1``) while pairs remain and passes are left; count the pass.
-
-    ``pair_count`` is kept for :func:`revert_all_moved` when the budget is spent, else cleared
-    for the next test. A list that outgrew its capacity counts as a pair left, with no pass.
-    """
-    passes[0] = passes[0] + 1
-    if pair_total[0] > capacity:
-        pair_count[0] = 1
-        again[0] = 0
-    elif pair_count[0] > 0 and passes[0] < max_passes:
-        again[0] = 1
-        pair_count[0] = 0
-    else:
-        again[0] = 0
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -417,13 +398,24 @@ def list_motion(
     pair_total: wp.array(dtype=wp.int32),
     # Out:
     rebuild: wp.array(dtype=wp.int32),
+    pair_count: wp.array(dtype=wp.int32),
+    passes: wp.array(dtype=wp.int32),
+    again: wp.array(dtype=wp.int32),
+    reverted: wp.array(dtype=wp.int32),
 ):
-    """``rebuild[0] = 1`` if a vertex of ``x`` is LIST_SLACK * delta or further from its ``anchor``
-    (its position at the list's build), or the list outgrew its capacity (others leave it as it is)."""
+    """Start a step's correction: ``rebuild[0] = 1`` if a vertex of ``x`` is LIST_SLACK * delta or
+    further from its ``anchor`` (its position at the list's build), or the list outgrew its
+    capacity (others leave it as it is). Thread 0 resets the step's counters and flags (one
+    test to come)."""
     i = wp.tid()
+    if i == 0:
+        pair_count[0] = 0
+        passes[0] = 1
+        again[0] = 0
+        reverted[0] = 0
+        if pair_total[0] > capacity:
+            rebuild[0] = 1
     if wp.length(x[i] - anchor[i]) >= LIST_SLACK * delta[0]:
-        rebuild[0] = 1
-    if i == 0 and pair_total[0] > capacity:
         rebuild[0] = 1
 
 
@@ -495,22 +487,30 @@ def find_near_pairs(
 @wp.kernel(enable_backward=False, module="unique")
 def test_pairs(
     threads: int,
+    max_passes: int,
     # Model:
     faces: wp.array(dtype=wp.vec3i),
     # State in:
     x: wp.array(dtype=wp.vec3),
     pairs: wp.array(dtype=wp.vec2i),
     pair_total: wp.array(dtype=wp.int32),
+    passes: wp.array(dtype=wp.int32),
     # Out:
     marked: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
+    again: wp.array(dtype=wp.int32),
 ):
     """Test the listed pairs at ``x`` (a grid-stride loop over ``threads`` threads: thread k takes
-    pairs k, k + threads, ...); count the intersecting ones into ``pair_count[0]`` and mark their
-    vertices."""
+    pairs k, k + threads, ...); count the intersecting ones into ``pair_count[0]``, mark their
+    vertices, and ask for another pass (``again[0] = 1``) while fewer than ``max_passes`` tests
+    have run. A list that outgrew its capacity is not tested: it counts as a pair left, for the
+    fallback."""
     k = wp.tid()
-    listed = wp.min(pair_total[0], pairs.shape[0])
-    for slot in range(k, listed, threads):
+    if pair_total[0] > pairs.shape[0]:
+        if k == 0:
+            pair_count[0] = 1
+        return
+    for slot in range(k, pair_total[0], threads):
         tu = pairs[slot]
         f = faces[tu[0]]
         g = faces[tu[1]]
@@ -519,6 +519,8 @@ def test_pairs(
             for r in range(3):
                 marked[f[r]] = 1
                 marked[g[r]] = 1
+            if passes[0] < max_passes:
+                again[0] = 1
 
 
 @wp.kernel(enable_backward=False, module="unique")

@@ -16,17 +16,20 @@ One step from state n to n+1 is
 Rest-state updates are fused into the edge kernel because the lengths
 after the step are the lengths the springs were evaluated at. With a skull
 (``kernels/skull.py``) the vertex kernel also applies the skull's rule to the
-new position, and the edge kernel applies the same rule to its vertices'
-predicted positions before measuring the lengths the rest state relaxes to:
-with beta = 0 a vertex's new position depends only on its own state, and the
-skull's correction only on the vertex's start and new positions, so both
-kernels arrive at the same final positions and a skull costs no extra pass.
-A step whose constraints move vertices after this (self-intersection, the
-thickness repulsion) updates the rest state again once they are done.
+new position, and a vertex the rule moved or held redoes the plastic
+rest-length update of its edges and flaps at the final positions: with
+beta = 0 a vertex's new position depends only on its own state, and the
+skull's correction only on the vertex's start and new positions, so the
+thread computes the final position of each neighbour with the same
+functions the neighbour's own thread uses. A skull thus costs no extra pass,
+and extra work only around the vertices it moves. A step whose constraints
+move vertices after this (self-intersection, the thickness repulsion)
+updates the rest state again once they are done.
 
 Every term is a compile-time switch: a term switched off, or a skull a scene
 does not have, is not in the generated code at all; without a skull the
-``skull`` parameter is an unused int and ``constrained`` may be None.
+``skull`` parameter is an unused int, ``constrained`` may be None and the
+rest-state arrays are not read.
 """
 
 import functools
@@ -34,7 +37,7 @@ from typing import NamedTuple
 
 import warp as wp
 
-from .growth import grow_edge_triangles
+from .growth import grow_edge_triangles, grown_length_scale
 from .skull import SkullQuery, SkullRule
 from .newmark import damped_acceleration, predict_position, predict_velocity
 from .springs import relax, spring_force
@@ -83,17 +86,14 @@ def gather(
 
 
 @functools.cache
-def edge_kernel(terms: StepTerms, *, rest_update: bool = True, skull: SkullRule | None = None) -> wp.Kernel:
-    """Spring forces at x_{n+1} and, with ``rest_update``, the rest-state update, one thread per edge.
+def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
+    """Spring forces at x_{n+1} and, with ``rest_update``, the rest-state update at those
+    positions, one thread per edge.
 
-    With ``skull``, the rest state relaxes to the lengths between the vertices' positions after
-    the skull's rule. A step whose constraints all act after its vertex kernel updates the rest
+    A step whose constraints act after its vertex kernel (all but the skull) updates the rest
     state after them (``kernels/growth.py``, :func:`rest_update_kernel`), so it compiles this
     without it.
     """
-    SKULL = skull is not None
-    SkullArg = SkullQuery if SKULL else wp.int32
-    constrain = skull.constrain if SKULL else None
     ELASTIC = terms.elastic
     BENDING = terms.bending
     GROWTH = terms.growth and rest_update
@@ -116,7 +116,6 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, skull: SkullRule 
         elastic_decay: float,
         bending_decay: float,
         dt: float,
-        skull: SkullArg,
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -141,42 +140,30 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, skull: SkullRule 
 
         if wp.static(ELASTIC):
             ij = edges[e]
-            xi = x[ij[0]]
-            xj = x[ij[1]]
-            pi = predict_position(xi, v[ij[0]], a[ij[0]], dt, 0.0)
-            pj = predict_position(xj, v[ij[1]], a[ij[1]], dt, 0.0)
-            d = pi - pj
+            d = predict_position(x[ij[0]], v[ij[0]], a[ij[0]], dt, 0.0) - predict_position(
+                x[ij[1]], v[ij[1]], a[ij[1]], dt, 0.0
+            )
             length = wp.length(d)
             rest = rest_length[e]
             elastic_force[e] = spring_force(d, length, rest, elastic_stiffness)
             if wp.static(L_CHANGES):
                 rest = scale * rest
                 if wp.static(EL_PLASTIC):
-                    if wp.static(SKULL):
-                        fi, unused_v, unused_flag = wp.static(constrain)(skull, xi, pi, wp.vec3(0.0))
-                        fj, unused_v, unused_flag = wp.static(constrain)(skull, xj, pj, wp.vec3(0.0))
-                        length = wp.length(fi - fj)
                     rest = relax(rest, length, elastic_decay)
                 rest_length_out[e] = rest
 
         if wp.static(BENDING):
             pq = flaps[e]
             if pq[0] >= 0:
-                xp = x[pq[0]]
-                xq = x[pq[1]]
-                pp = predict_position(xp, v[pq[0]], a[pq[0]], dt, 0.0)
-                pq_ = predict_position(xq, v[pq[1]], a[pq[1]], dt, 0.0)
-                d = pp - pq_
+                d = predict_position(x[pq[0]], v[pq[0]], a[pq[0]], dt, 0.0) - predict_position(
+                    x[pq[1]], v[pq[1]], a[pq[1]], dt, 0.0
+                )
                 length = wp.length(d)
                 rest = bending_rest_length[e]
                 bending_force[e] = spring_force(d, length, rest, bending_stiffness)
                 if wp.static(B_CHANGES):
                     rest = scale * rest
                     if wp.static(BEND_PLASTIC):
-                        if wp.static(SKULL):
-                            fp, unused_v, unused_flag = wp.static(constrain)(skull, xp, pp, wp.vec3(0.0))
-                            fq, unused_v, unused_flag = wp.static(constrain)(skull, xq, pq_, wp.vec3(0.0))
-                            length = wp.length(fp - fq)
                         rest = relax(rest, length, bending_decay)
                     bending_rest_length_out[e] = rest
 
@@ -187,13 +174,37 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, skull: SkullRule 
 def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None) -> wp.Kernel:
     """Fixed-order force gather and the Newmark update, one thread per vertex; with ``skull``,
     its rule applied to the new position and velocity (moved or held vertices flagged in
-    ``constrained``)."""
+    ``constrained``), and the plastic rest lengths around a moved vertex relaxed to the final
+    lengths (after the edge kernel has written the step's rest state)."""
     SKULL = skull is not None
     SkullArg = SkullQuery if SKULL else wp.int32
     constrain = skull.constrain if SKULL else None
     ELASTIC = terms.elastic
     BENDING = terms.bending
     DAMPING = terms.damping
+    GROWTH = terms.growth
+    EL_PLASTIC = SKULL and terms.rest_length_changes and terms.elastic_plasticity
+    BEND_PLASTIC = SKULL and terms.bending_rest_length_changes and terms.bending_plasticity
+
+    @wp.func
+    def final_position(
+        skull: SkullArg, x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), j: int, dt: float
+    ):
+        """Vertex j's position after this step and the skull's rule, as its own thread computes it."""
+        p, unused_v, unused_flag = wp.static(constrain)(skull, x[j], predict_position(x[j], v[j], a[j], dt, 0.0), v[j])
+        return p
+
+    @wp.func
+    def edge_scale(
+        e: int,
+        edge_triangles: wp.array(dtype=wp.vec2i),
+        rest_area: wp.array(dtype=wp.float32),
+        rest_area_out: wp.array(dtype=wp.float32),
+    ):
+        scale = float(1.0)
+        if wp.static(GROWTH):
+            scale = grown_length_scale(e, edge_triangles, rest_area, rest_area_out)
+        return scale
 
     @wp.kernel(enable_backward=False, module="unique")
     def explicit_vertices(
@@ -209,19 +220,30 @@ def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None) -> wp.Ker
         dt: float,
         gamma: float,
         displacement_limit: float,
+        # Model, read only with a skull:
         skull: SkullArg,
+        edges: wp.array(dtype=wp.vec2i),
+        flaps: wp.array(dtype=wp.vec2i),
+        edge_triangles: wp.array(dtype=wp.vec2i),
+        elastic_decay: float,
+        bending_decay: float,
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
         a: wp.array(dtype=wp.vec3),
         rest_area: wp.array(dtype=wp.float32),
+        rest_length: wp.array(dtype=wp.float32),
+        bending_rest_length: wp.array(dtype=wp.float32),
         # Scratch in:
         elastic_force: wp.array(dtype=wp.vec3),
         bending_force: wp.array(dtype=wp.vec3),
-        # State out:
+        # State out (the rest state, written by the edge kernel, read and rewritten only with a skull):
         x_out: wp.array(dtype=wp.vec3),
         v_out: wp.array(dtype=wp.vec3),
         a_out: wp.array(dtype=wp.vec3),
+        rest_area_out: wp.array(dtype=wp.float32),
+        rest_length_out: wp.array(dtype=wp.float32),
+        bending_rest_length_out: wp.array(dtype=wp.float32),
         # Monitor and constraint out:
         moved_too_far: wp.array(dtype=wp.int32),
         constrained: wp.array(dtype=wp.int32),
@@ -253,6 +275,24 @@ def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None) -> wp.Ker
             x_new, v_new, flag = wp.static(constrain)(skull, xi, x_new, v_new)
             if flag != 0:
                 constrained[i] = 1
+                # The edge kernel relaxed these rest lengths to the unconstrained lengths: redo
+                # them at the final ones (a neighbour moved too writes the same value).
+                if wp.static(EL_PLASTIC):
+                    for k in range(vertex_edge_start[i], vertex_edge_start[i + 1]):
+                        e = vertex_edges[k] >> 1
+                        ij = edges[e]
+                        other = final_position(skull, x, v, a, ij[0] + ij[1] - i, dt)
+                        scale = edge_scale(e, edge_triangles, rest_area, rest_area_out)
+                        rest_length_out[e] = relax(scale * rest_length[e], wp.length(x_new - other), elastic_decay)
+                if wp.static(BEND_PLASTIC):
+                    for k in range(vertex_flap_start[i], vertex_flap_start[i + 1]):
+                        e = vertex_flaps[k] >> 1
+                        pq = flaps[e]
+                        other = final_position(skull, x, v, a, pq[0] + pq[1] - i, dt)
+                        scale = edge_scale(e, edge_triangles, rest_area, rest_area_out)
+                        bending_rest_length_out[e] = relax(
+                            scale * bending_rest_length[e], wp.length(x_new - other), bending_decay
+                        )
         x_out[i] = x_new
         v_out[i] = v_new
         a_out[i] = a_new

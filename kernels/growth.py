@@ -36,14 +36,40 @@ def grow_edge_triangles(
     a0_new = logistic_area(a0, growth_rate[tri[0]], carrying_capacity[tri[0]], dt)
     if (owns & 1) != 0:
         rest_area_out[tri[0]] = a0_new
-    g = a0_new / a0
+    a1 = float(1.0)
+    a1_new = float(1.0)
     if tri[1] >= 0:
         a1 = rest_area[tri[1]]
         a1_new = logistic_area(a1, growth_rate[tri[1]], carrying_capacity[tri[1]], dt)
         if (owns & 2) != 0:
             rest_area_out[tri[1]] = a1_new
+    return length_scale(a0, a0_new, a1, a1_new, tri[1] >= 0)
+
+
+@wp.func
+def length_scale(a0: float, a0_new: float, a1: float, a1_new: float, two: bool):
+    """s_e = sqrt(mean g_t) of an edge with one or ``two`` triangles, g_t = A_t(new) / A_t(old)."""
+    g = a0_new / a0
+    if two:
         g = 0.5 * (g + a1_new / a1)
     return wp.sqrt(g)
+
+
+@wp.func
+def grown_length_scale(
+    e: int,
+    edge_triangles: wp.array(dtype=wp.vec2i),
+    rest_area: wp.array(dtype=wp.float32),
+    rest_area_out: wp.array(dtype=wp.float32),
+):
+    """s_e of edge e once :func:`grow_edge_triangles` has written this step's rest areas (the same value it returned)."""
+    tri = edge_triangles[e]
+    a1 = float(1.0)
+    a1_new = float(1.0)
+    if tri[1] >= 0:
+        a1 = rest_area[tri[1]]
+        a1_new = rest_area_out[tri[1]]
+    return length_scale(rest_area[tri[0]], rest_area_out[tri[0]], a1, a1_new, tri[1] >= 0)
 
 
 @functools.cache
