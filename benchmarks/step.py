@@ -126,11 +126,15 @@ def self_intersection_split(sim: cw.Simulation) -> dict:
         si._build_list(x, x)
 
     def test():
-        wp.launch(C.test_pairs, dim=T, inputs=[T, si.faces, x, si.near_pairs, si.pair_total], outputs=[si.marked, si.pair_count], device=d)
+        wp.launch(
+            C.test_pairs, dim=T, inputs=[T, si.max_passes, si.faces, x, si.near_pairs, si.pair_total, si.passes],
+            outputs=[si.marked, si.pair_count, si.again], device=d,
+        )
 
     build()
     split = {"build_us": _graph_seconds(d, build) * 1e6, "test_us": _graph_seconds(d, test) * 1e6}
     si.marked.zero_()
+    si.again.zero_()
     return split
 
 
@@ -154,6 +158,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         sim.step(steps_per_frame)
     wp.synchronize_device(device)
     builds_before = int(si.builds.numpy()[0]) if si else 0
+    tests_before = int(si.tests.numpy()[0]) if si else 0
     times = []
     for _ in range(frames):
         t = time.perf_counter()
@@ -161,6 +166,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         wp.synchronize_device(device)
         times.append(time.perf_counter() - t)
     builds = (int(si.builds.numpy()[0]) - builds_before) / (steps_per_frame * frames) if si else None
+    tests = (int(si.tests.numpy()[0]) - tests_before) / (steps_per_frame * frames) if si else None
     listed = int(si.pair_total.numpy()[0]) / mesh.num_triangles if si else None
     per_step = float(np.median(times)) / steps_per_frame
     nbytes = compulsory_bytes(sim)
@@ -169,6 +175,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         "benchmark": "step",
         "variant": variant,
         "builds_per_step": builds,
+        "tests_per_step": tests,
         "listed_per_triangle": listed,
         **split,
         "device": device,

@@ -98,6 +98,7 @@ class Skull:
         q.gradient_to_world = _mat33(inverse.T)
         q.mask_step_out = 0.1 * float(spacing.min())
         q.sample_spacing = 0.45 * float(spacing.min())
+        q.clear_distance = 2.0 * float(spacing.sum())  # the sum of the sides bounds the diagonal
 
     def _build_surface(self, surface, origin: np.ndarray) -> None:
         d = self.device
@@ -141,19 +142,20 @@ class SelfIntersection:
         params: the scene's :class:`~cortexwarp.scene.SelfIntersectionParams`.
         faces: (T,) vec3i device array of the triangles.
         x: (V,) vec3 device positions to build the BVH at.
-        pairs_per_triangle: the list's capacity, in pairs per triangle (None: :attr:`PAIRS_PER_TRIANGLE`).
     """
 
     REPORTED_PAIRS = 16
     """Intersecting pairs recorded for messages (all are counted)."""
     PAIRS_PER_TRIANGLE = 8
     """Default capacity of the pair list, per triangle (a surface pressed against its skull and itself lists about 3.5)."""
+    CANDIDATES_PER_TRIANGLE = 32
+    """Capacity of a build's candidate pairs (boxes within delta), per triangle (about 16 in such contact)."""
     kernels = (
-        C.triangle_bounds, C.find_intersections, C.revert_marked, C.revert_all_moved,
-        C.list_motion, C.step_motion, C.set_list_distance, C.find_near_pairs, C.test_pairs, C.count_build,
+        C.triangle_bounds, C.find_intersections, C.revert_marked, C.revert_all_moved, C.list_motion,
+        C.step_motion, C.set_list_distance, C.find_candidates, C.keep_near_pairs, C.test_pairs, C.count_build,
     )
 
-    def __init__(self, params, *, mesh, x: wp.array, pairs_per_triangle: int | None = None):
+    def __init__(self, params, *, mesh, x: wp.array):
         self.params = params
         self.max_passes = int(params.max_passes)
         self.thickness = float(params.thickness)
@@ -189,11 +191,15 @@ class SelfIntersection:
         edges = mesh.topology.edges
         self.reach = 0.5 * float(np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).mean())
         """Least distance up to which the pair list reaches [mm]: half the mean initial edge length."""
-        per_triangle = self.PAIRS_PER_TRIANGLE if pairs_per_triangle is None else int(pairs_per_triangle)
-        self.near_pairs = wp.zeros(max(1, per_triangle * T), dtype=wp.vec2i, device=d)
+        self.near_pairs = wp.zeros(max(1, self.PAIRS_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
         """(P,) vec2i the listed pairs (t, u), t < u; the first ``min(pair_total, P)`` are valid."""
         self.pair_total = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 pairs found by the last build (more than P: the list overflowed)."""
+        """(1,) int32 pairs found by the last build."""
+        self.candidates = wp.zeros(max(1, self.CANDIDATES_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
+        """(C,) vec2i scratch of a build: the pairs whose boxes are within delta."""
+        self.candidate_total = wp.zeros(1, dtype=wp.int32, device=d)
+        self.overflow = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32, 1 if the last build did not fit its buffers (its steps search the BVH directly)."""
         self.delta = wp.zeros(1, dtype=wp.float32, device=d)
         """(1,) float32 the list's distance delta [mm]."""
         self.anchor = wp.zeros(V, dtype=wp.vec3, device=d)
@@ -205,16 +211,19 @@ class SelfIntersection:
         self._motion = wp.zeros(1, dtype=wp.float32, device=d)
         self.builds = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 list builds run (a statistic)."""
+        self.tests = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 tests of the list run, one per step and one per correction pass (a statistic)."""
 
-    def _search(self, x: wp.array) -> None:
-        """A direct BVH search of the intersecting pairs at ``x`` (for measures and checks)."""
+    def _search(self, x: wp.array, max_passes: int = 0) -> None:
+        """A direct BVH search of the intersecting pairs at ``x`` (the boxes refitted first); in a
+        step's correction (``max_passes`` > 0) it also asks for another pass."""
         d = self.device
         T = len(self.faces)
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
         wp.launch(
-            C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers],
-            outputs=[self.marked, self.pair_count, self.found], device=d,
+            C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers, max_passes, self.passes],
+            outputs=[self.marked, self.pair_count, self.found, self.again], device=d,
         )
 
     def repel(self, x: wp.array, v: wp.array, constrained: wp.array) -> None:
@@ -241,14 +250,18 @@ class SelfIntersection:
         T, V = len(self.faces), len(x)
         wp.launch(C.step_motion, dim=V, inputs=[x_prev, x], outputs=[self._motion], device=d)
         wp.launch(
-            C.set_list_distance, dim=1, inputs=[self.reach], outputs=[self._motion, self.delta, self.pair_total, self.rebuild],
-            device=d,
+            C.set_list_distance, dim=1, inputs=[self.reach],
+            outputs=[self._motion, self.delta, self.candidate_total, self.pair_total, self.overflow, self.rebuild], device=d,
         )
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
         wp.launch(
-            C.find_near_pairs, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers, self.delta],
-            outputs=[self.near_pairs, self.pair_total], device=d,
+            C.find_candidates, dim=T, inputs=[self.bvh.id, self.faces, self.lowers, self.uppers, self.delta],
+            outputs=[self.candidates, self.candidate_total, self.overflow], device=d,
+        )
+        wp.launch(
+            C.keep_near_pairs, dim=T, inputs=[T, self.faces, x, self.delta, self.candidates, self.candidate_total],
+            outputs=[self.near_pairs, self.pair_total, self.overflow], device=d,
         )
         wp.copy(self.anchor, x)
         wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
@@ -262,25 +275,27 @@ class SelfIntersection:
         """
         d = self.device
         T, V = len(self.faces), len(x)
-        capacity = len(self.near_pairs)
         if self.rebuild_every_step:
             self.rebuild.fill_(1)
         wp.launch(
-            C.list_motion, dim=V, inputs=[capacity, self.anchor, x, self.delta, self.pair_total],
+            C.list_motion, dim=V, inputs=[self.anchor, x, self.delta, self.overflow, self.tests],
             outputs=[self.rebuild, self.pair_count, self.passes, self.again, self.reverted], device=d,
         )
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
 
-        def test():
+        def test_list():
             wp.launch(
                 C.test_pairs, dim=T, inputs=[T, self.max_passes, self.faces, x, self.near_pairs, self.pair_total, self.passes],
                 outputs=[self.marked, self.pair_count, self.again], device=d,
             )
 
+        def test():
+            wp.capture_if(self.overflow, on_true=lambda: self._search(x, self.max_passes), on_false=test_list)
+
         def correction_pass():
             wp.launch(
                 C.revert_marked, dim=V, inputs=[x_prev],
-                outputs=[x, v, self.marked, self.passes, constrained, self.reverted, self.pair_count, self.again], device=d,
+                outputs=[x, v, self.marked, self.passes, self.tests, constrained, self.reverted, self.pair_count, self.again], device=d,
             )
             test()
 

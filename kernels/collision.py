@@ -10,12 +10,14 @@ other (a Verlet list):
    While none has, two triangles that were further apart than delta cannot
    have met, so the list holds every pair that can intersect.
 2. To rebuild, :func:`triangle_bounds` writes each triangle's bounding box,
-   the BVH over those boxes is refitted (``wp.Bvh.refit``), and
-   :func:`find_near_pairs`, one thread per triangle, lists the pairs within
-   delta (or intersecting) among those its BVH query returns.
-   :func:`set_list_distance` picks delta: the larger of the reach (half the
-   mean edge length) and four times the step's largest motion, so that the
-   list also holds for the positions a correction puts vertices back to.
+   the BVH over those boxes is refitted (``wp.Bvh.refit``),
+   :func:`find_candidates`, one thread per triangle, lists the pairs whose
+   boxes are within delta (its BVH query with the box grown by delta), and
+   :func:`keep_near_pairs`, a flat loop over those, keeps the pairs that lie
+   within delta or intersect. :func:`set_list_distance` picks delta: the
+   larger of the reach (half the mean edge length) and four times the step's
+   largest motion, so that the list also holds for the positions a
+   correction puts vertices back to.
 3. :func:`test_pairs` tests every listed pair: a float32 test rejects pairs
    with one triangle clearly on one side of the other's plane, and
    ``wp.intersect_tri_tri`` on the float64 copies of the six float32
@@ -29,12 +31,12 @@ other (a Verlet list):
 :func:`revert_all_moved` puts every vertex back, which is the valid state
 of the start of the step. Each pass that finds a pair puts back at least one
 vertex that had moved (a pair whose six vertices are all back intersected at
-the start of the step, which cannot be), so the loop always ends. A list
-that outgrew its capacity cannot be trusted: its step goes straight to that
-fallback and the next step rebuilds.
+the start of the step, which cannot be), so the loop always ends.
 
-:func:`find_intersections` searches the BVH directly, for the measures and
-the check of an initial mesh.
+:func:`find_intersections` searches the BVH directly (boxes at the current
+positions, refitted each pass): the test of a step whose build overflowed
+its buffers, the measures, and the check of an initial mesh. An overflowed
+build is retried in the next step.
 """
 
 import warp as wp
@@ -138,13 +140,18 @@ def find_intersections(
     x: wp.array(dtype=wp.vec3),
     lowers: wp.array(dtype=wp.vec3),
     uppers: wp.array(dtype=wp.vec3),
+    max_passes: int,
+    passes: wp.array(dtype=wp.int32),
     # Out:
     marked: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
     pairs: wp.array(dtype=wp.vec2i),
+    again: wp.array(dtype=wp.int32),
 ):
     """Count the intersecting pairs into ``pair_count[0]``, mark their vertices; the first
-    ``len(pairs)`` pairs found are written to ``pairs`` (in no fixed order)."""
+    ``len(pairs)`` pairs found are written to ``pairs`` (in no fixed order). In a step's
+    correction, ask for another pass (``again[0] = 1``) while fewer than ``max_passes`` tests
+    have run (``max_passes`` 0: never)."""
     t = wp.tid()
     f = faces[t]
     query = wp.bvh_query_aabb(bvh, lowers[t], uppers[t])
@@ -162,6 +169,8 @@ def find_intersections(
             for r in range(3):
                 marked[f[r]] = 1
                 marked[g[r]] = 1
+            if passes[0] < max_passes:
+                again[0] = 1
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -173,6 +182,7 @@ def revert_marked(
     v: wp.array(dtype=wp.vec3),
     marked: wp.array(dtype=wp.int32),
     passes: wp.array(dtype=wp.int32),
+    tests: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
     reverted: wp.array(dtype=wp.int32),
@@ -180,10 +190,12 @@ def revert_marked(
     again: wp.array(dtype=wp.int32),
 ):
     """Put every marked vertex back to its previous position, at rest; clear the marks. Thread 0
-    starts the next pass: one test more, its pair count and loop flag cleared."""
+    starts the next pass: one test more (also counted in the statistic ``tests``), its pair count
+    and loop flag cleared."""
     i = wp.tid()
     if i == 0:
         passes[0] = passes[0] + 1
+        tests[0] = tests[0] + 1
         pair_count[0] = 0
         again[0] = 0
     if marked[i] == 0:
@@ -390,12 +402,13 @@ before the list is rebuilt; under 1/2, so that 10 % of the distance is left for 
 
 @wp.kernel(enable_backward=False, module="unique")
 def list_motion(
-    capacity: int,
     # In:
     anchor: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     delta: wp.array(dtype=wp.float32),
-    pair_total: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    # In and out:
+    tests: wp.array(dtype=wp.int32),
     # Out:
     rebuild: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
@@ -404,16 +417,17 @@ def list_motion(
     reverted: wp.array(dtype=wp.int32),
 ):
     """Start a step's correction: ``rebuild[0] = 1`` if a vertex of ``x`` is LIST_SLACK * delta or
-    further from its ``anchor`` (its position at the list's build), or the list outgrew its
-    capacity (others leave it as it is). Thread 0 resets the step's counters and flags (one
-    test to come)."""
+    further from its ``anchor`` (its position at the list's build), or the last build overflowed
+    (others leave it as it is). Thread 0 resets the step's counters and flags (one
+    test to come, counted in the statistic ``tests``)."""
     i = wp.tid()
     if i == 0:
+        tests[0] = tests[0] + 1
         pair_count[0] = 0
         passes[0] = 1
         again[0] = 0
         reverted[0] = 0
-        if pair_total[0] > capacity:
+        if overflow[0] != 0:
             rebuild[0] = 1
     if wp.length(x[i] - anchor[i]) >= LIST_SLACK * delta[0]:
         rebuild[0] = 1
@@ -425,63 +439,93 @@ def set_list_distance(
     # In and out:
     motion: wp.array(dtype=wp.float32),
     delta: wp.array(dtype=wp.float32),
+    candidate_total: wp.array(dtype=wp.int32),
     pair_total: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
     rebuild: wp.array(dtype=wp.int32),
 ):
     """Start a build: delta = max(reach, 4 x the step's largest motion) [mm]; reset the motion,
-    the list and the rebuild flag.
+    the lists, the overflow and the rebuild flag.
 
     A correction may put a vertex back to its start-of-step position, up to the step's motion
     from where the list is built; four times the motion keeps that under LIST_SLACK * delta.
     """
     delta[0] = wp.max(reach, 4.0 * motion[0])
     motion[0] = 0.0
+    candidate_total[0] = 0
     pair_total[0] = 0
+    overflow[0] = 0
     rebuild[0] = 0
 
 
 @wp.kernel(enable_backward=False, module="unique")
-def find_near_pairs(
+def find_candidates(
     # Model:
     bvh: wp.uint64,
     faces: wp.array(dtype=wp.vec3i),
     # State in:
-    x: wp.array(dtype=wp.vec3),
     lowers: wp.array(dtype=wp.vec3),
     uppers: wp.array(dtype=wp.vec3),
     delta: wp.array(dtype=wp.float32),
     # Out:
-    pairs: wp.array(dtype=wp.vec2i),
-    pair_total: wp.array(dtype=wp.int32),
+    candidates: wp.array(dtype=wp.vec2i),
+    candidate_total: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
 ):
-    """List every pair (t, u), t < u, sharing no vertex, closer than delta or intersecting; all are
-    counted in ``pair_total[0]``, the first ``len(pairs)`` stored (in no fixed order).
-
-    The BVH query with t's box grown by delta returns every u whose box is within delta of t's
-    along each axis, so no pair closer than delta is missed.
-    """
+    """The first half of a build, one thread per triangle t: every pair (t, u), t < u, sharing no
+    vertex, whose boxes are within delta along each axis (the BVH query with t's box grown by
+    delta), appended to ``candidates``; ``overflow[0] = 1`` if they do not all fit."""
     t = wp.tid()
     f = faces[t]
-    reach = delta[0]
-    h = wp.vec3(reach)
+    h = wp.vec3(delta[0])
     query = wp.bvh_query_aabb(bvh, lowers[t] - h, uppers[t] + h)
     u = int(0)
-    a = x[f[0]]
-    b = x[f[1]]
-    c = x[f[2]]
     while wp.bvh_query_next(query, u):
         if u <= t:
             continue
-        g = faces[u]
-        if share_vertex(f, g):
+        if share_vertex(f, faces[u]):
             continue
+        slot = wp.atomic_add(candidate_total, 0, 1)
+        if slot < candidates.shape[0]:
+            candidates[slot] = wp.vec2i(t, u)
+        else:
+            overflow[0] = 1
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def keep_near_pairs(
+    threads: int,
+    # Model:
+    faces: wp.array(dtype=wp.vec3i),
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    delta: wp.array(dtype=wp.float32),
+    candidates: wp.array(dtype=wp.vec2i),
+    candidate_total: wp.array(dtype=wp.int32),
+    # Out:
+    pairs: wp.array(dtype=wp.vec2i),
+    pair_total: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """The second half, a grid-stride loop over the candidates: keep those that intersect or lie
+    closer than delta (the least vertex-triangle and edge-edge distance) in ``pairs``;
+    ``overflow[0] = 1`` if they do not all fit. Boxes further apart than delta hold triangles
+    further apart than delta, so no pair closer than delta is missed."""
+    k = wp.tid()
+    reach = delta[0]
+    for slot in range(k, wp.min(candidate_total[0], candidates.shape[0]), threads):
+        tu = candidates[slot]
+        f = faces[tu[0]]
+        g = faces[tu[1]]
         near = triangles_intersect(x, f, g)
         if not near:
-            near = triangle_distance(a, b, c, x[g[0]], x[g[1]], x[g[2]]) < reach
+            near = triangle_distance(x[f[0]], x[f[1]], x[f[2]], x[g[0]], x[g[1]], x[g[2]]) < reach
         if near:
-            slot = wp.atomic_add(pair_total, 0, 1)
-            if slot < pairs.shape[0]:
-                pairs[slot] = wp.vec2i(t, u)
+            kept = wp.atomic_add(pair_total, 0, 1)
+            if kept < pairs.shape[0]:
+                pairs[kept] = tu
+            else:
+                overflow[0] = 1
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -503,13 +547,8 @@ def test_pairs(
     """Test the listed pairs at ``x`` (a grid-stride loop over ``threads`` threads: thread k takes
     pairs k, k + threads, ...); count the intersecting ones into ``pair_count[0]``, mark their
     vertices, and ask for another pass (``again[0] = 1``) while fewer than ``max_passes`` tests
-    have run. A list that outgrew its capacity is not tested: it counts as a pair left, for the
-    fallback."""
+    have run. Only for a list that fit (a step whose build overflowed searches the BVH instead)."""
     k = wp.tid()
-    if pair_total[0] > pairs.shape[0]:
-        if k == 0:
-            pair_count[0] = 1
-        return
     for slot in range(k, pair_total[0], threads):
         tu = pairs[slot]
         f = faces[tu[0]]

@@ -73,6 +73,10 @@ class SkullQuery:
     """Extra distance past the margin a moved vertex is put at [mm]."""
     sample_spacing: float
     """Step of the march along a vertex's path [mm], under half the smallest voxel side."""
+    clear_distance: float
+    """Twice the sum of a voxel's sides (at least two diagonals) [mm]: where the sampled phi exceeds the margin by this, the nearest
+    voxel is free without looking (phi is 1-Lipschitz, and trilinear sampling is within one
+    diagonal of it)."""
     # Closed surface:
     mesh: wp.uint64
     """The surface's ``wp.Mesh`` id."""
@@ -172,8 +176,11 @@ def mask_constrain(s: SkullQuery, start: wp.vec3, end: wp.vec3, v: wp.vec3):
     """(position, velocity, 1 if moved or held else 0) of a vertex that moved from ``start`` to ``end``."""
     p = end
     value, grad = sample_distance(s, p)
+    short = wp.length(p - start) < s.sample_spacing
+    if value >= s.margin + s.clear_distance and short:
+        return p, v, 0  # the common case: far from the region (no voxel lookup needed)
     project = value < s.margin or voxel_forbidden_near(s, p)
-    if not project and wp.length(p - start) < s.sample_spacing:
+    if not project and short:
         return p, v, 0
     n = wp.vec3(0.0)
     if project:

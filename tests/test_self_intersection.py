@@ -188,14 +188,14 @@ def test_the_list_is_rebuilt_only_after_a_vertex_moved_far(device):
         assert sim.measures()["constrained_vertices"] > 0
 
 
-def test_an_overflowing_list_falls_back_to_putting_moved_vertices_back(device, monkeypatch):
-    # With room for one pair, a list in contact overflows: its step puts every moved vertex back
-    # (the surface stops), which keeps the rule.
+def test_an_overflowing_list_falls_back_to_the_direct_search(device, monkeypatch):
+    # With room for one pair and one candidate, a build in contact overflows: its steps search the BVH directly,
+    # which finds the same pairs, so the run is the same bit for bit and keeps the rule.
+    reference, _, _ = simulate(two_spheres(), device, section={}, frames=4)
     monkeypatch.setattr(SelfIntersection, "PAIRS_PER_TRIANGLE", 0)
+    monkeypatch.setattr(SelfIntersection, "CANDIDATES_PER_TRIANGLE", 0)
     sim, pairs, measures = simulate(two_spheres(), device, section={}, frames=4)
     assert_never_intersects(pairs, measures)
     si = sim.constraints.self_intersection
-    assert len(si.near_pairs) == 1 and int(si.pair_total.numpy()[0]) > 1
-    before = sim.positions()
-    sim.step(5)
-    assert np.array_equal(sim.positions(), before)
+    assert len(si.near_pairs) == len(si.candidates) == 1 and int(si.overflow.numpy()[0]) == 1
+    assert np.array_equal(sim.positions(), reference.positions())
