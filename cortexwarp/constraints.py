@@ -178,6 +178,9 @@ class SelfIntersection:
             self._vertex_triangles = wp.array(topology.vertex_triangles, dtype=wp.int32, device=d)
             self._normals = wp.zeros(V, dtype=wp.vec3, device=d)
             self._x_copy = wp.zeros(V, dtype=wp.vec3, device=d)
+            self._repel_lowers, self._repel_uppers = wp.clone(self.lowers), wp.clone(self.uppers)
+            self._repel_bvh = wp.Bvh(self._repel_lowers, self._repel_uppers, constructor="median")
+            """The repulsion's own BVH, refitted every step (the list's BVH keeps the boxes of its build)."""
             self.kernels = self.kernels + (C.vertex_normals, C.repel)
         self.marked = wp.zeros(V, dtype=wp.int32, device=d)
         """(V,) int32 vertices of intersecting pairs found by the last test (cleared by the step)."""
@@ -185,8 +188,9 @@ class SelfIntersection:
         self.passes = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 tests run by the last step (1 when nothing intersected)."""
         self.again = wp.zeros(1, dtype=wp.int32, device=d)
-        self.reverted = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32, 1 if the last step put a vertex back."""
+        self.put_back = wp.zeros(V, dtype=wp.int32, device=d)
+        """(V,) int32 vertices the rule put back, kept until the step's rest state has been refreshed
+        around them (``kernels/growth.py``, :func:`rest_refresh_kernel`), which clears them."""
         self.found = wp.zeros(self.REPORTED_PAIRS, dtype=wp.vec2i, device=d)
         edges = mesh.topology.edges
         self.reach = 0.5 * float(np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).mean())
@@ -214,17 +218,18 @@ class SelfIntersection:
         self.tests = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 tests of the list run, one per step and one per correction pass (a statistic)."""
 
-    def _search(self, x: wp.array, max_passes: int = 0) -> None:
-        """A direct BVH search of the intersecting pairs at ``x`` (the boxes refitted first); in a
-        step's correction (``max_passes`` > 0) it also asks for another pass."""
+    def _search(self, x: wp.array) -> None:
+        """A direct BVH search of the intersecting pairs at ``x`` (for measures and checks); it
+        refits the BVH, so the next step rebuilds the list."""
         d = self.device
         T = len(self.faces)
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
         wp.launch(
-            C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers, max_passes, self.passes],
-            outputs=[self.marked, self.pair_count, self.found, self.again], device=d,
+            C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers],
+            outputs=[self.marked, self.pair_count, self.found], device=d,
         )
+        self.rebuild.fill_(1)
 
     def repel(self, x: wp.array, v: wp.array, constrained: wp.array) -> None:
         """With a thickness: push vertices off facing surface parts nearer than it (``kernels/collision.py``, :func:`repel`)."""
@@ -233,14 +238,16 @@ class SelfIntersection:
         d = self.device
         wp.copy(self._x_copy, x)
         T, V = len(self.faces), len(x)
-        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, self._x_copy], outputs=[self.lowers, self.uppers], device=d)
-        self.bvh.refit()
+        wp.launch(
+            C.triangle_bounds, dim=T, inputs=[self.faces, self._x_copy], outputs=[self._repel_lowers, self._repel_uppers], device=d
+        )
+        self._repel_bvh.refit()
         wp.launch(
             C.vertex_normals, dim=V, inputs=[self.faces, self._vertex_triangle_start, self._vertex_triangles, self._x_copy],
             outputs=[self._normals], device=d,
         )
         wp.launch(
-            C.repel, dim=V, inputs=[self.bvh.id, self.faces, self.thickness, self._x_copy, self._normals],
+            C.repel, dim=V, inputs=[self._repel_bvh.id, self.faces, self.thickness, self._x_copy, self._normals],
             outputs=[x, v, constrained], device=d,
         )
 
@@ -270,8 +277,8 @@ class SelfIntersection:
         """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation.
 
         The pair list is rebuilt when a vertex has moved too far from where it was at the last
-        build (and in the first step of every ``Simulation.step`` call); ``reverted`` tells
-        whether a vertex was put back.
+        build (and in the first step of every ``Simulation.step`` call); the vertices put back are
+        flagged in :attr:`put_back`.
         """
         d = self.device
         T, V = len(self.faces), len(x)
@@ -279,23 +286,21 @@ class SelfIntersection:
             self.rebuild.fill_(1)
         wp.launch(
             C.list_motion, dim=V, inputs=[self.anchor, x, self.delta, self.overflow, self.tests],
-            outputs=[self.rebuild, self.pair_count, self.passes, self.again, self.reverted], device=d,
+            outputs=[self.rebuild, self.pair_count, self.passes, self.again], device=d,
         )
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
 
-        def test_list():
+        def test():
             wp.launch(
-                C.test_pairs, dim=T, inputs=[T, self.max_passes, self.faces, x, self.near_pairs, self.pair_total, self.passes],
+                C.test_pairs, dim=T,
+                inputs=[T, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow, self.delta, self.passes],
                 outputs=[self.marked, self.pair_count, self.again], device=d,
             )
-
-        def test():
-            wp.capture_if(self.overflow, on_true=lambda: self._search(x, self.max_passes), on_false=test_list)
 
         def correction_pass():
             wp.launch(
                 C.revert_marked, dim=V, inputs=[x_prev],
-                outputs=[x, v, self.marked, self.passes, self.tests, constrained, self.reverted, self.pair_count, self.again], device=d,
+                outputs=[x, v, self.marked, self.passes, self.tests, constrained, self.put_back, self.pair_count, self.again], device=d,
             )
             test()
 
@@ -303,7 +308,7 @@ class SelfIntersection:
         wp.capture_while(self.again, correction_pass)
         wp.launch(
             C.revert_all_moved, dim=V, inputs=[self.pair_count, x_prev],
-            outputs=[x, v, self.marked, constrained, self.reverted], device=d,
+            outputs=[x, v, self.marked, constrained, self.put_back], device=d,
         )
 
     def pairs(self, x: wp.array) -> tuple[int, np.ndarray]:

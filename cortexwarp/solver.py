@@ -16,7 +16,7 @@ from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
-from .kernels.growth import rest_update_kernel
+from .kernels.growth import rest_refresh_kernel, rest_update_kernel
 from .model import Model, State
 
 __all__ = ["ExplicitNewmarkSolver", "ImplicitNewmarkSolver", "make_solver"]
@@ -70,6 +70,8 @@ class _NewmarkSolver:
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
         self._rest_update = rest_update_kernel(self.terms)
+        self._refreshes_rest_state = self.terms.elastic_plasticity or self.terms.bending_plasticity
+        self._rest_refresh = rest_refresh_kernel(self.terms)
         self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None or self.fuses_skull)
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
@@ -102,8 +104,36 @@ class _NewmarkSolver:
         c.apply(state_in.x, state_out.x, state_out.v, skull=not self.fuses_skull)
         if not self.fuses_skull:
             self._update_rest_state(state_in, state_out, dt)
-        elif c.self_intersection is not None and self._updates_rest_state:
-            wp.capture_if(c.self_intersection.reverted, lambda: self._update_rest_state(state_in, state_out, dt))
+        elif c.self_intersection is not None and self._refreshes_rest_state:
+            self._refresh_rest_state(state_in, state_out, dt)
+
+    def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
+        """The plastic rest lengths around the vertices the self-intersection rule put back, at the
+        final positions (``kernels/growth.py``, :func:`rest_refresh_kernel`)."""
+        m = self.model
+        wp.launch(
+            self._rest_refresh,
+            dim=m.num_vertices,
+            inputs=[
+                m.edges,
+                m.flaps,
+                m.edge_triangles,
+                m.vertex_edge_start,
+                m.vertex_edges,
+                m.vertex_flap_start,
+                m.vertex_flaps,
+                self._decay(dt, m.elastic_relaxation_time),
+                self._decay(dt, m.bending_relaxation_time),
+                state_out.x,
+                state_in.rest_length,
+                state_in.bending_rest_length,
+                state_in.rest_area,
+                state_out.rest_area,
+                self.constraints.self_intersection.put_back,
+            ],
+            outputs=[state_out.rest_length, state_out.bending_rest_length],
+            device=m.device,
+        )
 
     def _skull_query(self):
         """The skull's query struct for a fused kernel, or the int 0 its place holds without one."""
@@ -218,7 +248,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        constrained = (self._rest_update, *self._constraint_kernels()) if self.constraints is not None else ()
+        constrained = (self._rest_update, self._rest_refresh, *self._constraint_kernels()) if self.constraints is not None else ()
         return (self._edge_kernel, self._vertex_kernel, *constrained)
 
     def step(self, state_in: State, state_out: State, dt: float) -> None:

@@ -33,10 +33,10 @@ of the start of the step. Each pass that finds a pair puts back at least one
 vertex that had moved (a pair whose six vertices are all back intersected at
 the start of the step, which cannot be), so the loop always ends.
 
-:func:`find_intersections` searches the BVH directly (boxes at the current
-positions, refitted each pass): the test of a step whose build overflowed
-its buffers, the measures, and the check of an initial mesh. An overflowed
-build is retried in the next step.
+:func:`find_intersections` searches the BVH directly at the current
+positions, for the measures and the check of an initial mesh. A step whose
+build overflowed its buffers searches the BVH as it was at the build
+(:func:`test_pairs`), and the next step builds again.
 """
 
 import warp as wp
@@ -140,18 +140,13 @@ def find_intersections(
     x: wp.array(dtype=wp.vec3),
     lowers: wp.array(dtype=wp.vec3),
     uppers: wp.array(dtype=wp.vec3),
-    max_passes: int,
-    passes: wp.array(dtype=wp.int32),
     # Out:
     marked: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
     pairs: wp.array(dtype=wp.vec2i),
-    again: wp.array(dtype=wp.int32),
 ):
     """Count the intersecting pairs into ``pair_count[0]``, mark their vertices; the first
-    ``len(pairs)`` pairs found are written to ``pairs`` (in no fixed order). In a step's
-    correction, ask for another pass (``again[0] = 1``) while fewer than ``max_passes`` tests
-    have run (``max_passes`` 0: never)."""
+    ``len(pairs)`` pairs found are written to ``pairs`` (in no fixed order)."""
     t = wp.tid()
     f = faces[t]
     query = wp.bvh_query_aabb(bvh, lowers[t], uppers[t])
@@ -169,8 +164,6 @@ def find_intersections(
             for r in range(3):
                 marked[f[r]] = 1
                 marked[g[r]] = 1
-            if passes[0] < max_passes:
-                again[0] = 1
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -185,7 +178,7 @@ def revert_marked(
     tests: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
-    reverted: wp.array(dtype=wp.int32),
+    put_back: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
@@ -202,7 +195,7 @@ def revert_marked(
         return
     marked[i] = 0
     constrained[i] = 1
-    reverted[0] = 1
+    put_back[i] = 1
     x[i] = x_prev[i]
     v[i] = wp.vec3(0.0)
 
@@ -218,7 +211,7 @@ def revert_all_moved(
     marked: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
-    reverted: wp.array(dtype=wp.int32),
+    put_back: wp.array(dtype=wp.int32),
 ):
     """The fallback: if pairs remain after the last pass, every vertex that moved goes back, at rest."""
     i = wp.tid()
@@ -231,7 +224,7 @@ def revert_all_moved(
         x[i] = q
         v[i] = wp.vec3(0.0)
         constrained[i] = 1
-        reverted[0] = 1
+        put_back[i] = 1
 
 
 # --------------------------------------------------------------------------- thickness repulsion
@@ -414,7 +407,6 @@ def list_motion(
     pair_count: wp.array(dtype=wp.int32),
     passes: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
-    reverted: wp.array(dtype=wp.int32),
 ):
     """Start a step's correction: ``rebuild[0] = 1`` if a vertex of ``x`` is LIST_SLACK * delta or
     further from its ``anchor`` (its position at the list's build), or the last build overflowed
@@ -426,7 +418,6 @@ def list_motion(
         pair_count[0] = 0
         passes[0] = 1
         again[0] = 0
-        reverted[0] = 0
         if overflow[0] != 0:
             rebuild[0] = 1
     if wp.length(x[i] - anchor[i]) >= LIST_SLACK * delta[0]:
@@ -528,38 +519,79 @@ def keep_near_pairs(
                 overflow[0] = 1
 
 
+@wp.func
+def mark_pair(
+    f: wp.vec3i,
+    g: wp.vec3i,
+    max_passes: int,
+    passes: wp.array(dtype=wp.int32),
+    marked: wp.array(dtype=wp.int32),
+    pair_count: wp.array(dtype=wp.int32),
+    again: wp.array(dtype=wp.int32),
+):
+    """Count an intersecting pair, mark its six vertices, and ask for another pass while fewer
+    than ``max_passes`` tests have run."""
+    wp.atomic_add(pair_count, 0, 1)
+    for r in range(3):
+        marked[f[r]] = 1
+        marked[g[r]] = 1
+    if passes[0] < max_passes:
+        again[0] = 1
+
+
 @wp.kernel(enable_backward=False, module="unique")
 def test_pairs(
     threads: int,
     max_passes: int,
     # Model:
+    bvh: wp.uint64,
     faces: wp.array(dtype=wp.vec3i),
     # State in:
     x: wp.array(dtype=wp.vec3),
     pairs: wp.array(dtype=wp.vec2i),
     pair_total: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    delta: wp.array(dtype=wp.float32),
     passes: wp.array(dtype=wp.int32),
     # Out:
     marked: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
-    """Test the listed pairs at ``x`` (a grid-stride loop over ``threads`` threads: thread k takes
-    pairs k, k + threads, ...); count the intersecting ones into ``pair_count[0]``, mark their
-    vertices, and ask for another pass (``again[0] = 1``) while fewer than ``max_passes`` tests
-    have run. Only for a list that fit (a step whose build overflowed searches the BVH instead)."""
+    """Test for intersecting pairs at ``x`` (a grid-stride loop over ``threads`` threads); mark
+    them (:func:`mark_pair`).
+
+    Normally thread k tests the listed pairs k, k + threads, ... If the last build overflowed,
+    thread k searches for the partners of triangles k, k + threads, ... in the BVH instead,
+    which still holds the boxes of the build: since then no vertex has moved LIST_SLACK *
+    delta or more (else the list would have been rebuilt), so the triangle's box grown by
+    that much meets the build-time box of every triangle whose box meets its own now.
+    """
     k = wp.tid()
-    for slot in range(k, pair_total[0], threads):
-        tu = pairs[slot]
-        f = faces[tu[0]]
-        g = faces[tu[1]]
-        if triangles_intersect(x, f, g):
-            wp.atomic_add(pair_count, 0, 1)
-            for r in range(3):
-                marked[f[r]] = 1
-                marked[g[r]] = 1
-            if passes[0] < max_passes:
-                again[0] = 1
+    if overflow[0] == 0:
+        for slot in range(k, pair_total[0], threads):
+            tu = pairs[slot]
+            f = faces[tu[0]]
+            g = faces[tu[1]]
+            if triangles_intersect(x, f, g):
+                mark_pair(f, g, max_passes, passes, marked, pair_count, again)
+        return
+    h = wp.vec3(LIST_SLACK * delta[0])
+    for t in range(k, faces.shape[0], threads):
+        f = faces[t]
+        a = x[f[0]]
+        b = x[f[1]]
+        c = x[f[2]]
+        query = wp.bvh_query_aabb(bvh, wp.min(wp.min(a, b), c) - h, wp.max(wp.max(a, b), c) + h)
+        u = int(0)
+        while wp.bvh_query_next(query, u):
+            if u <= t:
+                continue
+            g = faces[u]
+            if share_vertex(f, g):
+                continue
+            if triangles_intersect(x, f, g):
+                mark_pair(f, g, max_passes, passes, marked, pair_count, again)
 
 
 @wp.kernel(enable_backward=False, module="unique")

@@ -199,3 +199,28 @@ def test_an_overflowing_list_falls_back_to_the_direct_search(device, monkeypatch
     si = sim.constraints.self_intersection
     assert len(si.near_pairs) == len(si.candidates) == 1 and int(si.overflow.numpy()[0]) == 1
     assert np.array_equal(sim.positions(), reference.positions())
+
+
+def test_the_rest_state_follows_the_vertices_put_back(device):
+    # After a step whose rule put vertices back, the rest lengths must be those the separate
+    # rest-state update computes at the final positions (relaxation made fast, so that they show
+    # which lengths they relaxed to).
+    scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={})
+    sim = cw.Simulation(scene, device=device, graph=False)
+    approach(sim)
+    sim.model.elastic_relaxation_time = sim.model.bending_relaxation_time = 0.2
+    si = sim.constraints.self_intersection
+    for _ in range(200):
+        state_in = sim.state
+        state_out = state_in.clone()
+        sim.constraints.reset()
+        sim.solver.step(state_in, state_out, sim.dt)
+        if int(si.passes.numpy()[0]) > 1:
+            break
+        state_in.assign(state_out)
+    assert int(si.passes.numpy()[0]) > 1  # this step put vertices back
+    expected = state_out.clone()
+    sim.solver._update_rest_state(state_in, expected, sim.dt)
+    for field in ("rest_length", "bending_rest_length"):
+        np.testing.assert_allclose(getattr(state_out, field).numpy(), getattr(expected, field).numpy(), rtol=1e-6, err_msg=field)
+    assert not si.put_back.numpy().any()  # the refresh cleared its flags
