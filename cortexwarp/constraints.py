@@ -169,9 +169,9 @@ class SelfIntersection:
         """(T,) vec3 upper corners [mm]."""
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh = wp.Bvh(self.lowers, self.uppers, constructor="median")
-        """The BVH over the boxes, built once (median splits: a balanced tree, whose depth stays
-        within the 32 entries of Warp's query stack on a million triangles, where the GPU's
-        default LBVH can go deeper) and refitted as the surface moves."""
+        """The BVH over the boxes, built once with median splits (a balanced tree: its depth,
+        about log2 of the triangle count, stays well within the 32 entries of Warp's query
+        stack, which is not checked) and refitted as the surface moves."""
         if self.thickness > 0.0:
             topology = mesh.topology
             self._vertex_triangle_start = wp.array(topology.vertex_triangle_start, dtype=wp.int32, device=d)
