@@ -167,7 +167,10 @@ class _NewmarkSolver:
         )
 
     def _constraint_kernels(self) -> tuple[wp.Kernel, ...]:
-        return () if self.constraints is None else self.constraints.kernels
+        if self.constraints is None:
+            return ()
+        fused = (self._skull_rule.project,) if self._skull_rule is not None else ()
+        return tuple(k for k in self.constraints.kernels if k not in fused)
 
     def _launch_edges(self, state_in: State, rest_out: State, dt: float) -> None:
         m = self.model
