@@ -18,18 +18,18 @@ other (a Verlet list):
    larger of the reach (half the mean edge length) and four times the step's
    largest motion, so that the list also holds for the positions a
    correction puts vertices back to.
-3. :func:`test_pairs` tests every listed pair: a float32 test rejects pairs
-   with one triangle clearly on one side of the other's plane, and
-   ``wp.intersect_tri_tri`` on the float64 copies of the six float32
-   vertices decides the rest. Every vertex of an intersecting pair is
-   marked.
+3. :func:`test_pairs` tests every listed pair: float32 tests reject pairs
+   whose boxes do not touch or with one triangle clearly on one side of the
+   other's plane, and ``wp.intersect_tri_tri`` on the float64 copies of the
+   six float32 vertices decides the rest. Every vertex of an intersecting
+   pair is marked (and flagged for the rest-state refresh when put back).
 4. :func:`revert_marked`: every marked vertex goes back to its position at
    the start of the step (valid: the previous step ended without an
    intersection) with zero velocity.
 
 3 and 4 repeat until no pair is left or the pass budget is spent; then
-:func:`revert_all_moved` puts every vertex back, which is the valid state
-of the start of the step. Each pass that finds a pair puts back at least one
+:func:`revert_all_moved` puts every moved vertex back, which is the valid
+state of the start of the step. Each pass that finds a pair puts back at least one
 vertex that had moved (a pair whose six vertices are all back intersected at
 the start of the step, which cannot be), so the loop always ends.
 
