@@ -251,8 +251,14 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        constrained = (self._rest_update, self._rest_refresh, *self._constraint_kernels()) if self.constraints is not None else ()
-        return (self._edge_kernel, self._vertex_kernel, *constrained)
+        c = self.constraints
+        if c is None:
+            return (self._edge_kernel, self._vertex_kernel)
+        if not self.fuses_skull:
+            rest = (self._rest_update,)
+        else:
+            rest = (self._rest_refresh,) if c.self_intersection is not None and self._refreshes_rest_state else ()
+        return (self._edge_kernel, self._vertex_kernel, *rest, *self._constraint_kernels())
 
     def step(self, state_in: State, state_out: State, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` into ``state_out`` (two launches, and those of the
