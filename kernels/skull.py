@@ -333,15 +333,12 @@ def ellipsoids_constrain(s: SkullQuery, start: wp.vec3, end: wp.vec3, velocity: 
 class SkullRule(NamedTuple):
     """The functions and kernels of one skull's sources (from :func:`skull_rule`).
 
-    ``constrain(s, start, p, v) -> (p, v, flag)`` corrects one vertex (flag 1: moved or held);
-    ``forbidden(s, x) -> bool`` is the spec's rule; ``project`` and ``flag_violations`` are
-    the per-vertex kernels around them.
+    ``constrain(s, start, p, v) -> (p, v, flag)`` corrects one vertex (flag 1: moved or held),
+    for the step kernels that apply the rule themselves; ``project`` applies it to every vertex,
+    and ``flag_violations`` flags the vertices that break the spec's rule.
     """
 
-    source: str
-    ellipsoids: bool
     constrain: wp.Function
-    forbidden: wp.Function
     project: wp.Kernel
     flag_violations: wp.Kernel
 
@@ -414,4 +411,4 @@ def skull_rule(source: str, ellipsoids: bool) -> SkullRule:
         if forbidden(skull, x[i]):
             forbidden_out[i] = 1
 
-    return SkullRule(source, ellipsoids, constrain, forbidden, project_skull, flag_skull_violations)
+    return SkullRule(constrain, project_skull, flag_skull_violations)
