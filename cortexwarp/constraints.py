@@ -273,6 +273,15 @@ class SelfIntersection:
         wp.copy(self.anchor, x)
         wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
 
+    def _test(self, x: wp.array) -> None:
+        """One test of the listed pairs at ``x``: mark the intersecting ones (``kernels/collision.py``, :func:`test_pairs`)."""
+        T = len(self.faces)
+        wp.launch(
+            C.test_pairs, dim=T,
+            inputs=[T, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow, self.delta, self.passes],
+            outputs=[self.marked, self.pair_count, self.again], device=self.device,
+        )
+
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
         """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation.
 
@@ -281,7 +290,7 @@ class SelfIntersection:
         flagged in :attr:`put_back`.
         """
         d = self.device
-        T, V = len(self.faces), len(x)
+        V = len(x)
         if self.rebuild_every_step:
             self.rebuild.fill_(1)
         wp.launch(
@@ -290,21 +299,14 @@ class SelfIntersection:
         )
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
 
-        def test():
-            wp.launch(
-                C.test_pairs, dim=T,
-                inputs=[T, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow, self.delta, self.passes],
-                outputs=[self.marked, self.pair_count, self.again], device=d,
-            )
-
         def correction_pass():
             wp.launch(
                 C.revert_marked, dim=V, inputs=[x_prev],
                 outputs=[x, v, self.marked, self.passes, self.tests, constrained, self.put_back, self.pair_count, self.again], device=d,
             )
-            test()
+            self._test(x)
 
-        test()
+        self._test(x)
         wp.capture_while(self.again, correction_pass)
         wp.launch(
             C.revert_all_moved, dim=V, inputs=[self.pair_count, x_prev],

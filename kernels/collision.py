@@ -465,7 +465,11 @@ def find_candidates(
 ):
     """The first half of a build, one thread per triangle t: every pair (t, u), t < u, sharing no
     vertex, whose boxes are within delta along each axis (the BVH query with t's box grown by
-    delta), appended to ``candidates``; ``overflow[0] = 1`` if they do not all fit."""
+    delta), appended to ``candidates``; ``overflow[0] = 1`` if they do not all fit.
+
+    A thread stops at its first pair that does not fit, so ``candidate_total`` ends below the
+    capacity plus the number of triangles, however large delta is (a count of every pair could
+    pass the int32 range and wrap to a negative slot)."""
     t = wp.tid()
     f = faces[t]
     h = wp.vec3(delta[0])
@@ -477,10 +481,10 @@ def find_candidates(
         if share_vertex(f, faces[u]):
             continue
         slot = wp.atomic_add(candidate_total, 0, 1)
-        if slot < candidates.shape[0]:
-            candidates[slot] = wp.vec2i(t, u)
-        else:
+        if slot >= candidates.shape[0]:
             overflow[0] = 1
+            break
+        candidates[slot] = wp.vec2i(t, u)
 
 
 @wp.kernel(enable_backward=False, module="unique")

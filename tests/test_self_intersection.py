@@ -201,6 +201,27 @@ def test_an_overflowing_list_falls_back_to_the_direct_search(device, monkeypatch
     assert np.array_equal(sim.positions(), reference.positions())
 
 
+def test_a_build_far_over_capacity_stops_counting(device):
+    # A list distance as large as the mesh makes every pair a candidate (about 200,000 here, ten
+    # times the room): the build must flag the overflow and stop each thread at its first pair
+    # that does not fit, so that the count stays under capacity + triangles (a count of every pair
+    # could pass the int32 range on a large mesh and wrap to a negative slot).
+    scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={})
+    sim = cw.Simulation(scene, device=device)
+    si = sim.constraints.self_intersection
+    x = sim.state.x
+    si._motion.fill_(1.0e3)  # as if the step had moved a vertex 1 m: delta = 4 m
+    si._build_list(x, x)
+    T, capacity = len(si.faces), len(si.candidates)
+    every_pair = T * (T - 1) // 2
+    assert float(si.delta.numpy()[0]) == 4.0e3 and int(si.overflow.numpy()[0]) == 1
+    total = int(si.candidate_total.numpy()[0])
+    assert capacity <= total <= capacity + T < every_pair // 5
+    faces = sim.faces
+    for t, u in si.candidates.numpy():
+        assert 0 <= t < u < T and not set(faces[t]) & set(faces[u])
+
+
 def test_the_rest_state_follows_the_vertices_put_back(device):
     # After a step whose rule put vertices back, the rest lengths must be those the separate
     # rest-state update computes at the final positions (relaxation made fast, so that they show
