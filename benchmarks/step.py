@@ -1,7 +1,7 @@
 """Time the simulation step: microseconds per step and nanoseconds per triangle-step.
 
 For the phantom at several resolutions on every device present, with the
-paper's parameters, in steady state (frames replayed as captured graphs), and
+paper's parameters (dt capped by ``STABLE_MARGIN``), in steady state (frames replayed as captured graphs), and
 the compile time apart. Prints one JSON object per measurement (to stdout, or
 appended to ``--json FILE``) and a table at the end.
 
@@ -69,6 +69,11 @@ VARIANTS = (
 )
 CONTACT_WARMUP = 10
 """Untimed frames of fast growth before ``+self-contact`` is timed."""
+STABLE_MARGIN = 0.5
+"""The step is the scene's dt (the paper's 0.05), or this fraction of the estimated stability
+limit where that is smaller: finer phantoms are stiffer (the limit is 0.23 at 20k triangles,
+0.028 at 330k, 0.010 at 1.3M), and an unstable run would time the arithmetic of an exploding
+surface."""
 
 
 def skull_sections(variant: str, mesh: cw.TriangleMesh, folder: Path) -> dict:
@@ -117,19 +122,14 @@ def _graph_seconds(device: str, body, repeats: int = 50) -> float:
 
 def self_intersection_split(sim: cw.Simulation) -> dict:
     """Microseconds of one build of the pair list and of one test of the listed pairs, at the current state."""
-    from cortexwarp.kernels import collision as C
-
     si = sim.constraints.self_intersection
-    x, T, d = sim.state.x, len(si.faces), sim.device
+    x, d = sim.state.x, sim.device
 
     def build():
         si._build_list(x, x)
 
     def test():
-        wp.launch(
-            C.test_pairs, dim=T, inputs=[T, si.max_passes, si.faces, x, si.near_pairs, si.pair_total, si.passes],
-            outputs=[si.marked, si.pair_count, si.again], device=d,
-        )
+        si._test(x)
 
     build()
     split = {"build_us": _graph_seconds(d, build) * 1e6, "test_us": _graph_seconds(d, test) * 1e6}
@@ -146,8 +146,13 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         p = mesh.vertices[mesh.faces]
         mean_area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).mean()
         model = {"growth_rate": 0.2, "carrying_capacity": 10.0 * mean_area}
-    scene = cw.Scene(mesh=mesh, model=model, solver={"steps_per_frame": steps_per_frame}, **skull_sections(variant, mesh, folder))
+    sections = skull_sections(variant, mesh, folder)
+    scene = cw.Scene(mesh=mesh, model=model, solver={"steps_per_frame": steps_per_frame}, **sections)
     sim = cw.Simulation(scene, device=device)
+    if sim.dt > STABLE_MARGIN * sim.stable_dt:  # finer meshes are stiffer: keep the step stable
+        dt = STABLE_MARGIN * sim.stable_dt
+        scene = cw.Scene(mesh=mesh, model=model, solver={"steps_per_frame": steps_per_frame, "dt": dt}, **sections)
+        sim = cw.Simulation(scene, device=device)
     si = sim.constraints.self_intersection if sim.constraints else None
     if variant.endswith("-every"):
         si.rebuild_every_step = True
@@ -184,6 +189,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         "vertices": mesh.num_vertices,
         "edges": sim.model.num_edges,
         "terms": list(sim.terms),
+        "dt": sim.dt,
         "steps_per_frame": steps_per_frame,
         "frames_timed": frames,
         "us_per_step": per_step * 1e6,

@@ -2,6 +2,7 @@
 bit for bit, the skull and deep-tissue masks, and ``cortexwarp phantom``."""
 
 import hashlib
+import importlib.util
 import json
 
 import numpy as np
@@ -323,12 +324,24 @@ def test_bad_mask_arguments_are_one_line_errors(default_masks, tmp_path):
 # --------------------------------------------------------------------------- the command
 
 
+def test_the_command_without_the_nifti_extra_writes_the_rest_and_says_so(tmp_path, capsys, monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "nibabel" else real(name, *a))
+    out = tmp_path / "phantom"
+    assert phantom_main(["--out", str(out), "--subdivisions", "1"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[-1] == "masks.nii.gz: not written (needs the nifti extra: pip install 'cortexwarp[nifti]')"
+    assert not (out / "masks.nii.gz").exists() and (out / "masks.npz").is_file() and (out / "scene.toml").is_file()
+
+
 def test_the_command_writes_a_runnable_phantom(tmp_path, capsys, device):
     out = tmp_path / "phantom"
     assert phantom_main(["--out", str(out), "--subdivisions", "2", "--seed", "1"]) == 0
     printed = capsys.readouterr().out.splitlines()
-    files = ["cortex.ply", "cortex.vtu", "masks.npz", "masks.nii.gz", "labels.json", "scene.toml"]
-    assert printed == [str(out / name) for name in files]
+    nifti = importlib.util.find_spec("nibabel") is not None  # the optional extra
+    files = ["cortex.ply", "cortex.vtu", "masks.npz", *(["masks.nii.gz"] if nifti else []), "labels.json", "scene.toml"]
+    skipped = [] if nifti else ["masks.nii.gz: not written (needs the nifti extra: pip install 'cortexwarp[nifti]')"]
+    assert printed == [str(out / name) for name in files] + skipped
     assert all((out / name).is_file() for name in files)
     assert json.loads((out / "labels.json").read_text()) == {str(k): v for k, v in MASK_LABELS.items()}
 
