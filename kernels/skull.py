@@ -173,27 +173,15 @@ def sample_distance(s: SkullQuery, x: wp.vec3):
 
 @wp.func
 def mask_constrain(s: SkullQuery, start: wp.vec3, end: wp.vec3, v: wp.vec3):
-    """(position, velocity, 1 if moved or held else 0) of a vertex that moved from ``start`` to ``end``.
-
-    The checks of a vertex left where it is are inlined into the caller; the correction
-    (:func:`mask_correct`) is an out-of-line call, so that its registers do not weigh on every
-    thread of the step kernel that applies the rule."""
-    value, grad = sample_distance(s, end)
-    if wp.length(end - start) < s.sample_spacing:
-        if value >= s.margin + s.clear_distance:
-            return end, v, 0  # the common case: far from the region (no voxel lookup needed)
-        if value >= s.margin and not voxel_forbidden_near(s, end):
-            return end, v, 0
-    return mask_correct(s, start, end, v, value, grad)
-
-
-@wp.func(inline=False)
-def mask_correct(s: SkullQuery, start: wp.vec3, end: wp.vec3, v: wp.vec3, value: float, grad: wp.vec3):
-    """:func:`mask_constrain` for a vertex that breaks the rule or moved further than
-    ``sample_spacing``: project it out, then march its path; ``value`` and ``grad`` are phi and its
-    index-space gradient at ``end``."""
+    """(position, velocity, 1 if moved or held else 0) of a vertex that moved from ``start`` to ``end``."""
     p = end
+    value, grad = sample_distance(s, p)
+    short = wp.length(p - start) < s.sample_spacing
+    if value >= s.margin + s.clear_distance and short:
+        return p, v, 0  # the common case: far from the region (no voxel lookup needed)
     project = value < s.margin or voxel_forbidden_near(s, p)
+    if not project and short:
+        return p, v, 0
     n = wp.vec3(0.0)
     if project:
         target = s.margin + s.mask_step_out
