@@ -1,9 +1,10 @@
 """Time the simulation step: microseconds per step and nanoseconds per triangle-step.
 
 For the phantom at several resolutions on every device present, with the
-paper's parameters (dt capped by ``STABLE_MARGIN``), in steady state (frames replayed as captured graphs), and
-the compile time apart. Prints one JSON object per measurement (to stdout, or
-appended to ``--json FILE``) and a table at the end.
+paper's parameters (dt capped by ``STABLE_MARGIN``), in steady state (frames
+replayed as captured graphs), and the compile time apart. Prints one JSON
+object per measurement (to stdout, or appended to ``--json FILE``) and a
+table at the end.
 
     python benchmarks/step.py                        # 20k, 330k and 1.3M triangles on every device
     python benchmarks/step.py --sizes 5 --devices cpu
