@@ -134,7 +134,7 @@ def self_intersection_split(sim: cw.Simulation) -> dict:
 
     build()
     split = {"build_us": _graph_seconds(d, build) * 1e6, "test_us": _graph_seconds(d, test) * 1e6}
-    si.marked.zero_()
+    si.hit_total.zero_()
     si.again.zero_()
     return split
 

@@ -150,8 +150,14 @@ class SelfIntersection:
     """Default capacity of the pair list, per triangle (a surface pressed against its skull and itself lists about 3.5)."""
     CANDIDATES_PER_TRIANGLE = 32
     """Capacity of a build's candidate pairs (boxes within delta), per triangle (about 16 in such contact)."""
+    HITS_PER_TRIANGLE = 1
+    """Capacity of a step's list of intersecting pairs, per triangle (beyond it the step puts every moved vertex back)."""
+    GPU_THREADS_PER_SM = 512
+    """The flat kernels (tests, put-backs) run this many threads per multiprocessor of a GPU, in grid-stride loops."""
+    CPU_THREADS = 64
+    """... and this many on the CPU (one core runs them one after another)."""
     kernels = (
-        C.triangle_bounds, C.find_intersections, C.revert_marked, C.revert_all_moved, C.list_motion,
+        C.triangle_bounds, C.find_intersections, C.put_back_hits, C.revert_all_moved, C.list_motion,
         C.step_motion, C.set_list_distance, C.find_candidates, C.keep_near_pairs, C.test_pairs, C.count_build,
     )
 
@@ -182,8 +188,13 @@ class SelfIntersection:
             self._repel_bvh = wp.Bvh(self._repel_lowers, self._repel_uppers, constructor="median")
             """The repulsion's own BVH, refitted every step (the list's BVH keeps the boxes of its build)."""
             self.kernels = self.kernels + (C.vertex_normals, C.repel)
-        self.marked = wp.zeros(V, dtype=wp.int32, device=d)
-        """(V,) int32 vertices of intersecting pairs found by the last test (cleared by the step)."""
+        device = wp.get_device(d)
+        self.threads = device.sm_count * self.GPU_THREADS_PER_SM if device.is_cuda else self.CPU_THREADS
+        """Threads of the flat kernels' grid-stride loops."""
+        self.hits = wp.zeros(max(1, self.HITS_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
+        """(H,) vec2i the intersecting pairs (t, u) found by the tests of the current step, in no fixed order."""
+        self.hit_total = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 hits of the step, stored or not (above H: the step puts every moved vertex back)."""
         self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
         self.passes = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 tests run by the last step (1 when nothing intersected)."""
@@ -227,7 +238,7 @@ class SelfIntersection:
         self.bvh.refit()
         wp.launch(
             C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers],
-            outputs=[self.marked, self.pair_count, self.found], device=d,
+            outputs=[self.pair_count, self.found], device=d,
         )
         self.rebuild.fill_(1)
 
@@ -267,7 +278,7 @@ class SelfIntersection:
             outputs=[self.candidates, self.candidate_total, self.overflow], device=d,
         )
         wp.launch(
-            C.keep_near_pairs, dim=T, inputs=[T, self.faces, x, self.delta, self.candidates, self.candidate_total],
+            C.keep_near_pairs, dim=self.threads, inputs=[self.threads, self.faces, x, self.delta, self.candidates, self.candidate_total],
             outputs=[self.near_pairs, self.pair_total, self.overflow], device=d,
         )
         wp.copy(self.anchor, x)
@@ -275,11 +286,10 @@ class SelfIntersection:
 
     def _test(self, x: wp.array) -> None:
         """One test of the listed pairs at ``x``: mark the intersecting ones (``kernels/collision.py``, :func:`test_pairs`)."""
-        T = len(self.faces)
         wp.launch(
-            C.test_pairs, dim=T,
-            inputs=[T, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow, self.delta, self.passes],
-            outputs=[self.marked, self.pair_count, self.again], device=self.device,
+            C.test_pairs, dim=self.threads,
+            inputs=[self.threads, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow, self.delta, self.passes],
+            outputs=[self.hits, self.hit_total, self.pair_count, self.again], device=self.device,
         )
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
@@ -295,22 +305,22 @@ class SelfIntersection:
             self.rebuild.fill_(1)
         wp.launch(
             C.list_motion, dim=V, inputs=[self.anchor, x, self.delta, self.overflow, self.tests],
-            outputs=[self.rebuild, self.pair_count, self.passes, self.again], device=d,
+            outputs=[self.rebuild, self.pair_count, self.hit_total, self.passes, self.again], device=d,
         )
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
 
         def correction_pass():
             wp.launch(
-                C.revert_marked, dim=V, inputs=[x_prev],
-                outputs=[x, v, self.marked, self.passes, self.tests, constrained, self.put_back, self.pair_count, self.again], device=d,
+                C.put_back_hits, dim=self.threads, inputs=[self.threads, self.faces, x_prev, self.hits, self.hit_total],
+                outputs=[x, v, self.passes, self.tests, constrained, self.put_back, self.pair_count, self.again], device=d,
             )
             self._test(x)
 
         self._test(x)
         wp.capture_while(self.again, correction_pass)
         wp.launch(
-            C.revert_all_moved, dim=V, inputs=[self.pair_count, x_prev],
-            outputs=[x, v, self.marked, constrained, self.put_back], device=d,
+            C.revert_all_moved, dim=self.threads, inputs=[self.threads, self.pair_count, x_prev],
+            outputs=[x, v, constrained, self.put_back], device=d,
         )
 
     def pairs(self, x: wp.array) -> tuple[int, np.ndarray]:
@@ -318,7 +328,6 @@ class SelfIntersection:
         ((P, 2) int array); a host synchronisation."""
         self.pair_count.zero_()
         self._search(x)
-        self.marked.zero_()
         count = int(self.pair_count.numpy()[0])
         found = self.found.numpy()[: min(count, self.REPORTED_PAIRS)]
         return count, found[np.lexsort((found[:, 1], found[:, 0]))] if len(found) else found.reshape(0, 2)

@@ -21,15 +21,21 @@ other (a Verlet list):
 3. :func:`test_pairs` tests every listed pair: float32 tests reject pairs
    whose boxes do not touch or with one triangle clearly on one side of the
    other's plane, and ``wp.intersect_tri_tri`` on the float64 copies of the
-   six float32 vertices decides the rest. Every vertex of an intersecting
-   pair is marked (and flagged for the rest-state refresh when put back).
-4. :func:`revert_marked`: every marked vertex goes back to its position at
-   the start of the step (valid: the previous step ended without an
-   intersection) with zero velocity.
+   six float32 vertices decides the rest. Each intersecting pair is appended
+   to the step's list of hits.
+4. :func:`put_back_hits`: the six vertices of every hit of the step go back
+   to their position at the start of the step (valid: the previous step
+   ended without an intersection) with zero velocity, and are flagged for
+   the rest-state refresh.
 
 3 and 4 repeat until no pair is left or the pass budget is spent; then
 :func:`revert_all_moved` puts every moved vertex back, which is the valid
-state of the start of the step. Each pass that finds a pair puts back at least one
+state of the start of the step (as does 4 at once if the hits overflow their
+buffer).
+
+The flat kernels (tests, put-backs) are grid-stride loops over a fixed
+number of threads, about one full GPU, so that their cost follows the work
+(pairs listed, pairs hit) and not the size of the mesh. Each pass that finds a pair puts back at least one
 vertex that had moved (a pair whose six vertices are all back intersected at
 the start of the step, which cannot be), so the loop always ends.
 
@@ -141,12 +147,11 @@ def find_intersections(
     lowers: wp.array(dtype=wp.vec3),
     uppers: wp.array(dtype=wp.vec3),
     # Out:
-    marked: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
     pairs: wp.array(dtype=wp.vec2i),
 ):
-    """Count the intersecting pairs into ``pair_count[0]``, mark their vertices; the first
-    ``len(pairs)`` pairs found are written to ``pairs`` (in no fixed order)."""
+    """Count the intersecting pairs into ``pair_count[0]``; the first ``len(pairs)`` pairs found
+    are written to ``pairs`` (in no fixed order)."""
     t = wp.tid()
     f = faces[t]
     query = wp.bvh_query_aabb(bvh, lowers[t], uppers[t])
@@ -161,70 +166,105 @@ def find_intersections(
             slot = wp.atomic_add(pair_count, 0, 1)
             if slot < pairs.shape[0]:
                 pairs[slot] = wp.vec2i(t, u)
-            for r in range(3):
-                marked[f[r]] = 1
-                marked[g[r]] = 1
+
+
+@wp.func
+def put_vertex_back(
+    i: int,
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    constrained: wp.array(dtype=wp.int32),
+    put_back_flags: wp.array(dtype=wp.int32),
+):
+    """Vertex i back to its position at the start of the step, at rest, flagged."""
+    x[i] = x_prev[i]
+    v[i] = wp.vec3(0.0)
+    constrained[i] = 1
+    put_back_flags[i] = 1
+
+
+@wp.func
+def put_back_if_moved(
+    i: int,
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    constrained: wp.array(dtype=wp.int32),
+    put_back_flags: wp.array(dtype=wp.int32),
+):
+    """Vertex i back to its start-of-step position if it moved in the step."""
+    p = x[i]
+    q = x_prev[i]
+    if p[0] != q[0] or p[1] != q[1] or p[2] != q[2]:
+        put_vertex_back(i, x_prev, x, v, constrained, put_back_flags)
 
 
 @wp.kernel(enable_backward=False, module="unique")
-def revert_marked(
+def put_back_hits(
+    threads: int,
+    # Model:
+    faces: wp.array(dtype=wp.vec3i),
     # State in:
     x_prev: wp.array(dtype=wp.vec3),
+    hits: wp.array(dtype=wp.vec2i),
+    hit_total: wp.array(dtype=wp.int32),
     # State in and out:
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
-    marked: wp.array(dtype=wp.int32),
     passes: wp.array(dtype=wp.int32),
     tests: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
-    put_back: wp.array(dtype=wp.int32),
+    put_back_flags: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
-    """Put every marked vertex back to its previous position, at rest; clear the marks. Thread 0
-    starts the next pass: one test more (also counted in the statistic ``tests``), its pair count
-    and loop flag cleared."""
-    i = wp.tid()
-    if i == 0:
+    """Put the six vertices of every hit of the step back (a grid-stride loop over ``threads``
+    threads; a vertex put back twice gets the same values). If the hits overflowed ``hits``,
+    every vertex that moved goes back instead, the valid state of the start of the step.
+    Thread 0 starts the next pass: one test more (also counted in the statistic ``tests``), its
+    pair count and loop flag cleared."""
+    k = wp.tid()
+    if k == 0:
         passes[0] = passes[0] + 1
         tests[0] = tests[0] + 1
         pair_count[0] = 0
         again[0] = 0
-    if marked[i] == 0:
+    n = hit_total[0]
+    if n > hits.shape[0]:
+        for i in range(k, x.shape[0], threads):
+            put_back_if_moved(i, x_prev, x, v, constrained, put_back_flags)
         return
-    marked[i] = 0
-    constrained[i] = 1
-    put_back[i] = 1
-    x[i] = x_prev[i]
-    v[i] = wp.vec3(0.0)
+    for slot in range(k, n, threads):
+        tu = hits[slot]
+        f = faces[tu[0]]
+        g = faces[tu[1]]
+        for r in range(3):
+            put_vertex_back(f[r], x_prev, x, v, constrained, put_back_flags)
+            put_vertex_back(g[r], x_prev, x, v, constrained, put_back_flags)
 
 
 @wp.kernel(enable_backward=False, module="unique")
 def revert_all_moved(
+    threads: int,
     # In:
     pair_count: wp.array(dtype=wp.int32),
     x_prev: wp.array(dtype=wp.vec3),
     # State in and out:
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
-    marked: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
-    put_back: wp.array(dtype=wp.int32),
+    put_back_flags: wp.array(dtype=wp.int32),
 ):
-    """The fallback: if pairs remain after the last pass, every vertex that moved goes back, at rest."""
-    i = wp.tid()
-    marked[i] = 0
+    """The fallback: if pairs remain after the last pass, every vertex that moved goes back, at
+    rest (a grid-stride loop over ``threads`` threads)."""
+    k = wp.tid()
     if pair_count[0] == 0:
         return
-    p = x[i]
-    q = x_prev[i]
-    if p[0] != q[0] or p[1] != q[1] or p[2] != q[2]:
-        x[i] = q
-        v[i] = wp.vec3(0.0)
-        constrained[i] = 1
-        put_back[i] = 1
+    for i in range(k, x.shape[0], threads):
+        put_back_if_moved(i, x_prev, x, v, constrained, put_back_flags)
 
 
 # --------------------------------------------------------------------------- thickness repulsion
@@ -405,17 +445,19 @@ def list_motion(
     # Out:
     rebuild: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
+    hit_total: wp.array(dtype=wp.int32),
     passes: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
     """Start a step's correction: ``rebuild[0] = 1`` if a vertex of ``x`` is LIST_SLACK * delta or
     further from its ``anchor`` (its position at the list's build), or the last build overflowed
-    (others leave it as it is). Thread 0 resets the step's counters and flags (one
+    (others leave it as it is). Thread 0 resets the step's counters, hits and flags (one
     test to come, counted in the statistic ``tests``)."""
     i = wp.tid()
     if i == 0:
         tests[0] = tests[0] + 1
         pair_count[0] = 0
+        hit_total[0] = 0
         passes[0] = 1
         again[0] = 0
         if overflow[0] != 0:
@@ -524,21 +566,22 @@ def keep_near_pairs(
 
 
 @wp.func
-def mark_pair(
-    f: wp.vec3i,
-    g: wp.vec3i,
+def record_hit(
+    t: int,
+    u: int,
     max_passes: int,
     passes: wp.array(dtype=wp.int32),
-    marked: wp.array(dtype=wp.int32),
+    hits: wp.array(dtype=wp.vec2i),
+    hit_total: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
-    """Count an intersecting pair, mark its six vertices, and ask for another pass while fewer
-    than ``max_passes`` tests have run."""
+    """Count an intersecting pair, append it to the step's hits (``hit_total`` counts them all,
+    stored or not), and ask for another pass while fewer than ``max_passes`` tests have run."""
     wp.atomic_add(pair_count, 0, 1)
-    for r in range(3):
-        marked[f[r]] = 1
-        marked[g[r]] = 1
+    slot = wp.atomic_add(hit_total, 0, 1)
+    if slot < hits.shape[0]:
+        hits[slot] = wp.vec2i(t, u)
     if passes[0] < max_passes:
         again[0] = 1
 
@@ -558,12 +601,13 @@ def test_pairs(
     delta: wp.array(dtype=wp.float32),
     passes: wp.array(dtype=wp.int32),
     # Out:
-    marked: wp.array(dtype=wp.int32),
+    hits: wp.array(dtype=wp.vec2i),
+    hit_total: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
-    """Test for intersecting pairs at ``x`` (a grid-stride loop over ``threads`` threads); mark
-    them (:func:`mark_pair`).
+    """Test for intersecting pairs at ``x`` (a grid-stride loop over ``threads`` threads); record
+    them (:func:`record_hit`).
 
     Normally thread k tests the listed pairs k, k + threads, ... If the last build overflowed,
     thread k searches for the partners of triangles k, k + threads, ... in the BVH instead,
@@ -578,7 +622,7 @@ def test_pairs(
             f = faces[tu[0]]
             g = faces[tu[1]]
             if triangles_intersect(x, f, g):
-                mark_pair(f, g, max_passes, passes, marked, pair_count, again)
+                record_hit(tu[0], tu[1], max_passes, passes, hits, hit_total, pair_count, again)
         return
     h = wp.vec3(LIST_SLACK * delta[0])
     for t in range(k, faces.shape[0], threads):
@@ -595,7 +639,7 @@ def test_pairs(
             if share_vertex(f, g):
                 continue
             if triangles_intersect(x, f, g):
-                mark_pair(f, g, max_passes, passes, marked, pair_count, again)
+                record_hit(t, u, max_passes, passes, hits, hit_total, pair_count, again)
 
 
 @wp.kernel(enable_backward=False, module="unique")

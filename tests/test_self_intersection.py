@@ -245,3 +245,35 @@ def test_the_rest_state_follows_the_vertices_put_back(device):
     for field in ("rest_length", "bending_rest_length"):
         np.testing.assert_allclose(getattr(state_out, field).numpy(), getattr(expected, field).numpy(), rtol=1e-6, err_msg=field)
     assert not si.put_back.numpy().any()  # the refresh cleared its flags
+
+
+def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
+    # With room for one hit, the first step in contact that finds two or more intersecting pairs
+    # must end where it started (every moved vertex back, at rest): the valid state. With room
+    # for the hits, the same step keeps the vertices that are not part of a pair where they moved.
+    room = SelfIntersection.HITS_PER_TRIANGLE
+
+    def first_step_with_hits(capacity_per_triangle):
+        monkeypatch.setattr(SelfIntersection, "HITS_PER_TRIANGLE", capacity_per_triangle)
+        scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={})
+        sim = cw.Simulation(scene, device=device, graph=False)
+        approach(sim)
+        si = sim.constraints.self_intersection
+        for _ in range(200):
+            state_in = sim.state
+            state_out = state_in.clone()
+            sim.constraints.reset()
+            sim.solver.step(state_in, state_out, sim.dt)
+            if int(si.hit_total.numpy()[0]) > 1:
+                return si, state_in, state_out
+            state_in.assign(state_out)
+        raise AssertionError("no step found two intersecting pairs")
+
+    si, state_in, state_out = first_step_with_hits(0)
+    assert len(si.hits) == 1
+    assert int(si.passes.numpy()[0]) == 2  # the test after the put-back found nothing
+    np.testing.assert_array_equal(state_out.x.numpy(), state_in.x.numpy())
+    assert not state_out.v.numpy().any()  # every vertex moved in the step, so every one is at rest
+    si, state_in, state_out = first_step_with_hits(room)
+    assert (state_out.x.numpy() != state_in.x.numpy()).any(axis=1).sum() > 0
+    assert len(intersecting_pairs(state_out.x.numpy(), si.faces.numpy())) == 0
