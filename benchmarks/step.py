@@ -165,6 +165,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
     wp.synchronize_device(device)
     builds_before = int(si.builds.numpy()[0]) if si else 0
     tests_before = int(si.tests.numpy()[0]) if si else 0
+    fallbacks_before = int(si.fallbacks.numpy()[0]) if si else 0
     times = []
     for _ in range(frames):
         t = time.perf_counter()
@@ -173,6 +174,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         times.append(time.perf_counter() - t)
     builds = (int(si.builds.numpy()[0]) - builds_before) / (steps_per_frame * frames) if si else None
     tests = (int(si.tests.numpy()[0]) - tests_before) / (steps_per_frame * frames) if si else None
+    fallbacks = (int(si.fallbacks.numpy()[0]) - fallbacks_before) / (steps_per_frame * frames) if si else None
     listed = int(si.pair_total.numpy()[0]) / mesh.num_triangles if si else None
     per_step = float(np.median(times)) / steps_per_frame
     nbytes = compulsory_bytes(sim)
@@ -182,6 +184,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         "variant": variant,
         "builds_per_step": builds,
         "tests_per_step": tests,
+        "fallbacks_per_step": fallbacks,
         "listed_per_triangle": listed,
         **split,
         "device": device,

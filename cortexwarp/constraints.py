@@ -228,6 +228,8 @@ class SelfIntersection:
         """(1,) int32 list builds run (a statistic)."""
         self.tests = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 tests of the list run, one per step and one per correction pass (a statistic)."""
+        self.fallbacks = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 steps that ended with the fallback, every moved vertex back (a statistic)."""
 
     def _search(self, x: wp.array) -> None:
         """A direct BVH search of the intersecting pairs at ``x`` (for measures and checks); it
@@ -320,7 +322,7 @@ class SelfIntersection:
         wp.capture_while(self.again, correction_pass)
         wp.launch(
             C.revert_all_moved, dim=self.threads, inputs=[self.threads, self.pair_count, x_prev],
-            outputs=[x, v, constrained, self.put_back], device=d,
+            outputs=[x, v, self.fallbacks, constrained, self.put_back], device=d,
         )
 
     def pairs(self, x: wp.array) -> tuple[int, np.ndarray]:

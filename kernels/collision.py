@@ -18,11 +18,10 @@ other (a Verlet list):
    larger of the reach (half the mean edge length) and four times the step's
    largest motion, so that the list also holds for the positions a
    correction puts vertices back to.
-3. :func:`test_pairs` tests every listed pair: float32 tests reject pairs
-   whose boxes do not touch or with one triangle clearly on one side of the
-   other's plane, and ``wp.intersect_tri_tri`` on the float64 copies of the
-   six float32 vertices decides the rest. Each intersecting pair is appended
-   to the step's list of hits.
+3. :func:`test_pairs` tests every listed pair: a float32 test rejects pairs
+   whose boxes do not touch, and the exact test :func:`triangles_meet`
+   (orientation predicates in float64, no tolerance) decides the rest. Each intersecting
+   pair is appended to the step's list of hits.
 4. :func:`put_back_hits`: the six vertices of every hit of the step go back
    to their position at the start of the step (valid: the previous step
    ended without an intersection) with zero velocity, and are flagged for
@@ -33,11 +32,18 @@ other (a Verlet list):
 state of the start of the step (as does 4 at once if the hits overflow their
 buffer).
 
+Each pass that finds a pair puts back at least one vertex that had moved (a
+pair whose six vertices are all back intersected at the start of the step,
+which cannot be), so the loop always ends. That argument needs a predicate
+that calls a pair intersecting only when it (nearly exactly) touches: a
+false positive at a distance, on a pair the list did not hold when its state
+was accepted, would be found again at the start-of-step positions once the
+list holds it, and every later step would fall back (Moller's test, with
+its tolerance, is not such a predicate: see docs/constraints.md).
+
 The flat kernels (tests, put-backs) are grid-stride loops over a fixed
 number of threads, about one full GPU, so that their cost follows the work
-(pairs listed, pairs hit) and not the size of the mesh. Each pass that finds a pair puts back at least one
-vertex that had moved (a pair whose six vertices are all back intersected at
-the start of the step, which cannot be), so the loop always ends.
+(pairs listed, pairs hit) and not the size of the mesh.
 
 :func:`find_intersections` searches the BVH directly at the current
 positions, for the measures and the check of an initial mesh. A step whose
@@ -78,28 +84,6 @@ def share_vertex(f: wp.vec3i, g: wp.vec3i):
 
 
 @wp.func
-def to_double(p: wp.vec3):
-    return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
-
-
-@wp.func
-def strictly_one_side(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
-    """True if p, q, r all lie on one side of the plane of (a, b, c), each clear of it by far more
-    than float32 rounding (1e-5 relative): the pair cannot intersect. A cheap float32 rejection."""
-    n = wp.cross(b - a, c - a)
-    scale = 1.0e-5 * wp.length(n)
-    dp = wp.dot(n, p - a)
-    dq = wp.dot(n, q - a)
-    dr = wp.dot(n, r - a)
-    tp = scale * wp.length(p - a)
-    tq = scale * wp.length(q - a)
-    tr = scale * wp.length(r - a)
-    if dp > tp and dq > tq and dr > tr:
-        return True
-    return dp < -tp and dq < -tq and dr < -tr
-
-
-@wp.func
 def boxes_apart(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
     """True if the bounding boxes of (a, b, c) and (p, q, r) do not touch (exact in float32)."""
     lo = wp.min(wp.min(a, b), c)
@@ -112,13 +96,186 @@ def boxes_apart(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: w
     return False
 
 
+# --------------------------------------------------------------------------- the exact narrow phase
+# Orientation predicates in float64 on the float32 positions, relative to a corner of the pair's
+# box: the differences of the float32 coordinates are exact in float64, and no tolerance enters,
+# so a verdict depends neither on the length unit nor on the resolution. Touching counts as
+# intersecting.
+
+
+@wp.func
+def relative_double(p: wp.vec3, origin: wp.vec3):
+    """p - origin in float64 (exact for float32 coordinates of similar magnitude)."""
+    return wp.vec3d(
+        wp.float64(p[0]) - wp.float64(origin[0]),
+        wp.float64(p[1]) - wp.float64(origin[1]),
+        wp.float64(p[2]) - wp.float64(origin[2]),
+    )
+
+
+@wp.func
+def orient3d(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d):
+    """det[b - a, c - a, d - a]: > 0, < 0 or 0 as d lies on one side of the plane abc, the other, or on it."""
+    return wp.dot(wp.cross(b - a, c - a), d - a)
+
+
+@wp.func
+def orient2d(a: wp.vec2d, b: wp.vec2d, c: wp.vec2d):
+    """(b - a) x (c - a) in the plane."""
+    return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+
+@wp.func
+def sign_of(value: wp.float64):
+    if value > wp.float64(0.0):
+        return 1
+    if value < wp.float64(0.0):
+        return -1
+    return 0
+
+
+@wp.func
+def same_sign_or_zero(s1: wp.float64, s2: wp.float64, s3: wp.float64):
+    zero = wp.float64(0.0)
+    return (s1 >= zero and s2 >= zero and s3 >= zero) or (s1 <= zero and s2 <= zero and s3 <= zero)
+
+
+@wp.func
+def strictly_apart(s1: wp.float64, s2: wp.float64, s3: wp.float64):
+    """Three signed distances to a plane that put a triangle strictly on one side of it."""
+    zero = wp.float64(0.0)
+    return (s1 > zero and s2 > zero and s3 > zero) or (s1 < zero and s2 < zero and s3 < zero)
+
+
+@wp.func
+def largest_axis(n: wp.vec3d):
+    """The axis of n's largest component (the one a projection of its plane drops)."""
+    axis = int(0)
+    if wp.abs(n[1]) > wp.abs(n[axis]):
+        axis = 1
+    if wp.abs(n[2]) > wp.abs(n[axis]):
+        axis = 2
+    return axis
+
+
+@wp.func
+def drop_axis(p: wp.vec3d, axis: int):
+    """p projected onto the coordinate plane without ``axis`` (injective on a plane whose normal's
+    largest component is along that axis, so it keeps incidences)."""
+    if axis == 0:
+        return wp.vec2d(p[1], p[2])
+    if axis == 1:
+        return wp.vec2d(p[0], p[2])
+    return wp.vec2d(p[0], p[1])
+
+
+@wp.func
+def segments_meet_2d(p1: wp.vec2d, p2: wp.vec2d, q1: wp.vec2d, q2: wp.vec2d):
+    """The closed segments p1p2 and q1q2 share a point."""
+    o1 = sign_of(orient2d(p1, p2, q1))
+    o2 = sign_of(orient2d(p1, p2, q2))
+    o3 = sign_of(orient2d(q1, q2, p1))
+    o4 = sign_of(orient2d(q1, q2, p2))
+    if (o1 == 0 and o2 == 0) or (o3 == 0 and o4 == 0):  # on one line: they meet if their boxes do
+        for k in range(2):
+            if wp.max(p1[k], p2[k]) < wp.min(q1[k], q2[k]) or wp.max(q1[k], q2[k]) < wp.min(p1[k], p2[k]):
+                return False
+        return True
+    return o1 * o2 <= 0 and o3 * o4 <= 0
+
+
+@wp.func
+def point_in_triangle_2d(p: wp.vec2d, a: wp.vec2d, b: wp.vec2d, c: wp.vec2d):
+    """p lies in the closed triangle abc."""
+    return same_sign_or_zero(orient2d(a, b, p), orient2d(b, c, p), orient2d(c, a, p))
+
+
+@wp.func
+def segment_meets_triangle_2d(p: wp.vec2d, q: wp.vec2d, a: wp.vec2d, b: wp.vec2d, c: wp.vec2d):
+    """The closed segment pq meets the closed triangle abc."""
+    if point_in_triangle_2d(p, a, b, c):
+        return True
+    return segments_meet_2d(p, q, a, b) or segments_meet_2d(p, q, b, c) or segments_meet_2d(p, q, c, a)
+
+
+@wp.func
+def triangles_meet_2d(a: wp.vec2d, b: wp.vec2d, c: wp.vec2d, p: wp.vec2d, q: wp.vec2d, r: wp.vec2d):
+    """The closed triangles abc and pqr share a point: a corner of one lies in the other, or an
+    edge of one meets the other."""
+    if point_in_triangle_2d(a, p, q, r) or point_in_triangle_2d(p, a, b, c):
+        return True
+    return (
+        segment_meets_triangle_2d(a, b, p, q, r)
+        or segment_meets_triangle_2d(b, c, p, q, r)
+        or segment_meets_triangle_2d(c, a, p, q, r)
+    )
+
+
+@wp.func
+def edge_meets_triangle(
+    p: wp.vec3d, q: wp.vec3d, sp: wp.float64, sq: wp.float64, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, axis: int
+):
+    """The edge pq meets the closed triangle abc; sp, sq: orient3d of p and q against abc, axis:
+    the projection axis of abc's plane."""
+    zero = wp.float64(0.0)
+    if (sp > zero and sq > zero) or (sp < zero and sq < zero):
+        return False
+    if sp == zero and sq == zero:
+        return segment_meets_triangle_2d(
+            drop_axis(p, axis), drop_axis(q, axis), drop_axis(a, axis), drop_axis(b, axis), drop_axis(c, axis)
+        )
+    # pq reaches the plane: it meets the triangle iff its line passes inside or on abc's boundary
+    return same_sign_or_zero(orient3d(p, q, a, b), orient3d(p, q, b, c), orient3d(p, q, c, a))
+
+
+@wp.func
+def triangles_meet(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, p: wp.vec3d, q: wp.vec3d, r: wp.vec3d):
+    """The closed triangles abc and pqr (float64) share a point.
+
+    Disjoint if one lies strictly on one side of the other's plane; if one lies in the other's
+    plane, a 2-D test in that plane; otherwise they meet iff an edge of one meets the other
+    (both meet the planes' common line in segments, and where these overlap an end of the
+    overlap is an end of one of them, on an edge of its triangle).
+    """
+    n_abc = wp.cross(b - a, c - a)  # orient3d(a, b, c, d) = n_abc . (d - a)
+    sp = wp.dot(n_abc, p - a)
+    sq = wp.dot(n_abc, q - a)
+    sr = wp.dot(n_abc, r - a)
+    if strictly_apart(sp, sq, sr):
+        return False
+    n_pqr = wp.cross(q - p, r - p)
+    sa = wp.dot(n_pqr, a - p)
+    sb = wp.dot(n_pqr, b - p)
+    sc = wp.dot(n_pqr, c - p)
+    if strictly_apart(sa, sb, sc):
+        return False
+    zero = wp.float64(0.0)
+    axis_abc = largest_axis(n_abc)
+    axis_pqr = largest_axis(n_pqr)
+    if sp == zero and sq == zero and sr == zero:
+        k = axis_abc
+        return triangles_meet_2d(
+            drop_axis(a, k), drop_axis(b, k), drop_axis(c, k), drop_axis(p, k), drop_axis(q, k), drop_axis(r, k)
+        )
+    if sa == zero and sb == zero and sc == zero:
+        k = axis_pqr
+        return triangles_meet_2d(
+            drop_axis(a, k), drop_axis(b, k), drop_axis(c, k), drop_axis(p, k), drop_axis(q, k), drop_axis(r, k)
+        )
+    return (
+        edge_meets_triangle(a, b, sa, sb, p, q, r, axis_pqr)
+        or edge_meets_triangle(b, c, sb, sc, p, q, r, axis_pqr)
+        or edge_meets_triangle(c, a, sc, sa, p, q, r, axis_pqr)
+        or edge_meets_triangle(p, q, sp, sq, a, b, c, axis_abc)
+        or edge_meets_triangle(q, r, sq, sr, a, b, c, axis_abc)
+        or edge_meets_triangle(r, p, sr, sp, a, b, c, axis_abc)
+    )
+
+
 @wp.func
 def triangles_intersect(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
-    """Whether triangles f and g intersect: float32 box and plane rejections, then Moller's test in float64.
-
-    The box test must come first: ``wp.intersect_tri_tri`` reports some nearly coplanar, disjoint
-    triangles as intersecting (a false positive costs a needless put-back, never a missed pair).
-    """
+    """Whether triangles f and g of ``x`` share a point: the float32 box rejection (exact), then
+    the exact test :func:`triangles_meet` on float64 coordinates relative to the boxes' corner."""
     a = x[f[0]]
     b = x[f[1]]
     c = x[f[2]]
@@ -127,13 +284,10 @@ def triangles_intersect(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
     r = x[g[2]]
     if boxes_apart(a, b, c, p, q, r):
         return False
-    if strictly_one_side(a, b, c, p, q, r) or strictly_one_side(p, q, r, a, b, c):
-        return False
-    return (
-        wp.intersect_tri_tri(
-            to_double(a), to_double(b), to_double(c), to_double(p), to_double(q), to_double(r)
-        )
-        != 0
+    o = wp.min(wp.min(wp.min(a, b), wp.min(c, p)), wp.min(q, r))
+    return triangles_meet(
+        relative_double(a, o), relative_double(b, o), relative_double(c, o),
+        relative_double(p, o), relative_double(q, o), relative_double(r, o),
     )
 
 
@@ -254,15 +408,19 @@ def revert_all_moved(
     # State in and out:
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
+    fallbacks: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
     put_back_flags: wp.array(dtype=wp.int32),
 ):
     """The fallback: if pairs remain after the last pass, every vertex that moved goes back, at
-    rest (a grid-stride loop over ``threads`` threads)."""
+    rest (a grid-stride loop over ``threads`` threads), and thread 0 counts the step in the
+    statistic ``fallbacks``."""
     k = wp.tid()
     if pair_count[0] == 0:
         return
+    if k == 0:
+        fallbacks[0] = fallbacks[0] + 1
     for i in range(k, x.shape[0], threads):
         put_back_if_moved(i, x_prev, x, v, constrained, put_back_flags)
 

@@ -4,10 +4,13 @@ any step, checked on every frame by the independent float64 checker of tests/con
 import numpy as np
 import pytest
 import trimesh
+import warp as wp
 
 import cortexwarp as cw
 from cortexwarp.constraints import SelfIntersection
+from cortexwarp.kernels import collision as C
 from constraint_checks import intersecting_pairs
+from constraint_checks import triangle_pair_intersects as cc_intersects
 
 SPEED = 2.0  # mm / time, each part toward the other
 
@@ -277,3 +280,95 @@ def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
     si, state_in, state_out = first_step_with_hits(room)
     assert (state_out.x.numpy() != state_in.x.numpy()).any(axis=1).sum() > 0
     assert len(intersecting_pairs(state_out.x.numpy(), si.faces.numpy())) == 0
+
+
+@wp.func
+def _double(p: wp.vec3):
+    return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+
+
+@wp.kernel
+def _narrow_phase(
+    x: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i), ours: int, out: wp.array(dtype=wp.int32)
+):
+    """out[k]: whether triangles 2k and 2k + 1 intersect, by the step's predicate (ours = 1) or by
+    wp.intersect_tri_tri (Moller's test, with its absolute tolerance) on the coordinates (ours = 0)."""
+    k = wp.tid()
+    f = faces[2 * k]
+    g = faces[2 * k + 1]
+    if ours == 1:
+        out[k] = wp.where(C.triangles_intersect(x, f, g), 1, 0)
+    else:
+        out[k] = wp.intersect_tri_tri(
+            _double(x[f[0]]), _double(x[f[1]]), _double(x[f[2]]), _double(x[g[0]]), _double(x[g[1]]), _double(x[g[2]])
+        )
+
+
+def _predicate(pairs: np.ndarray, device: str, *, ours: bool = True) -> np.ndarray:
+    """(N,) bool: the kernel's verdict on (N, 2, 3, 3) triangle pairs (rounded to float32)."""
+    x = wp.array(pairs.reshape(-1, 3).astype(np.float32), dtype=wp.vec3, device=device)
+    faces = wp.array(np.arange(6 * len(pairs), dtype=np.int32).reshape(-1, 3), dtype=wp.vec3i, device=device)
+    out = wp.zeros(len(pairs), dtype=wp.int32, device=device)
+    wp.launch(_narrow_phase, dim=len(pairs), inputs=[x, faces, int(ours)], outputs=[out], device=device)
+    return out.numpy().astype(bool)
+
+
+def _hovering_pair(height: float) -> np.ndarray:
+    """Triangle A in a tilted plane, and B with one corner ``height`` above A's interior (below it
+    if negative: B then pierces A) and the two others one unit above."""
+    a = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 1.0], [0.0, 2.0, 1.0]])
+    normal = np.array([-0.5, -0.5, 1.0]) / np.linalg.norm([-0.5, -0.5, 1.0])
+    tip = np.array([0.6, 0.6, 0.6]) + height * normal
+    b = np.array([tip, tip + normal + [0.5, -0.5, 0.0], tip + normal + [-0.5, 0.5, 0.0]])
+    return np.stack([a, b])
+
+
+@pytest.mark.parametrize("unit", [1.0e-3, 1.0e-2, 1.0, 1.0e3], ids=["um-scale", "cm-scale", "1", "km-scale"])
+def test_the_narrow_phase_does_not_depend_on_the_length_unit(device, unit):
+    # The same configurations in other units get the same verdicts, those of the float64 checker:
+    # random pairs, and a corner hovering just above (or dipping just below) a face, by 2.5e-6 of
+    # the pair's size, inside the float32 plane rejection's tolerance.
+    rng = np.random.default_rng(12)
+    pairs = np.concatenate([rng.random((400, 2, 3, 3)), [_hovering_pair(5.0e-6), _hovering_pair(-5.0e-6)]])
+    pairs = (pairs * unit).astype(np.float32).astype(np.float64)
+    expected = np.array([cc_intersects(a, b) for a, b in pairs])
+    assert 50 < expected.sum() < 350 and not expected[-2] and expected[-1]
+    np.testing.assert_array_equal(_predicate(pairs, device), expected)
+    if unit <= 1.0e-2:  # Moller's absolute tolerance alone calls the hovering corner a contact
+        assert _predicate(pairs[-2:-1], device, ours=False)[0]
+
+
+def _variants(a, b):
+    """The pair with the triangles swapped and their corners cyclically shifted and reversed."""
+    orders = [[0, 1, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0], [0, 2, 1], [1, 0, 2]]
+    for oa in orders:
+        for ob in orders:
+            yield a[oa], b[ob]
+            yield b[ob], a[oa]
+
+
+def test_the_narrow_phase_agrees_with_the_checker_on_hard_pairs(device):
+    # Configurations exact in float32 where every predicate is decided on a boundary: the
+    # checker's hand-made touching, piercing and coplanar pairs, coplanar pairs in a tilted plane,
+    # and random pairs with an edge lying in the other's plane, each in every corner order and
+    # both triangle orders.
+    from test_constraint_checks import A, DISJOINT, INTERSECTING
+
+    rng = np.random.default_rng(13)
+    cases = [(A, np.asarray(b, dtype=np.float64)) for b in [*INTERSECTING.values(), *DISJOINT.values()]]
+    for _ in range(60):  # coplanar pairs with small integer coordinates in the plane z = x + 2 y
+        uv = rng.integers(-3, 4, size=(2, 3, 2)).astype(np.float64)
+        tri = np.concatenate([uv, (uv[..., :1] + 2.0 * uv[..., 1:])], axis=-1)
+        if all(np.linalg.norm(np.cross(t[1] - t[0], t[2] - t[0])) > 0 for t in tri):
+            cases.append((tri[0], tri[1]))
+    for _ in range(60):  # an edge of B in A's plane z = 0, its third corner off it
+        a = np.concatenate([rng.integers(-3, 4, size=(3, 2)), np.zeros((3, 1))], axis=1).astype(np.float64)
+        b = np.concatenate([rng.integers(-3, 4, size=(3, 2)), [[0], [0], [rng.choice([-2, 2])]]], axis=1).astype(np.float64)
+        if np.linalg.norm(np.cross(a[1] - a[0], a[2] - a[0])) > 0 and np.linalg.norm(np.cross(b[1] - b[0], b[2] - b[0])) > 0:
+            cases.append((a, b))
+    pairs = np.array([np.stack(v) for a, b in cases for v in _variants(a, b)]).astype(np.float32).astype(np.float64)
+    expected = np.array([cc_intersects(a, b) for a, b in pairs])
+    assert 0.2 < expected.mean() < 0.8
+    got = _predicate(pairs, device)
+    wrong = np.flatnonzero(got != expected)
+    assert len(wrong) == 0, (len(wrong), pairs[wrong[:3]].tolist(), expected[wrong[:3]].tolist())
