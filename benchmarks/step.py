@@ -20,6 +20,9 @@ rebuilds the list every step (the worst case), ``+self-contact`` grows the
 surface fast into the skull for ``CONTACT_WARMUP`` untimed frames first, so
 that it is pressed against the skull and against itself (``listed_per_triangle``
 says how crowded the list is), and ``+thick`` adds a thickness of 0.2 mm.
+``tests_per_step`` counts the tests of the list (one a step, one more per
+correction pass) and ``fallbacks_per_step`` the steps that ended with every
+moved vertex put back.
 For self-intersection the split is measured too: the list's build (triangle
 boxes, BVH refit, the BVH queries and distance tests) and one test of the
 listed pairs, each timed alone as a captured graph of repeats.
