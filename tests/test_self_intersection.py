@@ -85,6 +85,7 @@ def test_one_pass_then_the_fallback_still_keeps_the_rule(device):
     # vertex back to its previous position), which is valid by construction.
     sim, pairs, measures = simulate(two_spheres(), device, section={"max_passes": 1})
     assert_never_intersects(pairs, measures)
+    assert int(sim.constraints.self_intersection.fallbacks.numpy()[0]) > 0  # counted
 
 
 def test_thickness_keeps_facing_parts_apart(device):
@@ -102,6 +103,10 @@ def test_thickness_keeps_facing_parts_apart(device):
     # Closest approach of the two spheres' poles: in contact without, held near the thickness with.
     assert gap(plain) < 0.25 * thickness
     assert gap(padded) > 0.5 * thickness
+    # The flattened faces held apart are nearly coplanar neighbours: none may be taken for an
+    # intersection (a false positive there is found again at the start-of-step positions, and
+    # every later step falls back: the surface freezes).
+    assert int(padded.constraints.self_intersection.fallbacks.numpy()[0]) == 0
 
 
 def test_graph_replay_matches_plain_launches_bit_for_bit(device):
