@@ -59,6 +59,20 @@ def simulate(mesh, device, *, frames=6, steps=20, section=None, solver=None, mod
     return sim, pairs, measures
 
 
+def step_until(sim: cw.Simulation, done, *, limit: int = 200):
+    """Step ``sim`` one solver step at a time (its state updated in place) until ``done()`` holds
+    after a step; return that step's (state_in, state_out)."""
+    for _ in range(limit):
+        state_in = sim.state
+        state_out = state_in.clone()
+        sim.constraints.reset()
+        sim.solver.step(state_in, state_out, sim.dt)
+        if done():
+            return state_in, state_out
+        state_in.assign(state_out)
+    raise AssertionError(f"the condition did not hold within {limit} steps")
+
+
 def assert_never_intersects(pairs, measures):
     assert all(len(p) == 0 for p in pairs), [len(p) for p in pairs]
     assert all(m["self_intersections"] == 0 for m in measures)
@@ -239,15 +253,7 @@ def test_the_rest_state_follows_the_vertices_put_back(device):
     approach(sim)
     sim.model.elastic_relaxation_time = sim.model.bending_relaxation_time = 0.2
     si = sim.constraints.self_intersection
-    for _ in range(200):
-        state_in = sim.state
-        state_out = state_in.clone()
-        sim.constraints.reset()
-        sim.solver.step(state_in, state_out, sim.dt)
-        if int(si.passes.numpy()[0]) > 1:
-            break
-        state_in.assign(state_out)
-    assert int(si.passes.numpy()[0]) > 1  # this step put vertices back
+    state_in, state_out = step_until(sim, lambda: int(si.passes.numpy()[0]) > 1)  # a step that put vertices back
     expected = state_out.clone()
     sim.solver._update_rest_state(state_in, expected, sim.dt)
     for field in ("rest_length", "bending_rest_length"):
@@ -267,15 +273,7 @@ def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
         sim = cw.Simulation(scene, device=device, graph=False)
         approach(sim)
         si = sim.constraints.self_intersection
-        for _ in range(200):
-            state_in = sim.state
-            state_out = state_in.clone()
-            sim.constraints.reset()
-            sim.solver.step(state_in, state_out, sim.dt)
-            if int(si.hit_total.numpy()[0]) > 1:
-                return si, state_in, state_out
-            state_in.assign(state_out)
-        raise AssertionError("no step found two intersecting pairs")
+        return (si, *step_until(sim, lambda: int(si.hit_total.numpy()[0]) > 1))
 
     si, state_in, state_out = first_step_with_hits(0)
     assert len(si.hits) == 1
