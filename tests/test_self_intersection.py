@@ -375,3 +375,25 @@ def test_the_narrow_phase_agrees_with_the_checker_on_hard_pairs(device):
     got = _predicate(pairs, device)
     wrong = np.flatnonzero(got != expected)
     assert len(wrong) == 0, (len(wrong), pairs[wrong[:3]].tolist(), expected[wrong[:3]].tolist())
+
+
+# Two triangles of the 1.3M-triangle phantom (subdivisions 8) in its ellipsoid skull after 250
+# steps at dt 0.005, as the step holds them (float32, mm, relative to the mesh centroid): nearly
+# coplanar neighbours 0.1 mm apart, B's corners 1e-5 to 1.3e-4 mm off A's plane. Moller's test
+# flagged them, and the whole surface froze from that step on.
+FINE_PHANTOM_PAIR = np.array([
+    [[-29.705705642700195, -4.7449164390563965, -9.060075759887695],
+     [-29.6494140625, -4.85178804397583, -9.115443229675293],
+     [-29.705646514892578, -4.851259708404541, -9.02535629272461]],
+    [[-29.64949607849121, -4.639103889465332, -9.18496036529541],
+     [-29.64952850341797, -4.745438575744629, -9.1502103805542],
+     [-29.705615997314453, -4.638586044311523, -9.094775199890137]],
+])
+
+
+def test_nearly_coplanar_neighbours_of_a_fine_mesh_are_apart(device):
+    pairs = np.array([np.stack(v) for v in _variants(*FINE_PHANTOM_PAIR)])
+    assert not any(cc_intersects(a, b) for a, b in pairs)
+    assert not _predicate(pairs, device).any()
+    if device == "cpu":  # what the step used before (its verdict, not ours, on the CPU build of Warp)
+        assert _predicate(FINE_PHANTOM_PAIR[None], device, ours=False)[0]
