@@ -287,7 +287,7 @@ class SelfIntersection:
         wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
 
     def _test(self, x: wp.array) -> None:
-        """One test of the listed pairs at ``x``: mark the intersecting ones (``kernels/collision.py``, :func:`test_pairs`)."""
+        """One test of the listed pairs at ``x``: record the intersecting ones as the step's hits (``kernels/collision.py``, :func:`test_pairs`)."""
         wp.launch(
             C.test_pairs, dim=self.threads,
             inputs=[self.threads, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow, self.delta, self.passes],
