@@ -166,18 +166,18 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
     for _ in range(CONTACT_WARMUP if variant.endswith("-contact") else 0):
         sim.step(steps_per_frame)
     wp.synchronize_device(device)
-    builds_before = int(si.builds.numpy()[0]) if si else 0
-    tests_before = int(si.tests.numpy()[0]) if si else 0
-    fallbacks_before = int(si.fallbacks.numpy()[0]) if si else 0
+    counters = ("builds", "tests", "fallbacks")  # statistics of the self-intersection rule
+    before = {name: int(getattr(si, name).numpy()[0]) for name in counters} if si else {}
     times = []
     for _ in range(frames):
         t = time.perf_counter()
         sim.step(steps_per_frame)
         wp.synchronize_device(device)
         times.append(time.perf_counter() - t)
-    builds = (int(si.builds.numpy()[0]) - builds_before) / (steps_per_frame * frames) if si else None
-    tests = (int(si.tests.numpy()[0]) - tests_before) / (steps_per_frame * frames) if si else None
-    fallbacks = (int(si.fallbacks.numpy()[0]) - fallbacks_before) / (steps_per_frame * frames) if si else None
+    per_step_counts = {
+        f"{name}_per_step": (int(getattr(si, name).numpy()[0]) - before[name]) / (steps_per_frame * frames) if si else None
+        for name in counters
+    }
     listed = int(si.pair_total.numpy()[0]) / mesh.num_triangles if si else None
     per_step = float(np.median(times)) / steps_per_frame
     nbytes = compulsory_bytes(sim)
@@ -185,9 +185,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
     return {
         "benchmark": "step",
         "variant": variant,
-        "builds_per_step": builds,
-        "tests_per_step": tests,
-        "fallbacks_per_step": fallbacks,
+        **per_step_counts,
         "listed_per_triangle": listed,
         **split,
         "device": device,

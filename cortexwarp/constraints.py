@@ -188,8 +188,7 @@ class SelfIntersection:
             self._repel_bvh = wp.Bvh(self._repel_lowers, self._repel_uppers, constructor="median")
             """The repulsion's own BVH, refitted every step (the list's BVH keeps the boxes of its build)."""
             self.kernels = self.kernels + (C.vertex_normals, C.repel)
-        device = wp.get_device(d)
-        self.threads = device.sm_count * self.GPU_THREADS_PER_SM if device.is_cuda else self.CPU_THREADS
+        self.threads = d.sm_count * self.GPU_THREADS_PER_SM if d.is_cuda else self.CPU_THREADS
         """Threads of the flat kernels' grid-stride loops."""
         self.hits = wp.zeros(max(1, self.HITS_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
         """(H,) vec2i the intersecting pairs (t, u) found by the tests of the current step, in no fixed order."""

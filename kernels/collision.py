@@ -252,13 +252,13 @@ def triangles_meet(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, p: wp.vec3d, q: wp.vec
     zero = wp.float64(0.0)
     axis_abc = largest_axis(n_abc)
     axis_pqr = largest_axis(n_pqr)
+    coplanar_axis = int(-1)  # the projection axis of the common plane, if one lies in the other's
     if sp == zero and sq == zero and sr == zero:
-        k = axis_abc
-        return triangles_meet_2d(
-            drop_axis(a, k), drop_axis(b, k), drop_axis(c, k), drop_axis(p, k), drop_axis(q, k), drop_axis(r, k)
-        )
-    if sa == zero and sb == zero and sc == zero:
-        k = axis_pqr
+        coplanar_axis = axis_abc
+    elif sa == zero and sb == zero and sc == zero:
+        coplanar_axis = axis_pqr
+    if coplanar_axis >= 0:
+        k = coplanar_axis
         return triangles_meet_2d(
             drop_axis(a, k), drop_axis(b, k), drop_axis(c, k), drop_axis(p, k), drop_axis(q, k), drop_axis(r, k)
         )
@@ -339,19 +339,22 @@ def put_vertex_back(
 
 
 @wp.func
-def put_back_if_moved(
-    i: int,
+def put_back_every_moved_vertex(
+    k: int,
+    threads: int,
     x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     constrained: wp.array(dtype=wp.int32),
     put_back_flags: wp.array(dtype=wp.int32),
 ):
-    """Vertex i back to its start-of-step position if it moved in the step."""
-    p = x[i]
-    q = x_prev[i]
-    if p[0] != q[0] or p[1] != q[1] or p[2] != q[2]:
-        put_vertex_back(i, x_prev, x, v, constrained, put_back_flags)
+    """The fallback, thread k of ``threads`` in a grid-stride loop over the vertices: every vertex
+    that moved in the step goes back (the valid state of the start of the step)."""
+    for i in range(k, x.shape[0], threads):
+        p = x[i]
+        q = x_prev[i]
+        if p[0] != q[0] or p[1] != q[1] or p[2] != q[2]:
+            put_vertex_back(i, x_prev, x, v, constrained, put_back_flags)
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -387,8 +390,7 @@ def put_back_hits(
         again[0] = 0
     n = hit_total[0]
     if n > hits.shape[0]:
-        for i in range(k, x.shape[0], threads):
-            put_back_if_moved(i, x_prev, x, v, constrained, put_back_flags)
+        put_back_every_moved_vertex(k, threads, x_prev, x, v, constrained, put_back_flags)
         return
     for slot in range(k, n, threads):
         tu = hits[slot]
@@ -421,8 +423,7 @@ def revert_all_moved(
         return
     if k == 0:
         fallbacks[0] = fallbacks[0] + 1
-    for i in range(k, x.shape[0], threads):
-        put_back_if_moved(i, x_prev, x, v, constrained, put_back_flags)
+    put_back_every_moved_vertex(k, threads, x_prev, x, v, constrained, put_back_flags)
 
 
 # --------------------------------------------------------------------------- thickness repulsion

@@ -11,6 +11,7 @@ from cortexwarp.constraints import SelfIntersection
 from cortexwarp.kernels import collision as C
 from constraint_checks import intersecting_pairs
 from constraint_checks import triangle_pair_intersects as cc_intersects
+from test_constraint_checks import A, DISJOINT, INTERSECTING, _variants
 
 SPEED = 2.0  # mm / time, each part toward the other
 
@@ -341,22 +342,11 @@ def test_the_narrow_phase_does_not_depend_on_the_length_unit(device, unit):
         assert _predicate(pairs[-2:-1], device, ours=False)[0]
 
 
-def _variants(a, b):
-    """The pair with the triangles swapped and their corners cyclically shifted and reversed."""
-    orders = [[0, 1, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0], [0, 2, 1], [1, 0, 2]]
-    for oa in orders:
-        for ob in orders:
-            yield a[oa], b[ob]
-            yield b[ob], a[oa]
-
-
 def test_the_narrow_phase_agrees_with_the_checker_on_hard_pairs(device):
     # Configurations exact in float32 where every predicate is decided on a boundary: the
     # checker's hand-made touching, piercing and coplanar pairs, coplanar pairs in a tilted plane,
     # and random pairs with an edge lying in the other's plane, each in every corner order and
     # both triangle orders.
-    from test_constraint_checks import A, DISJOINT, INTERSECTING
-
     rng = np.random.default_rng(13)
     cases = [(A, np.asarray(b, dtype=np.float64)) for b in [*INTERSECTING.values(), *DISJOINT.values()]]
     for _ in range(60):  # coplanar pairs with small integer coordinates in the plane z = x + 2 y
