@@ -17,8 +17,9 @@ voxel mask of 1 mm voxels (the route MRI segmentations take); ``+self`` adds
 self-intersection as a run has it (the pair list rebuilt when a vertex has
 moved far enough; ``builds_per_step`` says how often), ``+self-every``
 rebuilds the list every step (the worst case), ``+self-contact`` grows the
-surface fast into the skull for ``CONTACT_WARMUP`` untimed frames first, so
-that it is pressed against the skull and against itself (``listed_per_triangle``
+surface fast into the skull for ``CONTACT_WARMUP`` time units first (untimed;
+its area saturates at 10 times the initial one well before), so that it is
+pressed against the skull and against itself, the same state at every size (``listed_per_triangle``
 says how crowded the list is), and ``+thick`` adds a thickness of 0.2 mm.
 ``tests_per_step`` counts the tests of the list (one a step, one more per
 correction pass) and ``fallbacks_per_step`` the steps that ended with every
@@ -71,8 +72,9 @@ def compulsory_bytes(sim: cw.Simulation) -> int:
 VARIANTS = (
     "none", "ellipsoid", "mask", "ellipsoid+self", "ellipsoid+self-every", "ellipsoid+self-contact", "mask+self", "ellipsoid+thick",
 )
-CONTACT_WARMUP = 10
-"""Untimed frames of fast growth before ``+self-contact`` is timed."""
+CONTACT_WARMUP = 50.0
+"""Model time [time units] of fast growth before ``+self-contact`` is timed: 10 frames of 100
+steps at the paper's dt of 0.05, and as long in model time at a finer mesh's smaller dt."""
 STABLE_MARGIN = 0.5
 """The step is the scene's dt (the paper's 0.05), or this fraction of the estimated stability
 limit where that is smaller: finer phantoms are stiffer (the limit is 0.23 at 20k triangles,
@@ -136,6 +138,7 @@ def self_intersection_split(sim: cw.Simulation) -> dict:
         si._test(x)
 
     build()
+    si.passes.fill_(1)  # a step's first test: every listed pair
     split = {"build_us": _graph_seconds(d, build) * 1e6, "test_us": _graph_seconds(d, test) * 1e6}
     si.hit_total.zero_()
     si.again.zero_()
@@ -163,7 +166,8 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
     setup = time.perf_counter() - t0
     compile_before = sim.compile_time
     sim.step(steps_per_frame)  # captures the frame graph
-    for _ in range(CONTACT_WARMUP if variant.endswith("-contact") else 0):
+    warmup_frames = int(np.ceil(CONTACT_WARMUP / (sim.dt * steps_per_frame))) if variant.endswith("-contact") else 0
+    for _ in range(warmup_frames):
         sim.step(steps_per_frame)
     wp.synchronize_device(device)
     counters = ("builds", "tests", "fallbacks")  # statistics of the self-intersection rule

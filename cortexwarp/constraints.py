@@ -178,10 +178,10 @@ class SelfIntersection:
         """The BVH over the boxes, built once with median splits (a balanced tree: its depth,
         about log2 of the triangle count, stays well within the 32 entries of Warp's query
         stack, which is not checked) and refitted as the surface moves."""
+        topology = mesh.topology
+        self._vertex_triangle_start = wp.array(topology.vertex_triangle_start, dtype=wp.int32, device=d)
+        self._vertex_triangles = wp.array(topology.vertex_triangles, dtype=wp.int32, device=d)
         if self.thickness > 0.0:
-            topology = mesh.topology
-            self._vertex_triangle_start = wp.array(topology.vertex_triangle_start, dtype=wp.int32, device=d)
-            self._vertex_triangles = wp.array(topology.vertex_triangles, dtype=wp.int32, device=d)
             self._normals = wp.zeros(V, dtype=wp.vec3, device=d)
             self._x_copy = wp.zeros(V, dtype=wp.vec3, device=d)
             self._repel_lowers, self._repel_uppers = wp.clone(self.lowers), wp.clone(self.uppers)
@@ -194,7 +194,12 @@ class SelfIntersection:
         """(H,) vec2i the intersecting pairs (t, u) found by the tests of the current step, in no fixed order."""
         self.hit_total = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 hits of the step, stored or not (above H: the step puts every moved vertex back)."""
+        self.pass_start = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 hits of the step before its last test (the rest are that test's)."""
+        self.touched = wp.zeros(T, dtype=wp.int32, device=d)
+        """(T,) int32 the ``pass_start`` of the correction pass that last moved a vertex of each triangle."""
         self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 intersecting pairs found by the last direct search (:meth:`pairs`)."""
         self.passes = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 tests run by the last step (1 when nothing intersected)."""
         self.again = wp.zeros(1, dtype=wp.int32, device=d)
@@ -286,11 +291,14 @@ class SelfIntersection:
         wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
 
     def _test(self, x: wp.array) -> None:
-        """One test of the listed pairs at ``x``: record the intersecting ones as the step's hits (``kernels/collision.py``, :func:`test_pairs`)."""
+        """One test of the listed pairs at ``x`` (after a correction pass, of those with a triangle it moved): record the intersecting ones as the step's hits (``kernels/collision.py``, :func:`test_pairs`)."""
         wp.launch(
             C.test_pairs, dim=self.threads,
-            inputs=[self.threads, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow, self.delta, self.passes],
-            outputs=[self.hits, self.hit_total, self.pair_count, self.again], device=self.device,
+            inputs=[
+                self.threads, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow,
+                self.delta, self.passes, self.touched, self.pass_start,
+            ],
+            outputs=[self.hits, self.hit_total, self.again], device=self.device,
         )
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
@@ -306,21 +314,22 @@ class SelfIntersection:
             self.rebuild.fill_(1)
         wp.launch(
             C.list_motion, dim=V, inputs=[self.anchor, x, self.delta, self.overflow, self.tests],
-            outputs=[self.rebuild, self.pair_count, self.hit_total, self.passes, self.again], device=d,
+            outputs=[self.rebuild, self.hit_total, self.pass_start, self.passes, self.again], device=d,
         )
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
 
         def correction_pass():
             wp.launch(
-                C.put_back_hits, dim=self.threads, inputs=[self.threads, self.faces, x_prev, self.hits, self.hit_total],
-                outputs=[x, v, self.passes, self.tests, constrained, self.put_back, self.pair_count, self.again], device=d,
+                C.put_back_hits, dim=self.threads,
+                inputs=[self.threads, self.faces, self._vertex_triangle_start, self._vertex_triangles, x_prev, self.hits, self.hit_total],
+                outputs=[x, v, self.passes, self.tests, constrained, self.put_back, self.touched, self.pass_start, self.again], device=d,
             )
             self._test(x)
 
         self._test(x)
         wp.capture_while(self.again, correction_pass)
         wp.launch(
-            C.revert_all_moved, dim=self.threads, inputs=[self.threads, self.pair_count, x_prev],
+            C.revert_all_moved, dim=self.threads, inputs=[self.threads, self.hit_total, self.pass_start, x_prev],
             outputs=[x, v, self.fallbacks, constrained, self.put_back], device=d,
         )
 

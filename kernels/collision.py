@@ -339,6 +339,35 @@ def put_vertex_back(
 
 
 @wp.func
+def has_moved(i: int, x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3)):
+    """Whether vertex i is anywhere but at its position at the start of the step (bit for bit)."""
+    p = x[i]
+    q = x_prev[i]
+    return p[0] != q[0] or p[1] != q[1] or p[2] != q[2]
+
+
+@wp.func
+def put_hit_vertex_back(
+    i: int,
+    stamp: int,
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    constrained: wp.array(dtype=wp.int32),
+    put_back_flags: wp.array(dtype=wp.int32),
+    touched: wp.array(dtype=wp.int32),
+):
+    """Vertex i of a hit back (:func:`put_vertex_back`); if that moves it, its triangles are
+    stamped ``touched`` for the next test, which tests only the pairs of stamped triangles."""
+    if has_moved(i, x_prev, x):
+        for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
+            touched[vertex_triangles[k] // 3] = stamp
+    put_vertex_back(i, x_prev, x, v, constrained, put_back_flags)
+
+
+@wp.func
 def put_back_every_moved_vertex(
     k: int,
     threads: int,
@@ -351,9 +380,7 @@ def put_back_every_moved_vertex(
     """The fallback, thread k of ``threads`` in a grid-stride loop over the vertices: every vertex
     that moved in the step goes back (the valid state of the start of the step)."""
     for i in range(k, x.shape[0], threads):
-        p = x[i]
-        q = x_prev[i]
-        if p[0] != q[0] or p[1] != q[1] or p[2] != q[2]:
+        if has_moved(i, x_prev, x):
             put_vertex_back(i, x_prev, x, v, constrained, put_back_flags)
 
 
@@ -362,6 +389,8 @@ def put_back_hits(
     threads: int,
     # Model:
     faces: wp.array(dtype=wp.vec3i),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
     # State in:
     x_prev: wp.array(dtype=wp.vec3),
     hits: wp.array(dtype=wp.vec2i),
@@ -374,21 +403,26 @@ def put_back_hits(
     # Out:
     constrained: wp.array(dtype=wp.int32),
     put_back_flags: wp.array(dtype=wp.int32),
-    pair_count: wp.array(dtype=wp.int32),
+    touched: wp.array(dtype=wp.int32),
+    pass_start: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
     """Put the six vertices of every hit of the step back (a grid-stride loop over ``threads``
-    threads; a vertex put back twice gets the same values). If the hits overflowed ``hits``,
-    every vertex that moved goes back instead, the valid state of the start of the step.
-    Thread 0 starts the next pass: one test more (also counted in the statistic ``tests``), its
-    pair count and loop flag cleared."""
+    threads; a vertex put back twice gets the same values), stamping the triangles of those that
+    move with the step's hit count so far (:func:`put_hit_vertex_back`). If the hits overflowed
+    ``hits``, every vertex that moved goes back instead, the valid state of the start of the
+    step, which the next test, finding no stamped triangle, accepts.
+
+    Thread 0 starts the next pass: one test more (also counted in the statistic ``tests``),
+    ``pass_start`` = the hit count so far (the stamp, and where the next test's hits begin),
+    the loop flag cleared."""
     k = wp.tid()
+    n = hit_total[0]
     if k == 0:
         passes[0] = passes[0] + 1
         tests[0] = tests[0] + 1
-        pair_count[0] = 0
+        pass_start[0] = n
         again[0] = 0
-    n = hit_total[0]
     if n > hits.shape[0]:
         put_back_every_moved_vertex(k, threads, x_prev, x, v, constrained, put_back_flags)
         return
@@ -397,15 +431,16 @@ def put_back_hits(
         f = faces[tu[0]]
         g = faces[tu[1]]
         for r in range(3):
-            put_vertex_back(f[r], x_prev, x, v, constrained, put_back_flags)
-            put_vertex_back(g[r], x_prev, x, v, constrained, put_back_flags)
+            put_hit_vertex_back(f[r], n, vertex_triangle_start, vertex_triangles, x_prev, x, v, constrained, put_back_flags, touched)
+            put_hit_vertex_back(g[r], n, vertex_triangle_start, vertex_triangles, x_prev, x, v, constrained, put_back_flags, touched)
 
 
 @wp.kernel(enable_backward=False, module="unique")
 def revert_all_moved(
     threads: int,
     # In:
-    pair_count: wp.array(dtype=wp.int32),
+    hit_total: wp.array(dtype=wp.int32),
+    pass_start: wp.array(dtype=wp.int32),
     x_prev: wp.array(dtype=wp.vec3),
     # State in and out:
     x: wp.array(dtype=wp.vec3),
@@ -415,11 +450,11 @@ def revert_all_moved(
     constrained: wp.array(dtype=wp.int32),
     put_back_flags: wp.array(dtype=wp.int32),
 ):
-    """The fallback: if pairs remain after the last pass, every vertex that moved goes back, at
-    rest (a grid-stride loop over ``threads`` threads), and thread 0 counts the step in the
-    statistic ``fallbacks``."""
+    """The fallback: if the last test found pairs (hits after ``pass_start``), every vertex that
+    moved goes back, at rest (a grid-stride loop over ``threads`` threads), and thread 0 counts
+    the step in the statistic ``fallbacks``."""
     k = wp.tid()
-    if pair_count[0] == 0:
+    if hit_total[0] == pass_start[0]:
         return
     if k == 0:
         fallbacks[0] = fallbacks[0] + 1
@@ -603,8 +638,8 @@ def list_motion(
     tests: wp.array(dtype=wp.int32),
     # Out:
     rebuild: wp.array(dtype=wp.int32),
-    pair_count: wp.array(dtype=wp.int32),
     hit_total: wp.array(dtype=wp.int32),
+    pass_start: wp.array(dtype=wp.int32),
     passes: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
@@ -615,8 +650,8 @@ def list_motion(
     i = wp.tid()
     if i == 0:
         tests[0] = tests[0] + 1
-        pair_count[0] = 0
         hit_total[0] = 0
+        pass_start[0] = 0
         passes[0] = 1
         again[0] = 0
         if overflow[0] != 0:
@@ -732,12 +767,10 @@ def record_hit(
     passes: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.vec2i),
     hit_total: wp.array(dtype=wp.int32),
-    pair_count: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
-    """Count an intersecting pair, append it to the step's hits (``hit_total`` counts them all,
-    stored or not), and ask for another pass while fewer than ``max_passes`` tests have run."""
-    wp.atomic_add(pair_count, 0, 1)
+    """Append an intersecting pair to the step's hits (``hit_total`` counts them all, stored or
+    not), and ask for another pass while fewer than ``max_passes`` tests have run."""
     slot = wp.atomic_add(hit_total, 0, 1)
     if slot < hits.shape[0]:
         hits[slot] = wp.vec2i(t, u)
@@ -759,14 +792,21 @@ def test_pairs(
     overflow: wp.array(dtype=wp.int32),
     delta: wp.array(dtype=wp.float32),
     passes: wp.array(dtype=wp.int32),
+    touched: wp.array(dtype=wp.int32),
+    pass_start: wp.array(dtype=wp.int32),
     # Out:
     hits: wp.array(dtype=wp.vec2i),
     hit_total: wp.array(dtype=wp.int32),
-    pair_count: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
     """Test for intersecting pairs at ``x`` (a grid-stride loop over ``threads`` threads); record
     them (:func:`record_hit`).
+
+    The first test of a step tests every pair. A test after a correction pass tests only the
+    pairs with a triangle stamped ``touched`` by that pass (stamp ``pass_start[0]``): no other
+    pair has a vertex that moved since the last test, which found it apart (a pair it found
+    intersecting had a vertex away from the start of the step, which the pass moved). A stamp
+    left from an earlier step can only add a test.
 
     Normally thread k tests the listed pairs k, k + threads, ... If the last build overflowed,
     thread k searches for the partners of triangles k, k + threads, ... in the BVH instead,
@@ -775,13 +815,18 @@ def test_pairs(
     that much meets the build-time box of every triangle whose box meets its own now.
     """
     k = wp.tid()
+    every = passes[0] == 1
+    stamp = pass_start[0]
     if overflow[0] == 0:
         for slot in range(k, pair_total[0], threads):
             tu = pairs[slot]
+            if not every:
+                if touched[tu[0]] != stamp and touched[tu[1]] != stamp:
+                    continue
             f = faces[tu[0]]
             g = faces[tu[1]]
             if triangles_intersect(x, f, g):
-                record_hit(tu[0], tu[1], max_passes, passes, hits, hit_total, pair_count, again)
+                record_hit(tu[0], tu[1], max_passes, passes, hits, hit_total, again)
         return
     h = wp.vec3(LIST_SLACK * delta[0])
     for t in range(k, faces.shape[0], threads):
@@ -794,11 +839,14 @@ def test_pairs(
         while wp.bvh_query_next(query, u):
             if u <= t:
                 continue
+            if not every:
+                if touched[t] != stamp and touched[u] != stamp:
+                    continue
             g = faces[u]
             if share_vertex(f, g):
                 continue
             if triangles_intersect(x, f, g):
-                record_hit(t, u, max_passes, passes, hits, hit_total, pair_count, again)
+                record_hit(t, u, max_passes, passes, hits, hit_total, again)
 
 
 @wp.kernel(enable_backward=False, module="unique")
