@@ -286,6 +286,32 @@ def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
     assert len(intersecting_pairs(state_out.x.numpy(), si.faces.numpy())) == 0
 
 
+def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
+    # A test after a correction pass looks only at the listed pairs with a triangle that the pass
+    # moved; it must still find every pair that intersects then, as the float64 checker sees it.
+    # The lobes are driven together with random velocities, so that corrections cascade (a pass
+    # puts back vertices whose other triangles then meet others).
+    mesh = peanut(subdivisions=4)
+    sim = cw.Simulation(cw.Scene(mesh=mesh, model={"growth_rate": 0.0}, self_intersection={}), device=device, graph=False)
+    approach(sim)
+    noise = np.random.default_rng(0).standard_normal((mesh.num_vertices, 3))
+    sim.state.v.assign(sim.state.v.numpy() + (1.5 * SPEED * noise).astype(np.float32))
+    si = sim.constraints.self_intersection
+    full_test, found_pairs = si._test, []
+
+    def checked_test(x):
+        full_test(x)
+        if int(si.passes.numpy()[0]) > 1:
+            start, total = int(si.pass_start.numpy()[0]), int(si.hit_total.numpy()[0])
+            found = sorted(map(tuple, si.hits.numpy()[start:total].tolist()))
+            expected = sorted(map(tuple, intersecting_pairs(x.numpy(), sim.faces).tolist()))
+            assert found == expected, (found, expected)
+            found_pairs.append(len(found))
+
+    si._test = checked_test  # the step's passes call it through the instance
+    step_until(sim, lambda: sum(n > 0 for n in found_pairs) >= 10)  # ten later tests that found pairs
+
+
 @wp.func
 def _double(p: wp.vec3):
     return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
