@@ -196,6 +196,8 @@ class SelfIntersection:
         """(1,) int32 hits of the step, stored or not (above H: the step puts every moved vertex back)."""
         self.pass_start = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 hits of the step before its last test (the rest are that test's)."""
+        self._hits_begin = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 ``pass_start`` as the last test read it (the put-back's first hit; the put-back rewrites ``pass_start``)."""
         self.touched = wp.zeros(T, dtype=wp.int32, device=d)
         """(T,) int32 the ``pass_start`` of the correction pass that last moved a vertex of each triangle."""
         self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
@@ -298,7 +300,7 @@ class SelfIntersection:
                 self.threads, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow,
                 self.delta, self.passes, self.touched, self.pass_start,
             ],
-            outputs=[self.hits, self.hit_total, self.again], device=self.device,
+            outputs=[self.hits, self._hits_begin, self.hit_total, self.again], device=self.device,
         )
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
@@ -321,7 +323,10 @@ class SelfIntersection:
         def correction_pass():
             wp.launch(
                 C.put_back_hits, dim=self.threads,
-                inputs=[self.threads, self.faces, self._vertex_triangle_start, self._vertex_triangles, x_prev, self.hits, self.hit_total],
+                inputs=[
+                    self.threads, self.faces, self._vertex_triangle_start, self._vertex_triangles, x_prev, self.hits,
+                    self._hits_begin, self.hit_total,
+                ],
                 outputs=[x, v, self.passes, self.tests, constrained, self.put_back, self.touched, self.pass_start, self.again], device=d,
             )
             self._test(x)

@@ -394,6 +394,7 @@ def put_back_hits(
     # State in:
     x_prev: wp.array(dtype=wp.vec3),
     hits: wp.array(dtype=wp.vec2i),
+    hits_begin: wp.array(dtype=wp.int32),
     hit_total: wp.array(dtype=wp.int32),
     # State in and out:
     x: wp.array(dtype=wp.vec3),
@@ -407,11 +408,13 @@ def put_back_hits(
     pass_start: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
-    """Put the six vertices of every hit of the step back (a grid-stride loop over ``threads``
-    threads; a vertex put back twice gets the same values), stamping the triangles of those that
-    move with the step's hit count so far (:func:`put_hit_vertex_back`). If the hits overflowed
-    ``hits``, every vertex that moved goes back instead, the valid state of the start of the
-    step, which the next test, finding no stamped triangle, accepts.
+    """Put the six vertices of each hit of the last test (slots ``hits_begin`` to ``hit_total``)
+    back, one (hit, corner) per thread of a grid-stride loop over ``threads`` threads (a vertex
+    put back twice gets the same values), stamping the triangles of those that move with the
+    step's hit count so far (:func:`put_hit_vertex_back`). The hits of earlier tests of the step
+    are back already. If the hits overflowed ``hits``, every vertex that moved goes back
+    instead, the valid state of the start of the step, which the next test, finding no stamped
+    triangle, accepts.
 
     Thread 0 starts the next pass: one test more (also counted in the statistic ``tests``),
     ``pass_start`` = the hit count so far (the stamp, and where the next test's hits begin),
@@ -426,13 +429,14 @@ def put_back_hits(
     if n > hits.shape[0]:
         put_back_every_moved_vertex(k, threads, x_prev, x, v, constrained, put_back_flags)
         return
-    for slot in range(k, n, threads):
-        tu = hits[slot]
-        f = faces[tu[0]]
-        g = faces[tu[1]]
-        for r in range(3):
-            put_hit_vertex_back(f[r], n, vertex_triangle_start, vertex_triangles, x_prev, x, v, constrained, put_back_flags, touched)
-            put_hit_vertex_back(g[r], n, vertex_triangle_start, vertex_triangles, x_prev, x, v, constrained, put_back_flags, touched)
+    begin = hits_begin[0]
+    for j in range(k, 6 * (n - begin), threads):
+        tu = hits[begin + j // 6]
+        corner = j % 6
+        i = faces[tu[0]][corner]
+        if corner >= 3:
+            i = faces[tu[1]][corner - 3]
+        put_hit_vertex_back(i, n, vertex_triangle_start, vertex_triangles, x_prev, x, v, constrained, put_back_flags, touched)
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -796,11 +800,13 @@ def test_pairs(
     pass_start: wp.array(dtype=wp.int32),
     # Out:
     hits: wp.array(dtype=wp.vec2i),
+    hits_begin: wp.array(dtype=wp.int32),
     hit_total: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
 ):
     """Test for intersecting pairs at ``x`` (a grid-stride loop over ``threads`` threads); record
-    them (:func:`record_hit`).
+    them (:func:`record_hit`) after the hits of the step's earlier tests, whose count thread 0
+    copies to ``hits_begin`` for the put-back.
 
     The first test of a step tests every pair. A test after a correction pass tests only the
     pairs with a triangle stamped ``touched`` by that pass (stamp ``pass_start[0]``): no other
@@ -817,6 +823,8 @@ def test_pairs(
     k = wp.tid()
     every = passes[0] == 1
     stamp = pass_start[0]
+    if k == 0:
+        hits_begin[0] = stamp
     if overflow[0] == 0:
         for slot in range(k, pair_total[0], threads):
             tu = pairs[slot]
