@@ -206,8 +206,8 @@ class SelfIntersection:
         """(1,) int32 tests run by the last step (1 when nothing intersected)."""
         self.again = wp.zeros(1, dtype=wp.int32, device=d)
         self.put_back = wp.zeros(V, dtype=wp.int32, device=d)
-        """(V,) int32 vertices the rule put back, kept until the step's rest state has been refreshed
-        around them (``kernels/growth.py``, :func:`rest_refresh_kernel`), which clears them."""
+        """(V,) int32 vertices the rule put back in the last step, around which the step's rest state
+        is refreshed (``kernels/growth.py``, :func:`rest_refresh_kernel`); the next step's rule clears them."""
         self.found = wp.zeros(self.REPORTED_PAIRS, dtype=wp.vec2i, device=d)
         edges = mesh.topology.edges
         self.reach = 0.5 * float(np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).mean())
@@ -316,7 +316,7 @@ class SelfIntersection:
             self.rebuild.fill_(1)
         wp.launch(
             C.list_motion, dim=V, inputs=[self.anchor, x, self.delta, self.overflow, self.tests],
-            outputs=[self.rebuild, self.hit_total, self.pass_start, self.passes, self.again], device=d,
+            outputs=[self.rebuild, self.hit_total, self.pass_start, self.passes, self.again, self.put_back], device=d,
         )
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
 

@@ -108,20 +108,16 @@ class _NewmarkSolver:
             self._refresh_rest_state(state_in, state_out, dt)
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The plastic rest lengths around the vertices the self-intersection rule put back, at the
-        final positions (``kernels/growth.py``, :func:`rest_refresh_kernel`)."""
+        """The plastic rest lengths of the springs and flaps with a vertex the self-intersection rule put
+        back, at the final positions (``kernels/growth.py``, :func:`rest_refresh_kernel`)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
-            dim=m.num_vertices,
+            dim=m.num_edges,
             inputs=[
                 m.edges,
                 m.flaps,
                 m.edge_triangles,
-                m.vertex_edge_start,
-                m.vertex_edges,
-                m.vertex_flap_start,
-                m.vertex_flaps,
                 self._decay(dt, m.elastic_relaxation_time),
                 self._decay(dt, m.bending_relaxation_time),
                 state_out.x,

@@ -646,11 +646,13 @@ def list_motion(
     pass_start: wp.array(dtype=wp.int32),
     passes: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
+    put_back_flags: wp.array(dtype=wp.int32),
 ):
     """Start a step's correction: ``rebuild[0] = 1`` if a vertex of ``x`` is LIST_SLACK * delta or
     further from its ``anchor`` (its position at the list's build), or the last build overflowed
-    (others leave it as it is). Thread 0 resets the step's counters, hits and flags (one
-    test to come, counted in the statistic ``tests``)."""
+    (others leave it as it is); clear the vertices' flags of the last step's put-backs. Thread 0
+    resets the step's counters, hits and flags (one test to come, counted in the statistic
+    ``tests``)."""
     i = wp.tid()
     if i == 0:
         tests[0] = tests[0] + 1
@@ -660,6 +662,7 @@ def list_motion(
         again[0] = 0
         if overflow[0] != 0:
             rebuild[0] = 1
+    put_back_flags[i] = 0
     if wp.length(x[i] - anchor[i]) >= LIST_SLACK * delta[0]:
         rebuild[0] = 1
 

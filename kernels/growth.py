@@ -133,14 +133,13 @@ def rest_update_kernel(terms) -> wp.Kernel:
 
 @functools.cache
 def rest_refresh_kernel(terms) -> wp.Kernel:
-    """Redo the plastic rest-length update around the vertices flagged in ``put_back``, at the
-    final positions ``x``, and clear the flags; one thread per vertex.
+    """Redo the plastic rest-length update of the edges and flaps with a vertex flagged in
+    ``put_back``, at the final positions ``x``; one thread per edge (its spring and its flap).
 
     For a step whose rest state was updated before a constraint put vertices back (the
     self-intersection rule after the explicit step): only the lengths of those vertices' edges
-    and flaps have changed, and a neighbour flagged too writes the same value. Growth and the
-    rest areas do not depend on positions and are left as they are. ``terms``: the step's
-    :class:`~cortexwarp.kernels.explicit.StepTerms`.
+    and flaps have changed. Growth and the rest areas do not depend on positions and are left
+    as they are. ``terms``: the step's :class:`~cortexwarp.kernels.explicit.StepTerms`.
     """
     GROWTH = terms.growth
     EL_PLASTIC = terms.rest_length_changes and terms.elastic_plasticity
@@ -152,10 +151,6 @@ def rest_refresh_kernel(terms) -> wp.Kernel:
         edges: wp.array(dtype=wp.vec2i),
         flaps: wp.array(dtype=wp.vec2i),
         edge_triangles: wp.array(dtype=wp.vec2i),
-        vertex_edge_start: wp.array(dtype=wp.int32),
-        vertex_edges: wp.array(dtype=wp.int32),
-        vertex_flap_start: wp.array(dtype=wp.int32),
-        vertex_flaps: wp.array(dtype=wp.int32),
         elastic_decay: float,
         bending_decay: float,
         # State in:
@@ -164,34 +159,31 @@ def rest_refresh_kernel(terms) -> wp.Kernel:
         bending_rest_length: wp.array(dtype=wp.float32),
         rest_area: wp.array(dtype=wp.float32),
         rest_area_out: wp.array(dtype=wp.float32),
-        # In and out:
         put_back: wp.array(dtype=wp.int32),
         # State out:
         rest_length_out: wp.array(dtype=wp.float32),
         bending_rest_length_out: wp.array(dtype=wp.float32),
     ):
-        i = wp.tid()
-        if put_back[i] == 0:
-            return
-        put_back[i] = 0
-        xi = x[i]
+        e = wp.tid()
+        spring = False
+        flap = False
         if wp.static(EL_PLASTIC):
-            for k in range(vertex_edge_start[i], vertex_edge_start[i + 1]):
-                e = vertex_edges[k] >> 1
-                ij = edges[e]
-                scale = float(1.0)
-                if wp.static(GROWTH):
-                    scale = grown_length_scale(e, edge_triangles, rest_area, rest_area_out)
-                rest_length_out[e] = relax(scale * rest_length[e], wp.length(xi - x[ij[0] + ij[1] - i]), elastic_decay)
+            ij = edges[e]
+            spring = put_back[ij[0]] != 0 or put_back[ij[1]] != 0
         if wp.static(BEND_PLASTIC):
-            for k in range(vertex_flap_start[i], vertex_flap_start[i + 1]):
-                e = vertex_flaps[k] >> 1
-                pq = flaps[e]
-                scale = float(1.0)
-                if wp.static(GROWTH):
-                    scale = grown_length_scale(e, edge_triangles, rest_area, rest_area_out)
-                bending_rest_length_out[e] = relax(
-                    scale * bending_rest_length[e], wp.length(xi - x[pq[0] + pq[1] - i]), bending_decay
-                )
+            pq = flaps[e]
+            if pq[0] >= 0:
+                flap = put_back[pq[0]] != 0 or put_back[pq[1]] != 0
+        if not spring and not flap:
+            return
+        scale = float(1.0)
+        if wp.static(GROWTH):
+            scale = grown_length_scale(e, edge_triangles, rest_area, rest_area_out)
+        if spring:
+            ij = edges[e]
+            rest_length_out[e] = relax(scale * rest_length[e], wp.length(x[ij[0]] - x[ij[1]]), elastic_decay)
+        if flap:
+            pq = flaps[e]
+            bending_rest_length_out[e] = relax(scale * bending_rest_length[e], wp.length(x[pq[0]] - x[pq[1]]), bending_decay)
 
     return rest_refresh
