@@ -25,8 +25,8 @@ says how crowded the list is), and ``+thick`` adds a thickness of 0.2 mm.
 correction pass) and ``fallbacks_per_step`` the steps that ended with every
 moved vertex put back.
 For self-intersection the split is measured too: the list's build (triangle
-boxes, BVH refit, the BVH queries and distance tests) and one test of the
-listed pairs, each timed alone as a captured graph of repeats.
+boxes, BVH refit, the BVH queries and distance tests) and a step's first
+test (every listed pair), each timed alone as a captured graph of repeats.
 
 The bytes a step must move are counted from the arrays it reads and writes
 (each read once, each written once); ``GB/s`` is that count over the measured

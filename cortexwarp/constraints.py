@@ -293,7 +293,8 @@ class SelfIntersection:
         wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
 
     def _test(self, x: wp.array) -> None:
-        """One test of the listed pairs at ``x`` (after a correction pass, of those with a triangle it moved): record the intersecting ones as the step's hits (``kernels/collision.py``, :func:`test_pairs`)."""
+        """One test of the listed pairs at ``x`` (after a correction pass, of those with a triangle it
+        moved): record the intersecting ones as the step's hits (``kernels/collision.py``, :func:`test_pairs`)."""
         wp.launch(
             C.test_pairs, dim=self.threads,
             inputs=[

@@ -18,14 +18,16 @@ other (a Verlet list):
    larger of the reach (half the mean edge length) and four times the step's
    largest motion, so that the list also holds for the positions a
    correction puts vertices back to.
-3. :func:`test_pairs` tests every listed pair: a float32 test rejects pairs
-   whose boxes do not touch, and the exact test :func:`triangles_meet`
-   (orientation predicates in float64, no tolerance) decides the rest. Each intersecting
-   pair is appended to the step's list of hits.
-4. :func:`put_back_hits`: the six vertices of every hit of the step go back
-   to their position at the start of the step (valid: the previous step
-   ended without an intersection) with zero velocity, and are flagged for
-   the rest-state refresh.
+3. :func:`test_pairs` tests the listed pairs (the first test of a step every
+   pair, a later one those with a triangle the last correction moved): a
+   float32 test rejects pairs whose boxes do not touch, and the exact test
+   :func:`triangles_meet` (orientation predicates in float64, no tolerance)
+   decides the rest. Each intersecting pair is appended to the step's hits.
+4. :func:`put_back_hits`: the six vertices of every hit of the last test go
+   back to their position at the start of the step (valid: the previous step
+   ended without an intersection) with zero velocity, flagged for the
+   rest-state refresh; the triangles of those that move are stamped for the
+   next test.
 
 3 and 4 repeat until no pair is left or the pass budget is spent; then
 :func:`revert_all_moved` puts every moved vertex back, which is the valid

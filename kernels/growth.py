@@ -165,13 +165,13 @@ def rest_refresh_kernel(terms) -> wp.Kernel:
         bending_rest_length_out: wp.array(dtype=wp.float32),
     ):
         e = wp.tid()
+        ij = edges[e]
+        pq = flaps[e]
         spring = False
         flap = False
         if wp.static(EL_PLASTIC):
-            ij = edges[e]
             spring = put_back[ij[0]] != 0 or put_back[ij[1]] != 0
         if wp.static(BEND_PLASTIC):
-            pq = flaps[e]
             if pq[0] >= 0:
                 flap = put_back[pq[0]] != 0 or put_back[pq[1]] != 0
         if not spring and not flap:
@@ -180,10 +180,8 @@ def rest_refresh_kernel(terms) -> wp.Kernel:
         if wp.static(GROWTH):
             scale = grown_length_scale(e, edge_triangles, rest_area, rest_area_out)
         if spring:
-            ij = edges[e]
             rest_length_out[e] = relax(scale * rest_length[e], wp.length(x[ij[0]] - x[ij[1]]), elastic_decay)
         if flap:
-            pq = flaps[e]
             bending_rest_length_out[e] = relax(scale * bending_rest_length[e], wp.length(x[pq[0]] - x[pq[1]]), bending_decay)
 
     return rest_refresh

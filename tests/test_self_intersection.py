@@ -314,11 +314,6 @@ def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
     step_until(sim, lambda: sum(n > 0 for n in found_pairs) >= 10)  # ten later tests that found pairs
 
 
-@wp.func
-def _double(p: wp.vec3):
-    return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
-
-
 @wp.kernel
 def _narrow_phase(
     x: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i), ours: int, out: wp.array(dtype=wp.int32)
@@ -331,8 +326,10 @@ def _narrow_phase(
     if ours == 1:
         out[k] = wp.where(C.triangles_intersect(x, f, g), 1, 0)
     else:
+        o = wp.vec3(0.0)
         out[k] = wp.intersect_tri_tri(
-            _double(x[f[0]]), _double(x[f[1]]), _double(x[f[2]]), _double(x[g[0]]), _double(x[g[1]]), _double(x[g[2]])
+            C.relative_double(x[f[0]], o), C.relative_double(x[f[1]], o), C.relative_double(x[f[2]], o),
+            C.relative_double(x[g[0]], o), C.relative_double(x[g[1]], o), C.relative_double(x[g[2]], o),
         )
 
 
