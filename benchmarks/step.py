@@ -215,6 +215,16 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
     }
 
 
+def emit(row: dict, path: str | None) -> None:
+    """Write a result as one JSON line: appended to the file ``path``, or to stdout."""
+    line = json.dumps(row)
+    if path:
+        with open(path, "a") as f:
+            f.write(line + "\n")
+    else:
+        print(line, flush=True)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="5,7,8", help="phantom subdivision levels (5: 20k, 7: 330k, 8: 1.3M triangles)")
@@ -241,12 +251,7 @@ def main(argv=None) -> int:
             for variant in variants:
                 row = measure(size, device, frames, spf, variant, folder)
                 rows.append(row)
-                line = json.dumps(row)
-                if args.json:
-                    with open(args.json, "a") as f:
-                        f.write(line + "\n")
-                else:
-                    print(line, flush=True)
+                emit(row, args.json)
     print(
         f"\n{'device':28s} {'variant':16s} {'triangles':>10s} {'us/step':>10s} {'x none':>7s} {'ns/tri-step':>12s} "
         f"{'GB/s':>8s} {'build us':>9s} {'test us':>9s} {'compile s':>10s}",

@@ -149,7 +149,8 @@ class SelfIntersection:
     PAIRS_PER_TRIANGLE = 8
     """Default capacity of the pair list, per triangle (a surface pressed against its skull and itself lists about 3.5)."""
     CANDIDATES_PER_TRIANGLE = 32
-    """Capacity of a build's candidate pairs (boxes within delta), per triangle (about 16 in such contact)."""
+    """Length of each triangle's row of candidate partners in a build (boxes within delta; about 16 in
+    such contact), at most 32; a triangle with more searches for its near pairs again."""
     HITS_PER_TRIANGLE = 1
     """Capacity of a step's list of intersecting pairs, per triangle (beyond it the step puts every moved vertex back)."""
     GPU_THREADS_PER_SM = 512
@@ -216,9 +217,12 @@ class SelfIntersection:
         """(P,) vec2i the listed pairs (t, u), t < u; the first ``min(pair_total, P)`` are valid."""
         self.pair_total = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 pairs found by the last build."""
-        self.candidates = wp.zeros(max(1, self.CANDIDATES_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
-        """(C,) vec2i scratch of a build: the pairs whose boxes are within delta."""
-        self.candidate_total = wp.zeros(1, dtype=wp.int32, device=d)
+        if not 0 <= self.CANDIDATES_PER_TRIANGLE <= 32:
+            raise ValueError("CANDIDATES_PER_TRIANGLE must be in [0, 32] (a bit each in keep_near_pairs)")
+        self.candidates = wp.zeros((T, self.CANDIDATES_PER_TRIANGLE), dtype=wp.int32, device=d)
+        """(T, C) int32 scratch of a build: row t, the partners u > t of triangle t whose boxes are within delta."""
+        self.candidate_count = wp.zeros(T, dtype=wp.int32, device=d)
+        """(T,) int32 the number of each row's partners, C + 1 if they did not fit."""
         self.overflow = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32, 1 if the last build did not fit its buffers (its steps search the BVH directly)."""
         self.delta = wp.zeros(1, dtype=wp.float32, device=d)
@@ -238,8 +242,9 @@ class SelfIntersection:
         """(1,) int32 steps that ended with the fallback, every moved vertex back (a statistic)."""
 
     def _search(self, x: wp.array) -> None:
-        """A direct BVH search of the intersecting pairs at ``x`` (for measures and checks); it
-        refits the BVH, so the next step rebuilds the list."""
+        """A direct BVH search of the intersecting pairs at ``x`` (for measures and checks). It
+        refits the BVH, which the list does not need (only a step whose build overflowed searches
+        the BVH, and the step after it builds again)."""
         d = self.device
         T = len(self.faces)
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
@@ -248,7 +253,6 @@ class SelfIntersection:
             C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers],
             outputs=[self.pair_count, self.found], device=d,
         )
-        self.rebuild.fill_(1)
 
     def repel(self, x: wp.array, v: wp.array, constrained: wp.array) -> None:
         """With a thickness: push vertices off facing surface parts nearer than it (``kernels/collision.py``, :func:`repel`)."""
@@ -277,16 +281,17 @@ class SelfIntersection:
         wp.launch(C.step_motion, dim=V, inputs=[x_prev, x], outputs=[self._motion], device=d)
         wp.launch(
             C.set_list_distance, dim=1, inputs=[self.reach],
-            outputs=[self._motion, self.delta, self.candidate_total, self.pair_total, self.overflow, self.rebuild], device=d,
+            outputs=[self._motion, self.delta, self.pair_total, self.overflow, self.rebuild], device=d,
         )
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
         wp.launch(
             C.find_candidates, dim=T, inputs=[self.bvh.id, self.faces, self.lowers, self.uppers, self.delta],
-            outputs=[self.candidates, self.candidate_total, self.overflow], device=d,
+            outputs=[self.candidates, self.candidate_count], device=d,
         )
         wp.launch(
-            C.keep_near_pairs, dim=self.threads, inputs=[self.threads, self.faces, x, self.delta, self.candidates, self.candidate_total],
+            C.keep_near_pairs, dim=T,
+            inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers, self.delta, self.candidates, self.candidate_count],
             outputs=[self.near_pairs, self.pair_total, self.overflow], device=d,
         )
         wp.copy(self.anchor, x)
@@ -307,16 +312,15 @@ class SelfIntersection:
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
         """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation.
 
-        The pair list is rebuilt when a vertex has moved too far from where it was at the last
-        build (and in the first step of every ``Simulation.step`` call); the vertices put back are
-        flagged in :attr:`put_back`.
+        The pair list is rebuilt when a vertex, at the start of the step or at its end, is too far
+        from where it was at the last build; the vertices put back are flagged in :attr:`put_back`.
         """
         d = self.device
         V = len(x)
         if self.rebuild_every_step:
             self.rebuild.fill_(1)
         wp.launch(
-            C.list_motion, dim=V, inputs=[self.anchor, x, self.delta, self.overflow, self.tests],
+            C.list_motion, dim=V, inputs=[self.anchor, x_prev, x, self.delta, self.overflow, self.tests],
             outputs=[self.rebuild, self.hit_total, self.pass_start, self.passes, self.again, self.put_back], device=d,
         )
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
@@ -377,10 +381,9 @@ class Constraints:
         return tuple(n for n, c in (("skull", self.skull), ("self_intersection", self.self_intersection)) if c)
 
     def reset(self) -> None:
-        """Clear the ``constrained`` flags, and make the next step rebuild the pair list."""
+        """Clear the ``constrained`` flags (the pair list needs no reset: each step checks it
+        against the positions it starts from)."""
         self.constrained.zero_()
-        if self.self_intersection is not None:
-            self.self_intersection.rebuild.fill_(1)
 
     @property
     def repels(self) -> bool:

@@ -170,7 +170,7 @@ def test_the_pair_list_holds_every_near_pair(device):
     x, faces = sim.positions() - sim.model.origin, sim.faces
     delta = float(si.delta.numpy()[0])
     total = int(si.pair_total.numpy()[0])
-    listed = {tuple(int(i) for i in p) for p in si.near_pairs.numpy()[:total]}
+    listed = listed_pairs(si)
     assert 0 < total <= len(si.near_pairs) and len(listed) == total
     close = np.argwhere(np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2) < delta)
     triangles_of = [[] for _ in range(len(x))]
@@ -190,7 +190,7 @@ def test_the_pair_list_holds_every_near_pair(device):
 
 
 def test_the_list_is_rebuilt_only_after_a_vertex_moved_far(device):
-    # Approaching at a steady speed, a list lasts several steps (one build is forced per call);
+    # Approaching at a steady speed, a list lasts several steps;
     # asked to rebuild every step, it does. The rule holds either way.
     for every_step in (False, True):
         scene = cw.Scene(mesh=two_spheres(gap=3.0), model={"growth_rate": 0.0}, self_intersection={})
@@ -207,12 +207,12 @@ def test_the_list_is_rebuilt_only_after_a_vertex_moved_far(device):
         if every_step:
             assert builds == [20] * 8
         else:
-            assert all(1 <= b < 10 for b in builds), builds
+            assert builds[0] >= 1 and all(b < 10 for b in builds), builds  # the first step builds
         assert sim.measures()["constrained_vertices"] > 0
 
 
 def test_an_overflowing_list_falls_back_to_the_direct_search(device, monkeypatch):
-    # With room for one pair and one candidate, a build in contact overflows: its steps search the BVH directly,
+    # With no room for candidates and one pair, a build in contact overflows: its steps search the BVH directly,
     # which finds the same pairs, so the run is the same bit for bit and keeps the rule.
     reference, _, _ = simulate(two_spheres(), device, section={}, frames=4)
     monkeypatch.setattr(SelfIntersection, "PAIRS_PER_TRIANGLE", 0)
@@ -220,28 +220,57 @@ def test_an_overflowing_list_falls_back_to_the_direct_search(device, monkeypatch
     sim, pairs, measures = simulate(two_spheres(), device, section={}, frames=4)
     assert_never_intersects(pairs, measures)
     si = sim.constraints.self_intersection
-    assert len(si.near_pairs) == len(si.candidates) == 1 and int(si.overflow.numpy()[0]) == 1
+    assert len(si.near_pairs) == 1 and si.candidates.shape[1] == 0 and int(si.overflow.numpy()[0]) == 1
+    assert np.array_equal(sim.positions(), reference.positions())
+
+
+def listed_pairs(si) -> set:
+    total = int(si.pair_total.numpy()[0])
+    return {tuple(int(i) for i in p) for p in si.near_pairs.numpy()[:total]}
+
+
+def test_a_triangle_with_more_candidates_than_its_row_lists_the_same_pairs(device, monkeypatch):
+    # Rows of two candidates overflow for most triangles in contact: those search the BVH again
+    # and must list exactly the pairs that full rows give, and the run must be the same.
+    def build(room):
+        monkeypatch.setattr(SelfIntersection, "CANDIDATES_PER_TRIANGLE", room)
+        sim, pairs, measures = simulate(two_spheres(), device, section={}, frames=4)
+        si = sim.constraints.self_intersection
+        x = sim.state.x
+        si._build_list(x, x)
+        return sim, si, pairs, measures
+
+    reference, full, _, _ = build(32)
+    sim, narrow, pairs, measures = build(2)
+    assert_never_intersects(pairs, measures)
+    counts = narrow.candidate_count.numpy()
+    assert np.any(counts == 3) and np.any((counts > 0) & (counts <= 2))  # both kinds of row
+    assert int(narrow.overflow.numpy()[0]) == 0
+    assert listed_pairs(narrow) == listed_pairs(full) and len(listed_pairs(full)) > 0
     assert np.array_equal(sim.positions(), reference.positions())
 
 
 def test_a_build_far_over_capacity_stops_counting(device):
-    # A list distance as large as the mesh makes every pair a candidate (about 200,000 here, ten
-    # times the room): the build must flag the overflow and stop each thread at its first pair
-    # that does not fit, so that the count stays under capacity + triangles (a count of every pair
-    # could pass the int32 range on a large mesh and wrap to a negative slot).
+    # A list distance as large as the mesh makes every pair near (about 200,000 here, a hundred
+    # times the room): every row must overflow, the build must flag the overflow and stop each
+    # thread at its first pair that does not fit, so that the count stays under capacity + 32 per
+    # triangle (a count of every pair could pass the int32 range on a large mesh and wrap to a
+    # negative slot); what is listed must be valid pairs.
     scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={})
     sim = cw.Simulation(scene, device=device)
     si = sim.constraints.self_intersection
     x = sim.state.x
     si._motion.fill_(1.0e3)  # as if the step had moved a vertex 1 m: delta = 4 m
     si._build_list(x, x)
-    T, capacity = len(si.faces), len(si.candidates)
+    T, capacity, room = len(si.faces), len(si.near_pairs), si.candidates.shape[1]
     every_pair = T * (T - 1) // 2
     assert float(si.delta.numpy()[0]) == 4.0e3 and int(si.overflow.numpy()[0]) == 1
-    total = int(si.candidate_total.numpy()[0])
-    assert capacity <= total <= capacity + T < every_pair // 5
+    counts = si.candidate_count.numpy()
+    assert counts.max() == room + 1 and np.all(counts <= room + 1)
+    total = int(si.pair_total.numpy()[0])
+    assert capacity <= total <= capacity + room * T < every_pair
     faces = sim.faces
-    for t, u in si.candidates.numpy():
+    for t, u in si.near_pairs.numpy():
         assert 0 <= t < u < T and not set(faces[t]) & set(faces[u])
 
 
