@@ -149,8 +149,9 @@ class SelfIntersection:
     PAIRS_PER_TRIANGLE = 8
     """Default capacity of the pair list, per triangle (a surface pressed against its skull and itself lists about 3.5)."""
     CANDIDATES_PER_TRIANGLE = 32
-    """Length of each triangle's row of candidate partners in a build (boxes within delta; about 16 in
-    such contact), at most 32; a triangle with more searches for its near pairs again."""
+    """Capacity of a build's candidate pairs (boxes within delta), per triangle (about 16 in such contact)."""
+    CANDIDATE_ROW = 16
+    """Partners a build's thread gathers before it appends them all with one reservation."""
     HITS_PER_TRIANGLE = 1
     """Capacity of a step's list of intersecting pairs, per triangle (beyond it the step puts every moved vertex back)."""
     GPU_THREADS_PER_SM = 512
@@ -217,12 +218,11 @@ class SelfIntersection:
         """(P,) vec2i the listed pairs (t, u), t < u; the first ``min(pair_total, P)`` are valid."""
         self.pair_total = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 pairs found by the last build."""
-        if not 0 <= self.CANDIDATES_PER_TRIANGLE <= 32:
-            raise ValueError("CANDIDATES_PER_TRIANGLE must be in [0, 32] (a bit each in keep_near_pairs)")
-        self.candidates = wp.zeros((T, self.CANDIDATES_PER_TRIANGLE), dtype=wp.int32, device=d)
-        """(T, C) int32 scratch of a build: row t, the partners u > t of triangle t whose boxes are within delta."""
-        self.candidate_count = wp.zeros(T, dtype=wp.int32, device=d)
-        """(T,) int32 the number of each row's partners, C + 1 if they did not fit."""
+        self.candidates = wp.zeros(max(1, self.CANDIDATES_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
+        """(C,) vec2i scratch of a build: the pairs whose boxes are within delta."""
+        self.candidate_total = wp.zeros(1, dtype=wp.int32, device=d)
+        self._row = wp.zeros((T, self.CANDIDATE_ROW), dtype=wp.int32, device=d)
+        """(T, R) int32 scratch of a build: row t, the first partners found of triangle t."""
         self.overflow = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32, 1 if the last build did not fit its buffers (its steps search the BVH directly)."""
         self.delta = wp.zeros(1, dtype=wp.float32, device=d)
@@ -281,17 +281,16 @@ class SelfIntersection:
         wp.launch(C.step_motion, dim=V, inputs=[x_prev, x], outputs=[self._motion], device=d)
         wp.launch(
             C.set_list_distance, dim=1, inputs=[self.reach],
-            outputs=[self._motion, self.delta, self.pair_total, self.overflow, self.rebuild], device=d,
+            outputs=[self._motion, self.delta, self.candidate_total, self.pair_total, self.overflow, self.rebuild], device=d,
         )
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
         wp.launch(
-            C.find_candidates, dim=T, inputs=[self.bvh.id, self.faces, self.lowers, self.uppers, self.delta],
-            outputs=[self.candidates, self.candidate_count], device=d,
+            C.find_candidates, dim=T, inputs=[self.bvh.id, self.faces, self.lowers, self.uppers, self.delta, self._row],
+            outputs=[self.candidates, self.candidate_total, self.overflow], device=d,
         )
         wp.launch(
-            C.keep_near_pairs, dim=T,
-            inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers, self.delta, self.candidates, self.candidate_count],
+            C.keep_near_pairs, dim=self.threads, inputs=[self.threads, self.faces, x, self.delta, self.candidates, self.candidate_total],
             outputs=[self.near_pairs, self.pair_total, self.overflow], device=d,
         )
         wp.copy(self.anchor, x)

@@ -12,11 +12,10 @@ other (a Verlet list):
    every pair that can intersect.
 2. To rebuild, :func:`triangle_bounds` writes each triangle's bounding box,
    the BVH over those boxes is refitted (``wp.Bvh.refit``),
-   :func:`find_candidates`, one thread per triangle, writes the partners
-   whose boxes are within delta (its BVH query with the box grown by delta)
-   in the triangle's own row, and :func:`keep_near_pairs`, one thread per
-   triangle, appends those that lie within delta or intersect to the list
-   (one atomic reservation per triangle). :func:`set_list_distance` picks delta: the
+   :func:`find_candidates`, one thread per triangle, lists the pairs whose
+   boxes are within delta (its BVH query with the box grown by delta), and
+   :func:`keep_near_pairs`, a flat loop over those, keeps the pairs that lie
+   within delta or intersect. :func:`set_list_distance` picks delta: the
    larger of the reach (half the mean edge length) and four times the step's
    largest motion, so that the list also holds for the positions a
    correction puts vertices back to.
@@ -681,21 +680,42 @@ def set_list_distance(
     # In and out:
     motion: wp.array(dtype=wp.float32),
     delta: wp.array(dtype=wp.float32),
+    candidate_total: wp.array(dtype=wp.int32),
     pair_total: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
     rebuild: wp.array(dtype=wp.int32),
 ):
     """Start a build: delta = max(reach, 4 x the step's largest motion) [mm]; reset the motion,
-    the list, the overflow and the rebuild flag.
+    the lists, the overflow and the rebuild flag.
 
     A correction may put a vertex back to its start-of-step position, up to the step's motion
     from where the list is built; four times the motion keeps that under LIST_SLACK * delta.
     """
     delta[0] = wp.max(reach, 4.0 * motion[0])
     motion[0] = 0.0
+    candidate_total[0] = 0
     pair_total[0] = 0
     overflow[0] = 0
     rebuild[0] = 0
+
+
+@wp.func
+def append_candidates(
+    t: int,
+    n: int,
+    row: wp.array2d(dtype=wp.int32),
+    candidates: wp.array(dtype=wp.vec2i),
+    candidate_total: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """Move the first n partners of triangle t's row to ``candidates`` as pairs (t, u), with one
+    reservation for all of them; ``overflow[0] = 1`` if they do not all fit."""
+    slot = wp.atomic_add(candidate_total, 0, n)
+    for j in range(n):
+        if slot + j < candidates.shape[0]:
+            candidates[slot + j] = wp.vec2i(t, row[t, j])
+        else:
+            overflow[0] = 1
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -707,21 +727,27 @@ def find_candidates(
     lowers: wp.array(dtype=wp.vec3),
     uppers: wp.array(dtype=wp.vec3),
     delta: wp.array(dtype=wp.float32),
+    # Scratch:
+    row: wp.array2d(dtype=wp.int32),
     # Out:
-    candidates: wp.array2d(dtype=wp.int32),
-    candidate_count: wp.array(dtype=wp.int32),
+    candidates: wp.array(dtype=wp.vec2i),
+    candidate_total: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
 ):
-    """The first half of a build, one thread per triangle t: the partners u > t, sharing no
-    vertex, whose boxes are within delta of t's along each axis (the BVH query with t's box
-    grown by delta), in t's own row of ``candidates``. ``candidate_count[t]`` is their number,
-    or the row's length plus one if they do not fit (the thread stops counting there), in which
-    case :func:`keep_near_pairs` searches for them again. No two threads write the same place,
-    so a build needs no atomic operation on a shared counter (which would queue every thread on
-    one address)."""
+    """The first half of a build, one thread per triangle t: every pair (t, u), t < u, sharing no
+    vertex, whose boxes are within delta along each axis (the BVH query with t's box grown by
+    delta), appended to ``candidates``; ``overflow[0] = 1`` if they do not all fit.
+
+    A thread gathers its first partners in its own row of ``row`` and appends them with one
+    atomic reservation (an atomic per pair on the one counter queues the threads on its
+    address: 9.7M of them cost 2.5 ms of a 1.3M-triangle build in contact on an H100); those
+    beyond its row it appends one at a time. It stops at its first pair that does not fit, so
+    ``candidate_total`` ends below the capacity plus (row length + 1) per triangle, however
+    large delta is (a count of every pair could pass the int32 range and wrap to a negative slot)."""
     t = wp.tid()
     f = faces[t]
     h = wp.vec3(delta[0])
-    room = candidates.shape[1]
+    room = row.shape[1]
     query = wp.bvh_query_aabb(bvh, lowers[t] - h, uppers[t] + h)
     u = int(0)
     n = int(0)
@@ -730,88 +756,56 @@ def find_candidates(
             continue
         if share_vertex(f, faces[u]):
             continue
-        if n == room:
-            n = room + 1
-            break
-        candidates[t, n] = u
-        n += 1
-    candidate_count[t] = n
-
-
-@wp.func
-def near_pair(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i, reach: float):
-    """Whether triangles f and g of ``x`` intersect or lie closer than ``reach`` [mm]."""
-    if triangles_intersect(x, f, g):
-        return True
-    return triangle_distance(x[f[0]], x[f[1]], x[f[2]], x[g[0]], x[g[1]], x[g[2]]) < reach
+        if n < room:
+            row[t, n] = u
+            n += 1
+            continue
+        if n == room:  # the row is full: append it, then the rest one at a time
+            append_candidates(t, n, row, candidates, candidate_total, overflow)
+            n += 1
+        slot = wp.atomic_add(candidate_total, 0, 1)
+        if slot >= candidates.shape[0]:
+            overflow[0] = 1
+            return
+        candidates[slot] = wp.vec2i(t, u)
+    if 0 < n and n <= room:
+        append_candidates(t, n, row, candidates, candidate_total, overflow)
 
 
 @wp.kernel(enable_backward=False, module="unique")
 def keep_near_pairs(
+    threads: int,
     # Model:
-    bvh: wp.uint64,
     faces: wp.array(dtype=wp.vec3i),
     # State in:
     x: wp.array(dtype=wp.vec3),
-    lowers: wp.array(dtype=wp.vec3),
-    uppers: wp.array(dtype=wp.vec3),
     delta: wp.array(dtype=wp.float32),
-    candidates: wp.array2d(dtype=wp.int32),
-    candidate_count: wp.array(dtype=wp.int32),
+    candidates: wp.array(dtype=wp.vec2i),
+    candidate_total: wp.array(dtype=wp.int32),
     # Out:
     pairs: wp.array(dtype=wp.vec2i),
     pair_total: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """The second half, one thread per triangle t: keep the candidates (t, u) that intersect or
-    lie closer than delta (the least vertex-triangle and edge-edge distance) in ``pairs``, with
-    one atomic reservation for all of t's (its row holds at most 32, a bit each in ``kept``);
+    """The second half, a grid-stride loop over the candidates: keep those that intersect or lie
+    closer than delta (the least vertex-triangle and edge-edge distance) in ``pairs``;
     ``overflow[0] = 1`` if they do not all fit. Boxes further apart than delta hold triangles
-    further apart than delta, so no pair closer than delta is missed.
-
-    A triangle whose candidates did not fit its row queries the BVH again and appends its near
-    pairs one at a time, stopping at the first that does not fit, so that ``pair_total`` stays
-    below the capacity plus 32 per triangle however large delta is (a count of every pair could
-    pass the int32 range and wrap to a negative slot)."""
-    t = wp.tid()
-    n = candidate_count[t]
-    if n == 0:
-        return
-    f = faces[t]
+    further apart than delta, so no pair closer than delta is missed."""
+    k = wp.tid()
     reach = delta[0]
-    if n <= candidates.shape[1]:
-        kept = wp.uint32(0)
-        count = int(0)
-        for j in range(n):
-            if near_pair(x, f, faces[candidates[t, j]], reach):
-                kept = kept | (wp.uint32(1) << wp.uint32(j))
-                count += 1
-        if count == 0:
-            return
-        slot = wp.atomic_add(pair_total, 0, count)
-        for j in range(n):
-            if (kept >> wp.uint32(j)) & wp.uint32(1) != wp.uint32(0):
-                if slot < pairs.shape[0]:
-                    pairs[slot] = wp.vec2i(t, candidates[t, j])
-                else:
-                    overflow[0] = 1
-                slot += 1
-        return
-    h = wp.vec3(reach)
-    query = wp.bvh_query_aabb(bvh, lowers[t] - h, uppers[t] + h)
-    u = int(0)
-    while wp.bvh_query_next(query, u):
-        if u <= t:
-            continue
-        g = faces[u]
-        if share_vertex(f, g):
-            continue
-        if near_pair(x, f, g, reach):
-            slot = wp.atomic_add(pair_total, 0, 1)
-            if slot >= pairs.shape[0]:
+    for slot in range(k, wp.min(candidate_total[0], candidates.shape[0]), threads):
+        tu = candidates[slot]
+        f = faces[tu[0]]
+        g = faces[tu[1]]
+        near = triangles_intersect(x, f, g)
+        if not near:
+            near = triangle_distance(x[f[0]], x[f[1]], x[f[2]], x[g[0]], x[g[1]], x[g[2]]) < reach
+        if near:
+            kept = wp.atomic_add(pair_total, 0, 1)
+            if kept < pairs.shape[0]:
+                pairs[kept] = tu
+            else:
                 overflow[0] = 1
-                return
-            pairs[slot] = wp.vec2i(t, u)
 
 
 @wp.func

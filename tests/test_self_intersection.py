@@ -212,7 +212,7 @@ def test_the_list_is_rebuilt_only_after_a_vertex_moved_far(device):
 
 
 def test_an_overflowing_list_falls_back_to_the_direct_search(device, monkeypatch):
-    # With no room for candidates and one pair, a build in contact overflows: its steps search the BVH directly,
+    # With room for one pair and one candidate, a build in contact overflows: its steps search the BVH directly,
     # which finds the same pairs, so the run is the same bit for bit and keeps the rule.
     reference, _, _ = simulate(two_spheres(), device, section={}, frames=4)
     monkeypatch.setattr(SelfIntersection, "PAIRS_PER_TRIANGLE", 0)
@@ -220,7 +220,7 @@ def test_an_overflowing_list_falls_back_to_the_direct_search(device, monkeypatch
     sim, pairs, measures = simulate(two_spheres(), device, section={}, frames=4)
     assert_never_intersects(pairs, measures)
     si = sim.constraints.self_intersection
-    assert len(si.near_pairs) == 1 and si.candidates.shape[1] == 0 and int(si.overflow.numpy()[0]) == 1
+    assert len(si.near_pairs) == len(si.candidates) == 1 and int(si.overflow.numpy()[0]) == 1
     assert np.array_equal(sim.positions(), reference.positions())
 
 
@@ -229,48 +229,48 @@ def listed_pairs(si) -> set:
     return {tuple(int(i) for i in p) for p in si.near_pairs.numpy()[:total]}
 
 
-def test_a_triangle_with_more_candidates_than_its_row_lists_the_same_pairs(device, monkeypatch):
-    # Rows of two candidates overflow for most triangles in contact: those search the BVH again
-    # and must list exactly the pairs that full rows give, and the run must be the same.
-    def build(room):
-        monkeypatch.setattr(SelfIntersection, "CANDIDATES_PER_TRIANGLE", room)
+def test_a_build_lists_the_same_pairs_whatever_its_rows_hold(device, monkeypatch):
+    # A build's thread appends the partners that fit its row with one reservation and the rest
+    # one at a time: rows of two (most triangles in contact have more partners, some fewer) must
+    # give the same candidates and the same list as rows that hold them all, and the same run.
+    def build(row):
+        monkeypatch.setattr(SelfIntersection, "CANDIDATE_ROW", row)
         sim, pairs, measures = simulate(two_spheres(), device, section={}, frames=4)
         si = sim.constraints.self_intersection
         x = sim.state.x
         si._build_list(x, x)
-        return sim, si, pairs, measures
+        candidates = {tuple(int(i) for i in p) for p in si.candidates.numpy()[: int(si.candidate_total.numpy()[0])]}
+        return sim, si, candidates, pairs, measures
 
-    reference, full, _, _ = build(32)
-    sim, narrow, pairs, measures = build(2)
+    reference, full, full_candidates, _, _ = build(32)
+    sim, narrow, candidates, pairs, measures = build(2)
     assert_never_intersects(pairs, measures)
-    counts = narrow.candidate_count.numpy()
-    assert np.any(counts == 3) and np.any((counts > 0) & (counts <= 2))  # both kinds of row
-    assert int(narrow.overflow.numpy()[0]) == 0
+    partners = np.bincount([t for t, _ in full_candidates])
+    assert np.any(partners > 2) and np.any((partners > 0) & (partners <= 2))  # both ways of appending
+    assert int(full.overflow.numpy()[0]) == int(narrow.overflow.numpy()[0]) == 0
+    assert candidates == full_candidates and len(candidates) == int(narrow.candidate_total.numpy()[0])
     assert listed_pairs(narrow) == listed_pairs(full) and len(listed_pairs(full)) > 0
     assert np.array_equal(sim.positions(), reference.positions())
 
 
 def test_a_build_far_over_capacity_stops_counting(device):
-    # A list distance as large as the mesh makes every pair near (about 200,000 here, a hundred
-    # times the room): every row must overflow, the build must flag the overflow and stop each
-    # thread at its first pair that does not fit, so that the count stays under capacity + 32 per
-    # triangle (a count of every pair could pass the int32 range on a large mesh and wrap to a
-    # negative slot); what is listed must be valid pairs.
+    # A list distance as large as the mesh makes every pair a candidate (about 200,000 here, ten
+    # times the room): the build must flag the overflow and stop each thread at its first pair
+    # that does not fit, so that the count stays under capacity + (row + 1) per triangle (a count
+    # of every pair could pass the int32 range on a large mesh and wrap to a negative slot).
     scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={})
     sim = cw.Simulation(scene, device=device)
     si = sim.constraints.self_intersection
     x = sim.state.x
     si._motion.fill_(1.0e3)  # as if the step had moved a vertex 1 m: delta = 4 m
     si._build_list(x, x)
-    T, capacity, room = len(si.faces), len(si.near_pairs), si.candidates.shape[1]
+    T, capacity = len(si.faces), len(si.candidates)
     every_pair = T * (T - 1) // 2
     assert float(si.delta.numpy()[0]) == 4.0e3 and int(si.overflow.numpy()[0]) == 1
-    counts = si.candidate_count.numpy()
-    assert counts.max() == room + 1 and np.all(counts <= room + 1)
-    total = int(si.pair_total.numpy()[0])
-    assert capacity <= total <= capacity + room * T < every_pair
+    total = int(si.candidate_total.numpy()[0])
+    assert capacity <= total <= capacity + (si.CANDIDATE_ROW + 1) * T < every_pair // 5
     faces = sim.faces
-    for t, u in si.near_pairs.numpy():
+    for t, u in si.candidates.numpy():
         assert 0 <= t < u < T and not set(faces[t]) & set(faces[u])
 
 
