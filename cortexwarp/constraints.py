@@ -240,6 +240,9 @@ class SelfIntersection:
         """(1,) int32 tests of the list run, one per step and one per correction pass (a statistic)."""
         self.fallbacks = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 steps that ended with the fallback, every moved vertex back (a statistic)."""
+        self.frame_counts = wp.zeros(2, dtype=wp.int32, device=d)
+        """(2,) int32 correction passes and fallback steps since :meth:`Constraints.reset` (the
+        ``correction_passes`` and ``fallback_steps`` measures)."""
 
     def _search(self, x: wp.array) -> None:
         """A direct BVH search of the intersecting pairs at ``x`` (for measures and checks). It
@@ -331,7 +334,11 @@ class SelfIntersection:
                     self.threads, self.faces, self._vertex_triangle_start, self._vertex_triangles, x_prev, self.hits,
                     self._hits_begin, self.hit_total,
                 ],
-                outputs=[x, v, self.passes, self.tests, constrained, self.put_back, self.touched, self.pass_start, self.again], device=d,
+                outputs=[
+                    x, v, self.passes, self.tests, self.frame_counts, constrained, self.put_back, self.touched, self.pass_start,
+                    self.again,
+                ],
+                device=d,
             )
             self._test(x)
 
@@ -339,7 +346,7 @@ class SelfIntersection:
         wp.capture_while(self.again, correction_pass)
         wp.launch(
             C.revert_all_moved, dim=self.threads, inputs=[self.threads, self.hit_total, self.pass_start, x_prev],
-            outputs=[x, v, self.fallbacks, constrained, self.put_back], device=d,
+            outputs=[x, v, self.fallbacks, self.frame_counts, constrained, self.put_back], device=d,
         )
 
     def pairs(self, x: wp.array) -> tuple[int, np.ndarray]:
@@ -380,9 +387,12 @@ class Constraints:
         return tuple(n for n, c in (("skull", self.skull), ("self_intersection", self.self_intersection)) if c)
 
     def reset(self) -> None:
-        """Clear the ``constrained`` flags (the pair list needs no reset: each step checks it
-        against the positions it starts from)."""
+        """Clear the ``constrained`` flags and the self-intersection rule's counts of correction
+        passes and fallbacks (the pair list needs no reset: each step checks it against the
+        positions it starts from)."""
         self.constrained.zero_()
+        if self.self_intersection is not None:
+            self.self_intersection.frame_counts.zero_()
 
     @property
     def repels(self) -> bool:
@@ -405,14 +415,19 @@ class Constraints:
             si.apply(x_prev, x, v, self.constrained)
 
     def measures(self, x: wp.array) -> dict:
-        """``skull_violations`` and ``self_intersections`` at ``x`` (both 0 after every step) and
-        ``constrained_vertices``, for the constraints the scene has."""
+        """``skull_violations`` and ``self_intersections`` at ``x`` (both 0 after every step),
+        ``constrained_vertices``, and with self-intersection ``correction_passes`` and
+        ``fallback_steps`` since :meth:`reset`, for the constraints the scene has."""
         out = {}
         if self.skull is not None:
             out["skull_violations"] = int(self.skull.forbidden(x).sum())
         if self.self_intersection is not None:
             out["self_intersections"] = self.self_intersection.pairs(x)[0]
         out["constrained_vertices"] = int(self.constrained.numpy().sum())
+        if self.self_intersection is not None:
+            passes, fallbacks = (int(c) for c in self.self_intersection.frame_counts.numpy())
+            out["correction_passes"] = passes
+            out["fallback_steps"] = fallbacks
         return out
 
 

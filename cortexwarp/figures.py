@@ -32,6 +32,8 @@ _MEASURE_LABELS = {
     "skull_violations": ("skull violations", "vertices"),
     "self_intersections": ("self-intersections", "triangle pairs"),
     "constrained_vertices": ("constrained vertices", "vertices"),
+    "correction_passes": ("self-intersection correction passes", "passes per frame"),
+    "fallback_steps": ("steps that fell back", "steps per frame"),
     "newton_residual": ("largest Newton residual", "relative residual"),
     "newton_failed_steps": ("Newton solves above tolerance", "steps"),
     "newton_iterations": ("most Newton iterations", "iterations per step"),

@@ -164,7 +164,7 @@ def run(
         return compile_time, wall - compile_time, wall
 
     frame = 0
-    warned_newton = False
+    warned_newton = warned_fallback = False
     try:
         stepping = 0.0  # wall seconds inside sim.step, compiling left out
         framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
@@ -182,6 +182,14 @@ def run(
             t1, c1 = _time.perf_counter(), sim.compile_time
             stepping += (t1 - t0) - (c1 - c0)
             measures = _write_frame(writer, sim)
+            if measures.get("fallback_steps") and not quiet and not warned_fallback:
+                warned_fallback = True
+                print(
+                    f"cortexwarp: warning: frame {frame}: {measures['fallback_steps']:.0f} steps ended with every moved "
+                    "vertex put back (self-intersection passes ran out: self_intersection.max_passes); "
+                    "later frames may too: see fallback_steps in measures.csv",
+                    file=sys.stderr,
+                )
             if measures.get("newton_failed_steps") and not quiet and not warned_newton:
                 warned_newton = True
                 print(

@@ -351,8 +351,10 @@ class Simulation:
         sub-step size the last checked call used. With constraints they hold
         ``skull_violations`` (vertices in the forbidden region, with ``[skull]``),
         ``self_intersections`` (intersecting pairs of triangles that share no vertex, with
-        ``[self_intersection]``), both 0 after every step, and ``constrained_vertices``
-        (vertices a constraint moved or held during the last ``step`` call).
+        ``[self_intersection]``), both 0 after every step, ``constrained_vertices``
+        (vertices a constraint moved or held during the last ``step`` call), and with
+        ``[self_intersection]`` ``correction_passes`` (correction passes run during that call)
+        and ``fallback_steps`` (its steps that ran out of passes and put every moved vertex back).
         """
         result = self._measure(self.state.x, per_vertex=per_vertex)
         if self.constraints is not None:

@@ -404,6 +404,7 @@ def put_back_hits(
     v: wp.array(dtype=wp.vec3),
     passes: wp.array(dtype=wp.int32),
     tests: wp.array(dtype=wp.int32),
+    frame_counts: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
     put_back_flags: wp.array(dtype=wp.int32),
@@ -419,14 +420,15 @@ def put_back_hits(
     instead, the valid state of the start of the step, which the next test, finding no stamped
     triangle, accepts.
 
-    Thread 0 starts the next pass: one test more (also counted in the statistic ``tests``),
-    ``pass_start`` = the hit count so far (the stamp, and where the next test's hits begin),
-    the loop flag cleared."""
+    Thread 0 starts the next pass: one test more (also counted in the statistic ``tests``, and
+    the pass in ``frame_counts[0]``), ``pass_start`` = the hit count so far (the stamp, and
+    where the next test's hits begin), the loop flag cleared."""
     k = wp.tid()
     n = hit_total[0]
     if k == 0:
         passes[0] = passes[0] + 1
         tests[0] = tests[0] + 1
+        frame_counts[0] = frame_counts[0] + 1
         pass_start[0] = n
         again[0] = 0
     if n > hits.shape[0]:
@@ -453,18 +455,20 @@ def revert_all_moved(
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     fallbacks: wp.array(dtype=wp.int32),
+    frame_counts: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
     put_back_flags: wp.array(dtype=wp.int32),
 ):
     """The fallback: if the last test found pairs (hits after ``pass_start``), every vertex that
     moved goes back, at rest (a grid-stride loop over ``threads`` threads), and thread 0 counts
-    the step in the statistic ``fallbacks``."""
+    the step in the statistic ``fallbacks`` and in ``frame_counts[1]``."""
     k = wp.tid()
     if hit_total[0] == pass_start[0]:
         return
     if k == 0:
         fallbacks[0] = fallbacks[0] + 1
+        frame_counts[1] = frame_counts[1] + 1
     put_back_every_moved_vertex(k, threads, x_prev, x, v, constrained, put_back_flags)
 
 

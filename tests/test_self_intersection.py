@@ -1,6 +1,8 @@
 """Self-intersection ([self_intersection]): no two triangles that share no vertex intersect after
 any step, checked on every frame by the independent float64 checker of tests/constraint_checks.py."""
 
+import csv
+
 import numpy as np
 import pytest
 import trimesh
@@ -88,6 +90,11 @@ def test_parts_driven_into_each_other_never_intersect(device, make):
     sim, pairs, measures = simulate(make(), device, section={})
     assert_never_intersects(pairs, measures)
     assert "self_intersection" in sim.terms
+    # Each step runs one test and one more per correction pass: the frames' passes add up to the rest.
+    si = sim.constraints.self_intersection
+    steps = sim.step_count
+    assert sum(m["correction_passes"] for m in measures) == int(si.tests.numpy()[0]) - steps > 0
+    assert all(m["fallback_steps"] == 0 for m in measures) and int(si.fallbacks.numpy()[0]) == 0
 
 
 def test_implicit_integrator_keeps_the_rule(device):
@@ -100,7 +107,9 @@ def test_one_pass_then_the_fallback_still_keeps_the_rule(device):
     # vertex back to its previous position), which is valid by construction.
     sim, pairs, measures = simulate(two_spheres(), device, section={"max_passes": 1})
     assert_never_intersects(pairs, measures)
-    assert int(sim.constraints.self_intersection.fallbacks.numpy()[0]) > 0  # counted
+    fallbacks = int(sim.constraints.self_intersection.fallbacks.numpy()[0])
+    assert fallbacks > 0 and sum(m["fallback_steps"] for m in measures) == fallbacks  # counted, frame by frame
+    assert all(m["correction_passes"] == 0 for m in measures)  # one test a step: no pass
 
 
 def test_thickness_keeps_facing_parts_apart(device):
@@ -441,3 +450,24 @@ def test_nearly_coplanar_neighbours_of_a_fine_mesh_are_apart(device):
     assert not _predicate(pairs, device).any()
     if device == "cpu":  # what the step used before (its verdict, not ours, on the CPU build of Warp)
         assert _predicate(FINE_PHANTOM_PAIR[None], device, ours=False)[0]
+
+
+def test_a_run_records_and_warns_of_the_steps_that_fell_back(device, tmp_path, capsys):
+    # Two spheres growing into each other with one test a step: every step that finds a pair falls
+    # back. The run's measures.csv must count them per frame, and the run must say so once.
+    scene = cw.Scene(
+        mesh=two_spheres(gap=0.2),
+        model={"growth_rate": 0.05, "carrying_capacity": 4.0},
+        solver={"frames": 3, "steps_per_frame": 20},
+        output={"formats": []},
+        self_intersection={"max_passes": 1},
+    )
+    cw.run(scene, out=tmp_path / "run", device=device, quiet=False, progress=lambda p: None)
+    with open(tmp_path / "run" / "measures.csv") as f:
+        rows = list(csv.DictReader(f))
+    fallbacks = [float(r["fallback_steps"]) for r in rows[1:]]
+    assert sum(fallbacks) > 0 and all(float(r["correction_passes"]) == 0 for r in rows[1:])
+    assert all(float(r["self_intersections"]) == 0 for r in rows)
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "fallback_steps" in line]
+    first = next(frame for frame, n in enumerate(fallbacks, start=1) if n > 0)
+    assert len(warnings) == 1 and f"frame {first}:" in warnings[0]
