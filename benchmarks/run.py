@@ -19,7 +19,9 @@ subdivision levels, grown by the same factor (the carrying capacity, an area
 per triangle, scaled with the triangles' area) over the same model time (dt
 capped at ``STABLE_MARGIN`` of the stability limit, as in ``step.py``, and
 the frames lengthened to match). Per row: the mean microseconds per step over
-the run, the same for each tenth of it (``us_per_step_by_tenth``), and per
+the run, the same for each tenth of it (``us_per_step_by_tenth``) and for
+the first frame alone (``first_frame_us_per_step``: its graph capture left
+out, the first launches of the graph and its kernels kept), and per
 step the self-intersection statistics of ``step.py`` (list builds, tests of
 the list, fallbacks). The table at the end gives the constrained run over the
 unconstrained one.
@@ -91,6 +93,7 @@ def time_run(sim: cw.Simulation) -> dict:
         "run_s": float(np.sum(times)),
         "us_per_step": float(np.sum(times)) / steps * 1e6,
         "us_per_step_by_tenth": tenths,
+        "first_frame_us_per_step": times[0] / solver.steps_per_frame * 1e6,  # first launches included
         "graph_capture_s": sim.compile_time - compile_before,
     }
     for name in counters:
