@@ -71,7 +71,15 @@ class _NewmarkSolver:
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
         self._rest_update = rest_update_kernel(self.terms)
         self._refreshes_rest_state = self.terms.elastic_plasticity or self.terms.bending_plasticity
-        self._rest_refresh = rest_refresh_kernel(self.terms)
+        self._skull_refreshed = (
+            self._skull_rule is not None and constraints.self_intersection is not None and self._refreshes_rest_state
+        )
+        """Whether the self-intersection rule's refresh also redoes the rest lengths around the
+        vertices the fused skull moved (instead of the vertex kernel, where a few such vertices
+        hold up a whole warp of threads)."""
+        self._skull_moved = wp.zeros(model.num_vertices, dtype=wp.int32, device=model.device) if self._skull_refreshed else None
+        """(V,) int32 with :attr:`_skull_refreshed`: 1 for each vertex the skull moved or held in the step, else 0."""
+        self._rest_refresh = rest_refresh_kernel(self.terms, skull=self._skull_refreshed)
         self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None or self.fuses_skull)
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
@@ -94,8 +102,10 @@ class _NewmarkSolver:
     def _constrain_and_update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The step's end after the update: constraints (if any), then the rest-state update at the final positions.
 
-        A step that fuses the skull has already updated the rest state at its final positions; it
-        updates it again only if the self-intersection rule put a vertex back.
+        A step that fuses the skull has already updated the rest state (at its final positions,
+        or, with self-intersection, around the vertices the skull moved, at positions before it);
+        with self-intersection it then redoes the rest lengths around the vertices the rule or the
+        skull moved, at the final positions.
         """
         c = self.constraints
         if c is None:
@@ -109,7 +119,7 @@ class _NewmarkSolver:
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The plastic rest lengths of the springs and flaps with a vertex the self-intersection rule put
-        back, at the final positions (``kernels/growth.py``, :func:`rest_refresh_kernel`)."""
+        back (or the fused skull moved), at the final positions (``kernels/growth.py``, :func:`rest_refresh_kernel`)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
@@ -126,6 +136,7 @@ class _NewmarkSolver:
                 state_in.rest_area,
                 state_out.rest_area,
                 self.constraints.self_intersection.put_back,
+                self._skull_moved,
             ],
             outputs=[state_out.rest_length, state_out.bending_rest_length],
             device=m.device,
@@ -243,7 +254,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
             model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints,
             fuse_skull=constraints is not None and not constraints.repels,
         )
-        self._vertex_kernel = vertex_kernel(self.terms, skull=self._skull_rule)
+        self._vertex_kernel = vertex_kernel(self.terms, skull=self._skull_rule, refreshed=self._skull_refreshed)
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
@@ -300,6 +311,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 state_out.bending_rest_length,
                 self.moved_too_far,
                 self.constraints.constrained if self._skull_rule is not None else None,
+                self._skull_moved,
             ],
             device=m.device,
         )

@@ -171,11 +171,16 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
 
 
 @functools.cache
-def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None) -> wp.Kernel:
+def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None, refreshed: bool = False) -> wp.Kernel:
     """Fixed-order force gather and the Newmark update, one thread per vertex; with ``skull``,
     its rule applied to the new position and velocity (moved or held vertices flagged in
     ``constrained``), and the plastic rest lengths around a moved vertex relaxed to the final
-    lengths (after the edge kernel has written the step's rest state)."""
+    lengths (after the edge kernel has written the step's rest state).
+
+    ``refreshed``: a later kernel of the step redoes those rest lengths (the self-intersection
+    rule's refresh, ``kernels/growth.py``), so this one only flags the vertices the skull moved
+    or held in ``skull_moved`` (1, else 0: every entry is written), and a warp of threads does
+    not wait on the few of them that would redo their springs and flaps."""
     SKULL = skull is not None
     SkullArg = SkullQuery if SKULL else wp.int32
     constrain = skull.constrain if SKULL else None
@@ -183,8 +188,9 @@ def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None) -> wp.Ker
     BENDING = terms.bending
     DAMPING = terms.damping
     GROWTH = terms.growth
-    EL_PLASTIC = SKULL and terms.rest_length_changes and terms.elastic_plasticity
-    BEND_PLASTIC = SKULL and terms.bending_rest_length_changes and terms.bending_plasticity
+    FLAGS = SKULL and refreshed
+    EL_PLASTIC = SKULL and not refreshed and terms.rest_length_changes and terms.elastic_plasticity
+    BEND_PLASTIC = SKULL and not refreshed and terms.bending_rest_length_changes and terms.bending_plasticity
 
     @wp.func
     def final_position(
@@ -247,6 +253,7 @@ def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None) -> wp.Ker
         # Monitor and constraint out:
         moved_too_far: wp.array(dtype=wp.int32),
         constrained: wp.array(dtype=wp.int32),
+        skull_moved: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         xi = x[i]
@@ -273,6 +280,8 @@ def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None) -> wp.Ker
             moved_too_far[0] = 1
         if wp.static(SKULL):
             x_new, v_new, flag = wp.static(constrain)(skull, xi, x_new, v_new)
+            if wp.static(FLAGS):
+                skull_moved[i] = flag
             if flag != 0:
                 constrained[i] = 1
                 # The edge kernel relaxed these rest lengths to the unconstrained lengths: redo

@@ -207,10 +207,13 @@ def test_closed_surface_skull(device, tmp_path):
 # --------------------------------------------------------------------------- only what the scene needs
 
 
+@pytest.mark.parametrize("self_intersection", [None, {}], ids=["skull", "skull+self"])
 @pytest.mark.parametrize("source", ["ellipsoid", "mask"])
-def test_the_fused_step_relaxes_the_rest_state_to_the_constrained_lengths(device, tmp_path, source):
+def test_the_fused_step_relaxes_the_rest_state_to_the_constrained_lengths(device, tmp_path, source, self_intersection):
     # The explicit step applies the skull's rule in both of its kernels; the rest state it writes
     # must be the one the separate rest-state update computes at the final (constrained) positions.
+    # With self-intersection the rule's refresh redoes the lengths around the vertices the skull
+    # moved, instead of the vertex kernel.
     mesh = phantom(2)
     c, r = extent(mesh)
     if source == "ellipsoid":
@@ -223,9 +226,11 @@ def test_the_fused_step_relaxes_the_rest_state_to_the_constrained_lengths(device
         q = index + affine[:3, 3] - c
         np.savez(tmp_path / "mask.npz", mask=np.sum((q / (1.05 * r)) ** 2, axis=-1) > 1.0, affine=affine)
         skull = {"mask": str(tmp_path / "mask.npz")}
-    sim = cw.Simulation(cw.Scene(mesh=mesh, model=fast_growth(mesh), skull=skull), device=device, graph=False)
+    scene = cw.Scene(mesh=mesh, model=fast_growth(mesh), skull=skull, self_intersection=self_intersection)
+    sim = cw.Simulation(scene, device=device, graph=False)
     free = cw.Simulation(cw.Scene(mesh=mesh, model=fast_growth(mesh)), device=device, graph=False)
     assert sim.solver.fuses_skull and sim.solver.terms.elastic_plasticity and sim.solver.terms.bending_plasticity
+    assert sim.solver._skull_refreshed == (self_intersection is not None)
     sim.step(800)
     # The checked step relaxes in a few steps' time, so the rest lengths show which lengths they relaxed to.
     for m in (sim.model, free.model):
