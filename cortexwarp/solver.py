@@ -102,10 +102,9 @@ class _NewmarkSolver:
     def _constrain_and_update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The step's end after the update: constraints (if any), then the rest-state update at the final positions.
 
-        A step that fuses the skull has already updated the rest state (at its final positions,
-        or, with self-intersection, around the vertices the skull moved, at positions before it);
-        with self-intersection it then redoes the rest lengths around the vertices the rule or the
-        skull moved, at the final positions.
+        A step that fuses the skull has already updated the rest state in its kernels; with
+        self-intersection it then redoes the plastic rest lengths around the vertices the rule put
+        back or the skull moved, at the final positions.
         """
         c = self.constraints
         if c is None:
