@@ -6,8 +6,8 @@
     python benchmarks/run.py -o self_intersection.thickness=0.2   # a scene key overridden, as with -o of the run command
 
 The scene's frames are stepped as ``python -m cortexwarp`` steps them (one
-captured graph of ``steps_per_frame`` steps a frame, the constraints' pair
-list rebuilt at the start of each), without the measures and files, and each
+captured graph of ``steps_per_frame`` steps a frame), without the measures
+and files, and each
 frame is timed to its end. The run is timed twice: as the scene is
 (``constrained``) and with its ``[skull]`` and ``[self_intersection]``
 sections removed (``unconstrained``). :mod:`step <benchmarks.step>` times a
@@ -39,7 +39,7 @@ import numpy as np
 import warp as wp
 
 import cortexwarp as cw
-from step import STABLE_MARGIN, emit  # benchmarks/step.py, beside this script
+from step import COUNTERS, STABLE_MARGIN, emit  # benchmarks/step.py, beside this script
 
 DEFAULT_SCENE = Path(__file__).resolve().parent.parent / "scenes" / "phantom-skull.toml"
 
@@ -77,7 +77,6 @@ def time_run(sim: cw.Simulation) -> dict:
     device = sim.device
     solver = sim.scene.solver
     si = sim.constraints.self_intersection if sim.constraints else None
-    counters = ("builds", "tests", "fallbacks")
     compile_before = sim.compile_time
     times = []
     for _ in range(solver.frames):
@@ -96,7 +95,7 @@ def time_run(sim: cw.Simulation) -> dict:
         "first_frame_us_per_step": times[0] / solver.steps_per_frame * 1e6,  # first launches included
         "graph_capture_s": sim.compile_time - compile_before,
     }
-    for name in counters:
+    for name in COUNTERS:
         result[f"{name}_per_step"] = int(getattr(si, name).numpy()[0]) / steps if si else None
     if sim.constraints is not None:
         result["constrained_vertices_last_frame"] = int(sim.constraints.constrained.numpy().sum())

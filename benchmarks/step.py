@@ -72,6 +72,8 @@ def compulsory_bytes(sim: cw.Simulation) -> int:
 VARIANTS = (
     "none", "ellipsoid", "mask", "ellipsoid+self", "ellipsoid+self-every", "ellipsoid+self-contact", "mask+self", "ellipsoid+thick",
 )
+COUNTERS = ("builds", "tests", "fallbacks")
+"""The self-intersection rule's statistics (``SelfIntersection`` attributes) reported per step."""
 CONTACT_WARMUP = 50.0
 """Model time [time units] of fast growth before ``+self-contact`` is timed: 10 frames of 100
 steps at the paper's dt of 0.05, and as long in model time at a finer mesh's smaller dt."""
@@ -170,8 +172,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
     for _ in range(warmup_frames):
         sim.step(steps_per_frame)
     wp.synchronize_device(device)
-    counters = ("builds", "tests", "fallbacks")  # statistics of the self-intersection rule
-    before = {name: int(getattr(si, name).numpy()[0]) for name in counters} if si else {}
+    before = {name: int(getattr(si, name).numpy()[0]) for name in COUNTERS} if si else {}
     times = []
     for _ in range(frames):
         t = time.perf_counter()
@@ -180,7 +181,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         times.append(time.perf_counter() - t)
     per_step_counts = {
         f"{name}_per_step": (int(getattr(si, name).numpy()[0]) - before[name]) / (steps_per_frame * frames) if si else None
-        for name in counters
+        for name in COUNTERS
     }
     listed = int(si.pair_total.numpy()[0]) / mesh.num_triangles if si else None
     per_step = float(np.median(times)) / steps_per_frame
