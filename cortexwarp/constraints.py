@@ -159,7 +159,7 @@ class SelfIntersection:
     CPU_THREADS = 64
     """... and this many on the CPU (one core runs them one after another)."""
     kernels = (
-        C.triangle_bounds, C.find_intersections, C.put_back_hits, C.revert_all_moved, C.list_motion,
+        C.triangle_bounds, C.find_intersections, C.put_back_hits, C.list_motion,
         C.step_motion, C.set_list_distance, C.find_candidates, C.keep_near_pairs, C.test_pairs, C.count_build,
     )
 
@@ -207,6 +207,9 @@ class SelfIntersection:
         self.passes = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 tests run by the last step (1 when nothing intersected)."""
         self.again = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32 the correction loop's flag: 1 while a test has found pairs."""
+        self.fallback = wp.zeros(1, dtype=wp.int32, device=d)
+        """(1,) int32, 1 once a test of the step found pairs with the pass budget spent."""
         self.put_back = wp.zeros(V, dtype=wp.int32, device=d)
         """(V,) int32 vertices the rule put back in the last step, around which the step's rest state
         is refreshed (``kernels/growth.py``, :func:`rest_refresh_kernel`); the next step's rule clears them."""
@@ -243,6 +246,11 @@ class SelfIntersection:
         self.frame_counts = wp.zeros(2, dtype=wp.int32, device=d)
         """(2,) int32 correction passes and fallback steps since :meth:`Constraints.reset` (the
         ``correction_passes`` and ``fallback_steps`` measures)."""
+        self.step_start = C.StepStart()
+        """The :class:`~cortexwarp.kernels.collision.StepStart` of the arrays above, for
+        :func:`~cortexwarp.kernels.collision.start_correction`."""
+        for name in ("anchor", "delta", "overflow", "rebuild", "tests", "hit_total", "pass_start", "passes", "again", "fallback", "put_back"):
+            setattr(self.step_start, name, getattr(self, name))
 
     def _search(self, x: wp.array) -> None:
         """A direct BVH search of the intersecting pairs at ``x`` (for measures and checks). It
@@ -308,23 +316,22 @@ class SelfIntersection:
                 self.threads, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow,
                 self.delta, self.passes, self.touched, self.pass_start,
             ],
-            outputs=[self.hits, self._hits_begin, self.hit_total, self.again], device=self.device,
+            outputs=[self.hits, self._hits_begin, self.hit_total, self.again, self.fallback], device=self.device,
         )
 
-    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, *, started: bool = False) -> None:
         """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation.
 
         The pair list is rebuilt when a vertex, at the start of the step or at its end, is too far
         from where it was at the last build; the vertices put back are flagged in :attr:`put_back`.
+        ``started``: the step's last kernel has run :func:`~cortexwarp.kernels.collision.start_correction`
+        on every vertex at ``x`` (the explicit step's vertex kernel does).
         """
         d = self.device
-        V = len(x)
+        if not started:
+            wp.launch(C.list_motion, dim=len(x), inputs=[self.step_start, x_prev, x], device=d)
         if self.rebuild_every_step:
             self.rebuild.fill_(1)
-        wp.launch(
-            C.list_motion, dim=V, inputs=[self.anchor, x_prev, x, self.delta, self.overflow, self.tests],
-            outputs=[self.rebuild, self.hit_total, self.pass_start, self.passes, self.again, self.put_back], device=d,
-        )
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
 
         def correction_pass():
@@ -332,11 +339,11 @@ class SelfIntersection:
                 C.put_back_hits, dim=self.threads,
                 inputs=[
                     self.threads, self.faces, self._vertex_triangle_start, self._vertex_triangles, x_prev, self.hits,
-                    self._hits_begin, self.hit_total,
+                    self._hits_begin, self.hit_total, self.fallback,
                 ],
                 outputs=[
-                    x, v, self.passes, self.tests, self.frame_counts, constrained, self.put_back, self.touched, self.pass_start,
-                    self.again,
+                    x, v, self.passes, self.tests, self.fallbacks, self.frame_counts, constrained, self.put_back, self.touched,
+                    self.pass_start, self.again,
                 ],
                 device=d,
             )
@@ -344,10 +351,6 @@ class SelfIntersection:
 
         self._test(x)
         wp.capture_while(self.again, correction_pass)
-        wp.launch(
-            C.revert_all_moved, dim=self.threads, inputs=[self.threads, self.hit_total, self.pass_start, x_prev],
-            outputs=[x, v, self.fallbacks, self.frame_counts, constrained, self.put_back], device=d,
-        )
 
     def pairs(self, x: wp.array) -> tuple[int, np.ndarray]:
         """The number of intersecting pairs at ``x`` and up to :attr:`REPORTED_PAIRS` of them, sorted
@@ -399,20 +402,21 @@ class Constraints:
         """Whether the thickness repulsion is on."""
         return self.self_intersection is not None and self.self_intersection.thickness > 0.0
 
-    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, *, skull: bool = True) -> None:
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, *, fused: bool = False) -> None:
         """Enforce every constraint on the step's new positions ``x`` and velocities ``v``;
         ``x_prev``, the positions at the start of the step, satisfy them all.
 
-        ``skull=False``: the step has applied the skull's rule itself (the explicit step fuses it
-        into its vertex kernel, which it does only without the repulsion, which must come first).
+        ``fused``: the step's vertex kernel has applied the skull's rule and started the
+        self-intersection correction itself (the explicit step fuses both, which it does only
+        without the repulsion, which must come first).
         """
         si = self.self_intersection
         if si is not None:
             si.repel(x, v, self.constrained)  # soft, so before the hard rules
-        if self.skull is not None and skull:
+        if self.skull is not None and not fused:
             self.skull.apply(x_prev, x, v, self.constrained)
         if si is not None:
-            si.apply(x_prev, x, v, self.constrained)
+            si.apply(x_prev, x, v, self.constrained, started=fused)
 
     def measures(self, x: wp.array) -> dict:
         """``skull_violations`` and ``self_intersections`` at ``x`` (both 0 after every step),

@@ -354,7 +354,8 @@ class Simulation:
         ``[self_intersection]``), both 0 after every step, ``constrained_vertices``
         (vertices a constraint moved or held during the last ``step`` call), and with
         ``[self_intersection]`` ``correction_passes`` (correction passes run during that call)
-        and ``fallback_steps`` (its steps that ran out of passes and put every moved vertex back).
+        and ``fallback_steps`` (its steps that ran out of passes, or of room for their hits, and put
+        every moved vertex back).
         """
         result = self._measure(self.state.x, per_vertex=per_vertex)
         if self.constraints is not None:

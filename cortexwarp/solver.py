@@ -11,6 +11,7 @@ import math
 import numpy as np
 import warp as wp
 
+from .kernels import collision as C
 from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
@@ -35,17 +36,21 @@ class _NewmarkSolver:
     name = ""
 
     def __init__(
-        self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None, fuse_skull: bool = False
+        self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None, fuse: bool = False
     ):
         self.model = model
         self.constraints = constraints
         """The scene's :class:`~cortexwarp.constraints.Constraints`, applied after the update and
         before the rest-state update; None: an unconstrained step."""
-        self.fuses_skull = constraints is not None and fuse_skull
-        """Whether the step's own two kernels apply the skull's rule and update the rest state at
-        the final positions (the explicit step without the repulsion); a constraint that moves
-        vertices after them (self-intersection) makes the step update the rest state again."""
-        self._skull_rule = constraints.skull.rule if self.fuses_skull and constraints.skull is not None else None
+        self.fuses_constraints = constraints is not None and fuse
+        """Whether the step's own two kernels apply the skull's rule, start the self-intersection
+        correction and update the rest state at the final positions (the explicit step without
+        the repulsion); a constraint that moves vertices after them (self-intersection) makes the
+        step update the rest state again."""
+        self._skull_rule = constraints.skull.rule if self.fuses_constraints and constraints.skull is not None else None
+        self._starts_correction = self.fuses_constraints and constraints.self_intersection is not None
+        """Whether the vertex kernel starts the self-intersection correction (``kernels/collision.py``,
+        :func:`~cortexwarp.kernels.collision.start_correction`): one launch less a step."""
         self.gamma = float(gamma)
         self.displacement_limit = float(displacement_limit)
         """A vertex moving further than this in one step [mm] raises :attr:`moved_too_far`."""
@@ -80,7 +85,7 @@ class _NewmarkSolver:
         self._skull_moved = wp.zeros(model.num_vertices, dtype=wp.int32, device=model.device) if self._skull_refreshed else None
         """(V,) int32 with :attr:`_skull_refreshed`: 1 for each vertex the skull moved or held in the step, else 0."""
         self._rest_refresh = rest_refresh_kernel(self.terms, skull=self._skull_refreshed)
-        self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None or self.fuses_skull)
+        self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None or self.fuses_constraints)
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
         self._elastic_force = wp.empty(model.num_edges if self.terms.elastic else 0, dtype=wp.vec3, device=d)
@@ -110,8 +115,8 @@ class _NewmarkSolver:
         if c is None:
             self._update_rest_state(state_in, state_out, dt)
             return
-        c.apply(state_in.x, state_out.x, state_out.v, skull=not self.fuses_skull)
-        if not self.fuses_skull:
+        c.apply(state_in.x, state_out.x, state_out.v, fused=self.fuses_constraints)
+        if not self.fuses_constraints:
             self._update_rest_state(state_in, state_out, dt)
         elif c.self_intersection is not None and self._refreshes_rest_state:
             self._refresh_rest_state(state_in, state_out, dt)
@@ -145,6 +150,11 @@ class _NewmarkSolver:
         """The skull's query struct for a fused kernel, or the int 0 its place holds without one."""
         return self.constraints.skull.query if self._skull_rule is not None else 0
 
+    def _step_start(self):
+        """The self-intersection rule's :class:`~cortexwarp.kernels.collision.StepStart` for the
+        vertex kernel that starts its correction, or the int 0 its place holds otherwise."""
+        return self.constraints.self_intersection.step_start if self._starts_correction else 0
+
     def _update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The rest-state update at ``state_out.x`` (``kernels/growth.py``)."""
         m = self.model
@@ -176,6 +186,8 @@ class _NewmarkSolver:
         if self.constraints is None:
             return ()
         fused = (self._skull_rule.project,) if self._skull_rule is not None else ()
+        if self._starts_correction:
+            fused += (C.list_motion,)
         return tuple(k for k in self.constraints.kernels if k not in fused)
 
     def _launch_edges(self, state_in: State, rest_out: State, dt: float) -> None:
@@ -251,16 +263,18 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
     def __init__(self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None = None):
         super().__init__(
             model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints,
-            fuse_skull=constraints is not None and not constraints.repels,
+            fuse=constraints is not None and not constraints.repels,
         )
-        self._vertex_kernel = vertex_kernel(self.terms, skull=self._skull_rule, refreshed=self._skull_refreshed)
+        self._vertex_kernel = vertex_kernel(
+            self.terms, skull=self._skull_rule, refreshed=self._skull_refreshed, starts_correction=self._starts_correction
+        )
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
         c = self.constraints
         if c is None:
             return (self._edge_kernel, self._vertex_kernel)
-        if not self.fuses_skull:
+        if not self.fuses_constraints:
             rest = (self._rest_update,)
         else:
             rest = (self._rest_refresh,) if c.self_intersection is not None and self._refreshes_rest_state else ()
@@ -268,7 +282,8 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
 
     def step(self, state_in: State, state_out: State, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` into ``state_out`` (two launches, and those of the
-        self-intersection rule or of the repulsion if the scene has them; no host synchronisation)."""
+        self-intersection rule and its rest-state refresh or of the repulsion if the scene has
+        them; no host synchronisation)."""
         m = self.model
         self._launch_edges(state_in, state_out, dt)
         wp.launch(
@@ -311,6 +326,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 self.moved_too_far,
                 self.constraints.constrained if self._skull_rule is not None else None,
                 self._skull_moved,
+                self._step_start(),
             ],
             device=m.device,
         )

@@ -5,7 +5,8 @@ One step's correction, after the integrator and the skull (see
 of triangles that share no vertex and lie within a distance delta of each
 other (a Verlet list):
 
-1. :func:`list_motion` flags a rebuild of the list when a vertex is
+1. :func:`start_correction` (the kernel :func:`list_motion`, or the explicit
+   step's vertex kernel, which calls it) flags a rebuild of the list when a vertex is
    LIST_SLACK * delta or more from where it was when the list was built, at
    the step's new position or at its start. While none is, two triangles
    that were further apart than delta cannot have met, so the list holds
@@ -30,10 +31,11 @@ other (a Verlet list):
    rest-state refresh; the triangles of those that move are stamped for the
    next test.
 
-3 and 4 repeat until no pair is left or the pass budget is spent; then
-:func:`revert_all_moved` puts every moved vertex back, which is the valid
-state of the start of the step (as does 4 at once if the hits overflow their
-buffer).
+3 and 4 repeat until no pair is left. A test that finds pairs when the pass
+budget is spent flags the fallback, and the put-back that follows puts every
+moved vertex back instead, which is the valid state of the start of the step
+(as it does at once if the hits overflow their buffer); the test after it
+has nothing to test.
 
 Each pass that finds a pair puts back at least one vertex that had moved (a
 pair whose six vertices are all back intersected at the start of the step,
@@ -399,11 +401,13 @@ def put_back_hits(
     hits: wp.array(dtype=wp.vec2i),
     hits_begin: wp.array(dtype=wp.int32),
     hit_total: wp.array(dtype=wp.int32),
+    fallback: wp.array(dtype=wp.int32),
     # State in and out:
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     passes: wp.array(dtype=wp.int32),
     tests: wp.array(dtype=wp.int32),
+    fallbacks: wp.array(dtype=wp.int32),
     frame_counts: wp.array(dtype=wp.int32),
     # Out:
     constrained: wp.array(dtype=wp.int32),
@@ -416,22 +420,30 @@ def put_back_hits(
     back, one (hit, corner) per thread of a grid-stride loop over ``threads`` threads (a vertex
     put back twice gets the same values), stamping the triangles of those that move with the
     step's hit count so far (:func:`put_hit_vertex_back`). The hits of earlier tests of the step
-    are back already. If the hits overflowed ``hits``, every vertex that moved goes back
-    instead, the valid state of the start of the step, which the next test, finding no stamped
-    triangle, accepts.
+    are back already. Thread 0 starts the next pass: one test more (also counted in the
+    statistic ``tests``, and the pass in ``frame_counts[0]``), ``pass_start`` = the hit count so
+    far (the stamp, and where the next test's hits begin), the loop flag cleared.
 
-    Thread 0 starts the next pass: one test more (also counted in the statistic ``tests``, and
-    the pass in ``frame_counts[0]``), ``pass_start`` = the hit count so far (the stamp, and
-    where the next test's hits begin), the loop flag cleared."""
+    The fallback, if the last test flagged it (``fallback[0]``: it found pairs with the pass
+    budget spent) or the hits overflowed ``hits``: every vertex that moved goes back instead,
+    the valid state of the start of the step. Thread 0 counts the step in the statistic
+    ``fallbacks`` and in ``frame_counts[1]`` and sets ``pass_start`` to -1, which tells the test
+    that follows that there is nothing to test."""
     k = wp.tid()
     n = hit_total[0]
+    falls_back = n > hits.shape[0] or fallback[0] != 0
     if k == 0:
-        passes[0] = passes[0] + 1
-        tests[0] = tests[0] + 1
-        frame_counts[0] = frame_counts[0] + 1
-        pass_start[0] = n
         again[0] = 0
-    if n > hits.shape[0]:
+        if falls_back:
+            fallbacks[0] = fallbacks[0] + 1
+            frame_counts[1] = frame_counts[1] + 1
+            pass_start[0] = -1
+        else:
+            passes[0] = passes[0] + 1
+            tests[0] = tests[0] + 1
+            frame_counts[0] = frame_counts[0] + 1
+            pass_start[0] = n
+    if falls_back:
         put_back_every_moved_vertex(k, threads, x_prev, x, v, constrained, put_back_flags)
         return
     begin = hits_begin[0]
@@ -442,34 +454,6 @@ def put_back_hits(
         if corner >= 3:
             i = faces[tu[1]][corner - 3]
         put_hit_vertex_back(i, n, vertex_triangle_start, vertex_triangles, x_prev, x, v, constrained, put_back_flags, touched)
-
-
-@wp.kernel(enable_backward=False, module="unique")
-def revert_all_moved(
-    threads: int,
-    # In:
-    hit_total: wp.array(dtype=wp.int32),
-    pass_start: wp.array(dtype=wp.int32),
-    x_prev: wp.array(dtype=wp.vec3),
-    # State in and out:
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    fallbacks: wp.array(dtype=wp.int32),
-    frame_counts: wp.array(dtype=wp.int32),
-    # Out:
-    constrained: wp.array(dtype=wp.int32),
-    put_back_flags: wp.array(dtype=wp.int32),
-):
-    """The fallback: if the last test found pairs (hits after ``pass_start``), every vertex that
-    moved goes back, at rest (a grid-stride loop over ``threads`` threads), and thread 0 counts
-    the step in the statistic ``fallbacks`` and in ``frame_counts[1]``."""
-    k = wp.tid()
-    if hit_total[0] == pass_start[0]:
-        return
-    if k == 0:
-        fallbacks[0] = fallbacks[0] + 1
-        frame_counts[1] = frame_counts[1] + 1
-    put_back_every_moved_vertex(k, threads, x_prev, x, v, constrained, put_back_flags)
 
 
 # --------------------------------------------------------------------------- thickness repulsion
@@ -638,44 +622,68 @@ LIST_SLACK = 0.45
 before the list is rebuilt; under 1/2, so that 10 % of the distance is left for rounding."""
 
 
+@wp.struct
+class StepStart:
+    """What the start of a step's correction reads and resets: one argument, so that the explicit
+    step's vertex kernel can start the correction itself (:func:`start_correction`)."""
+
+    anchor: wp.array(dtype=wp.vec3)
+    """(V,) vec3 positions at the list's build [mm]."""
+    delta: wp.array(dtype=wp.float32)
+    """(1,) float32 the list's distance [mm]."""
+    overflow: wp.array(dtype=wp.int32)
+    """(1,) int32, 1 if the last build overflowed."""
+    rebuild: wp.array(dtype=wp.int32)
+    """(1,) int32 out, set to 1 if the list must be rebuilt."""
+    tests: wp.array(dtype=wp.int32)
+    """(1,) int32 the statistic of tests run, one more."""
+    hit_total: wp.array(dtype=wp.int32)
+    pass_start: wp.array(dtype=wp.int32)
+    passes: wp.array(dtype=wp.int32)
+    again: wp.array(dtype=wp.int32)
+    fallback: wp.array(dtype=wp.int32)
+    """(1,) int32 each, the step's counters and flags, reset."""
+    put_back: wp.array(dtype=wp.int32)
+    """(V,) int32 the flags of the last step's put-backs, cleared."""
+
+
+@wp.func
+def start_correction(s: StepStart, i: int, x_prev_i: wp.vec3, x_i: wp.vec3):
+    """Start a step's correction, for vertex i at ``x_prev_i`` before the step and ``x_i`` after
+    it: ``rebuild[0] = 1`` if either is LIST_SLACK * delta or further from its anchor (its
+    position at the list's build; ``x_prev_i`` counts, as a correction may put the vertex back
+    there), or the last build overflowed (others leave it as it is); clear the vertex's flag of
+    the last step's put-backs. The list so holds at whatever positions the step starts from,
+    however they were reached (a user's own state included). Vertex 0 resets the step's
+    counters, hits and flags (one test to come, counted in the statistic ``tests``)."""
+    if i == 0:
+        s.tests[0] = s.tests[0] + 1
+        s.hit_total[0] = 0
+        s.pass_start[0] = 0
+        s.passes[0] = 1
+        s.again[0] = 0
+        s.fallback[0] = 0
+        if s.overflow[0] != 0:
+            s.rebuild[0] = 1
+    s.put_back[i] = 0
+    slack = LIST_SLACK * s.delta[0]
+    anchor = s.anchor[i]
+    if wp.length(x_i - anchor) >= slack or wp.length(x_prev_i - anchor) >= slack:
+        s.rebuild[0] = 1
+
+
 @wp.kernel(enable_backward=False, module="unique")
 def list_motion(
-    # In:
-    anchor: wp.array(dtype=wp.vec3),
+    # In and out:
+    start: StepStart,
+    # State in:
     x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
-    delta: wp.array(dtype=wp.float32),
-    overflow: wp.array(dtype=wp.int32),
-    # In and out:
-    tests: wp.array(dtype=wp.int32),
-    # Out:
-    rebuild: wp.array(dtype=wp.int32),
-    hit_total: wp.array(dtype=wp.int32),
-    pass_start: wp.array(dtype=wp.int32),
-    passes: wp.array(dtype=wp.int32),
-    again: wp.array(dtype=wp.int32),
-    put_back_flags: wp.array(dtype=wp.int32),
 ):
-    """Start a step's correction: ``rebuild[0] = 1`` if a vertex of ``x`` or of ``x_prev`` (where a
-    correction may put it back) is LIST_SLACK * delta or further from its ``anchor`` (its position
-    at the list's build), or the last build overflowed (others leave it as it is); clear the
-    vertices' flags of the last step's put-backs. The list so holds at whatever positions the
-    step starts from, however they were reached (a user's own state included). Thread 0
-    resets the step's counters, hits and flags (one test to come, counted in the statistic
-    ``tests``)."""
+    """:func:`start_correction` for every vertex (a step whose last kernel before the
+    correction does not call it)."""
     i = wp.tid()
-    if i == 0:
-        tests[0] = tests[0] + 1
-        hit_total[0] = 0
-        pass_start[0] = 0
-        passes[0] = 1
-        again[0] = 0
-        if overflow[0] != 0:
-            rebuild[0] = 1
-    put_back_flags[i] = 0
-    slack = LIST_SLACK * delta[0]
-    if wp.length(x[i] - anchor[i]) >= slack or wp.length(x_prev[i] - anchor[i]) >= slack:
-        rebuild[0] = 1
+    start_correction(start, i, x_prev[i], x[i])
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -821,14 +829,17 @@ def record_hit(
     hits: wp.array(dtype=wp.vec2i),
     hit_total: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
+    fallback: wp.array(dtype=wp.int32),
 ):
     """Append an intersecting pair to the step's hits (``hit_total`` counts them all, stored or
-    not), and ask for another pass while fewer than ``max_passes`` tests have run."""
+    not) and ask for another pass: a correction while fewer than ``max_passes`` tests have run,
+    else the fallback."""
     slot = wp.atomic_add(hit_total, 0, 1)
     if slot < hits.shape[0]:
         hits[slot] = wp.vec2i(t, u)
-    if passes[0] < max_passes:
-        again[0] = 1
+    again[0] = 1
+    if passes[0] >= max_passes:
+        fallback[0] = 1
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -852,6 +863,7 @@ def test_pairs(
     hits_begin: wp.array(dtype=wp.int32),
     hit_total: wp.array(dtype=wp.int32),
     again: wp.array(dtype=wp.int32),
+    fallback: wp.array(dtype=wp.int32),
 ):
     """Test for intersecting pairs at ``x`` (a grid-stride loop over ``threads`` threads); record
     them (:func:`record_hit`) after the hits of the step's earlier tests, whose count thread 0
@@ -861,7 +873,8 @@ def test_pairs(
     pairs with a triangle stamped ``touched`` by that pass (stamp ``pass_start[0]``): no other
     pair has a vertex that moved since the last test, which found it apart (a pair it found
     intersecting had a vertex away from the start of the step, which the pass moved). A stamp
-    left from an earlier step can only add a test.
+    left from an earlier step can only add a test. After the fallback (``pass_start`` -1) every
+    vertex is at the start of the step, and nothing is tested.
 
     Normally thread k tests the listed pairs k, k + threads, ... If the last build overflowed,
     thread k searches for the partners of triangles k, k + threads, ... in the BVH instead,
@@ -872,6 +885,8 @@ def test_pairs(
     k = wp.tid()
     every = passes[0] == 1
     stamp = pass_start[0]
+    if stamp < 0:
+        return
     if k == 0:
         hits_begin[0] = stamp
     if overflow[0] == 0:
@@ -883,7 +898,7 @@ def test_pairs(
             f = faces[tu[0]]
             g = faces[tu[1]]
             if triangles_intersect(x, f, g):
-                record_hit(tu[0], tu[1], max_passes, passes, hits, hit_total, again)
+                record_hit(tu[0], tu[1], max_passes, passes, hits, hit_total, again, fallback)
         return
     h = wp.vec3(LIST_SLACK * delta[0])
     for t in range(k, faces.shape[0], threads):
@@ -903,7 +918,7 @@ def test_pairs(
             if share_vertex(f, g):
                 continue
             if triangles_intersect(x, f, g):
-                record_hit(t, u, max_passes, passes, hits, hit_total, again)
+                record_hit(t, u, max_passes, passes, hits, hit_total, again, fallback)
 
 
 @wp.kernel(enable_backward=False, module="unique")

@@ -24,7 +24,8 @@ thread computes the final position of each neighbour with the same
 functions the neighbour's own thread uses. A skull thus costs no extra pass,
 and extra work only around the vertices it moves. A step whose constraints
 move vertices after this (self-intersection, the thickness repulsion)
-updates the rest state again once they are done.
+updates the rest state again once they are done; the vertex kernel also
+starts the self-intersection rule's correction (``kernels/collision.py``).
 
 Every term is a compile-time switch: a term switched off, or a skull a scene
 does not have, is not in the generated code at all; without a skull the
@@ -37,6 +38,7 @@ from typing import NamedTuple
 
 import warp as wp
 
+from .collision import StepStart, start_correction
 from .growth import grow_edge_triangles, grown_length_scale
 from .skull import SkullQuery, SkullRule
 from .newmark import damped_acceleration, predict_position, predict_velocity
@@ -171,7 +173,9 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
 
 
 @functools.cache
-def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None, refreshed: bool = False) -> wp.Kernel:
+def vertex_kernel(
+    terms: StepTerms, *, skull: SkullRule | None = None, refreshed: bool = False, starts_correction: bool = False
+) -> wp.Kernel:
     """Fixed-order force gather and the Newmark update, one thread per vertex; with ``skull``,
     its rule applied to the new position and velocity (moved or held vertices flagged in
     ``constrained``), and the plastic rest lengths around a moved vertex relaxed to the final
@@ -180,9 +184,16 @@ def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None, refreshed
     ``refreshed``: a later kernel of the step redoes those rest lengths (the self-intersection
     rule's refresh, ``kernels/growth.py``), so this one only flags the vertices the skull moved
     or held in ``skull_moved`` (1, else 0: every entry is written), and a warp of threads does
-    not wait on the few of them that would redo their springs and flaps."""
+    not wait on the few of them that would redo their springs and flaps.
+
+    ``starts_correction``: the self-intersection rule follows, and each thread starts its
+    correction at the vertex's final position (``kernels/collision.py``,
+    :func:`~cortexwarp.kernels.collision.start_correction`), which saves the rule a launch over
+    the vertices that would read the positions again."""
     SKULL = skull is not None
     SkullArg = SkullQuery if SKULL else wp.int32
+    START = starts_correction
+    StartArg = StepStart if START else wp.int32
     constrain = skull.constrain if SKULL else None
     ELASTIC = terms.elastic
     BENDING = terms.bending
@@ -254,6 +265,8 @@ def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None, refreshed
         moved_too_far: wp.array(dtype=wp.int32),
         constrained: wp.array(dtype=wp.int32),
         skull_moved: wp.array(dtype=wp.int32),
+        # Self-intersection in and out, read only with starts_correction:
+        step_start: StartArg,
     ):
         i = wp.tid()
         xi = x[i]
@@ -302,6 +315,8 @@ def vertex_kernel(terms: StepTerms, *, skull: SkullRule | None = None, refreshed
                         bending_rest_length_out[e] = relax(
                             scale * bending_rest_length[e], wp.length(x_new - other), bending_decay
                         )
+        if wp.static(START):
+            start_correction(step_start, i, xi, x_new)
         x_out[i] = x_new
         v_out[i] = v_new
         a_out[i] = a_new

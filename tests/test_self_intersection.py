@@ -318,12 +318,33 @@ def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
 
     si, state_in, state_out = first_step_with_hits(0)
     assert len(si.hits) == 1
-    assert int(si.passes.numpy()[0]) == 2  # the test after the put-back found nothing
+    # counted as the fallback, not as a correction pass: one test, and the step ended with nothing left to test
+    assert int(si.passes.numpy()[0]) == 1 and int(si.fallbacks.numpy()[0]) == 1 and int(si.pass_start.numpy()[0]) == -1
     np.testing.assert_array_equal(state_out.x.numpy(), state_in.x.numpy())
     assert not state_out.v.numpy().any()  # every vertex moved in the step, so every one is at rest
     si, state_in, state_out = first_step_with_hits(room)
     assert (state_out.x.numpy() != state_in.x.numpy()).any(axis=1).sum() > 0
     assert len(intersecting_pairs(state_out.x.numpy(), si.faces.numpy())) == 0
+
+
+def test_a_state_that_already_intersects_is_held_and_its_step_ends(device):
+    # A state set by the caller may break the rule before a step (the initial check sees only the
+    # scene's mesh). No correction mends it: the first step must use its passes, fall back to
+    # where it started, and end (the test after the fallback has nothing to test).
+    passes = 3
+    scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={"max_passes": passes})
+    sim = cw.Simulation(scene, device=device)
+    x = sim.state.x.numpy()
+    x[x[:, 0] > 0.0, 0] -= 1.0  # the right sphere 0.4 mm into the left one
+    sim.state.x.assign(x)
+    assert len(intersecting_pairs(x, sim.faces)) > 0
+    approach(sim)
+    sim.step(1)
+    si = sim.constraints.self_intersection
+    np.testing.assert_array_equal(sim.state.x.numpy(), x)
+    assert int(si.fallbacks.numpy()[0]) == 1 and int(si.tests.numpy()[0]) == passes
+    measures = sim.measures()
+    assert measures["fallback_steps"] == 1 and measures["correction_passes"] == passes - 1
 
 
 def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
