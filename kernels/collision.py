@@ -5,10 +5,10 @@ One step's correction, after the integrator and the skull (see
 of triangles that share no vertex and lie within a distance delta of each
 other (a Verlet list):
 
-1. :func:`start_correction` (the kernel :func:`list_motion`, or the explicit
-   step's vertex kernel, which calls it) flags a rebuild of the list when a vertex is
-   LIST_SLACK * delta or more from where it was when the list was built, at
-   the step's new position or at its start. While none is, two triangles
+1. :func:`start_correction` (the kernel :func:`list_motion`, or the
+   explicit step's vertex kernel, which calls it) flags a rebuild of the
+   list when a vertex is LIST_SLACK * delta or more from where it was when
+   the list was built, at the step's new position or at its start. While none is, two triangles
    that were further apart than delta cannot have met, so the list holds
    every pair that can intersect.
 2. To rebuild, :func:`triangle_bounds` writes each triangle's bounding box,
