@@ -248,8 +248,8 @@ class SelfIntersection:
         ``correction_passes`` and ``fallback_steps`` measures)."""
         self.step_start = C.StepStart()
         """The :class:`~cortexwarp.kernels.collision.StepStart` of the arrays above, for
-        :func:`~cortexwarp.kernels.collision.start_correction`."""
-        for name in ("anchor", "delta", "overflow", "rebuild", "tests", "hit_total", "pass_start", "passes", "again", "fallback", "put_back"):
+        :func:`~cortexwarp.kernels.collision.start_correction` (its fields are named after them)."""
+        for name in C.StepStart.vars:
             setattr(self.step_start, name, getattr(self, name))
 
     def _search(self, x: wp.array) -> None:

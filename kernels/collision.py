@@ -8,9 +8,9 @@ other (a Verlet list):
 1. :func:`start_correction` (the kernel :func:`list_motion`, or the
    explicit step's vertex kernel, which calls it) flags a rebuild of the
    list when a vertex is LIST_SLACK * delta or more from where it was when
-   the list was built, at the step's new position or at its start. While none is, two triangles
-   that were further apart than delta cannot have met, so the list holds
-   every pair that can intersect.
+   the list was built, at the step's new position or at its start. While
+   none is, two triangles that were further apart than delta cannot have
+   met, so the list holds every pair that can intersect.
 2. To rebuild, :func:`triangle_bounds` writes each triangle's bounding box,
    the BVH over those boxes is refitted (``wp.Bvh.refit``),
    :func:`find_candidates`, one thread per triangle, lists the pairs whose
