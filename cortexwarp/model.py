@@ -61,8 +61,27 @@ def _per_triangle(value, num_triangles: int) -> np.ndarray:
 class Model:
     """The fixed part of a simulation: topology, per-triangle parameters and constants.
 
-    Build with :meth:`from_mesh`; make the initial state with :meth:`state`.
+    Make the initial state with :meth:`state`. The parameters (:attr:`FIXED`) are read-only
+    once built: the solver compiles its kernels for them (a zero stiffness or damping leaves
+    its term out) and captured graphs hold their values, so a later change could not take
+    effect. Set them in the scene and build a new :class:`~cortexwarp.Simulation`.
     """
+
+    FIXED = (
+        "elastic_stiffness",
+        "elastic_relaxation_time",
+        "bending_stiffness",
+        "bending_relaxation_time",
+        "density",
+        "damping",
+        "growth_rate",
+        "carrying_capacity",
+        "growth_rate_host",
+        "carrying_capacity_host",
+        "origin",
+        "initial_vertices",
+    )
+    """Attributes that raise AttributeError when assigned after construction."""
 
     def __init__(
         self,
@@ -138,6 +157,16 @@ class Model:
         """(T,) float32 m per triangle [1 / time]."""
         self.carrying_capacity = arr(self.carrying_capacity_host, wp.float32)
         """(T,) float32 k per triangle [mm^2]."""
+        self._built = True
+
+    def __setattr__(self, name: str, value) -> None:
+        if name in self.FIXED and getattr(self, "_built", False):
+            where = f"set model.{name} in the scene" if name in self.FIXED[:8] else "build it from another mesh"
+            raise AttributeError(
+                f"Model.{name} is fixed once the Simulation is built (its kernels and graphs are made for it); "
+                f"{where} and build a new Simulation"
+            )
+        super().__setattr__(name, value)
 
     @staticmethod
     def _edge_ownership(t: Topology) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 import time
 
 import numpy as np
@@ -19,6 +20,11 @@ from .solver import make_solver
 
 MAX_SUBSTEP_LEVEL = 6
 """Adaptive sub-stepping halves dt at most this many times (to dt / 64)."""
+
+GRAPH_CHUNK = 128
+"""Steps one captured graph holds at most. A frame replays whole chunks and one graph of the
+rest, so capture memory (about 10 KB per recorded step on the CPU) is bounded, whatever
+``steps_per_frame`` is."""
 
 __all__ = ["Simulation", "resolve_device"]
 
@@ -58,9 +64,13 @@ class Simulation:
     Args:
         scene: a :class:`~cortexwarp.Scene`.
         device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
-        graph: replay whole frames (``steps_per_frame`` steps) as one captured graph
-            (a CUDA graph on a GPU, Warp's recorded launch stream on the CPU). The
-            result is bit for bit the same as with plain launches.
+        graph: replay whole frames (``steps_per_frame`` steps) as captured graphs of at
+            most :data:`GRAPH_CHUNK` steps each (CUDA graphs on a GPU, Warp's recorded
+            launch stream on the CPU). The result is bit for bit the same as with plain
+            launches.
+
+    ``dt``, ``steps_per_frame`` and the model's parameters are read-only: the kernels and
+    graphs are built for them. Change them in the scene and build a new Simulation.
 
     A run on one device is repeatable bit for bit: no step uses atomics or any
     other order-dependent reduction.
@@ -73,8 +83,8 @@ class Simulation:
         self.mesh = scene.build_mesh()
         params = scene.model
         solver = scene.solver
-        self.dt = float(solver.dt)
-        self.steps_per_frame = int(solver.steps_per_frame)
+        self._dt = float(solver.dt)
+        self._steps_per_frame = int(solver.steps_per_frame)
         started = time.perf_counter()
         self.constraints, self.mesh, self.fit_factor = build_constraints(
             scene, self.mesh, origin=self.mesh.vertices.mean(axis=0), device=self.device
@@ -109,7 +119,8 @@ class Simulation:
         self._measure = MeasureEvaluator(self.model)
         self._flag = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._use_graph = graph
-        self._graphs: dict[tuple[int, int], object] = {}
+        self._graphs: dict[tuple[int, int, int], object] = {}
+        """Captured graphs by (sub-step level, starting parity, sub-steps recorded)."""
         self.step_count = 0
         self.max_energy_growth = float(solver.max_energy_growth)
         self.adaptive = bool(solver.adaptive)
@@ -132,6 +143,16 @@ class Simulation:
     # -- stepping -----------------------------------------------------------------
 
     @property
+    def dt(self) -> float:
+        """Step size [time] (``solver.dt``; read-only)."""
+        return self._dt
+
+    @property
+    def steps_per_frame(self) -> int:
+        """Steps per output frame (``solver.steps_per_frame``; read-only)."""
+        return self._steps_per_frame
+
+    @property
     def state(self) -> State:
         """The current :class:`~cortexwarp.model.State` (device arrays; read, don't keep)."""
         return self._states[self._current]
@@ -152,15 +173,16 @@ class Simulation:
             self.solver.step(src, dst, dt)
             self._current = 1 - self._current
 
-    def _frame_graph(self, level: int):
-        key = (level, self._current)
+    def _graph(self, count: int, level: int):
+        """The captured graph of ``count`` sub-steps of dt / 2**level from the current parity."""
+        key = (level, self._current, count)
         graph = self._graphs.get(key)
         if graph is None:
             started = time.perf_counter()
             start = self._current
             wp.capture_begin(device=self.device)
             try:
-                self._launch_steps(self.steps_per_frame * 2**level, self.dt / 2**level)
+                self._launch_steps(count, self.dt / 2**level)
             finally:
                 graph = wp.capture_end(device=self.device)
             self._current = start  # capture recorded the launches without running them
@@ -170,13 +192,15 @@ class Simulation:
 
     def _advance(self, n: int, level: int = 0) -> None:
         """n steps of dt, each as 2**level sub-steps of dt / 2**level."""
-        substeps = 2**level
-        while self._use_graph and n >= self.steps_per_frame:
-            wp.capture_launch(self._frame_graph(level))
-            if (self.steps_per_frame * substeps) % 2:
-                self._current = 1 - self._current
-            n -= self.steps_per_frame
-        self._launch_steps(n * substeps, self.dt / substeps)
+        substeps, dt = 2**level, self.dt / 2**level
+        if self._use_graph and n >= self.steps_per_frame:
+            chunks, rest = divmod(self.steps_per_frame * substeps, GRAPH_CHUNK)
+            for _ in range(n // self.steps_per_frame):
+                for count in (GRAPH_CHUNK,) * chunks + ((rest,) if rest else ()):
+                    wp.capture_launch(self._graph(count, level))
+                    self._current = (self._current + count) % 2
+            n %= self.steps_per_frame
+        self._launch_steps(n * substeps, dt)
 
     def _problem(self, *, energy: bool = True) -> tuple[str, str] | None:
         """The first monitor check that fails for the current state, as (check, detail), or None.
@@ -239,9 +263,9 @@ class Simulation:
         step and :class:`~cortexwarp.errors.NumericalError` is raised, naming the step,
         the check, the estimated stable dt and the options.
         """
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
+            raise CortexwarpError(f"step: n must be a whole number of steps >= 0, got {n!r}")
         n = int(n)
-        if n < 0:
-            raise ValueError("n must be >= 0")
         if self.constraints is not None:
             self.constraints.reset()
         if not check:

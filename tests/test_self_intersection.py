@@ -287,10 +287,10 @@ def test_the_rest_state_follows_the_vertices_put_back(device):
     # After a step whose rule put vertices back, the rest lengths must be those the separate
     # rest-state update computes at the final positions (relaxation made fast, so that they show
     # which lengths they relaxed to).
-    scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={})
+    fast = {"growth_rate": 0.0, "elastic_relaxation_time": 0.2, "bending_relaxation_time": 0.2}
+    scene = cw.Scene(mesh=two_spheres(), model=fast, self_intersection={})
     sim = cw.Simulation(scene, device=device, graph=False)
     approach(sim)
-    sim.model.elastic_relaxation_time = sim.model.bending_relaxation_time = 0.2
     si = sim.constraints.self_intersection
     state_in, state_out = step_until(sim, lambda: int(si.passes.numpy()[0]) > 1)  # a step that put vertices back
     expected = state_out.clone()
