@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         wp.config.log_level = wp.LOG_WARNING  # before Warp initialises: no start-up chatter
 
         from .runner import resolve_out, run
-        from .simulation import resolve_device
+        from .device import resolve_device
 
         device = resolve_device(args.device) if args.device is not None else None
         out = resolve_out(scene, args.out)

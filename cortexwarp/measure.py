@@ -113,7 +113,7 @@ def measures(vertices, faces=None, *, device: str | None = "cpu", per_vertex: bo
     """
     from .mesh import TriangleMesh
     from .model import Model
-    from .simulation import resolve_device
+    from .device import resolve_device
 
     mesh = vertices if isinstance(vertices, TriangleMesh) else TriangleMesh(vertices, faces)
     device = resolve_device(device)

@@ -214,7 +214,7 @@ def render(
     shading is two-sided Lambert with the light at the eye: ``AMBIENT + (1 - AMBIENT) |n . v|``
     with n the interpolated vertex normal and v the view direction.
     """
-    from .simulation import resolve_device
+    from .device import resolve_device
 
     device = resolve_device(device)
     vertices = np.asarray(vertices, dtype=np.float64)

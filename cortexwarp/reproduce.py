@@ -130,7 +130,7 @@ def reproduce(out, *, device: str | None = None, overrides=None, only=None, reus
     from . import figures
     from .runner import run
     from .scene import load_scene
-    from .simulation import resolve_device
+    from .device import resolve_device
 
     device = resolve_device(device)
     out = Path(out).resolve()

@@ -9,6 +9,7 @@ import warp as wp
 
 from . import stability
 from .constraints import build_constraints
+from .device import resolve_device
 from .errors import CortexwarpError, NumericalError
 from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
 from .kernels.measures import vertex_curvature
@@ -20,36 +21,7 @@ from .solver import make_solver
 MAX_SUBSTEP_LEVEL = 6
 """Adaptive sub-stepping halves dt at most this many times (to dt / 64)."""
 
-__all__ = ["Simulation", "resolve_device"]
-
-
-_warp_ready = False
-
-
-def _init_warp() -> None:
-    global _warp_ready
-    if not _warp_ready:
-        wp.config.log_level = wp.LOG_WARNING
-        wp.init()
-        _warp_ready = True
-
-
-def resolve_device(device: str | None) -> str:
-    """A Warp device alias for ``device``: None means CUDA if available, else the CPU.
-
-    Accepts "cpu", "cuda" (the first GPU) and "cuda:N"; anything else, or a GPU that is
-    not there, raises :class:`CortexwarpError` naming the valid choices.
-    """
-    _init_warp()
-    available = ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
-    if device is None:
-        return available[1] if len(available) > 1 else "cpu"
-    name = str(device)
-    if name == "cuda":
-        name = "cuda:0"
-    if name not in available:
-        raise CortexwarpError(f"device {device!r} is not available; valid: {', '.join(available)}")
-    return name
+__all__ = ["Simulation"]
 
 
 class Simulation:

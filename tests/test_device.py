@@ -1,0 +1,22 @@
+"""Device names: what resolve_device accepts, and the error for a device that is not there."""
+
+import pytest
+import warp as wp
+
+from cortexwarp.device import resolve_device
+from cortexwarp.errors import CortexwarpError
+
+
+def test_names_resolve_to_warp_aliases():
+    assert resolve_device("cpu") == "cpu"
+    default = resolve_device(None)
+    assert default == ("cuda:0" if wp.is_cuda_available() else "cpu")
+    if wp.is_cuda_available():
+        assert resolve_device("cuda") == "cuda:0"
+
+
+@pytest.mark.parametrize("name", ["gpu", "cuda:99", "CPU"])
+def test_unknown_device_names_the_valid_ones(name):
+    with pytest.raises(CortexwarpError, match=r"valid: cpu") as caught:
+        resolve_device(name)
+    assert repr(name) in str(caught.value)
