@@ -54,6 +54,7 @@ import h5py
 import meshio
 import numpy as np
 
+from . import __version__
 from .errors import CortexwarpError
 
 _LOCK = ".lock"
@@ -185,7 +186,7 @@ class RunWriter:
             "finished": None,
             "device": {"alias": device, "name": device_name},
             "versions": {
-                "cortexwarp": _version("cortexwarp"),
+                "cortexwarp": __version__,
                 "warp": _version("warp-lang"),
                 "numpy": np.__version__,
                 "h5py": h5py.__version__,

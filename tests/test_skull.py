@@ -232,9 +232,11 @@ def test_the_fused_step_relaxes_the_rest_state_to_the_constrained_lengths(device
     assert sim.solver.fuses_constraints and sim.solver.terms.elastic_plasticity and sim.solver.terms.bending_plasticity
     assert sim.solver._skull_refreshed == (self_intersection is not None)
     sim.step(800)
-    # The checked step relaxes in a few steps' time, so the rest lengths show which lengths they relaxed to.
+    # The checked step relaxes in a few steps' time, so the rest lengths show which lengths they relaxed to
+    # (set behind the model's read-only guard: plain launches read the relaxation times at every step).
     for m in (sim.model, free.model):
-        m.elastic_relaxation_time = m.bending_relaxation_time = 0.2
+        for name in ("elastic_relaxation_time", "bending_relaxation_time"):
+            object.__setattr__(m, name, 0.2)
     state_in = sim.state
     state_out = state_in.clone()
     sim.constraints.reset()
