@@ -44,6 +44,7 @@ __all__ = [
     "load_scene",
     "make_phantom",
     "measures",
+    "open_run",
     "run",
 ]
 
@@ -60,6 +61,7 @@ _WHERE = {
     "TriangleMesh": "mesh",
     "make_phantom": "phantom",
     "run": "runner",
+    "open_run": "output",
 }
 
 

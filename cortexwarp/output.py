@@ -1,40 +1,10 @@
-"""The run folder: every file a run writes, written as the run goes.
+"""The run folder: its writer (:class:`RunWriter`, frame by frame as the run goes) and its
+reader (:func:`open_run`), side by side so that both follow one layout.
 
-Layout of a run folder (a public contract; other tools read it):
-
-``frames.h5`` (HDF5)
-    ``/mesh/faces`` (T, 3) int32, vertex indices of each triangle.
-    ``/frames/positions`` (F, V, 3) float32, vertex positions in mesh units
-    (millimetres for the phantom); frame 0 is the initial mesh.
-    ``/frames/step`` (F,) int64, steps done when the frame was taken.
-    ``/frames/time`` (F,) float64, simulated time of the frame.
-    ``/frames/gaussian_curvature`` and ``/frames/mean_curvature`` (F, V) float32,
-    per-vertex K (1/length²) and H (1/length), NaN on boundary vertices; any further
-    per-vertex measure of the simulation likewise as ``/frames/<name>``.
-    ``/measures/<name>`` (F,) float64, one per scalar measure of the frame
-    (``area``, ``mean_abs_gaussian_curvature``, ``mean_abs_mean_curvature``,
-    ``gyrification_index``, and any further scalar the simulation reports).
-    Root attribute ``scene``: the resolved scene as TOML text.
-``measures.csv``
-    Columns ``frame``, ``step``, ``time``, then every scalar measure; one line per frame.
-``series.pvd`` and ``vtu/frame_NNNNN.vtu`` (when ``"vtu"`` is in the formats)
-    A ParaView collection of mesh snapshots (float32 coordinates) with every per-vertex
-    measure as point data (``gaussian_curvature``, ``mean_curvature``); a snapshot every ``mesh_every`` frames, frame 0 and the
-    last frame always.
-``ply/frame_NNNNN.ply`` (when ``"ply"`` is in the formats)
-    The same snapshots as binary PLY with the per-vertex measures as vertex properties.
-``final.ply``
-    The last frame of a completed run as binary PLY (float64 coordinates, per-vertex
-    measures as vertex properties).
-``run.json``
-    Status (``"running"``, ``"completed"``, ``"failed: <message>"`` or ``"interrupted"``),
-    the resolved scene, versions, device, timings, steps and frames written; written
-    when the run starts and rewritten when it ends, however it ends.
-
-Every frame is flushed to disk before the next one is computed, so a run that
-fails or is stopped keeps every finished frame readable. While a run is still
-writing, ``frames.h5`` can be read from another process with
-``h5py.File(path, "r", locking=False)``.
+The layout is a public contract (other tools read it), documented in one place:
+``docs/outputs.md`` (``frames.h5``'s datasets, ``measures.csv``, the snapshots,
+``run.json``). Every frame is flushed to disk before the next one is computed, so a
+run that fails or is stopped keeps every finished frame readable.
 """
 
 from __future__ import annotations
@@ -75,7 +45,7 @@ def _lock_folder(out: Path):
         raise CortexwarpError(f"{out}: another run is writing to this folder; choose another run folder (--out)") from None
     return handle
 
-__all__ = ["RunWriter", "PER_VERTEX_MEASURES"]
+__all__ = ["RunWriter", "Run", "open_run", "PER_VERTEX_MEASURES"]
 
 #: Per-vertex entries of a frame's measures; every other entry is a scalar measure.
 PER_VERTEX_MEASURES = ("gaussian_curvature", "mean_curvature")
@@ -120,7 +90,7 @@ def _replace_text(path: Path, text: str) -> None:
 
 
 class RunWriter:
-    """Writes a run folder frame by frame (layout in this module's docstring).
+    """Writes a run folder frame by frame (layout in ``docs/outputs.md``).
 
     Creating the writer creates the folder, ``frames.h5`` with the faces and the
     scene, ``measures.csv`` and ``run.json`` with status ``"running"``; files of an
@@ -425,3 +395,179 @@ class RunWriter:
             self.close("interrupted")
         else:
             self.close(f"failed: {exc}")
+
+
+# ---------------------------------------------------------------------------
+# The reader: a run folder back in Python.
+
+
+class FrameArray:
+    """One per-frame dataset of ``frames.h5``, read from disk only where indexed.
+
+    ``a[i]`` is frame ``i`` (negative counts from the last), ``a[i:j]`` a stack of frames,
+    ``len(a)`` the frames readable; ``np.asarray(a)`` reads every frame. Shape (F, V, 3)
+    for positions and (F, V) for per-vertex measures, float32 as stored.
+    """
+
+    def __init__(self, dataset: h5py.Dataset, frames: int):
+        self._ds = dataset
+        self._n = int(frames)
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (self._n, *self._ds.shape[1:])
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self._ds.dtype
+
+    def __getitem__(self, key):
+        if isinstance(key, (int, np.integer)):
+            i = int(key) + self._n if key < 0 else int(key)
+            if not 0 <= i < self._n:
+                raise IndexError(f"frame {key} out of range: the run has {self._n} frames")
+            return self._ds[i]
+        if isinstance(key, slice):
+            indices = range(*key.indices(self._n))
+            if not indices:
+                return np.empty((0, *self._ds.shape[1:]), dtype=self._ds.dtype)
+            if indices.step == 1:
+                return self._ds[indices.start : indices.stop]
+            return np.stack([self._ds[i] for i in indices])
+        return np.stack([self[int(i)] for i in np.asarray(key).reshape(-1)])
+
+    def __iter__(self):
+        for i in range(self._n):
+            yield self._ds[i]
+
+    def __array__(self, dtype=None, copy=None):
+        data = self._ds[: self._n]
+        return data if dtype is None else data.astype(dtype)
+
+
+class Run:
+    """A run folder read back: open with :func:`open_run` (layout in ``docs/outputs.md``).
+
+    Every frame ``frames.h5`` holds whole is read: where a run was stopped while it wrote a
+    frame, that frame is left out. Scalars are read at once; positions and per-vertex
+    measures are read frame by frame where indexed. A run still being written is read as it
+    stood when opened. Close it (or use it in a ``with`` block) to release ``frames.h5``.
+
+    Attributes:
+        path: the run folder.
+        info: ``run.json`` as a dict (empty where it is missing).
+        scene_toml: the resolved scene as TOML text.
+        faces: (T, 3) int32 triangle vertex indices.
+        steps: (F,) int64 steps done at each frame.
+        times: (F,) float64 model time of each frame.
+        measures: {name: (F,) float64} every scalar measure of each frame.
+        positions: (F, V, 3) float32 :class:`FrameArray`, vertex positions [mm].
+        fields: {name: (F, V) float32 :class:`FrameArray`} every per-vertex measure.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise CortexwarpError(f"{self.path}: no such run folder")
+        info_path = self.path / "run.json"
+        try:
+            self.info: dict[str, Any] = json.loads(info_path.read_text(encoding="utf-8")) if info_path.is_file() else {}
+        except (OSError, ValueError) as e:
+            raise CortexwarpError(f"{info_path}: unreadable run.json ({e}); it is JSON written by cortexwarp") from None
+        h5_path = self.path / "frames.h5"
+        if not h5_path.is_file():
+            raise CortexwarpError(f"{h5_path}: missing; a run folder holds frames.h5 from its first frame")
+        try:
+            self._h5 = h5py.File(h5_path, "r", locking=False)
+        except OSError as e:
+            raise CortexwarpError(f"{h5_path}: not a readable HDF5 file ({e})") from None
+        try:
+            h5 = self._h5
+            self.scene_toml = str(h5.attrs.get("scene", ""))
+            self.faces = np.asarray(h5["mesh/faces"][()], dtype=np.int32)
+            frames = h5.get("frames", {})
+            scalars = h5.get("measures", {})
+            lengths = [ds.shape[0] for group in (frames, scalars) for ds in group.values()]
+            n = min(lengths) if lengths else 0
+            self.steps = np.asarray(frames["step"][:n], dtype=np.int64) if "step" in frames else np.zeros(0, np.int64)
+            self.times = np.asarray(frames["time"][:n], dtype=np.float64) if "time" in frames else np.zeros(0)
+            self.measures = {name: np.asarray(ds[:n], dtype=np.float64) for name, ds in scalars.items()}
+            self.positions = FrameArray(frames["positions"], n) if "positions" in frames else None
+            self.fields = {
+                name: FrameArray(ds, n) for name, ds in frames.items() if name not in ("positions", "step", "time")
+            }
+        except (KeyError, OSError) as e:
+            self._h5.close()
+            raise CortexwarpError(f"{h5_path}: not a cortexwarp frames file ({e})") from None
+        self._scene = None
+
+    def __len__(self) -> int:
+        """Frames readable, frame 0 (the initial mesh) included."""
+        return len(self.steps)
+
+    @property
+    def status(self) -> str:
+        """``run.json``'s status: ``"completed"``, ``"running"``, ``"interrupted"``, ``"failed: ..."``
+        (``"unknown"`` without ``run.json``)."""
+        return str(self.info.get("status", "unknown"))
+
+    @property
+    def scene(self):
+        """The resolved scene the run used, as a :class:`~cortexwarp.Scene` (SceneError where
+        it no longer resolves, e.g. its mesh file is gone; :attr:`scene_toml` is the text)."""
+        if self._scene is None:
+            import tomllib
+
+            from .scene import Scene
+
+            self._scene = Scene(**tomllib.loads(self.scene_toml))
+        return self._scene
+
+    @property
+    def mean_curvature(self) -> FrameArray:
+        """(F, V) float32 per-vertex mean curvature H [1/mm], NaN on boundary vertices."""
+        return self.fields["mean_curvature"]
+
+    @property
+    def gaussian_curvature(self) -> FrameArray:
+        """(F, V) float32 per-vertex Gaussian curvature K [1/mm^2], NaN on boundary vertices."""
+        return self.fields["gaussian_curvature"]
+
+    def to_pandas(self):
+        """The scalar measures as a pandas DataFrame, one row per frame, columns ``frame``,
+        ``step``, ``time`` and every measure (needs pandas)."""
+        from .optional import require
+
+        pd = require("pandas", "Run.to_pandas")
+        columns = {"frame": np.arange(len(self)), "step": self.steps, "time": self.times, **self.measures}
+        return pd.DataFrame(columns)
+
+    def close(self) -> None:
+        """Release ``frames.h5`` (frame arrays cannot be read after this)."""
+        self._h5.close()
+
+    def __enter__(self) -> "Run":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Run({str(self.path)!r}, status={self.status!r}, frames={len(self)}, triangles={len(self.faces)})"
+
+
+def open_run(path: str | os.PathLike) -> Run:
+    """Read the run folder ``path`` back: a :class:`Run` with the scene, status, steps,
+    times, measures, faces and lazily read per-frame positions and curvatures.
+
+    >>> with cw.open_run("runs/phantom") as run:
+    ...     final = run.positions[-1]          # (V, 3) float32
+    ...     gi = run.measures["gyrification_index"]
+
+    Raises:
+        CortexwarpError: no such folder, or ``frames.h5``/``run.json`` missing or unreadable.
+    """
+    return Run(path)

@@ -93,7 +93,7 @@ def run(
     quiet: bool = True,
     progress: Callable[[FrameProgress], None] | None = None,
 ) -> RunResult:
-    """Run ``scene`` and write its run folder (layout in :mod:`cortexwarp.output`).
+    """Run ``scene`` and write its run folder (layout in ``docs/outputs.md``).
 
     Frame 0 is the initial mesh; each further frame is ``scene.solver.steps_per_frame``
     steps later, up to ``scene.solver.frames``. Every frame is on disk before the next
