@@ -2,21 +2,24 @@
 and its subcommands ``phantom`` (write the phantom's surface and masks) and ``reproduce``
 (the paper's experiments and figures).
 
-Exit status: 0 the run completed, 2 bad input (scene, mesh, device, run folder),
-3 numerical failure (NaN or infinity; the frames before it are kept), 130 interrupted.
+Exit status: 0 the run completed, 1 a file could not be written (full disk; the frames
+before it are kept), 2 bad input (scene, mesh, device, run folder), 3 numerical failure
+(NaN or infinity; the frames before it are kept), 130 / 143 / 129 interrupted by SIGINT /
+SIGTERM / SIGHUP (the frames written are kept).
 """
 
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 
+from . import signals
 from .errors import CortexwarpError
 
 __all__ = ["main"]
 
 EXIT_INTERRUPTED = 130
+"""Exit status after Ctrl-C (SIGINT); SIGTERM gives 143 and SIGHUP 129 (128 + the signal)."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,7 +30,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Simulate the folding of a growing cortical surface and write a run folder "
         "(frames.h5, measures.csv, series.pvd, final.ply, run.json).",
         epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help'. "
-        "exit status: 0 done, 2 bad input, 3 numerical failure (NaN or inf), 130 interrupted",
+        "exit status: 0 done, 1 write error (full disk), 2 bad input, 3 numerical failure (NaN or inf), "
+        "130/143/129 interrupted by SIGINT/SIGTERM/SIGHUP",
     )
     parser.add_argument("scene", nargs="?", metavar="SCENE", help="scene file (TOML); without it the built-in default scene runs")
     parser.add_argument("--device", metavar="DEVICE", help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
@@ -40,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a scene key, e.g. -o model.growth_rate=0.004 (repeatable; VALUE is read as TOML)",
     )
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run in the run folder (it is kept until this run has written a frame)")
     parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     parser.add_argument("--version", action="version", version=f"cortexwarp {__version__}")
     return parser
@@ -69,34 +75,55 @@ def main(argv: list[str] | None = None) -> int:
 
         return importlib.import_module(SUBCOMMANDS[argv[0]]).main(argv[1:])
     args = _parser().parse_args(argv)
-    # Ctrl-C (SIGINT) ends the run cleanly even where the parent started us with SIGINT ignored.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
     out = None
-    try:
-        from .scene import Scene, load_scene
+    with signals.handled():
+        try:
+            from .scene import Scene, load_scene
 
-        if args.scene is not None:
-            scene = load_scene(args.scene, overrides=args.overrides)
-        elif args.overrides:
-            scene = Scene().with_overrides(args.overrides)
-        else:
-            scene = Scene()
+            if args.scene is not None:
+                scene = load_scene(args.scene, overrides=args.overrides)
+            elif args.overrides:
+                scene = Scene().with_overrides(args.overrides)
+            else:
+                scene = Scene()
 
-        import warp as wp
+            from .device import resolve_device
+            from .runner import resolve_out, run
 
-        wp.config.log_level = wp.LOG_WARNING  # before Warp initialises: no start-up chatter
-
-        from .runner import resolve_out, run
-        from .device import resolve_device
-
-        device = resolve_device(args.device) if args.device is not None else None
-        out = resolve_out(scene, args.out)
-        run(scene, out=out, device=device, quiet=args.quiet)
-    except CortexwarpError as e:  # NumericalError included: exit status 3
-        _error(str(e))
-        return e.exit_code
-    except KeyboardInterrupt:
-        where = f"; every finished frame is in {out}" if out is not None else ""
-        print(f"cortexwarp: interrupted{where}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+            device = resolve_device(args.device) if args.device is not None else None
+            out = resolve_out(scene, args.out)
+            try:
+                run(scene, out=out, device=device, quiet=args.quiet, overwrite=args.overwrite)
+            finally:
+                draw_measures(out)
+        except CortexwarpError as e:  # NumericalError included: exit status 3
+            _error(str(e))
+            return e.exit_code
+        except KeyboardInterrupt as e:
+            stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
+            where = f"; every finished frame is in {out}" if out is not None else ""
+            print(f"cortexwarp: {stop}{where}", file=sys.stderr)
+            return stop.exit_code
     return 0
+
+
+def draw_measures(folder) -> None:
+    """Draw ``measures.png`` of the run in ``folder`` after the run, however it ended (a run
+    writes data only): only where this process wrote a frame there, a note where it cannot.
+    Every command that runs scenes calls it after each run."""
+    import json
+    import os
+
+    try:
+        info = json.loads((folder / "run.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    if info.get("pid") != os.getpid() or not info.get("frames_written"):
+        return
+    from .figures import measures_figure
+
+    with signals.deferred():
+        try:
+            measures_figure(folder)
+        except (OSError, CortexwarpError) as e:
+            print(f"cortexwarp: note: {folder / 'measures.png'} not drawn: {e}", file=sys.stderr)

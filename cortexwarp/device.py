@@ -7,6 +7,11 @@ quietly, and a device that is not there is an input error, not a traceback.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import tempfile
+
 import warp as wp
 
 from .errors import CortexwarpError
@@ -16,11 +21,42 @@ __all__ = ["resolve_device"]
 _warp_ready = False
 
 
+_NO_DRIVER = "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver"
+"""Warp's native notice on a machine without a GPU driver: noise on a CPU run (a missing
+GPU is reported by :func:`resolve_device` where one is asked for)."""
+
+
+@contextlib.contextmanager
+def _without_driver_notice():
+    """Capture what native code writes to file descriptor 2 in the block and pass it on to
+    stderr, all but Warp's notice of a missing CUDA driver."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):
+        yield
+        return
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            lines = captured.read().decode("utf-8", "replace").splitlines(keepends=True)
+            kept = "".join(line for line in lines if not line.startswith(_NO_DRIVER))
+            if kept:
+                sys.stderr.write(kept)
+                sys.stderr.flush()
+
+
 def _init_warp() -> None:
     global _warp_ready
     if not _warp_ready:
         wp.config.log_level = wp.LOG_WARNING
-        wp.init()
+        with _without_driver_notice():
+            wp.init()
         _warp_ready = True
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["CortexwarpError", "MeshError", "SceneError", "NumericalError"]
+__all__ = ["CortexwarpError", "MeshError", "SceneError", "NumericalError", "WriteError"]
 
 
 class CortexwarpError(Exception):
@@ -48,3 +48,13 @@ class NumericalError(CortexwarpError):
         self.frame = frame
         self.check = check
         super().__init__(message)
+
+
+class WriteError(CortexwarpError):
+    """A file of the run could not be written (a full disk, a lost mount, no permission).
+
+    The message names the path and the system's reason; every frame written before it stays
+    readable. Exit status 1: the input was fine, the machine was not.
+    """
+
+    exit_code = 1

@@ -9,12 +9,16 @@ run that fails or is stopped keeps every finished frame readable.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
 import json
 import math
 import os
 import platform
 import re
+import shutil
+import socket
 import time as _time
 from importlib import metadata
 from pathlib import Path
@@ -25,7 +29,7 @@ import meshio
 import numpy as np
 
 from . import __version__
-from .errors import CortexwarpError
+from .errors import CortexwarpError, WriteError
 
 _LOCK = ".lock"
 """The file a run holds locked in its folder while it writes there (removed when it ends)."""
@@ -46,13 +50,90 @@ def _lock_folder(out: Path):
         raise CortexwarpError(f"{out}: another run is writing to this folder; choose another run folder (--out)") from None
     return handle
 
-__all__ = ["RunWriter", "Run", "open_run", "PER_VERTEX_MEASURES"]
+__all__ = ["RunWriter", "Run", "open_run", "run_status", "check_run_folder", "PER_VERTEX_MEASURES"]
 
 #: Per-vertex entries of a frame's measures; every other entry is a scalar measure.
 PER_VERTEX_MEASURES = ("gaussian_curvature", "mean_curvature")
 
 _SNAPSHOT_FORMATS = ("vtu", "ply")
-_STALE = (re.compile(r"frame_\d+\.vtu"), re.compile(r"frame_\d+\.ply"))
+_SNAPSHOTS = {"vtu": re.compile(r"frame_\d+\.vtu"), "ply": re.compile(r"frame_\d+\.ply")}
+_RUN_FILES = ("frames.h5", "measures.csv", "run.json", "run.log", "final.ply", "series.pvd", "measures.png")
+"""The files a run writes at the top of its folder; with the snapshots these make up a run."""
+_STAGING = ".partial-"
+"""Prefix of the hidden folder inside the run folder where a run that replaces another one writes."""
+_RESERVE = ".reserve"
+_RESERVE_BYTES = 1 << 20
+"""Disk space a run holds in reserve (a file it deletes on a write error), so that it can
+still mark ``run.json`` and close ``frames.h5`` cleanly on a full disk."""
+
+
+def _run_files(folder: Path) -> list[Path]:
+    """The files of a run in ``folder`` (paths relative to it): those a run writes, nothing else."""
+    found = [Path(name) for name in _RUN_FILES if (folder / name).is_file()]
+    for sub, pattern in _SNAPSHOTS.items():
+        if (folder / sub).is_dir():
+            found += [Path(sub) / p.name for p in sorted((folder / sub).iterdir()) if pattern.fullmatch(p.name)]
+    return found
+
+
+def _process_gone(folder: Path, info: Mapping[str, Any]) -> bool:
+    """Whether the process that wrote ``info`` (a run.json saying "running") has ended:
+    its pid is gone on this host, or nobody holds the folder's lock."""
+    pid, host = info.get("pid"), info.get("host")
+    if isinstance(pid, int) and host == socket.gethostname():
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        except OSError:
+            pass
+    lock = folder / _LOCK
+    if not lock.is_file():
+        return True
+    try:
+        import fcntl
+    except ImportError:
+        return False
+    with open(lock, "r") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return False  # held: the run is alive
+        fcntl.flock(handle, fcntl.LOCK_UN)
+    return True
+
+
+def check_run_folder(folder: str | os.PathLike, *, overwrite: bool = False) -> None:
+    """Raise CortexwarpError where ``folder`` holds an earlier run and ``overwrite`` is off: the
+    check :class:`RunWriter` makes, to make before the slow part of a run."""
+    folder = Path(folder)
+    earlier = _run_files(folder) if folder.is_dir() else []
+    if earlier and not overwrite:
+        status = run_status(folder)
+        what = f"an earlier run ({status})" if status != "unknown" else f"files of an earlier run ({earlier[0]})"
+        raise CortexwarpError(
+            f"{folder}: holds {what}; pass --overwrite to replace it (overwrite=True in cw.run), "
+            "or choose another folder with --out"
+        )
+
+
+def run_status(folder: str | os.PathLike, info: Mapping[str, Any] | None = None) -> str:
+    """The status of the run in ``folder``: ``run.json``'s, except that a run saying
+    ``"running"`` whose process has ended (killed, or its machine lost) is ``"killed"``.
+
+    ``"completed"``, ``"running"``, ``"interrupted"``, ``"failed: <message>"``, ``"killed"``, or ``"unknown"`` without a readable ``run.json``.
+    ``info``: run.json's content where the caller has read it already.
+    """
+    folder = Path(folder)
+    if info is None:
+        try:
+            info = json.loads((folder / "run.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return "unknown"
+    status = str(info.get("status", "unknown"))
+    if status == "running" and _process_gone(folder, info):
+        return "killed"
+    return status
 
 
 def _version(distribution: str) -> str | None:
@@ -83,22 +164,50 @@ def _jsonable(value: Any) -> Any:
 def _replace_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file, so that ``path`` is always whole."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _reserve(folder: Path) -> Path | None:
+    """Hold :data:`_RESERVE_BYTES` of disk in ``folder``; None where there is not even that."""
+    path = folder / _RESERVE
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            try:
+                os.posix_fallocate(fd, 0, _RESERVE_BYTES)
+            except (AttributeError, OSError):
+                os.write(fd, bytes(_RESERVE_BYTES))
+        finally:
+            os.close(fd)
+    except OSError:
+        path.unlink(missing_ok=True)
+        return None
+    return path
 
 
 class RunWriter:
     """Writes a run folder frame by frame (layout in ``docs/outputs.md``).
 
     Creating the writer creates the folder, ``frames.h5`` with the faces and the
-    scene, ``measures.csv`` and ``run.json`` with status ``"running"``; files of an
-    earlier run in the same folder are replaced. Then call :meth:`write_frame` once
-    per frame, frame 0 (the initial mesh) first, and :meth:`close` once at the end.
-    Used as a context manager, an exception leaving the block closes the writer with
-    status ``"interrupted"`` (KeyboardInterrupt) or ``"failed: <message>"``.
+    scene, ``measures.csv``, ``run.log`` and ``run.json`` with status ``"running"``.
+    Then call :meth:`write_frame` once per frame, frame 0 (the initial mesh) first,
+    :meth:`log` for each warning or note, and :meth:`close` once at the end. Used as a
+    context manager, an exception leaving the block closes the writer with status
+    ``"interrupted"`` (KeyboardInterrupt) or ``"failed: <message>"``.
+
+    Nothing of an earlier run is lost by this one. A folder that holds an earlier run
+    is refused unless ``overwrite``; with it, this run writes into a hidden folder
+    inside (``.partial-<pid>``) and its files replace the earlier run's only when it
+    closes with at least one frame written and no write error; otherwise the earlier
+    run stays as it was. Files in the folder that are not a run's are never touched.
 
     Args:
         out: the run folder (created with its parents).
@@ -111,9 +220,12 @@ class RunWriter:
         formats: snapshot formats, any of ``"vtu"`` and ``"ply"``.
         device: the Warp device alias of the run, e.g. ``"cpu"`` or ``"cuda:0"``.
         device_name: the device's human-readable name.
+        overwrite: replace an earlier run in ``out`` (see above).
 
     Raises:
-        CortexwarpError: the folder or a file in it cannot be created.
+        CortexwarpError: ``out`` holds an earlier run (without ``overwrite``) or another
+            run is writing there (exit status 2).
+        WriteError: the folder or a file in it cannot be written (exit status 1).
     """
 
     def __init__(
@@ -128,13 +240,18 @@ class RunWriter:
         formats: Sequence[str],
         device: str,
         device_name: str,
+        overwrite: bool = False,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
         if unknown:
             raise ValueError(f"unknown snapshot formats {unknown}; valid: {list(_SNAPSHOT_FORMATS)}")
         if mesh_every < 1:
             raise ValueError(f"mesh_every must be at least 1, got {mesh_every}")
-        self.out = Path(out)
+        self.target = Path(out)
+        """The run folder."""
+        self.out = self.target
+        """Where the files are being written: the run folder, or its ``.partial-<pid>`` while
+        this run is to replace an earlier one."""
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         if self.faces.ndim != 2 or self.faces.shape[1] != 3:
             raise ValueError(f"faces must have shape (T, 3), got {self.faces.shape}")
@@ -150,10 +267,16 @@ class RunWriter:
         self._closed = False
         self._h5 = None
         self._csv_file = None
+        self._log_file = None
+        self._lock = None
+        self._reserve = None
+        self._write_error: WriteError | None = None
         self._info: dict[str, Any] = {
             "status": self.status,
             "started": _time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "finished": None,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
             "device": {"alias": device, "name": device_name},
             "versions": {
                 "cortexwarp": __version__,
@@ -169,23 +292,41 @@ class RunWriter:
             "steps": 0,
             "frames_written": 0,
             "final_measures": None,
+            "signal": None,
+            "warnings": [],
+            "notes": [],
             "scene": _jsonable(scene),
         }
-        self._lock = None
         try:
-            self.out.mkdir(parents=True, exist_ok=True)
-            self._lock = _lock_folder(self.out)
-            self._remove_stale()
+            self.target.mkdir(parents=True, exist_ok=True)
+            self._lock = _lock_folder(self.target)
+        except OSError as e:
+            raise WriteError(f"{self.target}: cannot write the run folder: {e.strerror or e}") from None
+        try:
+            check_run_folder(self.target, overwrite=overwrite)
+            earlier = _run_files(self.target)
+            for leftover in self.target.glob(f"{_STAGING}*"):  # of runs killed while replacing (we hold the lock)
+                shutil.rmtree(leftover, ignore_errors=True)
+            if earlier:
+                self.out = self.target / f"{_STAGING}{os.getpid()}"
+            self.out.mkdir(exist_ok=True)
+            self._reserve = _reserve(self.out)
             self._write_info()
+            self._log_file = open(self.out / "run.log", "w", encoding="utf-8")
+            self._log_line(f"started on {device} ({device_name}), pid {os.getpid()} on {socket.gethostname()}")
             self._h5 = h5py.File(self.out / "frames.h5", "w")
             self._h5.attrs["scene"] = scene_toml
             faces_ds = self._h5.create_dataset("mesh/faces", data=self.faces)
             faces_ds.attrs["description"] = "vertex indices of each triangle, (T, 3)"
             self._h5.flush()
             self._csv_file = open(self.out / "measures.csv", "w", newline="", encoding="utf-8")
-        except OSError as e:
+        except BaseException as e:
             self._release()
-            raise CortexwarpError(f"{self.out}: cannot write the run folder: {e.strerror or e}") from e
+            if self.out != self.target:
+                shutil.rmtree(self.out, ignore_errors=True)
+            if isinstance(e, OSError):
+                raise WriteError(f"{self.target}: cannot write the run folder: {e.strerror or e}") from None
+            raise
         self._csv = csv.writer(self._csv_file)
 
     # ------------------------------------------------------------------ frames
@@ -209,9 +350,15 @@ class RunWriter:
                 (V,) per-vertex arrays (to ``/frames/<name>`` and the snapshots' point
                 data), ``gaussian_curvature`` and ``mean_curvature`` among them. The first
                 frame fixes the names; later frames must report the same ones.
+
+        Raises:
+            WriteError: a file could not be written (the message names it); the frame is
+                dropped and every earlier one stays readable once the writer is closed.
         """
         if self._closed:
             raise RuntimeError("write_frame on a closed RunWriter")
+        if self._write_error is not None:
+            raise self._write_error
         positions = np.asarray(positions)
         if positions.ndim != 2 or positions.shape[1] != 3:
             raise ValueError(f"positions must have shape (V, 3), got {positions.shape}")
@@ -224,31 +371,34 @@ class RunWriter:
         for name, value in fields.items():
             if value.shape != (nv,):
                 raise ValueError(f"per-vertex measure {name} must have shape ({nv},), got {value.shape}")
-        if self._measure_names is None:
-            self._start_datasets(nv, tuple(scalars), tuple(fields))
-        elif set(scalars) != set(self._measure_names) or set(fields) != set(self._field_names) or nv != self._nv:
+        if self._measure_names is not None and (
+            set(scalars) != set(self._measure_names) or set(fields) != set(self._field_names) or nv != self._nv
+        ):
             raise ValueError(
                 f"frame {self.frames_written} has measures {sorted(measures)} on {nv} vertices, "
                 f"frame 0 had {sorted(self._measure_names + self._field_names)} on {self._nv} vertices"
             )
         frame = self.frames_written
-
-        h5 = self._h5
-        values = {
-            "frames/positions": positions.astype(np.float32),
-            "frames/step": int(step),
-            "frames/time": float(time),
-        }
-        values.update({f"frames/{k}": fields[k] for k in self._field_names})
-        values.update({f"measures/{k}": scalars[k] for k in self._measure_names})
-        for name, value in values.items():
-            ds = h5[name]
-            ds.resize(frame + 1, axis=0)
-            ds[frame] = value
-        h5.flush()
-
-        self._csv.writerow([frame, int(step), repr(float(time))] + [repr(scalars[k]) for k in self._measure_names])
-        self._csv_file.flush()
+        self._check_space(positions.shape[0] * (12 + 4 * len(fields)) + 8 * (len(scalars) + 2))
+        with self._writing("frames.h5"):
+            if self._measure_names is None:
+                self._start_datasets(nv, tuple(scalars), tuple(fields))
+            h5 = self._h5
+            values = {
+                "frames/positions": positions.astype(np.float32),
+                "frames/step": int(step),
+                "frames/time": float(time),
+            }
+            values.update({f"frames/{k}": fields[k] for k in self._field_names})
+            values.update({f"measures/{k}": scalars[k] for k in self._measure_names})
+            for name, value in values.items():
+                ds = h5[name]
+                ds.resize(frame + 1, axis=0)
+                ds[frame] = value
+            h5.flush()
+        with self._writing("measures.csv"):
+            self._csv.writerow([frame, int(step), repr(float(time))] + [repr(scalars[k]) for k in self._measure_names])
+            self._csv_file.flush()
 
         self.frames_written = frame + 1
         self._csv_end = self._csv_file.tell()
@@ -259,6 +409,67 @@ class RunWriter:
 
         if frame % self.mesh_every == 0 or frame == self.frames:
             self._snapshot(frame, float(time))
+
+    def log(self, kind: str, message: str) -> None:
+        """Record a warning or note of the run: a line in ``run.log`` at once, and an entry of
+        ``run.json``'s ``"warnings"`` or ``"notes"`` list when the run ends.
+
+        Args:
+            kind: ``"warning"`` or ``"note"``.
+            message: one line.
+        """
+        if kind not in ("warning", "note"):
+            raise ValueError(f"kind must be 'warning' or 'note', got {kind!r}")
+        self._info[f"{kind}s"].append(message)
+        self._log_line(f"{kind}: {message}")
+
+    def _log_line(self, text: str) -> None:
+        if self._log_file is None:
+            return
+        try:
+            with self._writing("run.log"):
+                self._log_file.write(f"{_time.strftime('%Y-%m-%dT%H:%M:%S%z')} {text}\n")
+                self._log_file.flush()
+        except WriteError:
+            if self._write_error is None or "run.log" in str(self._write_error):
+                raise
+
+    @contextlib.contextmanager
+    def _writing(self, name: str):
+        """Turn an OSError of writing the file ``name`` into a :class:`WriteError` naming its path;
+        free the disk reserve, so that the run can still be closed cleanly on a full disk."""
+        try:
+            yield
+        except OSError as e:
+            self._free_reserve()
+            reason = e.strerror or str(e)
+            if isinstance(e.errno, int) and e.errno == errno.ENOSPC or "No space left" in str(e):
+                reason = "no space left on the device"
+            self._write_error = WriteError(f"{self.target / name}: cannot write: {reason}")
+            raise self._write_error from None
+
+    def _check_space(self, frame_bytes: int) -> None:
+        """Raise WriteError before writing a frame of ``frame_bytes`` (in ``frames.h5``) where the
+        disk has not room for it, its snapshots and a margin: HDF5 does not survive a write that
+        fails for space (it reports the failure late and can crash when the file is closed)."""
+        snapshot = 3 * frame_bytes * len(self.formats)
+        need = 2 * frame_bytes + snapshot + (256 << 10)
+        try:
+            free = shutil.disk_usage(self.out).free
+        except OSError:
+            return
+        if free < need:
+            self._free_reserve()
+            self._write_error = WriteError(
+                f"{self.target / 'frames.h5'}: cannot write frame {self.frames_written}: no space left on the device "
+                f"({free / 2**20:.2f} MiB free, a frame needs about {need / 2**20:.2f} MiB)"
+            )
+            raise self._write_error
+
+    def _free_reserve(self) -> None:
+        if self._reserve is not None:
+            self._reserve.unlink(missing_ok=True)
+            self._reserve = None
 
     def _start_datasets(self, nv: int, names: tuple[str, ...], fields: tuple[str, ...]) -> None:
         self._nv = nv
@@ -288,15 +499,22 @@ class RunWriter:
     def _snapshot(self, frame: int, time: float) -> None:
         positions, fields = self._last
         mesh = meshio.Mesh(positions.astype(np.float32), [("triangle", self.faces)], point_data=fields)
-        if "vtu" in self.formats:
-            rel = f"vtu/frame_{frame:05d}.vtu"
-            (self.out / "vtu").mkdir(exist_ok=True)
-            meshio.write(self.out / rel, mesh, file_format="vtu")
-            self._snapshots.append((time, rel))
-            self._write_pvd()
-        if "ply" in self.formats:
-            (self.out / "ply").mkdir(exist_ok=True)
-            meshio.write(self.out / f"ply/frame_{frame:05d}.ply", mesh, file_format="ply", binary=True)
+        for fmt in self.formats:
+            rel = f"{fmt}/frame_{frame:05d}.{fmt}"
+            try:
+                with self._writing(rel):
+                    (self.out / fmt).mkdir(exist_ok=True)
+                    if fmt == "vtu":
+                        meshio.write(self.out / rel, mesh, file_format="vtu")
+                    else:
+                        meshio.write(self.out / rel, mesh, file_format="ply", binary=True)
+            except WriteError:
+                (self.out / rel).unlink(missing_ok=True)  # ours, and not whole
+                raise
+            if fmt == "vtu":
+                self._snapshots.append((time, rel))
+                with self._writing("series.pvd"):
+                    self._write_pvd()
 
     def _write_pvd(self) -> None:
         lines = [
@@ -317,74 +535,120 @@ class RunWriter:
         compile_time: float | None = None,
         run_time: float | None = None,
         wall_time: float | None = None,
+        signal: str | None = None,
     ) -> None:
         """Finish the run folder: close every file and rewrite ``run.json``.
 
         A ``"completed"`` run also gets ``final.ply`` (its last frame). Frames cut off
         midway (an interrupt while a frame was being written) are dropped, so every
-        dataset and ``measures.csv`` hold the same finished frames. Closing twice does nothing.
+        dataset and ``measures.csv`` hold the same finished frames. A run that replaces an
+        earlier one moves its files into the run folder now (see the class). Closing twice
+        does nothing.
 
         Args:
             status: ``"completed"``, ``"interrupted"`` or ``"failed: <message>"``.
             compile_time: seconds spent loading and compiling kernels and capturing graphs.
             run_time: the remaining seconds of the run.
             wall_time: total seconds of the run.
+            signal: with ``"interrupted"``, the signal's name (``"SIGINT"``, ``"SIGTERM"``,
+                ``"SIGHUP"``), ``run.json``'s ``signal``.
+
+        Raises:
+            WriteError: a file could not be written while closing (and none had failed
+                before); the earlier frames are kept.
         """
         if self._closed:
             return
         self._closed = True
-        self.status = status
+        failed_before = self._write_error is not None
         try:
-            if self._h5 is not None and self._measure_names is not None:
-                for group in ("frames", "measures"):
-                    for ds in self._h5[group].values():
-                        if ds.shape[0] != self.frames_written:
-                            ds.resize(self.frames_written, axis=0)
-                self._csv_file.truncate(self._csv_end)
-            if status == "completed" and self._last is not None:
+            with self._writing("frames.h5"):
+                if self._h5 is not None and self._measure_names is not None:
+                    for group in ("frames", "measures"):
+                        for ds in self._h5[group].values():
+                            if ds.shape[0] != self.frames_written:
+                                ds.resize(self.frames_written, axis=0)
+            if self._csv_file is not None and self._measure_names is not None:
+                with self._writing("measures.csv"):
+                    self._csv_file.truncate(self._csv_end)
+            if status == "completed" and self._last is not None and self._write_error is None:
                 positions, fields = self._last
-                meshio.write(
-                    self.out / "final.ply",
-                    meshio.Mesh(positions, [("triangle", self.faces)], point_data=fields),
-                    file_format="ply",
-                    binary=True,
-                )
+                try:
+                    with self._writing("final.ply"):
+                        meshio.write(
+                            self.out / "final.ply",
+                            meshio.Mesh(positions, [("triangle", self.faces)], point_data=fields),
+                            file_format="ply",
+                            binary=True,
+                        )
+                except WriteError:
+                    (self.out / "final.ply").unlink(missing_ok=True)
+                    raise
+        except WriteError:
+            pass  # recorded in _write_error; the files are still closed and run.json marked
         finally:
-            self._release()
+            if self._write_error is not None and not failed_before and not status.startswith("failed"):
+                status = f"failed: {self._write_error}"
+            self.status = status
+            self._log_line(f"ended: {status}" + (f" by {signal}" if signal else ""))
+            self._close_files()
             self._info.update(
                 status=status,
                 finished=_time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 compile_time=compile_time,
                 run_time=run_time,
                 wall_time=wall_time,
+                signal=signal,
             )
-            self._write_info()
+            try:
+                with self._writing("run.json"):
+                    self._write_info()
+            except WriteError:
+                pass
+            if self.out != self.target:
+                if self.frames_written and self._write_error is None:
+                    self._replace_earlier_run()
+                else:
+                    shutil.rmtree(self.out, ignore_errors=True)
+            self._release()
+        if self._write_error is not None and not failed_before:
+            raise self._write_error
+
+    def _replace_earlier_run(self) -> None:
+        """Move this run's files from its staging folder into the run folder, in place of the
+        earlier run's (which are deleted; a reader holding one open keeps reading it)."""
+        old = self.target / f".old-{os.getpid()}"
+        old.mkdir(exist_ok=True)
+        for rel in _run_files(self.target):
+            (old / rel.parent).mkdir(exist_ok=True)
+            os.replace(self.target / rel, old / rel)
+        for rel in _run_files(self.out):
+            (self.target / rel.parent).mkdir(exist_ok=True)
+            os.replace(self.out / rel, self.target / rel)
+        shutil.rmtree(old, ignore_errors=True)
+        shutil.rmtree(self.out, ignore_errors=True)
+        self.out = self.target
+
+    def _close_files(self) -> None:
+        for name in ("_h5", "_csv_file", "_log_file"):
+            handle = getattr(self, name)
+            if handle is not None:
+                try:
+                    handle.close()
+                except OSError:
+                    pass
+                setattr(self, name, None)
 
     def _release(self) -> None:
-        if self._h5 is not None:
-            self._h5.close()
-            self._h5 = None
-        if self._csv_file is not None:
-            self._csv_file.close()
-            self._csv_file = None
+        self._close_files()
+        self._free_reserve()
         if self._lock is not None:
-            (self.out / _LOCK).unlink(missing_ok=True)
+            (self.target / _LOCK).unlink(missing_ok=True)
             self._lock.close()
             self._lock = None
 
     def _write_info(self) -> None:
         _replace_text(self.out / "run.json", json.dumps(_jsonable(self._info), indent=2) + "\n")
-
-    def _remove_stale(self) -> None:
-        """Remove snapshots and ``final.ply`` left by an earlier run in this folder."""
-        (self.out / "final.ply").unlink(missing_ok=True)
-        (self.out / "series.pvd").unlink(missing_ok=True)
-        for sub, pattern in zip(("vtu", "ply"), _STALE):
-            folder = self.out / sub
-            if folder.is_dir():
-                for p in folder.iterdir():
-                    if pattern.fullmatch(p.name):
-                        p.unlink()
 
     def __enter__(self) -> "RunWriter":
         return self
@@ -511,9 +775,10 @@ class Run:
 
     @property
     def status(self) -> str:
-        """``run.json``'s status: ``"completed"``, ``"running"``, ``"interrupted"``, ``"failed: ..."``
-        (``"unknown"`` without ``run.json``)."""
-        return str(self.info.get("status", "unknown"))
+        """``run.json``'s status: ``"completed"``, ``"running"``, ``"interrupted"``, ``"failed: ..."``,
+        ``"killed"`` for a run that says ``"running"`` whose process is gone (:func:`run_status`),
+        ``"unknown"`` without ``run.json``."""
+        return run_status(self.path, self.info) if self.info else "unknown"
 
     @property
     def scene(self):

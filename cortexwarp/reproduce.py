@@ -1,6 +1,6 @@
 """``cortexwarp reproduce``: the paper's three experiments on the fetal phantom, their figures and verdicts.
 
-    python -m cortexwarp reproduce [--out DIR] [--device D] [-o KEY=VALUE ...] [--only NAMES] [--reuse] [--quiet]
+    python -m cortexwarp reproduce [--out DIR] [--device D] [-o KEY=VALUE ...] [--only NAMES] [--reuse] [--overwrite] [--quiet]
 
 Runs every scene of ``scenes/paper/`` (the paper's parameters, with and without
 the skull, m = 0.002 and 0.004, original and perturbed), each into
@@ -59,7 +59,10 @@ def hypotheses(runs: dict, *, patch_center, patch_radius: float) -> list[dict]:
     k = "mean_abs_gaussian_curvature"
     rise_skull = (sk[k][-1] - sk[k][0]) / max(len(sk[k]) - 1, 1)
     rise_free = (no[k][-1] - no[k][0]) / max(len(no[k]) - 1, 1)
-    ratio = rise_skull / rise_free if rise_free > 0 else math.inf
+    # Judged on the rises themselves: a ratio has no meaning where the free run does not rise
+    # (it is then None), and two runs that rise alike, or not at all, reproduce nothing.
+    ratio = rise_skull / rise_free if rise_free > 0 else None
+    faster = rise_skull > 0 and rise_skull >= 1.5 * max(rise_free, 0.0)
     out.append({
         "hypothesis": 1,
         "claim": "the skull's constraint changes folding: with the skull, sulci appear earlier and deeper and "
@@ -71,8 +74,9 @@ def hypotheses(runs: dict, *, patch_center, patch_radius: float) -> list[dict]:
             "final_mean_abs_K_skull": float(sk[k][-1]),
             "final_mean_abs_K_noskull": float(no[k][-1]),
         },
-        "rule": "reproduced if mean |K| rises at least 1.5 times faster with the skull",
-        "verdict": "reproduced" if ratio >= 1.5 else "not reproduced",
+        "rule": "reproduced if mean |K| rises with the skull, at least 1.5 times faster than without it "
+                "(ratio: null where it does not rise without the skull)",
+        "verdict": "reproduced" if faster else "not reproduced",
     })
     h = "mean_abs_mean_curvature"
     H = {name: float(runs[name].measures[h][-1]) for name in RUNS[:4]}
@@ -113,28 +117,44 @@ def hypotheses(runs: dict, *, patch_center, patch_radius: float) -> list[dict]:
     return out
 
 
-def _completed(folder: Path) -> bool:
+def _reusable(folder: Path, scene) -> bool:
+    """Whether ``folder`` holds a completed run of exactly ``scene`` (its overrides included)."""
+    from .output import _jsonable
+
     try:
-        return json.loads((folder / "run.json").read_text()).get("status") == "completed"
+        info = json.loads((folder / "run.json").read_text())
     except (OSError, ValueError):
         return False
+    return info.get("status") == "completed" and info.get("scene") == _jsonable(scene.to_dict())
 
 
-def reproduce(out, *, device: str | None = None, overrides=None, only=None, reuse: bool = False, quiet: bool = True) -> dict:
+def reproduce(
+    out, *, device: str | None = None, overrides=None, only=None, reuse: bool = False, overwrite: bool = False,
+    quiet: bool = True,
+) -> dict:
     """Run the paper's scenes into ``out``, write the figures and ``summary.json``; return the summary.
 
     ``only``: the run names to do (default all; the figures and hypotheses need all six).
-    ``reuse``: keep a run whose folder already holds a completed run (resuming, or runs made
-    by several processes side by side) instead of running it again.
+    ``reuse``: keep a run whose folder already holds a completed run of the same scene, the
+    overrides included (resuming, or runs made by several processes side by side), instead
+    of running it again; a run made otherwise is run again (replaced).
+    ``overwrite``: replace the runs already in ``out``; without it (or ``reuse``) a run folder
+    that holds a run is an input error.
     """
     from . import figures
+    from .cli import draw_measures
+    from .device import resolve_device
     from .runner import run
     from .scene import load_scene
-    from .device import resolve_device
 
     device = resolve_device(device)
     out = Path(out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise CortexwarpError(f"--out {out}: is a file; name a folder for the runs and figures")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CortexwarpError(f"--out {out}: cannot create the folder: {e.strerror or e}") from None
     folder = scene_dir()
     names = list(only) if only else list(RUNS)
     unknown = [n for n in names if n not in RUNS]
@@ -143,10 +163,13 @@ def reproduce(out, *, device: str | None = None, overrides=None, only=None, reus
     scenes = {name: load_scene(folder / f"{name}.toml", overrides=overrides) for name in names}
     summary = {"runs": {}, "hypotheses": None, "device": None, "overrides": list(overrides or []), "date": time.strftime("%Y-%m-%d")}
     for name, scene in scenes.items():
-        if not (reuse and _completed(out / name)):
+        if not (reuse and _reusable(out / name, scene)):
             if not quiet:
                 print(f"cortexwarp reproduce: {name}", file=sys.stderr)
-            run(scene, out=out / name, device=device, quiet=quiet)
+            try:
+                run(scene, out=out / name, device=device, quiet=quiet, overwrite=overwrite or reuse)
+            finally:
+                draw_measures(out / name)
         record = json.loads((out / name / "run.json").read_text())
         summary["device"] = record.get("device")
         summary["runs"][name] = {
@@ -164,31 +187,48 @@ def reproduce(out, *, device: str | None = None, overrides=None, only=None, reus
             patch_center=perturb.center, patch_radius=perturb.radius, device=device,
         )
         summary["hypotheses"] = hypotheses(loaded, patch_center=perturb.center, patch_radius=perturb.radius)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    from .output import _jsonable
+
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2, allow_nan=False) + "\n")
     return summary
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="cortexwarp reproduce", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="cortexwarp reproduce",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run the paper's three experiments on the fetal phantom (the six scenes of scenes/paper/:\n"
+        "with and without the skull, m = 0.002 and 0.004, original and perturbed), each into DIR/<name>/,\n"
+        "then draw figures 3 to 6 and write DIR/summary.json with each hypothesis and its verdict.",
+        epilog="exit status: 0 done, 1 write error, 2 bad input, 3 numerical failure, 130/143/129 interrupted\n"
+        "by SIGINT/SIGTERM/SIGHUP (the runs finished so far are kept; --reuse resumes)",
+    )
     parser.add_argument("--out", metavar="DIR", default="runs/reproduce", help="output folder (default runs/reproduce)")
     parser.add_argument("--device", metavar="DEVICE", help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
     parser.add_argument("-o", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a scene key in every run (repeatable)")
     parser.add_argument("--only", metavar="NAMES", help=f"comma-separated runs (default all: {', '.join(RUNS)})")
-    parser.add_argument("--reuse", action="store_true", help="keep runs already completed in DIR (resume)")
+    parser.add_argument("--reuse", action="store_true",
+                        help="keep runs already completed in DIR with the same scene and overrides (resume)")
+    parser.add_argument("--overwrite", action="store_true", help="replace runs already in DIR")
     parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     args = parser.parse_args(argv)
-    try:
-        import warp as wp
+    from . import signals
 
-        wp.config.log_level = wp.LOG_WARNING
-        summary = reproduce(
-            args.out, device=args.device, overrides=args.overrides, only=args.only.split(",") if args.only else None,
-            reuse=args.reuse, quiet=args.quiet,
-        )
-    except CortexwarpError as e:
-        print(f"cortexwarp: error: {e}", file=sys.stderr)
-        return e.exit_code
+    with signals.handled():
+        try:
+            summary = reproduce(
+                args.out, device=args.device, overrides=args.overrides, only=args.only.split(",") if args.only else None,
+                reuse=args.reuse, overwrite=args.overwrite, quiet=args.quiet,
+            )
+        except CortexwarpError as e:
+            for line in str(e).splitlines():
+                print(f"cortexwarp: error: {line}", file=sys.stderr)
+            return e.exit_code
+        except KeyboardInterrupt as e:
+            stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
+            print(f"cortexwarp reproduce: {stop}; the runs finished so far are in {args.out} (--reuse resumes)", file=sys.stderr)
+            return stop.exit_code
     if not args.quiet:
         for h in summary["hypotheses"] or []:
             print(f"hypothesis {h['hypothesis']}: {h['verdict']}")

@@ -6,18 +6,16 @@ writers load when a run starts.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-import signal
 import sys
-import threading
 import time as _time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TextIO
 
-from .errors import NumericalError
+from . import signals
+from .errors import CortexwarpError, NumericalError
 
 __all__ = ["run", "RunResult", "FrameProgress", "resolve_out"]
 
@@ -78,6 +76,8 @@ def resolve_out(scene, out: str | os.PathLike | None = None) -> Path:
     """The run folder (absolute): ``out`` if given, else ``scene.output.dir``, else
     ``runs/<scene file stem>`` (``runs/default`` for a scene without a file) in the
     current directory."""
+    if out is not None and not str(out).strip():
+        raise CortexwarpError("--out: an empty path; name the run folder, e.g. --out runs/mine")
     if out is None:
         out = scene.output.dir
     if out is None:
@@ -92,6 +92,7 @@ def run(
     device: str | None = None,
     quiet: bool = True,
     progress: Callable[[FrameProgress], None] | None = None,
+    overwrite: bool = False,
 ) -> RunResult:
     """Run ``scene`` and write its run folder (layout in ``docs/outputs.md``).
 
@@ -106,6 +107,13 @@ def run(
         quiet: False: a progress bar on stderr and a summary on stdout, as the command shows.
         progress: called with a :class:`FrameProgress` after each frame (instead of the
             progress bar).
+        overwrite: replace an earlier run in the folder (without it, such a folder is an
+            input error); the earlier run is replaced only once this one has written a
+            frame and closed without a write error (:class:`~cortexwarp.output.RunWriter`).
+
+    The run writes data only; ``measures.png`` is drawn by the command afterwards
+    (:func:`cortexwarp.figures.measures_figure`). Warnings and notes go to ``run.log``
+    and ``run.json`` (and to stderr unless ``quiet``).
 
     Timings: ``compile_time`` is what the simulation reports as spent loading and
     compiling its kernels and capturing frame graphs, wherever in the run that happened;
@@ -113,27 +121,31 @@ def run(
     Both are written to ``run.json`` however the run ends.
 
     Raises:
-        CortexwarpError: bad input (scene, mesh, device, unwritable folder); nothing is
-            written when the scene or its mesh is bad.
+        CortexwarpError: bad input (scene, mesh, device, a folder holding an earlier run
+            without ``overwrite``); nothing is written when the scene or its mesh is bad.
+        WriteError: a file could not be written (full disk); every earlier frame is kept.
         NumericalError: the stability monitor fired (NaN or infinity, a too large step,
             energy growth; see :meth:`Simulation.step`); its message names the frame, the
             step, the check, the estimated stable dt and the options, and every frame before
             it stays in the run folder (``run.json`` status ``"failed: <message>"``).
-        KeyboardInterrupt: passed on after the files are closed (status ``"interrupted"``).
+        KeyboardInterrupt: passed on after the files are closed (status ``"interrupted"``,
+            ``signal`` the signal's name: :class:`~cortexwarp.signals.Interrupted`).
     """
     from .constraints import fit_note
-    from .output import RunWriter
+    from .output import RunWriter, check_run_folder
     from .simulation import Simulation
     from .stability import stable_dt_warning
 
     started = _time.perf_counter()
     folder = resolve_out(scene, out)
+    check_run_folder(folder, overwrite=overwrite)  # before the mesh is loaded: a refusal is quick
     sim = Simulation(scene, device=device)
+    notes = []
     warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
-    if warning and not quiet:
-        print(f"cortexwarp: warning: {warning}", file=sys.stderr)
-    if sim.fit_factor is not None and not quiet:
-        print(f"cortexwarp: note: {sim.mesh.name}: {fit_note(sim.fit_factor)}", file=sys.stderr)
+    if warning:
+        notes.append(("warning", warning))
+    if sim.fit_factor is not None:
+        notes.append(("note", f"{sim.mesh.name}: {fit_note(sim.fit_factor)}"))
     frames = int(scene.solver.frames)
     bar = None
     if progress is None and not quiet:
@@ -148,24 +160,32 @@ def run(
         formats=scene.output.formats,
         device=sim.device,
         device_name=sim.device_name,
+        overwrite=overwrite,
     )
 
-    def close(status: str) -> tuple[float, float, float]:
+    def report(kind: str, message: str) -> None:
+        writer.log(kind, message)
+        if not quiet:
+            if bar is not None:
+                bar.finish()
+            print(f"cortexwarp: {kind}: {message}", file=sys.stderr)
+
+    def close(status: str, signal: str | None = None) -> tuple[float, float, float]:
         wall = _time.perf_counter() - started
         compile_time = sim.compile_time
-        with _interrupt_after():
-            writer.close(status, compile_time=compile_time, run_time=wall - compile_time, wall_time=wall)
-            if writer.frames_written:
-                from .figures import measures_figure
-
-                measures_figure(folder)
-        if bar is not None:
-            bar.finish()
+        try:
+            with signals.deferred():
+                writer.close(status, compile_time=compile_time, run_time=wall - compile_time, wall_time=wall, signal=signal)
+        finally:
+            if bar is not None:
+                bar.finish()
         return compile_time, wall - compile_time, wall
 
     frame = 0
     warned_newton = warned_fallback = False
     try:
+        for kind, message in notes:
+            report(kind, message)
         stepping = 0.0  # wall seconds inside sim.step, compiling left out
         framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
         measures = _write_frame(writer, sim)
@@ -182,28 +202,28 @@ def run(
             t1, c1 = _time.perf_counter(), sim.compile_time
             stepping += (t1 - t0) - (c1 - c0)
             measures = _write_frame(writer, sim)
-            if measures.get("fallback_steps") and not quiet and not warned_fallback:
+            if measures.get("fallback_steps") and not warned_fallback:
                 warned_fallback = True
-                print(
-                    f"cortexwarp: warning: frame {frame}: {measures['fallback_steps']:.0f} steps ended with every moved "
+                report(
+                    "warning",
+                    f"frame {frame}: {measures['fallback_steps']:.0f} steps ended with every moved "
                     "vertex put back (self-intersection passes ran out: self_intersection.max_passes); "
                     "later frames may too: see fallback_steps in measures.csv",
-                    file=sys.stderr,
                 )
-            if measures.get("newton_failed_steps") and not quiet and not warned_newton:
+            if measures.get("newton_failed_steps") and not warned_newton:
                 warned_newton = True
-                print(
-                    f"cortexwarp: warning: frame {frame}: {measures['newton_failed_steps']:.0f} implicit steps stopped "
+                report(
+                    "warning",
+                    f"frame {frame}: {measures['newton_failed_steps']:.0f} implicit steps stopped "
                     f"above solver.newton_tolerance (largest relative residual {measures['newton_residual']:.3g}); "
                     "later frames may too: see newton_failed_steps in measures.csv",
-                    file=sys.stderr,
                 )
             framing += (_time.perf_counter() - t0) - (sim.compile_time - c0)
             if progress is not None:
                 rate = frame * sim.steps_per_frame / stepping if stepping > 0 else math.inf
                 progress(FrameProgress(frame, frames, sim.step_count, sim.time, measures, rate, framing / frame * (frames - frame)))
-    except KeyboardInterrupt:
-        close("interrupted")
+    except KeyboardInterrupt as e:
+        close("interrupted", getattr(e, "name", "SIGINT"))
         raise
     except BaseException as e:
         close(f"failed: {e}")
@@ -215,30 +235,10 @@ def run(
     return result
 
 
-@contextlib.contextmanager
-def _interrupt_after():
-    """Hold Ctrl-C (SIGINT) back until the block is done, then raise KeyboardInterrupt.
-
-    An interrupt inside HDF5's bindings can leave them locked, so a frame is
-    written whole or not at all. Outside the main thread (no signals there) this does nothing.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if caught:
-        raise KeyboardInterrupt
-
-
 def _write_frame(writer, sim) -> dict[str, float]:
     """Write the simulation's current frame; return its scalar measures."""
     measures = sim.measures(per_vertex=True)
-    with _interrupt_after():
+    with signals.deferred():
         writer.write_frame(step=sim.step_count, time=sim.time, positions=sim.positions(), measures=measures)
     return {k: float(v) for k, v in measures.items() if getattr(v, "ndim", 0) == 0}
 

@@ -311,9 +311,9 @@ def test_interrupt_exits_130_and_keeps_frames(tiny, tmp_path, device):
             proc.kill()
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr
-    assert own_lines(stderr) == [f"cortexwarp: interrupted; every finished frame is in {out}"]
+    assert own_lines(stderr) == [f"cortexwarp: interrupted by SIGINT; every finished frame is in {out}"]
     info = strict_json(out / "run.json")
-    assert info["status"] == "interrupted"
+    assert info["status"] == "interrupted" and info["signal"] == "SIGINT"
     with h5py.File(out / "frames.h5", "r") as f:
         n = f["frames/positions"].shape[0]
         assert n == info["frames_written"] >= 3

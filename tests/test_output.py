@@ -2,6 +2,7 @@
 
 import csv
 import json
+import socket
 import subprocess
 import sys
 import textwrap
@@ -13,8 +14,8 @@ import meshio
 import numpy as np
 import pytest
 
-from cortexwarp.errors import CortexwarpError
-from cortexwarp.output import RunWriter
+from cortexwarp.errors import CortexwarpError, WriteError
+from cortexwarp.output import RunWriter, run_status
 
 # An octahedron: 6 vertices, 8 outward-oriented triangles.
 VERTICES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
@@ -42,7 +43,7 @@ def frame_data(i):
     return i * STEPS_PER_FRAME, i * STEPS_PER_FRAME * DT, positions, measures
 
 
-def make_writer(out, *, frames=4, mesh_every=2, formats=("vtu", "ply")):
+def make_writer(out, *, frames=4, mesh_every=2, formats=("vtu", "ply"), overwrite=False):
     return RunWriter(
         out,
         faces=FACES,
@@ -53,6 +54,7 @@ def make_writer(out, *, frames=4, mesh_every=2, formats=("vtu", "ply")):
         formats=formats,
         device="cpu",
         device_name="test cpu",
+        overwrite=overwrite,
     )
 
 
@@ -196,6 +198,9 @@ def test_readable_while_writing_and_after_a_crash(tmp_path):
         assert proc.stdout.readline().strip() == "ready"
         check_frames(tmp_path, 3)  # while the writer still holds frames.h5
         check_csv(tmp_path, 3)
+        info = strict_json(tmp_path / "run.json")
+        assert info["pid"] == proc.pid and info["host"] == socket.gethostname()
+        assert run_status(tmp_path) == "running"
         assert [rel for _, rel in pvd_files(tmp_path)] == ["vtu/frame_00000.vtu", "vtu/frame_00002.vtu"]
     finally:
         proc.stdin.close()
@@ -203,6 +208,7 @@ def test_readable_while_writing_and_after_a_crash(tmp_path):
     check_frames(tmp_path, 3)
     check_csv(tmp_path, 3)
     assert strict_json(tmp_path / "run.json")["status"] == "running"
+    assert run_status(tmp_path) == "killed"  # run.json says running, its process is gone
     assert not (tmp_path / "final.ply").exists()
 
 
@@ -242,16 +248,52 @@ def test_frame_cut_off_midway_is_dropped(tmp_path, cut):
     assert strict_json(tmp_path / "run.json")["frames_written"] == 2
 
 
-def test_stale_outputs_of_an_earlier_run_are_removed(tmp_path):
-    (tmp_path / "vtu").mkdir()
-    (tmp_path / "vtu" / "frame_00099.vtu").write_text("old")
+def test_an_earlier_run_is_refused_without_overwrite_and_touches_nothing(tmp_path):
+    with make_writer(tmp_path) as first:
+        write_frames(first, 5)
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    with pytest.raises(CortexwarpError) as caught:
+        make_writer(tmp_path)
+    assert "--overwrite" in str(caught.value) and "completed" in str(caught.value) and str(tmp_path) in str(caught.value)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+
+
+def test_overwrite_replaces_only_the_earlier_runs_files_once_the_new_one_has_frames(tmp_path):
+    with make_writer(tmp_path) as first:
+        write_frames(first, 5)  # snapshots 0, 2, 4 and final.ply
     (tmp_path / "vtu" / "notes.txt").write_text("keep")
-    (tmp_path / "final.ply").write_text("old")
-    writer = make_writer(tmp_path)
-    assert not (tmp_path / "vtu" / "frame_00099.vtu").exists() and not (tmp_path / "final.ply").exists()
-    assert (tmp_path / "vtu" / "notes.txt").read_text() == "keep"
-    write_frames(writer, 1)
-    writer.close("interrupted")
+    (tmp_path / "mine.txt").write_text("keep")
+    # A notebook holding the old run open (HDF5's own file lock included), in another process.
+    hold = "import h5py, sys; f = h5py.File(sys.argv[1], 'r'); n = f['frames/positions'].shape[0]; print(n, flush=True); sys.stdin.readline(); print(f['frames/positions'][:].shape[0])"
+    reader = subprocess.Popen([sys.executable, "-c", hold, str(tmp_path / "frames.h5")], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert reader.stdout.readline().strip() == "5"
+    second = make_writer(tmp_path, frames=1, mesh_every=1, overwrite=True)
+    write_frames(second, 1)
+    check_frames(tmp_path, 5)  # while it runs, the old run is whole where it was
+    assert strict_json(tmp_path / "run.json")["status"] == "completed"
+    second.close("interrupted")
+    check_frames(tmp_path, 1)
+    assert strict_json(tmp_path / "run.json")["status"] == "interrupted"
+    assert sorted(p.name for p in (tmp_path / "vtu").iterdir()) == ["frame_00000.vtu", "notes.txt"]
+    assert not (tmp_path / "final.ply").exists() and not (tmp_path / "ply" / "frame_00004.ply").exists()
+    assert (tmp_path / "mine.txt").read_text() == "keep" and (tmp_path / "vtu" / "notes.txt").read_text() == "keep"
+    out, _ = reader.communicate("\n", timeout=60)
+    assert reader.returncode == 0 and out.strip() == "5"  # the reader still reads the old run whole
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+
+
+@pytest.mark.parametrize("frames_written", [0, 2])
+def test_a_replacing_run_that_fails_to_write_leaves_the_earlier_run_whole(tmp_path, monkeypatch, frames_written):
+    with make_writer(tmp_path) as first:
+        write_frames(first, 5)
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    second = make_writer(tmp_path, overwrite=True)
+    write_frames(second, frames_written)
+    monkeypatch.setattr(second._h5, "flush", lambda: (_ for _ in ()).throw(OSError(28, "No space left on device")))
+    with pytest.raises(WriteError, match="frames.h5: cannot write: no space left"):
+        write_frames(second, 1)
+    second.close(f"failed: {second._write_error}")
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
 
 
 def test_unwritable_folder_is_a_clear_error(tmp_path):
@@ -286,4 +328,4 @@ def test_a_second_run_into_a_folder_being_written_is_refused_and_touches_nothing
     first.close("completed")  # the first run ends unharmed
     check_frames(out, 3)
     assert not (out / ".lock").exists()
-    make_writer(out).close("completed")  # free again once it is done
+    make_writer(out, overwrite=True).close("completed")  # free again once it is done

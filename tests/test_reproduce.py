@@ -53,3 +53,84 @@ def test_unknown_run_is_a_clear_error(tmp_path):
     with pytest.raises(cw.CortexwarpError) as caught:
         R.reproduce(tmp_path, only=["skull-m0.003"])
     assert "skull-m0.003" in str(caught.value) and "skull-m0.002" in str(caught.value)
+
+
+def _fake_runs(rise_skull, rise_free):
+    """Six loaded runs as ``hypotheses`` reads them: mean |K| rising linearly by the given amounts
+    per frame, the other measures and the H maps alike in every run."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    positions = rng.normal(size=(1, 50, 3)) * 40.0
+    H = rng.normal(size=(1, 50))
+    runs = {}
+    for name in R.RUNS:
+        rise = rise_skull if name.startswith("skull") else rise_free
+        K = 0.05 + rise * np.arange(5)
+        measures = {"mean_abs_gaussian_curvature": K, "mean_abs_mean_curvature": np.full(5, 0.3)}
+        runs[name] = SimpleNamespace(measures=measures, mean_curvature=H, positions=positions)
+    return runs
+
+
+@pytest.mark.parametrize(
+    "rise_skull, rise_free, verdict",
+    [(0.01, 0.01, "not reproduced"), (0.0, 0.0, "not reproduced"), (-0.01, -0.01, "not reproduced"),
+     (0.02, 0.01, "reproduced"), (0.01, -0.01, "reproduced"), (0.01, 0.0, "reproduced"), (0.014, 0.01, "not reproduced")],
+)
+def test_hypothesis_1_is_judged_on_the_rises(rise_skull, rise_free, verdict):
+    first = R.hypotheses(_fake_runs(rise_skull, rise_free), patch_center=[0, 0, 0], patch_radius=1.0)[0]
+    assert first["verdict"] == verdict
+    ratio = first["ours"]["ratio"]
+    assert ratio is None if rise_free <= 0 else ratio == pytest.approx(rise_skull / rise_free)
+    json.dumps(first, allow_nan=False)  # strict JSON
+
+
+def test_reproduce_refuses_a_file_as_out_and_reruns_runs_made_with_other_overrides(tmp_path, device):
+    (tmp_path / "file").write_text("")
+    with pytest.raises(cw.CortexwarpError, match="is a file"):
+        R.reproduce(tmp_path / "file", device=device, only=["noskull-m0.002"])
+    tiny = ["mesh.phantom.subdivisions=1", "solver.frames=1", "solver.steps_per_frame=2"]
+    R.reproduce(tmp_path, device=device, overrides=tiny, only=["noskull-m0.002"])
+    folder = tmp_path / "noskull-m0.002"
+    with pytest.raises(cw.CortexwarpError, match="--overwrite"):
+        R.reproduce(tmp_path, device=device, overrides=tiny, only=["noskull-m0.002"])
+    R.reproduce(tmp_path, device=device, overrides=tiny[:2] + ["solver.steps_per_frame=3"], only=["noskull-m0.002"], reuse=True)
+    with cw.open_run(folder) as run:
+        assert list(run.steps) == [0, 3]  # --reuse ran it again: the steps differ from the run on disk
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["overrides"][-1] == "solver.steps_per_frame=3"
+    assert (folder / "measures.png").is_file()
+
+
+def test_reproduce_help_is_plain_text():
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", "from cortexwarp.cli import main; main(['reproduce', '--help'])"],
+                            capture_output=True, text=True, cwd=str(__import__("pathlib").Path(__file__).parent.parent))
+    assert result.returncode == 0 and "usage: cortexwarp reproduce" in result.stdout
+    assert "``" not in result.stdout and "--overwrite" in result.stdout and "exit status" in result.stdout
+
+
+@pytest.mark.parametrize("signum", [__import__("signal").SIGINT, __import__("signal").SIGTERM])
+def test_reproduce_stops_cleanly_on_a_signal_even_as_a_background_job(tmp_path, monkeypatch, capsys, signum):
+    import os
+    import signal
+
+    from cortexwarp import runner
+
+    def run(scene, **kwargs):
+        os.kill(os.getpid(), signum)
+        raise AssertionError("the signal did not stop the run")
+
+    monkeypatch.setattr(runner, "run", run)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as the shell starts a job with &
+    try:
+        code = R.main(["--out", str(tmp_path), "--device", "cpu", "--only", "noskull-m0.002", "-q"])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    err = capsys.readouterr().err.splitlines()
+    name = signal.Signals(signum).name
+    assert code == 128 + signum and len(err) == 1 and err[0].startswith(f"cortexwarp reproduce: interrupted by {name}")
