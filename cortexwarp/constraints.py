@@ -1,6 +1,6 @@
-"""The constraints of a scene (spec: Constraints), built once on the device.
+"""The constraints of a scene (docs/model.md, *Constraints*), built once on the device.
 
-A :class:`Constraints` holds what a scene asks for, in the spec's order:
+A :class:`Constraints` holds what a scene asks for, in the model's order:
 the :class:`Skull` (``[skull]``) and the :class:`SelfIntersection`
 (``[self_intersection]``). The solver calls :meth:`Constraints.apply` after
 the integrator's update and before the rest-state update (the explicit step
@@ -363,7 +363,7 @@ class SelfIntersection:
 
 
 class Constraints:
-    """A scene's constraints in the spec's order (skull, then self-intersection).
+    """A scene's constraints in the model's order (skull, then self-intersection; docs/model.md, *The step*).
 
     The optional thickness repulsion, a soft correction, runs first, so that the skull and
     the intersection rule have the last word.

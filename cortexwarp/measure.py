@@ -1,4 +1,4 @@
-"""Surface measures of the spec: total area, mean |K|, mean |H|, gyrification index.
+"""Surface measures (docs/model.md, *Measures*): total area, mean |K|, mean |H|, gyrification index.
 
 Per-vertex area, K and H are computed on the device
 (:func:`cortexwarp.kernels.measures.vertex_curvature`); the area-weighted sums

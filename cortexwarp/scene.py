@@ -470,7 +470,7 @@ class MeshParams:
 
 @dataclass(frozen=True)
 class ModelParams:
-    """``[model]``: the folding model's constants (``shared/spec/model.md``).
+    """``[model]``: the folding model's constants (``docs/model.md``).
 
     ``growth_rate`` and ``carrying_capacity`` are a float, or from Python a
     read-only (T,) float64 array with one value per triangle.
@@ -624,7 +624,7 @@ _FITS = ("error", "shrink")
 
 @dataclass(frozen=True)
 class SkullParams:
-    """``[skull]``: forbidden space that no vertex may enter (``shared/spec/model.md``, Constraints).
+    """``[skull]``: forbidden space that no vertex may enter (``docs/model.md``, *Constraints*).
 
     The skull is one of ``mask``, ``surface`` or ``ellipsoid``; ``inner_ellipsoid``
     adds a forbidden inner region, with any of them or alone. ``affine`` goes

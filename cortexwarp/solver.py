@@ -251,7 +251,7 @@ class _NewmarkSolver:
 
 
 class ExplicitNewmarkSolver(_NewmarkSolver):
-    """Explicit Newmark (beta = 0), the spec's default integrator: two fused launches a step.
+    """Explicit Newmark (beta = 0), the default integrator: two fused launches a step.
 
     Args:
         model: the :class:`~cortexwarp.model.Model` to integrate.

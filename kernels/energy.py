@@ -4,7 +4,7 @@ Every value is computed in float64 from the float32 state and written to its
 own slot (one thread per vertex or edge, no atomics); the sums are taken on the
 host, so the totals are repeatable bit for bit on every device.
 
-Spring energy (spec: "Forces"; both springs follow one law): for a pair with
+Spring energy (docs/model.md, *Forces*; both springs follow one law): for a pair with
 current length l and rest length L, E = K (l - L - L ln(l / L)), whose negative
 gradient is the force f = -K (l - L) / l^2 d. Written with the strain
 s = (l - L) / L as E = K L (s - ln(1 + s)); for |s| < 1e-3 the difference is

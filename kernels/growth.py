@@ -1,5 +1,5 @@
-"""The rest-state update (spec, step 5): logistic growth of the triangles' rest areas (eq. (5),
-exact solution per step), growth of the rest lengths, and plasticity."""
+"""The rest-state update (docs/model.md, *Growth and plasticity*): logistic growth of the
+triangles' rest areas (exact solution per step), growth of the rest lengths, and plasticity."""
 
 import functools
 

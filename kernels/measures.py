@@ -1,4 +1,4 @@
-"""Per-vertex curvature and area (spec: "Measures"), one thread per vertex."""
+"""Per-vertex curvature and area (docs/model.md, *Measures*), one thread per vertex."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""Newmark time integration (spec: "One step of size dt", eq. (6)).
+"""Newmark time integration (docs/model.md, *The step*).
 
 The predictor and the explicit corrector as Warp functions; the fused step
 kernels in :mod:`cortexwarp.kernels.explicit` call them.

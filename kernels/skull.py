@@ -96,7 +96,7 @@ class SkullQuery:
 
 @wp.func
 def voxel_forbidden(s: SkullQuery, x: wp.vec3):
-    """The spec's rule: the nearest voxel (index rounded half up) is forbidden or outside the image."""
+    """The rule (docs/model.md, *Constraints*): the nearest voxel (index rounded half up) is forbidden or outside the image."""
     q = s.to_index * x + s.index_offset
     i = int(wp.floor(q[0] + 0.5))
     j = int(wp.floor(q[1] + 0.5))
@@ -335,7 +335,7 @@ class SkullRule(NamedTuple):
 
     ``constrain(s, start, p, v) -> (p, v, flag)`` corrects one vertex (flag 1: moved or held),
     for the step kernels that apply the rule themselves; ``project`` applies it to every vertex,
-    and ``flag_violations`` flags the vertices that break the spec's rule.
+    and ``flag_violations`` flags the vertices that break the rule (without the margin).
     """
 
     constrain: wp.Function

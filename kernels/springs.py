@@ -1,4 +1,4 @@
-"""Edge and bending springs (spec: "Forces", eqs. (1) and (3)) and their plasticity (eqs. (2), (4)).
+"""Edge and bending springs (docs/model.md, *Forces*) and their plasticity (*Growth and plasticity*).
 
 Both springs follow one law: for a pair (i, j) with d = x_i - x_j and l = |d|,
 f_i = -K (l - L) / l^2 d and f_j = -f_i. Its energy is K (l - L - L ln(l / L)).

@@ -260,7 +260,7 @@ class ReferenceSimulation:
         )
 
     def step(self, n: int = 1) -> None:
-        """Advance ``n`` steps of size ``dt`` in the contract's order."""
+        """Advance ``n`` steps of size ``dt`` in the order of docs/model.md, *The step*."""
         for _ in range(n):
             self._step()
 

@@ -355,7 +355,7 @@ def test_relaxation_time_infinite(device, integrator):
 @pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_relaxation_time_of_one_step(device, integrator):
     # tau = dt = 0.05: each step the rest lengths forget 1 - 1/e of their strain, the surface is nearly
-    # fluid. Completes with bounded energy, but the rest-state update (spec, step 5) relaxes toward the
+    # fluid. Completes with bounded energy, but the rest-state update (docs/model.md, *The step*, 5.) relaxes toward the
     # lengths at x_{n+1} held fixed over the step, a first-order error in dt / tau: at dt = tau the
     # result lies about half the motion away from the dt -> 0 limit, and halving dt halves that.
     mesh = small_phantom()
