@@ -7,30 +7,8 @@ logistic growth, integrated with Newmark's method (see ``docs/model.md``).
 from __future__ import annotations
 
 import importlib
-import importlib.util
-import sys
-from pathlib import Path
 
 __version__ = "0.1.0"
-
-
-def _kernels_from_checkout() -> None:
-    # Installed, the kernels are the subpackage cortexwarp/kernels. In a source
-    # checkout (python -m cortexwarp or python -m pytest from the repository root)
-    # they sit beside this package, in kernels/: load them under the same name.
-    here = Path(__file__).resolve().parent
-    checkout = here.parent / "kernels" / "__init__.py"
-    if (here / "kernels").is_dir() or not checkout.is_file() or "cortexwarp.kernels" in sys.modules:
-        return
-    spec = importlib.util.spec_from_file_location(
-        "cortexwarp.kernels", checkout, submodule_search_locations=[str(checkout.parent)]
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["cortexwarp.kernels"] = module
-    spec.loader.exec_module(module)
-
-
-_kernels_from_checkout()
 
 __all__ = [
     "MEASURE_NAMES",
