@@ -22,6 +22,7 @@ __all__ = [
     "load_scene",
     "make_phantom",
     "measures",
+    "open_run",
     "run",
 ]
 
@@ -38,6 +39,7 @@ _WHERE = {
     "TriangleMesh": "mesh",
     "make_phantom": "phantom",
     "run": "runner",
+    "open_run": "output",
 }
 
 
