@@ -253,7 +253,7 @@ def make_phantom(
     radii, amplitude = _resolved(shape, radii, amplitude)
     unit, faces = _icosphere(subdivisions)
     if shape == "ellipsoid":
-        # Kept as it was computed before the fetal shape existed: the same floats, bit for bit.
+        # This exact expression and order: the ellipsoid phantom is fixed bit for bit (tests hold its digests).
         vertices = unit * (1.0 + amplitude * _Variation.of_seed(seed)(unit))[:, None] * radii
     else:
         vertices = _shape(shape, radii, amplitude, seed).points(unit)
