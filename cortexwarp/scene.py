@@ -555,7 +555,7 @@ class SolverParams:
 
     newton_tolerance: float = _key(1e-6, _Number(lo=0, lo_open=True))
     """Relative residual at which a step's Newton solve stops [1]:
-    ||M a - F|| <= newton_tolerance * max(||F_spring||, ||M a||), 2-norms over all vertices."""
+    ||M a - F|| <= newton_tolerance * (||F_spring|| + ||M a||), 2-norms over all vertices."""
 
     newton_max_iterations: int = _key(8, _Number(lo=1, integer=True))
     """Most Newton iterations per step; a solve that has not converged by then is a failure."""
