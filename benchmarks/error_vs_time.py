@@ -125,9 +125,9 @@ def kick_velocity(x: np.ndarray, speed: float) -> np.ndarray:
 def kick(sim: cw.Simulation, speed: float) -> None:
     """Start ``sim`` with the kick velocity and the acceleration consistent with it, a = F / m - c v."""
     velocity = kick_velocity(sim.mesh.vertices, speed)
-    sim.state.v.assign(velocity.astype(np.float32))
+    sim.device_state.v.assign(velocity.astype(np.float32))
     acceleration = sim.spring_forces() / sim.masses()[:, None] - sim.model.damping * velocity
-    sim.state.a.assign(acceleration.astype(np.float32))
+    sim.device_state.a.assign(acceleration.astype(np.float32))
 
 
 def reference_run(args, dt: float) -> dict:

@@ -131,7 +131,7 @@ def _graph_seconds(device: str, body, repeats: int = 50) -> float:
 def self_intersection_split(sim: cw.Simulation) -> dict:
     """Microseconds of one build of the pair list and of one test of the listed pairs, at the current state."""
     si = sim.constraints.self_intersection
-    x, d = sim.state.x, sim.device
+    x, d = sim.device_state.x, sim.device
 
     def build():
         si._build_list(x, x)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -21,7 +22,74 @@ from .solver import make_solver
 MAX_SUBSTEP_LEVEL = 6
 """Adaptive sub-stepping halves dt at most this many times (to dt / 64)."""
 
-__all__ = ["Simulation"]
+__all__ = ["Simulation", "SimulationState", "Frame"]
+
+_DEVICE_FIELDS = ("x", "v", "a", "rest_length", "bending_rest_length", "rest_area")
+_PARAMETERS = ("growth_rate", "carrying_capacity")
+_LIST_ARRAYS = ("anchor", "delta", "near_pairs", "pair_total", "overflow", "rebuild")
+"""The self-intersection rule's arrays that persist from one step to the next (its pair list)."""
+
+
+@dataclasses.dataclass
+class SimulationState:
+    """A host copy of everything the next steps of a :class:`Simulation` depend on
+    (:meth:`Simulation.state`; :meth:`Simulation.set_state` puts it back bit for bit).
+
+    The arrays are float32 as on the device; positions are relative to ``origin``.
+    V vertices, E edges (as in ``mesh.topology.edges``), T triangles.
+    """
+
+    step: int
+    """Steps done."""
+    x: np.ndarray
+    """(V, 3) float32 positions relative to ``origin`` [mm]."""
+    v: np.ndarray
+    """(V, 3) float32 velocities [mm / time]."""
+    a: np.ndarray
+    """(V, 3) float32 accelerations [mm / time^2]."""
+    rest_length: np.ndarray
+    """(E,) float32 elastic rest lengths [mm]."""
+    bending_rest_length: np.ndarray
+    """(E,) float32 bending rest lengths [mm] (0 on boundary edges)."""
+    rest_area: np.ndarray
+    """(T,) float32 triangle rest areas [mm^2]."""
+    growth_rate: np.ndarray
+    """(T,) float32 growth rate per triangle [1 / time] (it may change between frames)."""
+    carrying_capacity: np.ndarray
+    """(T,) float32 carrying capacity per triangle [mm^2]."""
+    origin: np.ndarray
+    """(3,) float64 the model's origin [mm] (the initial mesh's centroid)."""
+    level: int = 0
+    """Adaptive sub-stepping: the next checked call tries sub-steps of dt / 2**level."""
+    energy: float = 0.0
+    """Stability monitor: the kinetic energy at the last accepted check, its next reference."""
+    last_dt: float | None = None
+    """The sub-step size of the last checked call (the ``dt`` measure), None before one."""
+    solver_stats: dict = dataclasses.field(default_factory=dict)
+    """The solver statistics of the last checked call (measures of the implicit integrator)."""
+    pair_list: dict = dataclasses.field(default_factory=dict)
+    """With ``[self_intersection]``: the rule's pair list (arrays by attribute name), which
+    steps reuse until a vertex has moved too far from where it was built."""
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(V, 3) float64 positions in the mesh's coordinates [mm]."""
+        return self.x.astype(np.float64) + self.origin
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """What :meth:`Simulation.frames` yields after each frame's steps.
+
+    Attributes:
+        index: the frame reached (steps done / steps_per_frame; 0 is the initial mesh).
+        step: steps done.
+        time: model time reached.
+    """
+
+    index: int
+    step: int
+    time: float
 
 
 class Simulation:
@@ -104,8 +172,9 @@ class Simulation:
     # -- stepping -----------------------------------------------------------------
 
     @property
-    def state(self) -> State:
-        """The current :class:`~cortexwarp.model.State` (device arrays; read, don't keep)."""
+    def device_state(self) -> State:
+        """The current :class:`~cortexwarp.model.State` (device arrays; read, don't keep);
+        :meth:`state` is a host copy."""
         return self._states[self._current]
 
     @property
@@ -157,7 +226,7 @@ class Simulation:
         it the reference of the next check once it accepts the state.
         """
         self._flag.zero_()
-        s = self.state
+        s = self.device_state
         wp.launch(flag_non_finite, dim=self.model.num_vertices, inputs=[s.x, s.v], outputs=[self._flag], device=self.device)
         if int(self._flag.numpy()[0]):
             return "non-finite", "positions or velocities became NaN or infinite"
@@ -178,7 +247,7 @@ class Simulation:
 
     def _restore(self, state: State, parity: int) -> None:
         self._current = parity
-        self.state.assign(state)
+        self.device_state.assign(state)
         self.solver.moved_too_far.zero_()
         if self.constraints is not None:
             self.constraints.reset()
@@ -188,11 +257,11 @@ class Simulation:
         """Replay from ``start`` one step at a time; the number of good steps and the last good state."""
         self._restore(start, parity)
         for k in range(n):
-            good = self.state.clone()
+            good = self.device_state.clone()
             self._advance(1, level)
             if self._problem(energy=False) is not None:
                 return k, good
-        return n, self.state.clone()
+        return n, self.device_state.clone()
 
     def step(self, n: int = 1, *, check: bool = False) -> None:
         """Advance ``n`` steps of size dt.
@@ -220,7 +289,7 @@ class Simulation:
             self._advance(n, self._level)
             self.step_count += n
             return
-        start_state, start_parity = self.state.clone(), self._current
+        start_state, start_parity = self.device_state.clone(), self._current
         level = self._level
         while True:
             self.solver.moved_too_far.zero_()
@@ -265,37 +334,152 @@ class Simulation:
         )
         raise NumericalError(message, step=bad_step, frame=frame, check=check)
 
+    # -- control between frames --------------------------------------------------------
+
+    def frames(self, n: int, *, check: bool = True):
+        """Advance ``n`` frames of ``steps_per_frame`` steps, yielding a :class:`Frame` after each.
+
+        Between two frames the loop body may read the state (:meth:`positions`,
+        :meth:`measures`, :meth:`state`), change it (:meth:`set_state`) or change the growth
+        parameters (:meth:`set_parameters`); the next frame starts from what it left.
+        ``check``: run the stability monitor once per frame, as a run does (:meth:`step`).
+
+        >>> for frame in sim.frames(200):
+        ...     if frame.index == 100:
+        ...         sim.set_parameters(growth_rate=0.004)
+        """
+        for _ in range(int(n)):
+            self.step(self.steps_per_frame, check=check)
+            yield Frame(self.step_count // self.steps_per_frame, self.step_count, self.time)
+
+    def state(self) -> SimulationState:
+        """A host copy of the whole state (a host synchronisation); see :class:`SimulationState`."""
+        s = self.device_state
+        si = self.constraints.self_intersection if self.constraints is not None else None
+        pair_list = {name: getattr(si, name).numpy().copy() for name in _LIST_ARRAYS} if si is not None else {}
+        return SimulationState(
+            step=self.step_count,
+            **{name: getattr(s, name).numpy().copy() for name in _DEVICE_FIELDS},
+            **{name: getattr(self.model, name).numpy().copy() for name in _PARAMETERS},
+            origin=np.array(self.model.origin, dtype=np.float64),
+            level=self._level,
+            energy=float(self._energy),
+            last_dt=self.dt_history[-1][1] if self.dt_history else None,
+            solver_stats=dict(self._solver_stats),
+            pair_list=pair_list,
+        )
+
+    def set_state(
+        self,
+        state: SimulationState | None = None,
+        *,
+        positions: np.ndarray | None = None,
+        velocities: np.ndarray | None = None,
+        accelerations: np.ndarray | None = None,
+    ) -> None:
+        """Put a :meth:`state` copy back (bit for bit: the next steps are those the
+        simulation took from it), then apply any of ``positions`` [mm, mesh coordinates],
+        ``velocities`` and ``accelerations``, each (V, 3).
+
+        A state of another simulation of the same mesh may be put back; where its origin
+        differs, its positions are moved to this one's (to float32 rounding). A pair list is
+        put back only where the scene has ``[self_intersection]``; without one the next step
+        builds its own. Raises ValueError for arrays of the wrong shape or not finite.
+        """
+        s = self.device_state
+        if state is not None:
+            x = state.x
+            if not np.array_equal(state.origin, self.model.origin):
+                x = state.positions - self.model.origin
+            for name in _DEVICE_FIELDS:
+                _assign(getattr(s, name), x if name == "x" else getattr(state, name), name)
+            for name in _PARAMETERS:
+                _assign(getattr(self.model, name), getattr(state, name), name)
+                setattr(self.model, f"{name}_host", np.asarray(getattr(state, name), dtype=np.float32).copy())
+            self.step_count = int(state.step)
+            self._level = int(state.level)
+            self._energy = self._checked_energy = float(state.energy)
+            if state.last_dt is not None:
+                self.dt_history.append((self.step_count, float(state.last_dt)))
+            self._solver_stats = dict(state.solver_stats) or {k: 0 for k in self._solver_stats}
+            si = self.constraints.self_intersection if self.constraints is not None else None
+            if si is not None:
+                if state.pair_list:
+                    for name in _LIST_ARRAYS:
+                        _assign(getattr(si, name), state.pair_list[name], f"pair_list.{name}")
+                else:
+                    si.rebuild.fill_(1)
+        if positions is not None:
+            _assign(s.x, np.asarray(positions, dtype=np.float64) - self.model.origin, "positions")
+        if velocities is not None:
+            _assign(s.v, velocities, "velocities")
+        if accelerations is not None:
+            _assign(s.a, accelerations, "accelerations")
+        if state is None and positions is not None and self.constraints is not None and self.constraints.self_intersection:
+            self.constraints.self_intersection.rebuild.fill_(1)
+
+    def set_parameters(self, *, growth_rate=None, carrying_capacity=None) -> None:
+        """Change the growth rate m [1 / time] and the carrying capacity k [mm^2] for the next
+        steps: a number or (T,) values per triangle. Both are device arrays that the compiled
+        step and its captured graphs read, so nothing is recompiled.
+
+        Raises ValueError for a wrong shape, a negative growth rate, a carrying capacity that
+        is not positive, or growth asked of a step compiled without it (a scene with
+        ``growth_rate = 0``: give it a nonzero growth rate to change it later).
+        """
+        for name, value, ok, valid in (
+            ("growth_rate", growth_rate, lambda a: a >= 0, ">= 0"),
+            ("carrying_capacity", carrying_capacity, lambda a: a > 0, "> 0"),
+        ):
+            if value is None:
+                continue
+            values = np.asarray(value, dtype=np.float64)
+            if values.ndim == 0:
+                values = np.full(self.model.num_triangles, float(values))
+            if values.shape != (self.model.num_triangles,):
+                raise ValueError(f"{name} must be a number or {self.model.num_triangles} values, one per triangle; got shape {values.shape}")
+            if not np.all(np.isfinite(values) & ok(values)):
+                raise ValueError(f"{name} must be finite and {valid}")
+            if name == "growth_rate" and not self.solver.terms.growth and np.any(values != 0):
+                raise ValueError(
+                    "the step was compiled without growth (growth_rate = 0 in the scene); "
+                    "give the scene a nonzero growth_rate to change it between frames"
+                )
+            values = values.astype(np.float32)
+            getattr(self.model, name).assign(values)
+            setattr(self.model, f"{name}_host", values)
+
     # -- reading the state ------------------------------------------------------------
 
     def positions(self) -> np.ndarray:
         """(V, 3) float64 current positions [mm], in the mesh's coordinates."""
-        return self.state.x.numpy().astype(np.float64) + self.model.origin
+        return self.device_state.x.numpy().astype(np.float64) + self.model.origin
 
     def velocities(self) -> np.ndarray:
         """(V, 3) float64 current velocities [mm / time]."""
-        return self.state.v.numpy().astype(np.float64)
+        return self.device_state.v.numpy().astype(np.float64)
 
     def accelerations(self) -> np.ndarray:
         """(V, 3) float64 current accelerations [mm / time^2]."""
-        return self.state.a.numpy().astype(np.float64)
+        return self.device_state.a.numpy().astype(np.float64)
 
     def rest_lengths(self) -> np.ndarray:
         """(E,) float64 elastic rest lengths L_e [mm], edges as in ``mesh.topology.edges``.
 
         With ``elastic_stiffness = 0`` the spring is not simulated and these stay at the initial lengths.
         """
-        return self.state.rest_length.numpy().astype(np.float64)
+        return self.device_state.rest_length.numpy().astype(np.float64)
 
     def bending_rest_lengths(self) -> np.ndarray:
         """(E,) float64 bending rest lengths B_e [mm] (0 on boundary edges).
 
         With ``bending_stiffness = 0`` the spring is not simulated and these stay at the initial lengths.
         """
-        return self.state.bending_rest_length.numpy().astype(np.float64)
+        return self.device_state.bending_rest_length.numpy().astype(np.float64)
 
     def rest_areas(self) -> np.ndarray:
         """(T,) float64 triangle rest areas A_t [mm^2]."""
-        return self.state.rest_area.numpy().astype(np.float64)
+        return self.device_state.rest_area.numpy().astype(np.float64)
 
     def masses(self) -> np.ndarray:
         """(V,) float64 vertex masses rho * A_i from the current rest areas."""
@@ -310,7 +494,7 @@ class Simulation:
 
     def spring_forces(self) -> np.ndarray:
         """(V, 3) float64 elastic plus bending spring forces at the current positions."""
-        return self.solver.spring_forces(self.state)
+        return self.solver.spring_forces(self.device_state)
 
     def measures(self, *, per_vertex: bool = False) -> dict:
         """The measures of the current surface (see :func:`cortexwarp.measures`).
@@ -329,10 +513,21 @@ class Simulation:
         and ``fallback_steps`` (its steps that ran out of passes, or of room for their hits, and put
         every moved vertex back).
         """
-        result = self._measure(self.state.x, per_vertex=per_vertex)
+        result = self._measure(self.device_state.x, per_vertex=per_vertex)
         if self.constraints is not None:
-            result.update(self.constraints.measures(self.state.x))
+            result.update(self.constraints.measures(self.device_state.x))
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt
         return result
+
+
+def _assign(array: wp.array, values, name: str) -> None:
+    """Copy host ``values`` into the device ``array`` of the same shape (ValueError otherwise)."""
+    values = np.asarray(values)
+    shape = array.shape + tuple(getattr(array.dtype, "_shape_", ()))
+    if values.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {values.shape}")
+    if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
+        raise ValueError(f"{name} must be finite")
+    array.assign(values.astype(wp.dtype_to_numpy(getattr(array.dtype, "_wp_scalar_type_", array.dtype))))

@@ -51,7 +51,7 @@ def strip_mesh(kind: str, *, cells: int = 20, rows: int = 4, length: float = 1.0
 
 
 def energy_ratio(sim) -> float:
-    return stability.energy(sim.model, sim.state)["total"] / stability.energy_floor(sim.model, sim.state)
+    return stability.energy(sim.model, sim.device_state)["total"] / stability.energy_floor(sim.model, sim.device_state)
 
 
 def max_strain(sim) -> float:

@@ -105,7 +105,7 @@ def jiggle(sim: cw.Simulation, *, fraction: float = 1e-4, seed: int = 0) -> None
     shortest = np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1).min()
     direction = np.random.default_rng(seed).normal(size=x.shape)
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    sim.state.x.assign(sim.state.x.numpy() + (fraction * shortest * direction).astype(np.float32))
+    sim.device_state.x.assign(sim.device_state.x.numpy() + (fraction * shortest * direction).astype(np.float32))
 
 
 _references: dict = {}
@@ -156,7 +156,7 @@ def assert_stopped(outcome: Outcome, *, check: str = "displacement") -> None:
     assert "\n" not in message
     assert f"frame {error.frame}, step {error.step}: the {check} check fired" in message
     assert f"{sim.solver.name} with dt = {sim.dt:g}" in message
-    estimate = stability.estimate_stable_dt(sim.model, sim.state, gamma=sim.solver.gamma)
+    estimate = stability.estimate_stable_dt(sim.model, sim.device_state, gamma=sim.solver.gamma)
     assert f"the estimated stable dt of the explicit integrator is {estimate:.3g}" in message
     assert "-o solver.dt=" in message
     assert ("-o solver.adaptive=true" in message) == (not sim.adaptive)  # not offered to a run that has it

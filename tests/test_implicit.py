@@ -61,7 +61,7 @@ def _simulation(device, *, graph=True, **solver):
     settings.update(solver)
     scene = cw.Scene(mesh=cw.TriangleMesh(x, faces), model=model, solver=settings)
     sim = cw.Simulation(scene, device=device, graph=graph)
-    sim.state.v.assign(v0)
+    sim.device_state.v.assign(v0)
     return sim
 
 
@@ -112,7 +112,7 @@ def test_dt_is_beyond_the_explicit_limit(device):
     x, faces, model, v0 = _sphere()
     scene = cw.Scene(mesh=cw.TriangleMesh(x, faces), model=model, solver={"dt": DT, "steps_per_frame": CHECK_EVERY})
     sim = cw.Simulation(scene, device=device)
-    sim.state.v.assign(v0)
+    sim.device_state.v.assign(v0)
     with pytest.raises(cw.NumericalError):
         sim.step(STEPS, check=True)
 
@@ -175,7 +175,7 @@ def test_repeatable_and_graph_matches_plain_launches(device):
     for graph in (True, True, False):
         sim = _simulation(device, graph=graph, steps_per_frame=7)
         sim.step(50, check=True)
-        s = sim.state
+        s = sim.device_state
         runs.append([a.numpy().copy() for a in (s.x, s.v, s.a, s.rest_length, s.bending_rest_length, s.rest_area)])
         runs[-1].append(sim.measures()["cg_iterations"])
     for other in runs[1:]:
@@ -203,7 +203,7 @@ def test_explicit_and_implicit_agree_as_dt_goes_to_zero(device):
                 solver={"integrator": integrator, "dt": dt, "steps_per_frame": 20},
             )
             sim = cw.Simulation(scene, device=device)
-            sim.state.v.assign(velocity)
+            sim.device_state.v.assign(velocity)
             sim.step(round(4.0 / dt), check=True)
             end[integrator] = sim.positions()
         difference = end["newmark-explicit"] - end["newmark-implicit"]

@@ -110,7 +110,7 @@ def _triangle_run(device, *, integrator, omega_dt, steps=STEPS, **solver) -> np.
         solver={"integrator": integrator, "dt": omega_dt / OMEGA, "steps_per_frame": 1, **solver},
     )
     sim = cw.Simulation(scene, device=device)
-    sim.state.x.assign(((RADIUS + AMPLITUDE) * directions).astype(np.float32))
+    sim.device_state.x.assign(((RADIUS + AMPLITUDE) * directions).astype(np.float32))
     u = np.empty(steps + 1)
     for n in range(steps + 1):
         if n:

@@ -41,7 +41,7 @@ def approach(sim: cw.Simulation) -> None:
     x = sim.mesh.vertices
     velocity = np.zeros_like(x)
     velocity[:, 0] = np.where(x[:, 0] < 0.0, SPEED, -SPEED)
-    sim.state.v.assign(velocity.astype(np.float32))
+    sim.device_state.v.assign(velocity.astype(np.float32))
 
 
 def simulate(mesh, device, *, frames=6, steps=20, section=None, solver=None, model=None, start=approach):
@@ -66,7 +66,7 @@ def step_until(sim: cw.Simulation, done, *, limit: int = 200):
     """Step ``sim`` one solver step at a time (its state updated in place) until ``done()`` holds
     after a step; return that step's (state_in, state_out)."""
     for _ in range(limit):
-        state_in = sim.state
+        state_in = sim.device_state
         state_out = state_in.clone()
         sim.constraints.reset()
         sim.solver.step(state_in, state_out, sim.dt)
@@ -246,7 +246,7 @@ def test_a_build_lists_the_same_pairs_whatever_its_rows_hold(device, monkeypatch
         monkeypatch.setattr(SelfIntersection, "CANDIDATE_ROW", row)
         sim, pairs, measures = simulate(two_spheres(), device, section={}, frames=4)
         si = sim.constraints.self_intersection
-        x = sim.state.x
+        x = sim.device_state.x
         si._build_list(x, x)
         candidates = {tuple(int(i) for i in p) for p in si.candidates.numpy()[: int(si.candidate_total.numpy()[0])]}
         return sim, si, candidates, pairs, measures
@@ -270,7 +270,7 @@ def test_a_build_far_over_capacity_stops_counting(device):
     scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={})
     sim = cw.Simulation(scene, device=device)
     si = sim.constraints.self_intersection
-    x = sim.state.x
+    x = sim.device_state.x
     si._motion.fill_(1.0e3)  # as if the step had moved a vertex 1 m: delta = 4 m
     si._build_list(x, x)
     T, capacity = len(si.faces), len(si.candidates)
@@ -334,14 +334,14 @@ def test_a_state_that_already_intersects_is_held_and_its_step_ends(device):
     passes = 3
     scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={"max_passes": passes})
     sim = cw.Simulation(scene, device=device)
-    x = sim.state.x.numpy()
+    x = sim.device_state.x.numpy()
     x[x[:, 0] > 0.0, 0] -= 1.0  # the right sphere 0.4 mm into the left one
-    sim.state.x.assign(x)
+    sim.device_state.x.assign(x)
     assert len(intersecting_pairs(x, sim.faces)) > 0
     approach(sim)
     sim.step(1)
     si = sim.constraints.self_intersection
-    np.testing.assert_array_equal(sim.state.x.numpy(), x)
+    np.testing.assert_array_equal(sim.device_state.x.numpy(), x)
     assert int(si.fallbacks.numpy()[0]) == 1 and int(si.tests.numpy()[0]) == passes
     measures = sim.measures()
     assert measures["fallback_steps"] == 1 and measures["correction_passes"] == passes - 1
@@ -356,7 +356,7 @@ def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
     sim = cw.Simulation(cw.Scene(mesh=mesh, model={"growth_rate": 0.0}, self_intersection={}), device=device, graph=False)
     approach(sim)
     noise = np.random.default_rng(0).standard_normal((mesh.num_vertices, 3))
-    sim.state.v.assign(sim.state.v.numpy() + (1.5 * SPEED * noise).astype(np.float32))
+    sim.device_state.v.assign(sim.device_state.v.numpy() + (1.5 * SPEED * noise).astype(np.float32))
     si = sim.constraints.self_intersection
     full_test, found_pairs = si._test, []
 

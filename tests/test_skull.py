@@ -165,7 +165,7 @@ def test_a_slab_one_voxel_thick_is_never_crossed(device, tmp_path, voxels_per_st
     speed = voxels_per_step * voxel / dt
 
     def start(sim):
-        sim.state.v.assign(np.tile([speed, 0.0, 0.0], (mesh.num_vertices, 1)).astype(np.float32))
+        sim.device_state.v.assign(np.tile([speed, 0.0, 0.0], (mesh.num_vertices, 1)).astype(np.float32))
 
     for skull in (None, {"mask": str(path)}):
         scene = cw.Scene(mesh=mesh, model={"growth_rate": 0.0}, solver={"dt": dt, "steps_per_frame": 10}, skull=skull)
@@ -235,7 +235,7 @@ def test_the_fused_step_relaxes_the_rest_state_to_the_constrained_lengths(device
     # The checked step relaxes in a few steps' time, so the rest lengths show which lengths they relaxed to.
     for m in (sim.model, free.model):
         m.elastic_relaxation_time = m.bending_relaxation_time = 0.2
-    state_in = sim.state
+    state_in = sim.device_state
     state_out = state_in.clone()
     sim.constraints.reset()
     sim.solver.step(state_in, state_out, sim.dt)

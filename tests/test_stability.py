@@ -152,13 +152,13 @@ def test_kinetic_energy_of_known_velocity_fields(device):
     vertex_area = ref.vertex_areas(areas, faces, len(x))
     # A uniform velocity u: 1/2 rho (total rest area) |u|^2.
     u = np.array([0.3, -1.2, 0.7])
-    _assign(sim.state.v, np.tile(u, (len(x), 1)).astype(np.float32))
-    e = energy(sim.model, sim.state)
+    _assign(sim.device_state.v, np.tile(u, (len(x), 1)).astype(np.float32))
+    e = energy(sim.model, sim.device_state)
     assert e["kinetic"] == pytest.approx(0.5 * 2.5 * areas.sum() * float(u @ u), rel=1e-6)
     # A random field against float64 NumPy.
     v = np.random.default_rng(9).normal(size=(len(x), 3)).astype(np.float32)
-    _assign(sim.state.v, v)
-    e = energy(sim.model, sim.state)
+    _assign(sim.device_state.v, v)
+    e = energy(sim.model, sim.device_state)
     expected = 0.5 * 2.5 * float(np.sum(vertex_area * np.sum(v.astype(np.float64) ** 2, axis=1)))
     assert e["kinetic"] == pytest.approx(expected, rel=1e-12)
     assert e["total"] == pytest.approx(e["kinetic"] + e["elastic"] + e["bending"], rel=1e-15)
@@ -282,13 +282,13 @@ def _phantom_run(device, dt, velocity):
     )
     sim = cw.Simulation(scene, device=device)
     if velocity is not None:
-        _assign(sim.state.v, velocity)
+        _assign(sim.device_state.v, velocity)
     return sim
 
 
 def test_explicit_step_below_the_estimate_stays_bounded_and_far_above_blows_up(device):
     probe = _phantom_run(device, 0.05, None)
-    estimate = estimate_stable_dt(probe.model, probe.state)
+    estimate = estimate_stable_dt(probe.model, probe.device_state)
     x = probe.positions()
     topo = ref.reference_topology(probe.faces, len(x))
     perm = ref.edge_permutation(topo, probe.model.topology.edges)
@@ -306,16 +306,16 @@ def test_explicit_step_below_the_estimate_stays_bounded_and_far_above_blows_up(d
     # A small random kick (displacements ~ |v| dt, far below the ~10 mm edges): the linear regime.
     velocity = (1e-2 * np.random.default_rng(1).normal(size=x.shape)).astype(np.float32)
     stable = _phantom_run(device, 0.8 * estimate, velocity)
-    start = energy(stable.model, stable.state)["total"]
+    start = energy(stable.model, stable.device_state)["total"]
     x0 = stable.positions()
     stable.step(300)
-    end = energy(stable.model, stable.state)["total"]
+    end = energy(stable.model, stable.device_state)["total"]
     assert math.isfinite(end) and end < 2.0 * start  # undamped: the energy oscillates, it does not grow
     assert np.max(np.linalg.norm(stable.positions() - x0, axis=1)) < 1.0  # mm
 
     unstable = _phantom_run(device, 3.0 * exact, velocity)
     unstable.step(300)
-    end = energy(unstable.model, unstable.state)["total"]
+    end = energy(unstable.model, unstable.device_state)["total"]
     assert not math.isfinite(end) or end > 1e3 * start
 
 
