@@ -72,7 +72,7 @@ def test_defaults_are_the_papers_parameters():
     assert (v.max_energy_growth, v.max_step_displacement, v.adaptive) == (10.0, 0.5, False)
     assert type(v.beta) is float and type(v.max_energy_growth) is float and v.adaptive is False
     o = s.output
-    assert (o.dir, o.mesh_every, o.formats) == (None, 10, ("vtu",))
+    assert (o.dir, o.mesh_every, o.formats, o.checkpoint_every) == (None, 10, ("vtu",), 10)
 
 
 def test_phantom_toml_is_the_default_scene_and_spells_out_every_key():
@@ -216,6 +216,7 @@ def test_every_problem_of_a_file_is_reported_at_once(tmp_path):
         ("solver.adaptive", ["true", "false"], [1, 0, '"true"', "[true]", "0.0"]),
         ("solver.steps_per_frame", [1, 3], [0, "false"]),
         ("output.mesh_every", [1, 7], [0, -3, 1.5]),
+        ("output.checkpoint_every", [0, 1, 25], [-1, 2.5, "true"]),
         ("output.formats", ['["ply"]', '["ply", "vtu"]', "[]"], ['["obj"]', '"vtu"', '["ply", "ply"]']),
         ("output.dir", ['"runs/x"'], ['""', "3", "[1]"]),
     ],
@@ -535,7 +536,7 @@ def test_to_dict_is_the_resolved_scene():
         "scale": 1.0,
         "phantom": {"shape": "fetal", "subdivisions": 5, "radii": [36.5, 28.75, 23.75], "amplitude": 0.03, "seed": 0},
     }
-    assert d["output"] == {"dir": None, "mesh_every": 10, "formats": ["vtu"]}
+    assert d["output"] == {"dir": None, "mesh_every": 10, "formats": ["vtu"], "checkpoint_every": 10}
     assert list(d) == ["mesh", "model", "solver", "output"]
 
 
