@@ -6,6 +6,9 @@ Layout of a run folder (a public contract; other tools read it):
     ``/mesh/faces`` (T, 3) int32, vertex indices of each triangle.
     ``/frames/positions`` (F, V, 3) float32, vertex positions in mesh units
     (millimetres for the phantom); frame 0 is the initial mesh.
+    ``/mesh/growth_rate`` and ``/mesh/carrying_capacity`` (T,) float32, the per-triangle
+    values of m (1/time) and k (length²) the run used (a field evaluated on the mesh, or the
+    one number repeated).
     ``/frames/step`` (F,) int64, steps done when the frame was taken.
     ``/frames/time`` (F,) float64, simulated time of the frame.
     ``/frames/gaussian_curvature`` and ``/frames/mean_curvature`` (F, V) float32,
@@ -140,6 +143,8 @@ class RunWriter:
         formats: snapshot formats, any of ``"vtu"`` and ``"ply"``.
         device: the Warp device alias of the run, e.g. ``"cpu"`` or ``"cuda:0"``.
         device_name: the device's human-readable name.
+        triangle_fields: per-triangle parameters in use, name -> (T,) values, written
+            to ``/mesh/<name>``; ``growth_rate`` and ``carrying_capacity`` as the run gives them.
 
     Raises:
         CortexwarpError: the folder or a file in it cannot be created.
@@ -157,6 +162,7 @@ class RunWriter:
         formats: Sequence[str],
         device: str,
         device_name: str,
+        triangle_fields: Mapping[str, np.ndarray] | None = None,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
         if unknown:
@@ -210,6 +216,10 @@ class RunWriter:
             self._h5.attrs["scene"] = scene_toml
             faces_ds = self._h5.create_dataset("mesh/faces", data=self.faces)
             faces_ds.attrs["description"] = "vertex indices of each triangle, (T, 3)"
+            units = {"growth_rate": "m, 1/time", "carrying_capacity": "k, length^2"}
+            for name, values in (triangle_fields or {}).items():
+                ds = self._h5.create_dataset(f"mesh/{name}", data=np.asarray(values, dtype=np.float32))
+                ds.attrs["description"] = f"per-triangle {name} in use ({units.get(name, 'model units')}), (T,)"
             self._h5.flush()
             self._csv_file = open(self.out / "measures.csv", "w", newline="", encoding="utf-8")
         except OSError as e:

@@ -148,6 +148,7 @@ def run(
         formats=scene.output.formats,
         device=sim.device,
         device_name=sim.device_name,
+        triangle_fields={"growth_rate": sim.model.growth_rate_host, "carrying_capacity": sim.model.carrying_capacity_host},
     )
 
     def close(status: str) -> tuple[float, float, float]:

@@ -164,6 +164,15 @@ class _Number:
         return ok
 
     def check(self, value: Any, origin: _Origin) -> Any:
+        if self.per_triangle and isinstance(value, Mapping):
+            from .fields import FieldError, parse_field
+
+            try:
+                return parse_field(value, base=origin.base, rule=self)
+            except FieldError as e:
+                raise _Invalid(f"{e} (a field: docs/scene-format.md, Fields)") from None
+        if self.per_triangle and _is_field(value):
+            return value
         if self.per_triangle and isinstance(value, (np.ndarray, list, tuple)):
             if not origin.library:
                 raise _Invalid(
@@ -472,8 +481,11 @@ class MeshParams:
 class ModelParams:
     """``[model]``: the folding model's constants (``shared/spec/model.md``).
 
-    ``growth_rate`` and ``carrying_capacity`` are a float, or from Python a
-    read-only (T,) float64 array with one value per triangle.
+    ``growth_rate`` and ``carrying_capacity`` are a float, a field
+    (:class:`cortexwarp.fields.Field`: a table naming an overlay file, region
+    labels or bumps, evaluated on the mesh by :meth:`Scene.model_fields`), or from
+    Python a read-only (T,) float64 array with one value per triangle. The
+    stiffnesses, relaxation times, density and damping are one number each.
     """
 
     elastic_stiffness: float = _key(1.0, _Number(lo=0))
@@ -902,10 +914,14 @@ def _parse_value(text: str) -> Any:
     return parsed["v"] if len(parsed) == 1 else text
 
 
+#: The keys of ``[model]`` that may vary per triangle: a number, a (T,) array from Python, or a field.
+_FIELD_KEYS = ("growth_rate", "carrying_capacity")
+
+
 def _triangle_count_problems(model: ModelParams, num_triangles: int, origin_of) -> list[str]:
     """Problems of per-triangle arrays whose length is not the mesh's triangle count."""
     problems = []
-    for name in ("growth_rate", "carrying_capacity"):
+    for name in _FIELD_KEYS:
         value = getattr(model, name)
         if isinstance(value, np.ndarray) and value.size != num_triangles:
             problems.append(
@@ -1063,6 +1079,29 @@ class Scene:
             raise SceneError(problems)
         return mesh
 
+    def model_fields(self, mesh) -> dict[str, Any]:
+        """``growth_rate`` and ``carrying_capacity`` for ``mesh``: the number or (T,) array given,
+        or a field (:mod:`cortexwarp.fields`) evaluated on the mesh as a (T,) float64 array.
+
+        Raises SceneError, one line per field that does not fit the mesh (length, range).
+        """
+        from .fields import FieldError
+
+        label = _Origin(self._label, Path.cwd(), "", True, 0)
+        out: dict[str, Any] = {}
+        problems = []
+        for name in _FIELD_KEYS:
+            value = getattr(self.model, name)
+            if _is_field(value):
+                try:
+                    value = value.per_triangle(mesh.vertices, mesh.faces)
+                except FieldError as e:
+                    problems.append(label.problem(f"model.{name}", str(e)))
+            out[name] = value
+        if problems:
+            raise SceneError(problems)
+        return out
+
     def with_overrides(self, overrides: Any) -> Scene:
         """A new scene with ``overrides`` applied (as in :func:`load_scene`; relative paths
         are relative to the current directory)."""
@@ -1126,6 +1165,12 @@ def _signature() -> inspect.Signature:
 Scene.__init__.__signature__ = _signature()  # type: ignore[attr-defined]
 
 
+def _is_field(value: Any) -> bool:
+    from .fields import Field
+
+    return isinstance(value, Field)
+
+
 def _is_triangle_mesh(value: Any) -> bool:
     from .mesh import TriangleMesh
 
@@ -1151,6 +1196,8 @@ def _plain(value: Any) -> Any:
         return {k: _plain(v) for k, v in value.items()}
     if isinstance(value, np.ndarray):
         return f"<array of {value.size} values in [{value.min():g}, {value.max():g}]>"
+    if _is_field(value):
+        return value.to_table()
     if isinstance(value, Path):
         return str(value)
     if isinstance(value, tuple):
@@ -1193,7 +1240,14 @@ def _toml_value(value: Any) -> str:
         return _toml_string(value)
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + " }"
     raise TypeError(f"no TOML form for {type(value).__name__}")
+
+
+def _toml_key(key: str) -> str:
+    """A TOML key: bare where it can be, else quoted (region names may hold spaces)."""
+    return key if key and all(ch.isascii() and (ch.isalnum() or ch in "_-") for ch in key) else _toml_string(key)
 
 
 def _emit(table: Mapping[str, Any], prefix: str, lines: list[str]) -> None:
@@ -1202,10 +1256,10 @@ def _emit(table: Mapping[str, Any], prefix: str, lines: list[str]) -> None:
         lines.append("")
         lines.append(f"[{prefix}]")
     for key, value in scalars.items():
-        lines.append(f"{key} = {_toml_value(value)}")
+        lines.append(f"{_toml_key(key)} = {_toml_value(value)}")
     for key, value in table.items():
         if isinstance(value, Mapping):
-            _emit(value, f"{prefix}.{key}" if prefix else key, lines)
+            _emit(value, f"{prefix}.{_toml_key(key)}" if prefix else key, lines)
 
 
 # ---------------------------------------------------------------------------

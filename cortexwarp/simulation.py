@@ -71,6 +71,7 @@ class Simulation:
         self.device_name = wp.get_device(self.device).name
         self.scene = scene
         self.mesh = scene.build_mesh()
+        fields = scene.model_fields(self.mesh)  # per-triangle fields on the mesh as built, before any shrink
         params = scene.model
         solver = scene.solver
         self.dt = float(solver.dt)
@@ -89,8 +90,8 @@ class Simulation:
             elastic_relaxation_time=params.elastic_relaxation_time,
             bending_stiffness=params.bending_stiffness,
             bending_relaxation_time=params.bending_relaxation_time,
-            growth_rate=params.growth_rate,
-            carrying_capacity=params.carrying_capacity,
+            growth_rate=fields["growth_rate"],
+            carrying_capacity=fields["carrying_capacity"],
             density=params.density,
             damping=params.damping,
             device=self.device,
