@@ -70,13 +70,13 @@ class FieldError(ValueError):
 
 
 def _nibabel():
-    from .errors import MeshError
-    from .mesh import _nibabel as import_nibabel
+    from .errors import CortexwarpError
+    from .optional import require
 
     try:
-        return import_nibabel("fields")
-    except MeshError as e:
-        raise FieldError(str(e).removeprefix("fields: ")) from None
+        return require("nibabel", "reading GIfTI and FreeSurfer files")
+    except CortexwarpError as e:
+        raise FieldError(str(e)) from None
 
 
 def load_gifti(path: Path):

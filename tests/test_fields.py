@@ -212,6 +212,9 @@ def test_values_in_use_are_written_and_the_scene_round_trips(tmp_path):
     assert written.dtype == np.float32 and np.allclose(written, expected, rtol=1e-6)
     assert np.all(capacity == np.float32(3.0)) and capacity.shape == (T,)
     assert "labels.npy" in scene_text
+    with cw.open_run(result.out) as run:
+        assert np.array_equal(run.triangle_fields["growth_rate"], written)
+        assert run.scene == scene
 
 
 def test_vertex_to_triangle_is_the_mean():
