@@ -20,14 +20,24 @@ import warp as wp
 
 from .errors import CortexwarpError, MeshError
 from .kernels import collision as C
+from .kernels import measures as M
 from .kernels import skull as S
 
-__all__ = ["Constraints", "SelfIntersection", "Skull", "build_constraints", "fit_note"]
+__all__ = ["Constraints", "SelfIntersection", "Skull", "build_constraints", "clearance_for", "fit_note"]
 
 SHRINK_FACTOR = 0.99
 """``skull.fit = "shrink"`` scales the mesh about its centroid by this factor until it fits."""
 SHRINK_LIMIT = 0.5
 """... and gives up below this overall factor."""
+CLEARANCE_OF_SHORTEST_EDGE = 0.01
+"""The default ``self_intersection.clearance``: this fraction of the initial mesh's shortest edge."""
+CLEARANCE_ROUNDING_UNITS = 64
+"""The clearance is at least this many float32 rounding units (2⁻²⁴ times the largest absolute
+coordinate of the initial mesh [mm]): writing a vertex rounds each coordinate by at most one unit,
+so a pair at the clearance on the device stays about 60 units apart in the files."""
+CLEARANCE_OF_REACH = 0.05
+"""The clearance is at most this fraction of the pair list's reach (half the mean edge): the list
+holds every pair closer than a tenth of its distance, which is at least the reach."""
 
 
 def _vec3(values) -> wp.vec3:
@@ -163,8 +173,10 @@ class SelfIntersection:
         C.step_motion, C.set_list_distance, C.find_candidates, C.keep_near_pairs, C.test_pairs, C.count_build,
     )
 
-    def __init__(self, params, *, mesh, x: wp.array):
+    def __init__(self, params, *, mesh, x: wp.array, clearance: float):
         self.params = params
+        self.clearance = float(clearance)
+        """Least distance between triangles that share no vertex [mm] (:func:`clearance_for`)."""
         self.max_passes = int(params.max_passes)
         self.thickness = float(params.thickness)
         """Repulsion range [mm]; 0: no repulsion."""
@@ -252,16 +264,16 @@ class SelfIntersection:
         for name in C.StepStart.vars:
             setattr(self.step_start, name, getattr(self, name))
 
-    def _search(self, x: wp.array) -> None:
-        """A direct BVH search of the intersecting pairs at ``x`` (for measures and checks). It
-        refits the BVH, which the list does not need (only a step whose build overflowed searches
-        the BVH, and the step after it builds again)."""
+    def _search(self, x: wp.array, clearance: float) -> None:
+        """A direct BVH search at ``x`` of the pairs that intersect or lie closer than ``clearance``
+        (for measures and checks). It refits the BVH, which the list does not need (only a step
+        whose build overflowed searches the BVH, and the step after it builds again)."""
         d = self.device
         T = len(self.faces)
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
         wp.launch(
-            C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, x, self.lowers, self.uppers],
+            C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, clearance, x, self.lowers, self.uppers],
             outputs=[self.pair_count, self.found], device=d,
         )
 
@@ -307,14 +319,14 @@ class SelfIntersection:
         wp.copy(self.anchor, x)
         wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
 
-    def _test(self, x: wp.array) -> None:
+    def _test(self, x_prev: wp.array, x: wp.array) -> None:
         """One test of the listed pairs at ``x`` (after a correction pass, of those with a triangle it
-        moved): record the intersecting ones as the step's hits (``kernels/collision.py``, :func:`test_pairs`)."""
+        moved): record those in contact as the step's hits (``kernels/collision.py``, :func:`test_pairs`)."""
         wp.launch(
             C.test_pairs, dim=self.threads,
             inputs=[
-                self.threads, self.max_passes, self.bvh.id, self.faces, x, self.near_pairs, self.pair_total, self.overflow,
-                self.delta, self.passes, self.touched, self.pass_start,
+                self.threads, self.max_passes, self.bvh.id, self.faces, self.clearance, x_prev, x, self.near_pairs,
+                self.pair_total, self.overflow, self.delta, self.passes, self.touched, self.pass_start,
             ],
             outputs=[self.hits, self._hits_begin, self.hit_total, self.again, self.fallback], device=self.device,
         )
@@ -347,16 +359,17 @@ class SelfIntersection:
                 ],
                 device=d,
             )
-            self._test(x)
+            self._test(x_prev, x)
 
-        self._test(x)
+        self._test(x_prev, x)
         wp.capture_while(self.again, correction_pass)
 
-    def pairs(self, x: wp.array) -> tuple[int, np.ndarray]:
-        """The number of intersecting pairs at ``x`` and up to :attr:`REPORTED_PAIRS` of them, sorted
-        ((P, 2) int array); a host synchronisation."""
+    def pairs(self, x: wp.array, *, clearance: float = 0.0) -> tuple[int, np.ndarray]:
+        """The number of pairs at ``x`` that intersect (or lie closer than ``clearance`` [mm]) and up
+        to :attr:`REPORTED_PAIRS` of them, sorted ((P, 2) int array); a host synchronisation.
+        ``x`` may be device or absolute positions (the test depends only on differences)."""
         self.pair_count.zero_()
-        self._search(x)
+        self._search(x, clearance)
         count = int(self.pair_count.numpy()[0])
         found = self.found.numpy()[: min(count, self.REPORTED_PAIRS)]
         return count, found[np.lexsort((found[:, 1], found[:, 0]))] if len(found) else found.reshape(0, 2)
@@ -379,11 +392,13 @@ class Constraints:
         self.skull = skull
         self.self_intersection = self_intersection
         self.constrained = wp.zeros(num_vertices, dtype=wp.int32, device=device)
+        self._written_arrays = None
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
         """Every kernel the constraints launch."""
-        return (self.skull.kernels if self.skull else ()) + (self.self_intersection.kernels if self.self_intersection else ())
+        own = (M.written_positions,)
+        return own + (self.skull.kernels if self.skull else ()) + (self.self_intersection.kernels if self.self_intersection else ())
 
     def names(self) -> tuple[str, ...]:
         """The constraint terms the step runs, in step order."""
@@ -396,6 +411,16 @@ class Constraints:
         self.constrained.zero_()
         if self.self_intersection is not None:
             self.self_intersection.frame_counts.zero_()
+
+    def _written(self, x: wp.array, origin: np.ndarray) -> tuple[wp.array, wp.array]:
+        """(V,) vec3 the absolute float32 coordinates a run writes for ``x``, and those moved back
+        to device coordinates (float32(float64(written) - origin))."""
+        if self._written_arrays is None or len(self._written_arrays[0]) != len(x):
+            self._written_arrays = (wp.empty_like(x), wp.empty_like(x))
+        written, back = self._written_arrays
+        o = wp.vec3d(*[float(c) for c in origin])
+        wp.launch(M.written_positions, dim=len(x), inputs=[x, o], outputs=[written, back], device=x.device)
+        return written, back
 
     @property
     def repels(self) -> bool:
@@ -418,15 +443,23 @@ class Constraints:
         if si is not None:
             si.apply(x_prev, x, v, self.constrained, started=fused)
 
-    def measures(self, x: wp.array) -> dict:
-        """``skull_violations`` and ``self_intersections`` at ``x`` (both 0 after every step),
+    def measures(self, x: wp.array, origin: np.ndarray) -> dict:
+        """``skull_violations`` and ``self_intersections`` of the positions ``x`` (device positions,
+        relative to ``origin`` [mm]) as a run writes them (both 0 after every step),
         ``constrained_vertices``, and with self-intersection ``correction_passes`` and
-        ``fallback_steps`` since :meth:`reset`, for the constraints the scene has."""
+        ``fallback_steps`` since :meth:`reset`, for the constraints the scene has.
+
+        The written coordinates are float32(float64(x) + origin), computed on the device with the
+        rounding NumPy applies when the writer stores them, so the two are the same bits. The
+        exact test counts the intersecting pairs among those (it depends only on differences of
+        coordinates); the skull's rule sees them moved back to device coordinates, as a run
+        resumed from the file would."""
+        written, back = self._written(x, origin)
         out = {}
         if self.skull is not None:
-            out["skull_violations"] = int(self.skull.forbidden(x).sum())
+            out["skull_violations"] = int(self.skull.forbidden(back).sum())
         if self.self_intersection is not None:
-            out["self_intersections"] = self.self_intersection.pairs(x)[0]
+            out["self_intersections"] = self.self_intersection.pairs(written)[0]
         out["constrained_vertices"] = int(self.constrained.numpy().sum())
         if self.self_intersection is not None:
             passes, fallbacks = (int(c) for c in self.self_intersection.frame_counts.numpy())
@@ -449,6 +482,31 @@ def _shrink_to_fit(skull: Skull, vertices: np.ndarray, origin: np.ndarray, devic
 def fit_note(factor: float) -> str:
     """The note recorded (and printed by the command) when ``skull.fit = "shrink"`` scaled the mesh."""
     return f"scaled by {factor:.4g} about its centroid to fit the skull (skull.fit = \"shrink\")"
+
+
+def clearance_for(params, mesh, where: str) -> float:
+    """The clearance [mm] of ``[self_intersection]`` for ``mesh`` (absolute vertices): the key's
+    value, or CLEARANCE_OF_SHORTEST_EDGE of the shortest edge, raised to the rounding floor.
+
+    Raises :class:`~cortexwarp.errors.CortexwarpError` for a clearance outside its range: 0, or
+    between CLEARANCE_ROUNDING_UNITS float32 rounding units of the largest absolute coordinate
+    (below, the written coordinates could cross) and CLEARANCE_OF_REACH of the pair list's reach
+    (above, the list could miss a pair within it).
+    """
+    edges = mesh.topology.edges
+    lengths = np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1)
+    floor = CLEARANCE_ROUNDING_UNITS * 2.0**-24 * float(np.abs(mesh.vertices).max())
+    ceiling = CLEARANCE_OF_REACH * 0.5 * float(lengths.mean())
+    given = params.clearance
+    clearance = max(CLEARANCE_OF_SHORTEST_EDGE * float(lengths.min()), floor) if given is None else float(given)
+    if clearance == 0.0 or floor <= clearance <= ceiling:
+        return clearance
+    what = f"self_intersection.clearance: {clearance:.4g} mm" + (" (the default, derived from the mesh)" if given is None else "")
+    raise CortexwarpError(
+        f"{where}: {what} must be 0 or in [{floor:.3g}, {ceiling:.3g}] mm for {mesh.name}: at least "
+        f"{CLEARANCE_ROUNDING_UNITS} float32 rounding units of its largest coordinate (so that written coordinates "
+        f"cannot cross) and at most {CLEARANCE_OF_REACH:g} of half its mean edge (the reach of the pair list)"
+    )
 
 
 def _where(scene) -> str:
@@ -498,13 +556,22 @@ def build_constraints(scene, mesh, *, origin: np.ndarray, device: str):
     self_intersection = None
     if si_params is not None:
         x = wp.array((mesh.vertices - origin).astype(np.float32), dtype=wp.vec3, device=device)
-        self_intersection = SelfIntersection(si_params, mesh=mesh, x=x)
+        clearance = clearance_for(si_params, mesh, where)
+        self_intersection = SelfIntersection(si_params, mesh=mesh, x=x, clearance=clearance)
         count, pairs = self_intersection.pairs(x)
         if count:
             listed = ", ".join(f"({t}, {u})" for t, u in pairs[:5])
             raise MeshError(
                 f"{mesh.name}: the initial mesh intersects itself: {count} pairs of triangles that share no vertex "
                 f"intersect (first: {listed}); valid: a surface without self-intersections"
+            )
+        count, pairs = self_intersection.pairs(x, clearance=clearance)
+        if count:
+            listed = ", ".join(f"({t}, {u})" for t, u in pairs[:5])
+            raise MeshError(
+                f"{mesh.name}: {count} pairs of triangles of the initial mesh that share no vertex lie closer than "
+                f"self_intersection.clearance = {clearance:.4g} mm (first: {listed}); valid: a surface whose "
+                "triangles that share no vertex are at least the clearance apart (or set a smaller clearance)"
             )
     constraints = Constraints(skull=skull, self_intersection=self_intersection, num_vertices=mesh.num_vertices, device=device)
     return constraints, mesh, fit_factor

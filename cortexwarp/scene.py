@@ -692,6 +692,11 @@ class SelfIntersectionParams:
     """Correction passes per step; then every moved vertex of a triangle pair that still
     intersects is put back to its position at the previous step."""
 
+    clearance: float | None = _key(None, _OrUnset(_Number(lo=0)))
+    """Least distance between two triangles that share no vertex [length]; None: 1/100 of the
+    initial mesh's shortest edge (:mod:`cortexwarp.constraints` derives it and checks its range);
+    0: touching is the only contact forbidden."""
+
 
 #: The schema: dotted section name -> parameter dataclass, in the order sections are written.
 _SECTIONS: dict[str, type] = {

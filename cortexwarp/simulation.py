@@ -331,7 +331,7 @@ class Simulation:
         """
         result = self._measure(self.state.x, per_vertex=per_vertex)
         if self.constraints is not None:
-            result.update(self.constraints.measures(self.state.x))
+            result.update(self.constraints.measures(self.state.x, self.model.origin))
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt

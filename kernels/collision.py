@@ -89,14 +89,16 @@ def share_vertex(f: wp.vec3i, g: wp.vec3i):
 
 
 @wp.func
-def boxes_apart(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
-    """True if the bounding boxes of (a, b, c) and (p, q, r) do not touch (exact in float32)."""
+def boxes_apart(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3, gap: float):
+    """True if the bounding boxes of (a, b, c) and (p, q, r) are more than ``gap`` apart along an
+    axis [mm]: exact in float32 for gap 0 (a difference of floats is positive iff they are
+    ordered so), else up to the rounding of the small difference of two coordinates."""
     lo = wp.min(wp.min(a, b), c)
     hi = wp.max(wp.max(a, b), c)
     lo2 = wp.min(wp.min(p, q), r)
     hi2 = wp.max(wp.max(p, q), r)
     for k in range(3):
-        if lo[k] > hi2[k] or lo2[k] > hi[k]:
+        if lo[k] - hi2[k] > gap or lo2[k] - hi[k] > gap:
             return True
     return False
 
@@ -277,23 +279,57 @@ def triangles_meet(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, p: wp.vec3d, q: wp.vec
     )
 
 
+APART = wp.constant(0)
+"""A :func:`contact` verdict: the triangles are at least the clearance apart."""
+NEAR = wp.constant(1)
+"""... they do not touch but lie closer than the clearance."""
+MEET = wp.constant(2)
+"""... they share a point."""
+
+
 @wp.func
-def triangles_intersect(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
-    """Whether triangles f and g of ``x`` share a point: the float32 box rejection (exact), then
-    the exact test :func:`triangles_meet` on float64 coordinates relative to the boxes' corner."""
+def contact(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i, clearance: float):
+    """How close triangles f and g of ``x`` are: MEET, NEAR (closer than ``clearance`` [mm]) or
+    APART. The float32 box rejection (grown by the clearance), the exact test
+    :func:`triangles_meet` on float64 coordinates relative to the boxes' corner, then (clearance
+    > 0) :func:`triangle_distance` in float32 on those relative coordinates (a millimetre-sized
+    pair's distance to within about 1e-7 mm, whatever the absolute coordinates)."""
     a = x[f[0]]
     b = x[f[1]]
     c = x[f[2]]
     p = x[g[0]]
     q = x[g[1]]
     r = x[g[2]]
-    if boxes_apart(a, b, c, p, q, r):
-        return False
+    if boxes_apart(a, b, c, p, q, r, clearance):
+        return APART
     o = wp.min(wp.min(wp.min(a, b), wp.min(c, p)), wp.min(q, r))
-    return triangles_meet(
-        relative_double(a, o), relative_double(b, o), relative_double(c, o),
-        relative_double(p, o), relative_double(q, o), relative_double(r, o),
-    )
+    ra = relative_double(a, o)
+    rb = relative_double(b, o)
+    rc = relative_double(c, o)
+    rp = relative_double(p, o)
+    rq = relative_double(q, o)
+    rr = relative_double(r, o)
+    if triangles_meet(ra, rb, rc, rp, rq, rr):
+        return MEET
+    if clearance > 0.0:
+        if triangle_distance(wp.vec3(ra), wp.vec3(rb), wp.vec3(rc), wp.vec3(rp), wp.vec3(rq), wp.vec3(rr)) < clearance:
+            return NEAR
+    return APART
+
+
+@wp.func
+def triangles_intersect(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
+    """Whether triangles f and g of ``x`` share a point (:func:`contact` without a clearance)."""
+    return contact(x, f, g, 0.0) == MEET
+
+
+@wp.func
+def pair_moved(x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
+    """Whether a vertex of triangle f or g is away from its position at the start of the step."""
+    for r in range(3):
+        if has_moved(f[r], x_prev, x) or has_moved(g[r], x_prev, x):
+            return True
+    return False
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -301,6 +337,7 @@ def find_intersections(
     # Model:
     bvh: wp.uint64,
     faces: wp.array(dtype=wp.vec3i),
+    clearance: float,
     # State in:
     x: wp.array(dtype=wp.vec3),
     lowers: wp.array(dtype=wp.vec3),
@@ -309,11 +346,13 @@ def find_intersections(
     pair_count: wp.array(dtype=wp.int32),
     pairs: wp.array(dtype=wp.vec2i),
 ):
-    """Count the intersecting pairs into ``pair_count[0]``; the first ``len(pairs)`` pairs found
-    are written to ``pairs`` (in no fixed order)."""
+    """Count the pairs that intersect or (``clearance`` [mm] > 0) lie closer than the clearance
+    into ``pair_count[0]``; the first ``len(pairs)`` pairs found are written to ``pairs`` (in no
+    fixed order). ``lowers``, ``uppers``: the boxes of the BVH's build or refit at ``x``."""
     t = wp.tid()
     f = faces[t]
-    query = wp.bvh_query_aabb(bvh, lowers[t], uppers[t])
+    h = wp.vec3(clearance)
+    query = wp.bvh_query_aabb(bvh, lowers[t] - h, uppers[t] + h)
     u = int(0)
     while wp.bvh_query_next(query, u):
         if u <= t:
@@ -321,7 +360,7 @@ def find_intersections(
         g = faces[u]
         if share_vertex(f, g):
             continue
-        if triangles_intersect(x, f, g):
+        if contact(x, f, g, clearance) != APART:
             slot = wp.atomic_add(pair_count, 0, 1)
             if slot < pairs.shape[0]:
                 pairs[slot] = wp.vec2i(t, u)
@@ -849,7 +888,9 @@ def test_pairs(
     # Model:
     bvh: wp.uint64,
     faces: wp.array(dtype=wp.vec3i),
+    clearance: float,
     # State in:
+    x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     pairs: wp.array(dtype=wp.vec2i),
     pair_total: wp.array(dtype=wp.int32),
@@ -865,9 +906,11 @@ def test_pairs(
     again: wp.array(dtype=wp.int32),
     fallback: wp.array(dtype=wp.int32),
 ):
-    """Test for intersecting pairs at ``x`` (a grid-stride loop over ``threads`` threads); record
-    them (:func:`record_hit`) after the hits of the step's earlier tests, whose count thread 0
-    copies to ``hits_begin`` for the put-back.
+    """Test for pairs in contact at ``x`` (a grid-stride loop over ``threads`` threads): pairs that
+    intersect, and pairs closer than ``clearance`` [mm] with a vertex away from ``x_prev`` (a
+    pair the step has not moved keeps the distance it started with, accepted then); record them
+    (:func:`record_hit`) after the hits of the step's earlier tests, whose count thread 0 copies
+    to ``hits_begin`` for the put-back.
 
     The first test of a step tests every pair. A test after a correction pass tests only the
     pairs with a triangle stamped ``touched`` by that pass (stamp ``pass_start[0]``): no other
@@ -880,7 +923,8 @@ def test_pairs(
     thread k searches for the partners of triangles k, k + threads, ... in the BVH instead,
     which still holds the boxes of the build: since then no vertex has moved LIST_SLACK *
     delta or more (else the list would have been rebuilt), so the triangle's box grown by
-    that much meets the build-time box of every triangle whose box meets its own now.
+    that much, plus the clearance, meets the build-time box of every triangle whose box lies
+    within the clearance of its own now.
     """
     k = wp.tid()
     every = passes[0] == 1
@@ -897,10 +941,11 @@ def test_pairs(
                     continue
             f = faces[tu[0]]
             g = faces[tu[1]]
-            if triangles_intersect(x, f, g):
+            verdict = contact(x, f, g, clearance)
+            if verdict == MEET or (verdict == NEAR and pair_moved(x_prev, x, f, g)):
                 record_hit(tu[0], tu[1], max_passes, passes, hits, hit_total, again, fallback)
         return
-    h = wp.vec3(LIST_SLACK * delta[0])
+    h = wp.vec3(LIST_SLACK * delta[0] + clearance)
     for t in range(k, faces.shape[0], threads):
         f = faces[t]
         a = x[f[0]]
@@ -917,7 +962,8 @@ def test_pairs(
             g = faces[u]
             if share_vertex(f, g):
                 continue
-            if triangles_intersect(x, f, g):
+            verdict = contact(x, f, g, clearance)
+            if verdict == MEET or (verdict == NEAR and pair_moved(x_prev, x, f, g)):
                 record_hit(t, u, max_passes, passes, hits, hit_total, again, fallback)
 
 

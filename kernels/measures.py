@@ -55,3 +55,30 @@ def vertex_curvature(
     else:
         gaussian_curvature[i] = (wp.static(2.0 * math.pi) - angle_sum) / area
         mean_curvature[i] = -wp.dot(laplacian / (2.0 * area), wp.normalize(normal)) / 2.0
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def written_positions(
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    origin: wp.vec3d,
+    # Out:
+    written: wp.array(dtype=wp.vec3),
+    back: wp.array(dtype=wp.vec3),
+):
+    """The absolute float32 coordinates a run writes for device positions ``x`` [mm]:
+    float32(float64(x) + origin), each operation rounded to nearest as NumPy rounds it, so the
+    same bits; and those moved back to device coordinates, float32(float64(written) - origin)."""
+    i = wp.tid()
+    p = x[i]
+    w = wp.vec3(
+        wp.float32(wp.float64(p[0]) + origin[0]),
+        wp.float32(wp.float64(p[1]) + origin[1]),
+        wp.float32(wp.float64(p[2]) + origin[2]),
+    )
+    written[i] = w
+    back[i] = wp.vec3(
+        wp.float32(wp.float64(w[0]) - origin[0]),
+        wp.float32(wp.float64(w[1]) - origin[1]),
+        wp.float32(wp.float64(w[2]) - origin[2]),
+    )

@@ -58,6 +58,18 @@ small meshes all pairs, otherwise the candidates of a uniform grid on the
 triangles' bounding boxes (any two boxes that overlap or touch in every axis
 share at least one grid cell, so no pair is missed).
 
+Clearance
+---------
+``triangle_distances`` is the distance between two closed triangles: 0 if
+they intersect (the test above), else the least of the six distances from a
+corner of one to the other triangle (the foot of the perpendicular on the
+plane if it lies inside, else the nearest point of an edge) and the nine
+distances between an edge of one and an edge of the other (closest points of
+two segments, clamped to their ends), the closest points of two disjoint
+triangles being a corner and a face point or two edge points.
+``pairs_closer_than`` lists the pairs that share no vertex and lie closer
+than a distance, with the grid on the boxes grown by that distance.
+
 Units: lengths in the mesh's (or the image affine's world) units.
 """
 
@@ -69,6 +81,8 @@ __all__ = [
     "ellipsoid_inside",
     "ellipsoid_outside",
     "intersecting_pairs",
+    "pairs_closer_than",
+    "triangle_distances",
     "mask_violations",
     "outside_closed_surface",
     "triangle_pair_intersects",
@@ -321,6 +335,65 @@ def _grid_pairs(lower, upper, cell: float) -> np.ndarray:
     t, u = box[left], box[right]
     codes = np.unique(np.minimum(t, u) * len(lower) + np.maximum(t, u))
     return np.stack([codes // len(lower), codes % len(lower)], axis=1)
+
+
+def _segment_distances(p1, q1, p2, q2) -> np.ndarray:
+    """(P,) distances between the closed segments p1q1 and p2q2 (each (P, 3))."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e = np.sum(d1 * d1, axis=1), np.sum(d2 * d2, axis=1)
+    b, c, f = np.sum(d1 * d2, axis=1), np.sum(d1 * r, axis=1), np.sum(d2 * r, axis=1)
+    denominator = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):  # a, e > 0: proper segments (p1 = q1 is a point)
+        s = np.where(denominator > 0, np.clip((b * f - c * e) / denominator, 0.0, 1.0), 0.0)
+        t = (b * s + f) / e
+        s = np.where(t < 0, np.where(a > 0, np.clip(-c / a, 0.0, 1.0), 0.0),
+                     np.where(t > 1, np.where(a > 0, np.clip((b - c) / a, 0.0, 1.0), 0.0), s))
+    t = np.clip(t, 0.0, 1.0)
+    return np.linalg.norm(p1 + d1 * s[:, None] - p2 - d2 * t[:, None], axis=1)
+
+
+def _point_triangle_distances(p, tri) -> np.ndarray:
+    """(P,) distances from points p (P, 3) to closed triangles tri (P, 3, 3)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    normal = np.cross(b - a, c - a)
+    unit = normal / np.linalg.norm(normal, axis=1, keepdims=True)
+    height = np.sum((p - a) * unit, axis=1)
+    foot = p - height[:, None] * unit
+    inside = np.stack([np.sum(np.cross(v - u, foot - u) * normal, axis=1) for u, v in ((a, b), (b, c), (c, a))], axis=1)
+    inside = np.all(inside >= 0, axis=1)
+    edges = np.min([_segment_distances(p, p, u, v) for u, v in ((a, b), (b, c), (c, a))], axis=0)
+    return np.where(inside, np.abs(height), edges)
+
+
+def triangle_distances(a, b) -> np.ndarray:
+    """(P,) float64 distances between the closed triangles a[k] and b[k] (each (P, 3, 3)); 0 where they intersect."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    _check_triangles(a)
+    _check_triangles(b)
+    d = [_point_triangle_distances(a[:, k], b) for k in range(3)] + [_point_triangle_distances(b[:, k], a) for k in range(3)]
+    d += [_segment_distances(a[:, i], a[:, (i + 1) % 3], b[:, j], b[:, (j + 1) % 3]) for i in range(3) for j in range(3)]
+    return np.where(_triangles_intersect(a, b), 0.0, np.min(d, axis=0))
+
+
+def pairs_closer_than(vertices, faces, distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 2) int64 sorted pairs (t, u), t < u, of triangles that share no vertex and lie closer
+    than ``distance`` (intersecting ones included), and their (P,) distances."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    corners = vertices[faces]
+    lower, upper = corners.min(axis=1) - distance / 2, corners.max(axis=1) + distance / 2
+    cell = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2)))
+    candidates = _grid_pairs(lower, upper, cell)
+    t, u = candidates.T
+    candidates = candidates[np.all((upper[t] >= lower[u]) & (upper[u] >= lower[t]), axis=1)]
+    shared = np.any(faces[candidates[:, 0], :, None] == faces[candidates[:, 1], None, :], axis=(1, 2))
+    candidates = candidates[~shared]
+    gaps = np.concatenate([np.zeros(0)] + [
+        triangle_distances(corners[chunk[:, 0]], corners[chunk[:, 1]])
+        for chunk in (candidates[k:k + _CHUNK_PAIRS] for k in range(0, len(candidates), _CHUNK_PAIRS))
+    ])
+    near = gaps < distance
+    return candidates[near].astype(np.int64).reshape(-1, 2), gaps[near]
 
 
 def intersecting_pairs(vertices, faces, *, max_pairs=None) -> np.ndarray:

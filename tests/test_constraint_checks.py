@@ -407,3 +407,50 @@ def test_outside_closed_surface_of_a_box_and_a_torus():
     got = cc.outside_closed_surface(points[clear], torus.vertices, torus.faces)
     np.testing.assert_array_equal(got, tube[clear] > 0.4)
     assert np.sum(~got) > 100 and np.sum(got[np.hypot(points[clear, 0], points[clear, 1]) < 0.5]) > 20
+
+
+def _distance_by_optimisation(a, b) -> float:
+    """The distance between triangles a and b as the least |sum l_i a_i - sum m_j b_j| over the
+    barycentric weights (a convex problem, solved by SciPy's SLSQP)."""
+    from scipy.optimize import minimize
+
+    constraints = [{"type": "eq", "fun": lambda z: z[:3].sum() - 1}, {"type": "eq", "fun": lambda z: z[3:].sum() - 1}]
+    result = minimize(
+        lambda z: np.sum((z[:3] @ a - z[3:] @ b) ** 2), np.full(6, 1 / 3), bounds=[(0, 1)] * 6,
+        constraints=constraints, method="SLSQP", options={"ftol": 1e-15, "maxiter": 500},
+    )
+    return float(np.sqrt(max(result.fun, 0.0)))
+
+
+def test_triangle_distances_against_an_optimiser_and_hand_made_pairs():
+    rng = np.random.default_rng(14)
+    a = rng.random((60, 3, 3))
+    b = rng.random((60, 3, 3)) + rng.random((60, 1, 3)) * 1.5
+    expected = np.array([_distance_by_optimisation(p, q) for p, q in zip(a, b)])
+    got = cc.triangle_distances(a, b)
+    assert (got > 0).sum() > 40 and (got == 0).sum() > 0
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+    np.testing.assert_array_equal(got == 0, [cc.triangle_pair_intersects(p, q) for p, q in zip(a, b)])
+    flat = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 4.0, 0.0]])
+    hovering = np.array([[1.0, 1.0, 0.3], [2.0, 1.0, 1.0], [1.0, 2.0, 1.0]])  # a corner 0.3 above the face
+    parallel = flat + [0.5, 0.5, 2.0]  # the plane 2 above
+    skew = np.array([[6.0, -1.0, 1.5], [6.0, 1.0, 1.5], [9.0, 0.0, 5.0]])  # an edge 1.5 over a corner's reach
+    crossing = np.array([[1.0, -1.0, 0.5], [1.0, 3.0, 0.5], [1.0, 1.0, 3.0]])  # its lowest edge 0.5 over the face
+    got = cc.triangle_distances(np.stack([flat] * 4), np.stack([hovering, parallel, skew, crossing]))
+    np.testing.assert_allclose(got, [0.3, 2.0, np.hypot(2.0, 1.5), 0.5], rtol=1e-12)
+
+
+def test_pairs_closer_than_finds_the_same_pairs_as_all_pairs():
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    rng = np.random.default_rng(15)
+    vertices = sphere.vertices + rng.normal(scale=0.02, size=sphere.vertices.shape)
+    faces = np.asarray(sphere.faces)
+    pairs, gaps = cc.pairs_closer_than(vertices, faces, 0.3)
+    t, u = np.triu_indices(len(faces), k=1)
+    apart = ~np.any(faces[t, :, None] == faces[u, None, :], axis=(1, 2))
+    t, u = t[apart], u[apart]
+    every = cc.triangle_distances(vertices[faces[t]], vertices[faces[u]])
+    near = every < 0.3
+    assert 20 < near.sum() < len(every) // 10
+    np.testing.assert_array_equal(pairs, np.stack([t[near], u[near]], axis=1))
+    np.testing.assert_allclose(gaps, every[near])

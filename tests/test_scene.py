@@ -720,7 +720,7 @@ def test_constraint_sections_are_none_unless_given(tmp_path):
     k = s.skull
     assert isinstance(k, SkullParams) and k.ellipsoid == EllipsoidParams(center=(0.0, 0.0, 0.0), radii=(40.0, 40.0, 40.0))
     assert (k.mask, k.affine, k.labels, k.surface, k.inner_ellipsoid, k.margin, k.fit) == (None, None, None, None, None, 0.0, "error")
-    assert s.self_intersection == SelfIntersectionParams() == SelfIntersectionParams(enabled=True, thickness=0.0, max_passes=8)
+    assert s.self_intersection == SelfIntersectionParams() == SelfIntersectionParams(enabled=True, thickness=0.0, max_passes=8, clearance=None)
     # A section given with enabled = false is still there (and the constraint is off).
     off = load_scene(write(tmp_path / "off.toml", "[self_intersection]\nenabled = false\n")).self_intersection
     assert off is not None and off.enabled is False
@@ -801,6 +801,7 @@ def test_skull_ranges_and_types(tmp_path, key, good, bad):
         ("enabled", ["true", "false"], ["1", '"true"', "[true]"]),
         ("thickness", [0, 0.5, 2], [-0.5, "inf", "nan", "false"]),
         ("max_passes", [1, 8, 100], [0, -1, 2.5, "true", '"8"']),
+        ("clearance", [0, 1.0e-3, 1], [-1.0e-3, "inf", "nan", "true", '"1e-3"']),
     ],
 )
 def test_self_intersection_ranges_and_types(tmp_path, key, good, bad):
@@ -931,7 +932,7 @@ def test_constraint_sections_round_trip(tmp_path, monkeypatch):
     write(tmp_path / "data" / "seg.npy", "stand-in")
     scene = Scene(
         skull={"mask": "data/seg.npy", "affine": ROTATED, "labels": [4, 2], "inner_ellipsoid": BALL, "margin": 0.75, "fit": "shrink"},
-        self_intersection={"enabled": False, "thickness": 0.2, "max_passes": 3},
+        self_intersection={"enabled": False, "thickness": 0.2, "max_passes": 3, "clearance": 0.004},
     )
     d = scene.to_dict()
     assert d["skull"] == {
@@ -943,7 +944,9 @@ def test_constraint_sections_round_trip(tmp_path, monkeypatch):
         "margin": 0.75,
         "fit": "shrink",
     }
-    assert d["self_intersection"] == {"enabled": False, "thickness": 0.2, "max_passes": 3}
+    assert d["self_intersection"] == {"enabled": False, "thickness": 0.2, "max_passes": 3, "clearance": 0.004}
+    unset = Scene(self_intersection={}).to_dict()["self_intersection"]["clearance"]
+    assert unset is None and "clearance" not in Scene(self_intersection={}).to_toml()  # derived from the mesh
     assert list(d) == ["mesh", "model", "solver", "output", "skull", "self_intersection"]
     import json
 

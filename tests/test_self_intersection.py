@@ -351,17 +351,19 @@ def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
     # A test after a correction pass looks only at the listed pairs with a triangle that the pass
     # moved; it must still find every pair that intersects then, as the float64 checker sees it.
     # The lobes are driven together with random velocities, so that corrections cascade (a pass
-    # puts back vertices whose other triangles then meet others).
+    # puts back vertices whose other triangles then meet others). No clearance: the hits are then
+    # exactly the intersecting pairs.
     mesh = peanut(subdivisions=4)
-    sim = cw.Simulation(cw.Scene(mesh=mesh, model={"growth_rate": 0.0}, self_intersection={}), device=device, graph=False)
+    scene = cw.Scene(mesh=mesh, model={"growth_rate": 0.0}, self_intersection={"clearance": 0})
+    sim = cw.Simulation(scene, device=device, graph=False)
     approach(sim)
     noise = np.random.default_rng(0).standard_normal((mesh.num_vertices, 3))
     sim.state.v.assign(sim.state.v.numpy() + (1.5 * SPEED * noise).astype(np.float32))
     si = sim.constraints.self_intersection
     full_test, found_pairs = si._test, []
 
-    def checked_test(x):
-        full_test(x)
+    def checked_test(x_prev, x):
+        full_test(x_prev, x)
         if int(si.passes.numpy()[0]) > 1:
             start, total = int(si.pass_start.numpy()[0]), int(si.hit_total.numpy()[0])
             found = sorted(map(tuple, si.hits.numpy()[start:total].tolist()))
