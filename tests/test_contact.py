@@ -56,9 +56,9 @@ def test_the_frame_measures_are_those_of_the_written_coordinates(device):
     b = np.array([[0.2, 0.2, 1.0], [0.6, 0.2, 1.6], [0.2, 0.6, 1.6]])
     mesh = cw.TriangleMesh(np.vstack([a, b]) + OFFSET, np.array([[0, 1, 2], [3, 4, 5]]), name="graze")
     sim = cw.Simulation(cw.Scene(mesh=mesh, self_intersection={}), device=device)
-    x = sim.state.x.numpy()
+    x = sim.device_state.x.numpy()
     x[3:, 2] -= np.float32(1.0 - 1.0e-7)
-    sim.state.x.assign(x)
+    sim.device_state.x.assign(x)
     assert len(intersecting_pairs(x.astype(np.float64), sim.faces)) == 0
     written = sim.positions().astype(np.float32)  # as the writer stores them
     assert len(intersecting_pairs(written.astype(np.float64), sim.faces)) == 1

@@ -105,7 +105,7 @@ def jiggle(sim: cw.Simulation, *, fraction: float = 1e-4, seed: int = 0) -> None
     shortest = np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1).min()
     direction = np.random.default_rng(seed).normal(size=x.shape)
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    sim.state.x.assign(sim.state.x.numpy() + (fraction * shortest * direction).astype(np.float32))
+    sim.device_state.x.assign(sim.device_state.x.numpy() + (fraction * shortest * direction).astype(np.float32))
 
 
 _references: dict = {}
@@ -156,7 +156,7 @@ def assert_stopped(outcome: Outcome, *, check: str = "displacement") -> None:
     assert "\n" not in message
     assert f"frame {error.frame}, step {error.step}: the {check} check fired" in message
     assert f"{sim.solver.name} with dt = {sim.dt:g}" in message
-    estimate = stability.estimate_stable_dt(sim.model, sim.state, gamma=sim.solver.gamma)
+    estimate = stability.estimate_stable_dt(sim.model, sim.device_state, gamma=sim.solver.gamma)
     assert f"the estimated stable dt of the explicit integrator is {estimate:.3g}" in message
     assert "-o solver.dt=" in message
     assert ("-o solver.adaptive=true" in message) == (not sim.adaptive)  # not offered to a run that has it
@@ -355,7 +355,7 @@ def test_relaxation_time_infinite(device, integrator):
 @pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_relaxation_time_of_one_step(device, integrator):
     # tau = dt = 0.05: each step the rest lengths forget 1 - 1/e of their strain, the surface is nearly
-    # fluid. Completes with bounded energy, but the rest-state update (spec, step 5) relaxes toward the
+    # fluid. Completes with bounded energy, but the rest-state update (docs/model.md, *The step*, 5.) relaxes toward the
     # lengths at x_{n+1} held fixed over the step, a first-order error in dt / tau: at dt = tau the
     # result lies about half the motion away from the dt -> 0 limit, and halving dt halves that.
     mesh = small_phantom()
