@@ -543,7 +543,7 @@ class Simulation:
         """
         result = self._measure(self.device_state.x, per_vertex=per_vertex)
         if self.constraints is not None:
-            result.update(self.constraints.measures(self.device_state.x))
+            result.update(self.constraints.measures(self.device_state.x, self.model.origin))
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt
