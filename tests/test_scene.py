@@ -72,7 +72,7 @@ def test_defaults_are_the_papers_parameters():
     assert (v.max_energy_growth, v.max_step_displacement, v.adaptive) == (10.0, 0.5, False)
     assert type(v.beta) is float and type(v.max_energy_growth) is float and v.adaptive is False
     o = s.output
-    assert (o.dir, o.mesh_every, o.formats) == (None, 10, ("vtu",))
+    assert (o.dir, o.mesh_every, o.formats, o.checkpoint_every) == (None, 10, ("vtu",), 10)
 
 
 def test_phantom_toml_is_the_default_scene_and_spells_out_every_key():
@@ -216,6 +216,7 @@ def test_every_problem_of_a_file_is_reported_at_once(tmp_path):
         ("solver.adaptive", ["true", "false"], [1, 0, '"true"', "[true]", "0.0"]),
         ("solver.steps_per_frame", [1, 3], [0, "false"]),
         ("output.mesh_every", [1, 7], [0, -3, 1.5]),
+        ("output.checkpoint_every", [0, 1, 25], [-1, 2.5, "true"]),
         ("output.formats", ['["ply"]', '["ply", "vtu"]', "[]"], ['["obj"]', '"vtu"', '["ply", "ply"]']),
         ("output.dir", ['"runs/x"'], ['""', "3", "[1]"]),
     ],
@@ -535,7 +536,7 @@ def test_to_dict_is_the_resolved_scene():
         "scale": 1.0,
         "phantom": {"shape": "fetal", "subdivisions": 5, "radii": [36.5, 28.75, 23.75], "amplitude": 0.03, "seed": 0},
     }
-    assert d["output"] == {"dir": None, "mesh_every": 10, "formats": ["vtu"]}
+    assert d["output"] == {"dir": None, "mesh_every": 10, "formats": ["vtu"], "checkpoint_every": 10}
     assert list(d) == ["mesh", "model", "solver", "output"]
 
 
@@ -720,7 +721,7 @@ def test_constraint_sections_are_none_unless_given(tmp_path):
     k = s.skull
     assert isinstance(k, SkullParams) and k.ellipsoid == EllipsoidParams(center=(0.0, 0.0, 0.0), radii=(40.0, 40.0, 40.0))
     assert (k.mask, k.affine, k.labels, k.surface, k.inner_ellipsoid, k.margin, k.fit) == (None, None, None, None, None, 0.0, "error")
-    assert s.self_intersection == SelfIntersectionParams() == SelfIntersectionParams(enabled=True, thickness=0.0, max_passes=8)
+    assert s.self_intersection == SelfIntersectionParams() == SelfIntersectionParams(enabled=True, thickness=0.0, max_passes=8, clearance=None)
     # A section given with enabled = false is still there (and the constraint is off).
     off = load_scene(write(tmp_path / "off.toml", "[self_intersection]\nenabled = false\n")).self_intersection
     assert off is not None and off.enabled is False
@@ -801,6 +802,7 @@ def test_skull_ranges_and_types(tmp_path, key, good, bad):
         ("enabled", ["true", "false"], ["1", '"true"', "[true]"]),
         ("thickness", [0, 0.5, 2], [-0.5, "inf", "nan", "false"]),
         ("max_passes", [1, 8, 100], [0, -1, 2.5, "true", '"8"']),
+        ("clearance", [0, 1.0e-3, 1], [-1.0e-3, "inf", "nan", "true", '"1e-3"']),
     ],
 )
 def test_self_intersection_ranges_and_types(tmp_path, key, good, bad):
@@ -931,7 +933,7 @@ def test_constraint_sections_round_trip(tmp_path, monkeypatch):
     write(tmp_path / "data" / "seg.npy", "stand-in")
     scene = Scene(
         skull={"mask": "data/seg.npy", "affine": ROTATED, "labels": [4, 2], "inner_ellipsoid": BALL, "margin": 0.75, "fit": "shrink"},
-        self_intersection={"enabled": False, "thickness": 0.2, "max_passes": 3},
+        self_intersection={"enabled": False, "thickness": 0.2, "max_passes": 3, "clearance": 0.004},
     )
     d = scene.to_dict()
     assert d["skull"] == {
@@ -943,7 +945,9 @@ def test_constraint_sections_round_trip(tmp_path, monkeypatch):
         "margin": 0.75,
         "fit": "shrink",
     }
-    assert d["self_intersection"] == {"enabled": False, "thickness": 0.2, "max_passes": 3}
+    assert d["self_intersection"] == {"enabled": False, "thickness": 0.2, "max_passes": 3, "clearance": 0.004}
+    unset = Scene(self_intersection={}).to_dict()["self_intersection"]["clearance"]
+    assert unset is None and "clearance" not in Scene(self_intersection={}).to_toml()  # derived from the mesh
     assert list(d) == ["mesh", "model", "solver", "output", "skull", "self_intersection"]
     import json
 
