@@ -54,6 +54,7 @@ def _error(message: str) -> None:
 SUBCOMMANDS = {
     "phantom": "cortexwarp.phantom_command",
     "reproduce": "cortexwarp.reproduce",
+    "fit": "cortexwarp.fit",  # fit a growth field to a target surface (docs/inverse.md)
 }
 
 

@@ -1,0 +1,426 @@
+"""The explicit Newmark step (beta = 0) as kernels Warp can differentiate, for gradients of a run.
+
+The production step (``kernels/explicit.py``) fuses everything into two kernels and rewrites
+rest lengths in place around the vertices the skull moved; Warp's adjoints need kernels that
+never overwrite their inputs, so here one step from state n to n+1 is
+
+1. :func:`predict_kernel`, per vertex: x~ = x_n + dt v_n + dt^2/2 a_n, which is x_{n+1} before
+   the constraints (with beta = 0 the springs are evaluated there);
+2. :func:`force_kernel`, per vertex: the spring forces of its edges and flaps at x~, gathered
+   in the production step's order, and its rest area; :func:`newmark_kernel`, per vertex: the
+   mass from that area and the Newmark update of v and a (the unconstrained v_{n+1});
+3. with a skull, :func:`skull_forward_kernel` applies the scene's rule (the production
+   function) and :func:`skull_adjoint_kernel` is its hand-written backward (the projection's
+   Jacobian, see there); the self-intersection rule runs as in production and counts as a
+   fixed displacement in the backward pass (no kernel here);
+4. :func:`rest_kernel`, per edge: logistic growth of its triangles, rest-length growth and both
+   plasticities at the final positions x_{n+1}.
+
+Every function the values come from is the production one (``springs.py``, ``newmark.py``,
+``growth.py``), called in the same order on the same float32 values, so a run of these kernels
+is the production run bit for bit. Terms are compile-time switches as in production.
+"""
+
+import functools
+
+import warp as wp
+
+from .growth import grow_edge_triangles
+from .newmark import damped_acceleration, predict_position, predict_velocity
+from .springs import relax, spring_force
+
+
+@wp.kernel
+def predict_kernel(
+    # Model:
+    dt: float,
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    a: wp.array(dtype=wp.vec3),
+    # State out:
+    x_pred: wp.array(dtype=wp.vec3),
+):
+    """x~ = x + dt v + dt^2 / 2 a [mm], one thread per vertex."""
+    i = wp.tid()
+    x_pred[i] = predict_position(x[i], v[i], a[i], dt, 0.0)
+
+
+@wp.func
+def gather_springs(
+    start: wp.array(dtype=wp.int32),
+    codes: wp.array(dtype=wp.int32),
+    pairs: wp.array(dtype=wp.vec2i),
+    rest: wp.array(dtype=wp.float32),
+    stiffness: float,
+    x_pred: wp.array(dtype=wp.vec3),
+    i: int,
+):
+    """Spring force on vertex i from its pairs (edges or flaps) at x~, in list order: +f where it is
+    the first end, -f the second (the production step's gather, with each force computed in place)."""
+    force = wp.vec3(0.0)
+    for k in range(start[i], start[i + 1]):
+        code = codes[k]
+        e = code >> 1
+        ij = pairs[e]
+        d = x_pred[ij[0]] - x_pred[ij[1]]
+        f = spring_force(d, wp.length(d), rest[e], stiffness)
+        sign = 1.0 - 2.0 * float(code & 1)
+        force = force + sign * f
+    return force
+
+
+@functools.cache
+def force_kernel(terms) -> wp.Kernel:
+    """Spring forces at x~ and the vertex's rest area, one thread per vertex (``terms``: the step's
+    :class:`~cortexwarp.kernels.explicit.StepTerms`).
+
+    Sums over a vertex's neighbours are dynamic loops, whose results Warp's adjoint does not
+    replay: the sums go to arrays here and :func:`newmark_kernel` reads them.
+    """
+    ELASTIC = terms.elastic
+    BENDING = terms.bending
+
+    @wp.kernel(module="unique")
+    def grad_forces(
+        # Model:
+        edges: wp.array(dtype=wp.vec2i),
+        flaps: wp.array(dtype=wp.vec2i),
+        vertex_edge_start: wp.array(dtype=wp.int32),
+        vertex_edges: wp.array(dtype=wp.int32),
+        vertex_flap_start: wp.array(dtype=wp.int32),
+        vertex_flaps: wp.array(dtype=wp.int32),
+        vertex_triangle_start: wp.array(dtype=wp.int32),
+        vertex_triangles: wp.array(dtype=wp.int32),
+        elastic_stiffness: float,
+        bending_stiffness: float,
+        # State in:
+        rest_length: wp.array(dtype=wp.float32),
+        bending_rest_length: wp.array(dtype=wp.float32),
+        rest_area: wp.array(dtype=wp.float32),
+        x_pred: wp.array(dtype=wp.vec3),
+        # Out:
+        force_out: wp.array(dtype=wp.vec3),
+        area_out: wp.array(dtype=wp.float32),
+    ):
+        i = wp.tid()
+        force = wp.vec3(0.0)
+        if wp.static(ELASTIC):
+            force += gather_springs(vertex_edge_start, vertex_edges, edges, rest_length, elastic_stiffness, x_pred, i)
+        if wp.static(BENDING):
+            force += gather_springs(vertex_flap_start, vertex_flaps, flaps, bending_rest_length, bending_stiffness, x_pred, i)
+        area = float(0.0)
+        for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
+            area += rest_area[vertex_triangles[k] // 3]
+        force_out[i] = force
+        area_out[i] = area
+
+    return grad_forces
+
+
+@functools.cache
+def newmark_kernel(damping: bool) -> wp.Kernel:
+    """The Newmark update of v and a from the forces and areas of :func:`force_kernel`, one thread
+    per vertex; the mass is rho A_i / 3."""
+    DAMPING = damping
+
+    @wp.kernel(module="unique")
+    def grad_newmark(
+        # Model:
+        density: float,
+        damping: float,
+        dt: float,
+        gamma: float,
+        # State in:
+        v: wp.array(dtype=wp.vec3),
+        a: wp.array(dtype=wp.vec3),
+        force: wp.array(dtype=wp.vec3),
+        area: wp.array(dtype=wp.float32),
+        # State out:
+        v_out: wp.array(dtype=wp.vec3),
+        a_out: wp.array(dtype=wp.vec3),
+    ):
+        i = wp.tid()
+        mass = density * area[i] / 3.0
+        v_pred = predict_velocity(v[i], a[i], dt, gamma)
+        if wp.static(DAMPING):
+            a_new = damped_acceleration(force[i], mass, v_pred, damping, dt, gamma)
+        else:
+            a_new = force[i] / mass
+        v_out[i] = v_pred + (gamma * dt) * a_new
+        a_out[i] = a_new
+
+    return grad_newmark
+
+
+@functools.cache
+def rest_kernel(terms) -> wp.Kernel:
+    """The rest-state update at the final positions ``x``, one thread per edge; every output entry
+    is written (a term that is off copies its input), so each state of a recorded run is whole."""
+    GROWTH = terms.growth
+    EL_PLASTIC = terms.elastic_plasticity
+    BEND_PLASTIC = terms.bending_plasticity
+    L_CHANGES = terms.rest_length_changes
+    B_CHANGES = terms.bending_rest_length_changes
+
+    @wp.kernel(module="unique")
+    def grad_rest(
+        # Model:
+        edges: wp.array(dtype=wp.vec2i),
+        flaps: wp.array(dtype=wp.vec2i),
+        edge_triangles: wp.array(dtype=wp.vec2i),
+        edge_owns: wp.array(dtype=wp.int32),
+        growth_rate: wp.array(dtype=wp.float32),
+        carrying_capacity: wp.array(dtype=wp.float32),
+        elastic_decay: float,
+        bending_decay: float,
+        dt: float,
+        # State in:
+        x: wp.array(dtype=wp.vec3),
+        rest_length: wp.array(dtype=wp.float32),
+        bending_rest_length: wp.array(dtype=wp.float32),
+        rest_area: wp.array(dtype=wp.float32),
+        # State out:
+        rest_length_out: wp.array(dtype=wp.float32),
+        bending_rest_length_out: wp.array(dtype=wp.float32),
+        rest_area_out: wp.array(dtype=wp.float32),
+    ):
+        e = wp.tid()
+        scale = float(1.0)
+        if wp.static(GROWTH):
+            scale = grow_edge_triangles(
+                e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
+            )
+        else:
+            tri = edge_triangles[e]
+            owns = edge_owns[e]
+            if (owns & 1) != 0:
+                rest_area_out[tri[0]] = rest_area[tri[0]]
+            if (owns & 2) != 0:
+                rest_area_out[tri[1]] = rest_area[tri[1]]
+        ij = edges[e]
+        rest = rest_length[e]
+        if wp.static(L_CHANGES):
+            rest = scale * rest
+            if wp.static(EL_PLASTIC):
+                rest = relax(rest, wp.length(x[ij[0]] - x[ij[1]]), elastic_decay)
+        rest_length_out[e] = rest
+        pq = flaps[e]
+        bend = bending_rest_length[e]
+        if wp.static(B_CHANGES):
+            if pq[0] >= 0:
+                bend = scale * bend
+                if wp.static(BEND_PLASTIC):
+                    bend = relax(bend, wp.length(x[pq[0]] - x[pq[1]]), bending_decay)
+        bending_rest_length_out[e] = bend
+
+    return grad_rest
+
+
+@wp.kernel
+def initial_rest_lengths(
+    # Model:
+    edges: wp.array(dtype=wp.vec2i),
+    flaps: wp.array(dtype=wp.vec2i),
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    # State out:
+    rest_length: wp.array(dtype=wp.float32),
+    bending_rest_length: wp.array(dtype=wp.float32),
+):
+    """Rest lengths of the stress-free initial mesh [mm] (0 for a boundary edge's missing flap)."""
+    e = wp.tid()
+    ij = edges[e]
+    rest_length[e] = wp.length(x[ij[0]] - x[ij[1]])
+    pq = flaps[e]
+    if pq[0] >= 0:
+        bending_rest_length[e] = wp.length(x[pq[0]] - x[pq[1]])
+
+
+@wp.kernel
+def initial_rest_areas(
+    # Model:
+    faces: wp.array(dtype=wp.vec3i),
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    # State out:
+    rest_area: wp.array(dtype=wp.float32),
+):
+    """Rest areas of the stress-free initial mesh [mm^2]."""
+    t = wp.tid()
+    f = faces[t]
+    rest_area[t] = 0.5 * wp.length(wp.cross(x[f[1]] - x[f[0]], x[f[2]] - x[f[0]]))
+
+
+@wp.kernel
+def shift_positions(
+    x: wp.array(dtype=wp.vec3),
+    offset: wp.vec3,
+    x_out: wp.array(dtype=wp.vec3),
+):
+    """x_out = x + offset [mm]: device positions to the mesh's coordinates."""
+    i = wp.tid()
+    x_out[i] = x[i] + offset
+
+
+@wp.kernel(enable_backward=False)
+def accumulate(
+    src: wp.array(dtype=wp.vec3),
+    dst: wp.array(dtype=wp.vec3),
+):
+    """dst += src (adjoints)."""
+    i = wp.tid()
+    dst[i] = dst[i] + src[i]
+
+
+@wp.func
+def tangential(n: wp.vec3, g: wp.vec3):
+    """g without its component along the unit vector n: (I - n n^T) g."""
+    return g - n * wp.dot(n, g)
+
+
+@functools.cache
+def skull_kernels(rule):
+    """(forward, adjoint) kernels of a skull's :class:`~cortexwarp.kernels.skull.SkullRule`.
+
+    The forward applies the rule to (x~, v) per vertex. The adjoint recomputes it and passes the
+    adjoints of the corrected position and velocity back as the Jacobian of a projection:
+
+    - a vertex the rule left alone: the identity;
+    - a vertex it moved to the free side: the tangential projector I - n n^T, n the direction of
+      its move (the wall's normal), so no gradient flows through the normal component the wall
+      fixes; the velocity likewise with the direction of the velocity it removed;
+    - a vertex it held at its start position: the gradient goes to that start position.
+
+    The dependence of n on the position (the wall's curvature) is left out: the Jacobian is the
+    one of the projection onto the wall's tangent plane at the contact point.
+    """
+    constrain = rule.constrain
+    from .skull import SkullQuery
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def skull_forward(
+        # Model:
+        skull: SkullQuery,
+        # State in:
+        x_prev: wp.array(dtype=wp.vec3),
+        x_pred: wp.array(dtype=wp.vec3),
+        v_pred: wp.array(dtype=wp.vec3),
+        # State out:
+        x_out: wp.array(dtype=wp.vec3),
+        v_out: wp.array(dtype=wp.vec3),
+        constrained: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        p, vel, flag = wp.static(constrain)(skull, x_prev[i], x_pred[i], v_pred[i])
+        x_out[i] = p
+        v_out[i] = vel
+        if flag != 0:
+            constrained[i] = 1
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def skull_adjoint(
+        # Model:
+        skull: SkullQuery,
+        # State in:
+        x_prev: wp.array(dtype=wp.vec3),
+        x_pred: wp.array(dtype=wp.vec3),
+        v_pred: wp.array(dtype=wp.vec3),
+        adj_x_out: wp.array(dtype=wp.vec3),
+        adj_v_out: wp.array(dtype=wp.vec3),
+        # Adjoints out (accumulated):
+        adj_x_prev: wp.array(dtype=wp.vec3),
+        adj_x_pred: wp.array(dtype=wp.vec3),
+        adj_v_pred: wp.array(dtype=wp.vec3),
+    ):
+        i = wp.tid()
+        start = x_prev[i]
+        p0 = x_pred[i]
+        v0 = v_pred[i]
+        gx = adj_x_out[i]
+        gv = adj_v_out[i]
+        p, vel, flag = wp.static(constrain)(skull, start, p0, v0)
+        if flag == 0:
+            adj_x_pred[i] = adj_x_pred[i] + gx
+            adj_v_pred[i] = adj_v_pred[i] + gv
+            return
+        if p == start:
+            adj_x_prev[i] = adj_x_prev[i] + gx
+            return
+        moved = p - p0
+        if wp.length(moved) > 0.0:
+            gx = tangential(wp.normalize(moved), gx)
+        adj_x_pred[i] = adj_x_pred[i] + gx
+        removed = v0 - vel
+        if wp.length(removed) > 0.0:
+            gv = tangential(wp.normalize(removed), gv)
+        adj_v_pred[i] = adj_v_pred[i] + gv
+
+    return skull_forward, skull_adjoint
+
+
+# --------------------------------------------------------------------------- losses
+
+
+@wp.kernel
+def vertex_distance(
+    # In:
+    x: wp.array(dtype=wp.vec3),
+    target: wp.array(dtype=wp.vec3),
+    weight: float,
+    # Out (accumulated):
+    loss: wp.array(dtype=wp.float32),
+):
+    """loss += weight |x_i - y_i|^2 [mm^2], one thread per vertex."""
+    i = wp.tid()
+    d = x[i] - target[i]
+    wp.atomic_add(loss, 0, weight * wp.dot(d, d))
+
+
+@wp.kernel(enable_backward=False)
+def closest_points(
+    # In:
+    mesh: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    max_distance: float,
+    # Out:
+    face: wp.array(dtype=wp.int32),
+    bary: wp.array(dtype=wp.vec2),
+):
+    """For each point, the closest point of ``mesh``: its face and barycentric (u, v) (face -1: none in range)."""
+    i = wp.tid()
+    query = wp.mesh_query_point_no_sign(mesh, points[i], max_distance)
+    if query.result:
+        face[i] = query.face
+        bary[i] = wp.vec2(query.u, query.v)
+    else:
+        face[i] = -1
+
+
+@wp.func
+def surface_point(points: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i), f: int, uv: wp.vec2):
+    """The point u p0 + v p1 + (1 - u - v) p2 of face f (``wp.mesh_eval_position``'s convention)."""
+    t = faces[f]
+    return points[t[0]] * uv[0] + points[t[1]] * uv[1] + points[t[2]] * (1.0 - uv[0] - uv[1])
+
+
+@wp.kernel
+def point_to_surface(
+    # In:
+    points: wp.array(dtype=wp.vec3),
+    surface: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.vec3i),
+    face: wp.array(dtype=wp.int32),
+    bary: wp.array(dtype=wp.vec2),
+    weight: float,
+    # Out (accumulated):
+    loss: wp.array(dtype=wp.float32),
+):
+    """loss += weight |p_i - c_i|^2 [mm^2], c_i the closest point found on the surface, held at its
+    face and barycentric coordinates (so the gradient of the distance to the surface, which is the
+    same at the minimum)."""
+    i = wp.tid()
+    f = face[i]
+    if f >= 0:
+        d = points[i] - surface_point(surface, faces, f, bary[i])
+        wp.atomic_add(loss, 0, weight * wp.dot(d, d))
