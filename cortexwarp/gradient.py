@@ -36,7 +36,7 @@ from .errors import CortexwarpError, NumericalError
 from .kernels import adjoint as A
 from .model import State
 
-__all__ = ["Gradient", "RunGradient", "SurfaceDistance", "VertexDistance", "grad", "WRT"]
+__all__ = ["Gradient", "RunGradient", "SurfaceDistance", "VertexDistance", "WRT", "grad", "gradient_memory"]
 
 WRT = ("growth_rate", "carrying_capacity", "initial_positions")
 """What a gradient can be taken with respect to: (T,) m [1 / time], (T,) k [mm^2], (V, 3) x_0 [mm]."""
@@ -172,6 +172,23 @@ def _state(model, *, rows: int | None = None, requires_grad: bool = False) -> St
         x=make(V, wp.vec3), v=make(V, wp.vec3), a=make(V, wp.vec3),
         rest_length=make(E, wp.float32), bending_rest_length=make(E, wp.float32), rest_area=make(T, wp.float32),
     )
+
+
+def gradient_memory(num_vertices: int, num_edges: int, num_triangles: int, steps: int, *,
+                    checkpoint_every: int | None = None, constrained: bool = False) -> int:
+    """Bytes of device memory a gradient of ``steps`` steps holds in checkpoints and its recorded
+    segment (what :attr:`RunGradient.memory` reports, without building one).
+
+    A state is 36 V + 8 E + 4 T bytes; the segment holds checkpoint_every + 1 states with their
+    adjoints and, per step, a force and an area per vertex (and, with constraints, the position
+    and velocity before them), with adjoints; the checkpoints are ceil(steps / checkpoint_every)
+    states. With checkpoint_every = sqrt(steps) both grow as sqrt(steps).
+    """
+    K = int(checkpoint_every or max(1, round(math.sqrt(max(steps, 1)))))
+    V, E, T = num_vertices, num_edges, num_triangles
+    state = 36 * V + 8 * E + 4 * T
+    per_step = 2 * (12 * V + 4 * V) + (2 * 2 * 12 * V if constrained else 0)
+    return 2 * (K + 1) * state + K * per_step + max(1, math.ceil(steps / K)) * state
 
 
 def _row(block: State, j: int) -> State:
@@ -366,44 +383,42 @@ class RunGradient:
                 raise CortexwarpError(f"grad: {name} has values that are not finite")
             getattr(self, name).assign(np.asarray(field, dtype=np.float32))
 
-    def _loss_at(self, loss, x: wp.array) -> tuple[float, wp.array]:
-        """The loss at device positions ``x`` and its adjoint with respect to them (a copy)."""
+    def _loss_at(self, loss, x: wp.array, adjoint: bool) -> tuple[float, wp.array | None]:
+        """The loss at device positions ``x`` and, with ``adjoint``, its adjoint with respect to them (a copy)."""
         wp.launch(A.shift_positions, dim=len(x), inputs=[x, wp.vec3(*self.model.origin)], outputs=[self._x_world],
                   device=self.device)
         self._x_world.grad.zero_()
         tape = wp.Tape()
         with tape:
             value = loss(self._x_world)
+        if not adjoint:
+            return float(value.numpy()[0]), None
         tape.backward(loss=value)
         return float(value.numpy()[0]), wp.clone(self._x_world.grad, requires_grad=False)
 
-    def __call__(self, losses: Mapping[int, Callable], *, growth_rate=None, carrying_capacity=None,
-                 initial_positions=None) -> Gradient:
-        """The gradient of the sum of ``losses`` ({step: loss callable}, steps in [0, steps]).
-
-        ``growth_rate``, ``carrying_capacity``: a number or (T,) per triangle instead of the
-        scene's; ``initial_positions``: (V, 3) [mm] instead of the scene's mesh (its rest state is
-        measured on it, in float32 on the device).
-        """
-        m, K = self.model, self.checkpoint_every
+    def _steps(self, losses: Mapping[int, Callable]) -> dict[int, Callable]:
         steps = {int(s): f for s, f in losses.items()}
         if not steps or min(steps) < 0 or max(steps) > self.steps:
             raise CortexwarpError(f"grad: loss steps {sorted(steps)} must lie in [0, {self.steps}]")
+        return steps
+
+    def _forward_pass(self, steps, growth_rate, carrying_capacity, initial_positions, *, adjoints: bool):
+        """The run from the initial state, checkpointed; the loss (and its adjoint) at each loss step."""
+        m, K = self.model, self.checkpoint_every
         self._set_parameters(growth_rate, carrying_capacity)
         initial = self._initial(initial_positions)
         total = max(steps)
-        segments = max(1, math.ceil(total / K))
         pool = self._pool
         _row(pool, 0).assign(initial)
-        values, adjoints, positions = {}, {}, {}
+        values, adjoint, positions = {}, {}, {}
 
         def evaluate(step: int, x: wp.array) -> None:
-            values[step], adjoints[step] = self._loss_at(steps[step], x)
+            values[step], adjoint[step] = self._loss_at(steps[step], x, adjoints)
             positions[step] = x.numpy().astype(np.float64) + m.origin
 
         if 0 in steps:
             evaluate(0, pool.x[0])
-        for s in range(segments):
+        for s in range(math.ceil(total / K)):
             start, length = s * K, min(K, total - s * K)
             self._checkpoints[s].assign(_row(pool, 0))
             self._forward(length)
@@ -413,6 +428,31 @@ class RunGradient:
             _row(pool, 0).assign(_row(pool, length))
         if not np.all(np.isfinite([values[s] for s in steps])):
             raise NumericalError("grad: the loss is not finite; the run became unstable", step=total)
+        return initial, values, adjoint, positions
+
+    def value(self, losses: Mapping[int, Callable], *, growth_rate=None, carrying_capacity=None,
+              initial_positions=None) -> float:
+        """The loss alone (the forward run, no adjoint), with the arguments of :meth:`__call__`."""
+        steps = self._steps(losses)
+        _, values, _, _ = self._forward_pass(steps, growth_rate, carrying_capacity, initial_positions, adjoints=False)
+        return float(sum(values.values()))
+
+    def __call__(self, losses: Mapping[int, Callable], *, growth_rate=None, carrying_capacity=None,
+                 initial_positions=None) -> Gradient:
+        """The gradient of the sum of ``losses`` ({step: loss callable}, steps in [0, steps]).
+
+        ``growth_rate``, ``carrying_capacity``: a number or (T,) per triangle instead of the
+        scene's; ``initial_positions``: (V, 3) [mm] instead of the scene's mesh (its rest state is
+        measured on it, in float32 on the device).
+        """
+        K = self.checkpoint_every
+        steps = self._steps(losses)
+        initial, values, adjoints, positions = self._forward_pass(
+            steps, growth_rate, carrying_capacity, initial_positions, adjoints=True
+        )
+        pool = self._pool
+        total = max(steps)
+        segments = math.ceil(total / K)
         # Backward, segment by segment from the last.
         for name in ("growth_rate", "carrying_capacity"):
             getattr(self, name).grad.zero_()
