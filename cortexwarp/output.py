@@ -24,6 +24,7 @@ import h5py
 import meshio
 import numpy as np
 
+from . import __version__
 from .errors import CortexwarpError
 
 _LOCK = ".lock"
@@ -110,6 +111,8 @@ class RunWriter:
         formats: snapshot formats, any of ``"vtu"`` and ``"ply"``.
         device: the Warp device alias of the run, e.g. ``"cpu"`` or ``"cuda:0"``.
         device_name: the device's human-readable name.
+        triangle_fields: per-triangle parameters in use, name -> (T,) values, written
+            to ``/mesh/<name>``; ``growth_rate`` and ``carrying_capacity`` as the run gives them.
 
     Raises:
         CortexwarpError: the folder or a file in it cannot be created.
@@ -127,6 +130,7 @@ class RunWriter:
         formats: Sequence[str],
         device: str,
         device_name: str,
+        triangle_fields: Mapping[str, np.ndarray] | None = None,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
         if unknown:
@@ -155,7 +159,7 @@ class RunWriter:
             "finished": None,
             "device": {"alias": device, "name": device_name},
             "versions": {
-                "cortexwarp": _version("cortexwarp"),
+                "cortexwarp": __version__,
                 "warp": _version("warp-lang"),
                 "numpy": np.__version__,
                 "h5py": h5py.__version__,
@@ -180,6 +184,10 @@ class RunWriter:
             self._h5.attrs["scene"] = scene_toml
             faces_ds = self._h5.create_dataset("mesh/faces", data=self.faces)
             faces_ds.attrs["description"] = "vertex indices of each triangle, (T, 3)"
+            units = {"growth_rate": "m, 1/time", "carrying_capacity": "k, length^2"}
+            for name, values in (triangle_fields or {}).items():
+                ds = self._h5.create_dataset(f"mesh/{name}", data=np.asarray(values, dtype=np.float32))
+                ds.attrs["description"] = f"per-triangle {name} in use ({units.get(name, 'model units')}), (T,)"
             self._h5.flush()
             self._csv_file = open(self.out / "measures.csv", "w", newline="", encoding="utf-8")
         except OSError as e:
@@ -466,6 +474,8 @@ class Run:
         measures: {name: (F,) float64} every scalar measure of each frame.
         positions: (F, V, 3) float32 :class:`FrameArray`, vertex positions [mm].
         fields: {name: (F, V) float32 :class:`FrameArray`} every per-vertex measure.
+        triangle_fields: {name: (T,) float32} the per-triangle parameters the run used
+            (``growth_rate``, ``carrying_capacity``; empty for a run written without them).
     """
 
     def __init__(self, path: str | os.PathLike):
@@ -488,6 +498,7 @@ class Run:
             h5 = self._h5
             self.scene_toml = str(h5.attrs.get("scene", ""))
             self.faces = np.asarray(h5["mesh/faces"][()], dtype=np.int32)
+            self.triangle_fields = {name: ds[()] for name, ds in h5["mesh"].items() if name != "faces"}
             frames = h5.get("frames", {})
             scalars = h5.get("measures", {})
             lengths = [ds.shape[0] for group in (frames, scalars) for ds in group.values()]
