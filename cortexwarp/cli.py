@@ -55,6 +55,7 @@ SUBCOMMANDS = {
     "phantom": "cortexwarp.phantom_command",
     "reproduce": "cortexwarp.reproduce",
     "show": "cortexwarp.show",
+    "fit": "cortexwarp.fit",  # fit a growth field to a target surface (docs/inverse.md)
 }
 
 
