@@ -29,7 +29,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="cortexwarp",
         description="Simulate the folding of a growing cortical surface and write a run folder "
         "(frames.h5, measures.csv, series.pvd, final.ply, run.json).",
-        epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help'. "
+        epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help', 'cortexwarp show --help'. "
         "exit status: 0 done, 1 write error (full disk), 2 bad input, 3 numerical failure (NaN or inf), "
         "130/143/129 interrupted by SIGINT/SIGTERM/SIGHUP",
     )
@@ -60,6 +60,8 @@ def _error(message: str) -> None:
 SUBCOMMANDS = {
     "phantom": "cortexwarp.phantom_command",
     "reproduce": "cortexwarp.reproduce",
+    "show": "cortexwarp.show",
+    "fit": "cortexwarp.fit",  # fit a growth field to a target surface (docs/inverse.md)
 }
 
 

@@ -56,7 +56,12 @@ __all__ = ["RunWriter", "Run", "open_run", "run_status", "check_run_folder", "PE
 PER_VERTEX_MEASURES = ("gaussian_curvature", "mean_curvature")
 
 _SNAPSHOT_FORMATS = ("vtu", "ply")
-_SNAPSHOTS = {"vtu": re.compile(r"frame_\d+\.vtu"), "ply": re.compile(r"frame_\d+\.ply")}
+_RUN_SUBFOLDERS = {
+    "vtu": re.compile(r"frame_\d+\.vtu"),
+    "ply": re.compile(r"frame_\d+\.ply"),
+    "checkpoints": re.compile(r"frame_\d+\.npz"),
+}
+"""The run's files in its subfolders: snapshots and checkpoints."""
 _RUN_FILES = ("frames.h5", "measures.csv", "run.json", "run.log", "final.ply", "series.pvd", "measures.png")
 """The files a run writes at the top of its folder; with the snapshots these make up a run."""
 _STAGING = ".partial-"
@@ -70,7 +75,7 @@ still mark ``run.json`` and close ``frames.h5`` cleanly on a full disk."""
 def _run_files(folder: Path) -> list[Path]:
     """The files of a run in ``folder`` (paths relative to it): those a run writes, nothing else."""
     found = [Path(name) for name in _RUN_FILES if (folder / name).is_file()]
-    for sub, pattern in _SNAPSHOTS.items():
+    for sub, pattern in _RUN_SUBFOLDERS.items():
         if (folder / sub).is_dir():
             found += [Path(sub) / p.name for p in sorted((folder / sub).iterdir()) if pattern.fullmatch(p.name)]
     return found
@@ -220,6 +225,8 @@ class RunWriter:
         formats: snapshot formats, any of ``"vtu"`` and ``"ply"``.
         device: the Warp device alias of the run, e.g. ``"cpu"`` or ``"cuda:0"``.
         device_name: the device's human-readable name.
+        triangle_fields: per-triangle parameters in use, name -> (T,) values, written
+            to ``/mesh/<name>``; ``growth_rate`` and ``carrying_capacity`` as the run gives them.
         overwrite: replace an earlier run in ``out`` (see above).
 
     Raises:
@@ -240,6 +247,7 @@ class RunWriter:
         formats: Sequence[str],
         device: str,
         device_name: str,
+        triangle_fields: Mapping[str, np.ndarray] | None = None,
         overwrite: bool = False,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
@@ -251,7 +259,7 @@ class RunWriter:
         """The run folder."""
         self.out = self.target
         """Where the files are being written: the run folder, or its ``.partial-<pid>`` while
-        this run is to replace an earlier one."""
+        this run is to replace an earlier one. Other files of the run (checkpoints) go here too."""
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         if self.faces.ndim != 2 or self.faces.shape[1] != 3:
             raise ValueError(f"faces must have shape (T, 3), got {self.faces.shape}")
@@ -318,6 +326,10 @@ class RunWriter:
             self._h5.attrs["scene"] = scene_toml
             faces_ds = self._h5.create_dataset("mesh/faces", data=self.faces)
             faces_ds.attrs["description"] = "vertex indices of each triangle, (T, 3)"
+            units = {"growth_rate": "m, 1/time", "carrying_capacity": "k, length^2"}
+            for name, values in (triangle_fields or {}).items():
+                ds = self._h5.create_dataset(f"mesh/{name}", data=np.asarray(values, dtype=np.float32))
+                ds.attrs["description"] = f"per-triangle {name} in use ({units.get(name, 'model units')}), (T,)"
             self._h5.flush()
             self._csv_file = open(self.out / "measures.csv", "w", newline="", encoding="utf-8")
         except BaseException as e:
@@ -731,6 +743,8 @@ class Run:
         measures: {name: (F,) float64} every scalar measure of each frame.
         positions: (F, V, 3) float32 :class:`FrameArray`, vertex positions [mm].
         fields: {name: (F, V) float32 :class:`FrameArray`} every per-vertex measure.
+        triangle_fields: {name: (T,) float32} the per-triangle parameters the run used
+            (``growth_rate``, ``carrying_capacity``; empty for a run written without them).
     """
 
     def __init__(self, path: str | os.PathLike):
@@ -753,6 +767,7 @@ class Run:
             h5 = self._h5
             self.scene_toml = str(h5.attrs.get("scene", ""))
             self.faces = np.asarray(h5["mesh/faces"][()], dtype=np.int32)
+            self.triangle_fields = {name: ds[()] for name, ds in h5["mesh"].items() if name != "faces"}
             frames = h5.get("frames", {})
             scalars = h5.get("measures", {})
             lengths = [ds.shape[0] for group in (frames, scalars) for ds in group.values()]
