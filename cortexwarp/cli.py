@@ -11,7 +11,9 @@ SIGTERM / SIGHUP (the frames written are kept).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import warnings
 
 from . import signals
 from .errors import CortexwarpError
@@ -69,8 +71,25 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command with ``argv`` (default: ``sys.argv[1:]``); return the exit status.
 
     ``cortexwarp phantom ...`` and ``cortexwarp reproduce ...`` are subcommands (each has its
-    own ``--help``); a scene file named like one is given as ``./phantom``.
+    own ``--help``); a scene file named like one is given as ``./phantom``. Warnings of the
+    libraries underneath (a font without a glyph, a reader's overflow) are not shown: each
+    problem is cortexwarp's own line. Output piped into a reader that stopped (``| head``)
+    ends the command quietly, exit status 1.
     """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore")
+        warnings.filterwarnings("default", module=r"cortexwarp(\.|$)")
+        try:
+            return _main(argv)
+        except BrokenPipeError:
+            try:  # nothing more reaches the reader; keep the interpreter from reporting it at exit
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            except (OSError, ValueError):
+                pass
+            return 1
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] in SUBCOMMANDS:
         import importlib
@@ -114,7 +133,6 @@ def draw_measures(folder) -> None:
     writes data only): only where this process wrote a frame there, a note where it cannot.
     Every command that runs scenes calls it after each run."""
     import json
-    import os
 
     try:
         info = json.loads((folder / "run.json").read_text(encoding="utf-8"))

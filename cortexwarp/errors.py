@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["CortexwarpError", "MeshError", "SceneError", "NumericalError", "WriteError"]
+__all__ = ["CortexwarpError", "MeshError", "SceneError", "NumericalError", "WriteError", "not_valid"]
 
 
 class CortexwarpError(Exception):
@@ -13,6 +13,21 @@ class CortexwarpError(Exception):
     """
 
     exit_code = 2
+
+
+def not_valid(name: str, kind: str, exc: BaseException) -> str:
+    """The one-line message for a file a reader of ``kind`` (e.g. ``"STL"``) failed on:
+    ``"<name>: not a valid <kind> file (<the reader's reason>)"``.
+
+    The reason is left out where it would mislead: a library's own missing optional module
+    (it tried to guess a text encoding), or numpy's advice to trust pickled data.
+    """
+    reason = " ".join(str(exc).split())
+    if isinstance(exc, ImportError) or "allow_pickle" in reason or not reason:
+        return f"{name}: not a valid {kind} file"
+    if len(reason) > 160:
+        reason = reason[:157] + "..."
+    return f"{name}: not a valid {kind} file ({reason})"
 
 
 class MeshError(CortexwarpError):
@@ -26,7 +41,7 @@ class SceneError(CortexwarpError):
     """
 
     def __init__(self, problems: list[str]):
-        self.problems = list(problems)
+        self.problems = [" ".join(str(p).split()) for p in problems]  # each one line
         super().__init__("\n".join(self.problems))
 
 

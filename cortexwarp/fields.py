@@ -40,6 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from .errors import not_valid
+
 __all__ = [
     "Bump",
     "Field",
@@ -91,10 +93,6 @@ def load_gifti(path: Path):
     return image
 
 
-def _one_line(exc: Exception) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
-
-
 def read_overlay(path: str | os.PathLike) -> np.ndarray:
     """(N,) float64 values of an overlay file: one per vertex or per triangle (formats in the module docstring)."""
     path = Path(path)
@@ -115,7 +113,7 @@ def read_overlay(path: str | os.PathLike) -> np.ndarray:
     except FieldError:
         raise
     except Exception as exc:
-        raise FieldError(f"{path}: cannot read as an overlay ({OVERLAY_KINDS}): {_one_line(exc)}") from None
+        raise FieldError(not_valid(str(path), f"overlay ({OVERLAY_KINDS})", exc)) from None
     data = np.asarray(data)
     if data.dtype.kind not in "iuf":
         raise FieldError(f"{path}: an overlay holds numbers, got {data.dtype} values")
@@ -190,7 +188,7 @@ def read_labels(path: str | os.PathLike) -> LabelFile:
     except FieldError:
         raise
     except Exception as exc:
-        raise FieldError(f"{path}: cannot read as labels ({_LABEL_KINDS}): {_one_line(exc)}") from None
+        raise FieldError(not_valid(str(path), f"label ({_LABEL_KINDS})", exc)) from None
     raise FieldError(f"{path}: unknown label format; valid: {_LABEL_KINDS}")
 
 

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import CortexwarpError, MeshError
+from .errors import CortexwarpError, MeshError, not_valid
 
 __all__ = ["MASK_SUFFIXES", "MaskError", "VoxelMask", "load_mask", "load_skull_surface"]
 
@@ -287,8 +287,7 @@ def load_mask(path: str | os.PathLike, *, affine: Any = None, labels: Any = None
     except MaskError:
         raise
     except Exception as exc:  # any failure of a reader means the file is unreadable
-        message = " ".join(str(exc).split()) or type(exc).__name__
-        raise MaskError(f"{name}: cannot read as {label}: {message}") from exc
+        raise MaskError(not_valid(name, label, exc)) from exc
     checked_affine = _checked_affine(affine if suffix == ".npy" else file_affine, name, affine_field)
     image = _checked_image(np.asarray(image), name, image_field)
     return VoxelMask(_forbidden(image, labels, name, image_field), checked_affine, name)

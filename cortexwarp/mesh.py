@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import MeshError
+from .errors import MeshError, not_valid
 from .topology import Topology, build_topology
 
 __all__ = ["TriangleMesh", "perturb_patch", "vertex_normals"]
@@ -121,7 +121,7 @@ class TriangleMesh:
         except MeshError:
             raise
         except Exception as exc:  # any failure of a reader means the file is unreadable
-            raise MeshError(f"{name}: cannot read as {label}: {_one_line(exc)}") from exc
+            raise MeshError(not_valid(name, label, exc)) from exc
         vertices = np.asarray(vertices, dtype=np.float64)
         if scale != 1:
             vertices = vertices * float(scale)
@@ -314,7 +314,7 @@ def _reader_for(path: Path, name: str):
     if suffix in readers:
         return readers[suffix]
     if suffix in _FREESURFER_SUFFIXES or path.name.startswith(("lh.", "rh.")):
-        return _read_freesurfer, "a FreeSurfer surface"
+        return _read_freesurfer, "FreeSurfer surface"
     found = path.suffix or "(no extension)"
     raise MeshError(f"{name}: unknown surface format {found!r}; supported: {_SUPPORTED}")
 
@@ -395,7 +395,7 @@ def _read_obj(path: Path, name: str):
                     face.append(index - 1 if index > 0 else len(vertices) + index)
                 faces.append(face)
     except (ValueError, IndexError) as exc:
-        raise MeshError(f"{name}: line {number}: cannot parse OBJ: {exc}") from None
+        raise MeshError(f"{name}: not a valid OBJ file (line {number}: {exc})") from None
     return np.array(vertices, dtype=np.float64).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3)
 
 
@@ -427,9 +427,9 @@ def _read_off(path: Path, name: str):
                 raise _polygon_error(name, f"line {number}: face", int(tokens[0]))
             faces[t] = (int(tokens[1]), int(tokens[2]), int(tokens[3]))
     except StopIteration:
-        raise MeshError(f"{name}: cannot parse OFF: the file ends early (after line {number})") from None
+        raise MeshError(f"{name}: not a valid OFF file (it ends early, after line {number})") from None
     except (ValueError, IndexError) as exc:
-        raise MeshError(f"{name}: line {number}: cannot parse OFF: {exc}") from None
+        raise MeshError(f"{name}: not a valid OFF file (line {number}: {exc})") from None
     return vertices, faces
 
 

@@ -182,7 +182,10 @@ class _Number:
             return self._check_array(value)
         ok_type = _is_integer(value) if self.integer else _is_real(value)
         if not ok_type or not self.admits(_float(value)):
-            raise _Invalid(f"must be {self.describe()}, got {_show(value)}")
+            wanted = self.describe()
+            if ok_type and not self.inf and math.isinf(_float(value)):
+                wanted = wanted.replace("a number", "a finite number", 1)
+            raise _Invalid(f"must be {wanted}, got {_show(value)}")
         return int(value) if self.integer else float(value)
 
     def _check_array(self, value: Any) -> np.ndarray:
@@ -957,7 +960,8 @@ class Scene:
     ``Scene()`` is the built-in default scene (the phantom with the paper's
     parameters). Give sections as keyword arguments, each a dict of the same
     keys as the TOML section (or the section's parameter object); ``mesh`` may
-    also be a ready :class:`~cortexwarp.TriangleMesh`, used as is. ``model``'s
+    also be a ready :class:`~cortexwarp.TriangleMesh`, used as is, or a surface file's
+    path (``mesh="brain.ply"``, as ``mesh.source``). ``model``'s
     ``growth_rate`` and ``carrying_capacity`` may be (T,) numpy arrays, one
     value per triangle. Problems raise :class:`SceneError`, prefixed ``<scene>``.
     Relative paths are relative to the folder of ``path`` if given, else to the
@@ -1001,6 +1005,8 @@ class Scene:
                 layer[name] = value
             elif name == "mesh" and _is_triangle_mesh(value):
                 ready = value
+            elif name == "mesh" and isinstance(value, (str, os.PathLike)):
+                layer[name] = {"source": os.fspath(value)}  # a surface file, as mesh.source
             elif cls is None:
                 layer[name] = value  # reported as an unknown section
             else:
@@ -1278,7 +1284,10 @@ def load_scene(path: str | os.PathLike, *, overrides: Any = None) -> Scene:
     """Read, validate and resolve a TOML scene file.
 
     Args:
-        path: the scene file; relative paths inside it are relative to its folder.
+        path: the scene file; relative paths inside it are relative to its folder. A
+            string holding a line break is the scene's TOML text itself (as ``frames.h5``
+            stores it in its ``scene`` attribute); its relative paths are relative to the
+            current directory.
         overrides: ``{"model.growth_rate": 0.004}`` (values as given) or a list of
             ``"model.growth_rate=0.004"`` strings as ``-o`` gives them (each value
             parsed as a TOML value, else taken as a string). Applied over the
@@ -1288,11 +1297,23 @@ def load_scene(path: str | os.PathLike, *, overrides: Any = None) -> Scene:
     Raises:
         SceneError: listing every problem of the file and the overrides.
     """
+    resolver = _Resolver()
+    if isinstance(path, str) and "\n" in path:
+        try:
+            data = tomllib.loads(path.removeprefix("\ufeff"))
+        except tomllib.TOMLDecodeError as e:
+            raise SceneError([f"<scene text>: invalid TOML: {e}"]) from None
+        resolver.add(data, _cwd_origin("<scene text>", 0, library=False))
+        if overrides is not None:
+            layer, problems = _parse_overrides(overrides)
+            resolver.problems.extend(problems)
+            resolver.add(layer, _cwd_origin("-o", 1, library=isinstance(overrides, Mapping)))
+        return Scene._resolve(None, "<scene text>", resolver)
     path = Path(path)
     label = str(path)
-    resolver = _Resolver()
     try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+        # A byte-order mark (some Windows editors write one) is not TOML, but it is not an error of the scene either.
+        data = tomllib.loads(path.read_bytes().removeprefix(b"\xef\xbb\xbf").decode("utf-8"))
     except FileNotFoundError:
         resolver.problems.append(f"{label}: scene file not found")
     except IsADirectoryError:

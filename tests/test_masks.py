@@ -252,17 +252,17 @@ def test_file_problems(tmp_path):
     assert message_of(lambda: load_mask(folder)) == f"{folder}: not a file"
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a zip archive")
-    assert message_of(lambda: load_mask(junk)).startswith(f"{junk}: cannot read as NumPy .npz: ")
+    assert message_of(lambda: load_mask(junk)).startswith(f"{junk}: not a valid NumPy .npz file")
     junk_h5 = tmp_path / "junk.hdf5"
     junk_h5.write_bytes(b"not hdf5")
-    assert message_of(lambda: load_mask(junk_h5)).startswith(f"{junk_h5}: cannot read as HDF5: ")
+    assert message_of(lambda: load_mask(junk_h5)).startswith(f"{junk_h5}: not a valid HDF5 file (")
     zipped = tmp_path / "zipped.npy"
     write_npz(tmp_path / "real.npz", mask=label_image(), affine=np.eye(4))
     zipped.write_bytes((tmp_path / "real.npz").read_bytes())
     assert message_of(lambda: load_mask(zipped, affine=np.eye(4))) == f"{zipped}: is a .npz archive, not a .npy array; name it .npz"
     objects = tmp_path / "objects.npy"
     np.save(objects, np.array([{"a": 1}] * 8, dtype=object).reshape(2, 2, 2), allow_pickle=True)
-    assert message_of(lambda: load_mask(objects, affine=np.eye(4))).startswith(f"{objects}: cannot read as NumPy .npy: ")
+    assert message_of(lambda: load_mask(objects, affine=np.eye(4))).startswith(f"{objects}: not a valid NumPy .npy file")
     assert issubclass(MaskError, CortexwarpError)
 
 

@@ -170,7 +170,7 @@ def test_every_problem_of_a_file_is_reported_at_once(tmp_path):
         "model.elastic_stiffness: must be a number >= 0, got -1",
         "model.elastic_relaxation_time: must be a number > 0 or inf, got 0",
         "model.bending_relaxation_time: must be a number > 0 or inf, got -inf",
-        "model.carrying_capacity: must be a number > 0, got inf",
+        "model.carrying_capacity: must be a finite number > 0, got inf",
         "model.density: must be a number > 0, got true",
         "model.damping: must be a number >= 0, got nan",
         'solver.integrator: must be one of "newmark-explicit", "newmark-implicit", got "runge-kutta"',
@@ -269,7 +269,8 @@ def test_implicit_beta_and_gamma_ranges(tmp_path):
         f = write(tmp_path / f"b{i}.toml", f'[solver]\nintegrator = "newmark-implicit"\nbeta = {beta}\n')
         (problem,) = problems_of(lambda: load_scene(f))
         if beta in ("inf", "nan"):  # not a finite number at all, whatever the integrator
-            assert problem == f"{f}: solver.beta: must be a number, got {beta}"
+            wanted = "a finite number" if beta == "inf" else "a number"
+            assert problem == f"{f}: solver.beta: must be {wanted}, got {beta}"
         else:
             assert problem == f"{f}: solver.beta: " + IMPLICIT_BETA.format(beta)
     for i, gamma in enumerate([0.49, 1.01]):
