@@ -14,7 +14,7 @@ import warp as wp
 
 from .topology import Topology
 
-__all__ = ["Model", "State"]
+__all__ = ["Model", "State", "Worlds"]
 
 
 @dataclasses.dataclass
@@ -58,11 +58,89 @@ def _per_triangle(value, num_triangles: int) -> np.ndarray:
     return array.astype(np.float32)
 
 
+@dataclasses.dataclass
+class Worlds:
+    """How a batch's model is laid out: worlds concatenated, each a contiguous range.
+
+    World w owns vertices ``vertex_start[w]:vertex_start[w + 1]`` of the batch, and likewise
+    its edges and triangles; every index in the batch's arrays is global (offset by the
+    world's start), so one kernel thread serves one vertex or edge of the whole batch.
+    """
+
+    models: tuple
+    """The B worlds' own :class:`Model` objects (their measures and monitor run on them)."""
+    vertex_start: np.ndarray
+    """(B + 1,) int64 prefix sums of the worlds' vertex counts."""
+    edge_start: np.ndarray
+    """(B + 1,) int64 prefix sums of the worlds' edge counts."""
+    triangle_start: np.ndarray
+    """(B + 1,) int64 prefix sums of the worlds' triangle counts."""
+    vertex_world: wp.array
+    """(V,) int32 the world of each vertex of the batch."""
+    edge_world: wp.array
+    """(E,) int32 the world of each edge of the batch."""
+
+    def __len__(self) -> int:
+        return len(self.models)
+
+    def vertices(self, w: int) -> slice:
+        """World w's range of the batch's vertices."""
+        return slice(int(self.vertex_start[w]), int(self.vertex_start[w + 1]))
+
+    def edges(self, w: int) -> slice:
+        """World w's range of the batch's edges."""
+        return slice(int(self.edge_start[w]), int(self.edge_start[w + 1]))
+
+    def triangles(self, w: int) -> slice:
+        """World w's range of the batch's triangles."""
+        return slice(int(self.triangle_start[w]), int(self.triangle_start[w + 1]))
+
+
+def _concatenate_topologies(topologies) -> Topology:
+    """The disjoint union of meshes: each one's indices offset by the counts before it."""
+    V = np.cumsum([0] + [t.num_vertices for t in topologies])
+    E = np.cumsum([0] + [t.num_edges for t in topologies])
+    T = np.cumsum([0] + [t.num_triangles for t in topologies])
+
+    def offset(name, base, keep_negative=False):
+        parts = []
+        for t, b in zip(topologies, base):
+            a = getattr(t, name).astype(np.int64)
+            parts.append(np.where(a >= 0, a + b, a) if keep_negative else a + b)
+        return np.ascontiguousarray(np.concatenate(parts), dtype=np.int32)
+
+    def starts(name, lists):
+        parts = [getattr(topologies[0], name)[:1].astype(np.int64)]
+        for t, b in zip(topologies, lists):
+            parts.append(getattr(t, name)[1:].astype(np.int64) + b)
+        return np.ascontiguousarray(np.concatenate(parts), dtype=np.int32)
+
+    flap_counts = np.cumsum([0] + [len(t.vertex_flaps) for t in topologies])
+    return Topology(
+        num_vertices=int(V[-1]),
+        faces=offset("faces", V),
+        edges=offset("edges", V),
+        edge_triangles=offset("edge_triangles", T, keep_negative=True),
+        flaps=offset("flaps", V, keep_negative=True),
+        vertex_edge_start=starts("vertex_edge_start", 2 * E),
+        vertex_edges=offset("vertex_edges", 2 * E),
+        vertex_flap_start=starts("vertex_flap_start", flap_counts),
+        vertex_flaps=offset("vertex_flaps", 2 * E),
+        vertex_triangle_start=starts("vertex_triangle_start", 3 * T),
+        vertex_triangles=offset("vertex_triangles", 3 * T),
+        boundary_vertex=np.concatenate([t.boundary_vertex for t in topologies]),
+    )
+
+
 class Model:
     """The fixed part of a simulation: topology, per-triangle parameters and constants.
 
-    Build with :meth:`from_mesh`; make the initial state with :meth:`state`.
+    Build with :meth:`from_mesh` (one world) or :meth:`concatenate` (a batch); make the
+    initial state with :meth:`state`.
     """
+
+    worlds: Worlds | None = None
+    """The batch layout of a model made by :meth:`concatenate`; None for one world."""
 
     def __init__(
         self,
@@ -114,8 +192,68 @@ class Model:
         origin (scanner coordinates); :meth:`Simulation.positions` adds it back."""
         self.initial_vertices = np.ascontiguousarray(vertices - self.origin, dtype=np.float32)
         """(V, 3) float32 initial positions relative to :attr:`origin` [mm]."""
+        self._upload()
 
-        t = topology
+    @classmethod
+    def from_mesh(cls, mesh, params, device: str) -> Model:
+        """The model of ``mesh`` (a :class:`~cortexwarp.TriangleMesh`) with the constants of
+        ``params`` (a scene's ``[model]``, :class:`~cortexwarp.scene.ModelParams`) on ``device``."""
+        return cls(
+            mesh.vertices,
+            mesh.topology,
+            elastic_stiffness=params.elastic_stiffness,
+            elastic_relaxation_time=params.elastic_relaxation_time,
+            bending_stiffness=params.bending_stiffness,
+            bending_relaxation_time=params.bending_relaxation_time,
+            growth_rate=params.growth_rate,
+            carrying_capacity=params.carrying_capacity,
+            density=params.density,
+            damping=params.damping,
+            device=device,
+        )
+
+    @classmethod
+    def concatenate(cls, models) -> Model:
+        """One model of the worlds ``models`` (each a :class:`Model`, all on one device), laid out
+        as :class:`Worlds`. Its per-world constants stay on the worlds' models; its own scalar
+        constants are None. The positions are stored relative to each world's own origin."""
+        models = tuple(models)
+        device = models[0].device
+        if any(m.device != device for m in models):
+            raise ValueError("the worlds of a batch must be on one device")
+        self = cls.__new__(cls)
+        self.device = device
+        self.topology = _concatenate_topologies([m.topology for m in models])
+        self.num_vertices = self.topology.num_vertices
+        self.num_edges = self.topology.num_edges
+        self.num_triangles = self.topology.num_triangles
+        for name in ("elastic_stiffness", "elastic_relaxation_time", "bending_stiffness", "bending_relaxation_time"):
+            setattr(self, name, None)
+        self.density = self.damping = None
+        self.growth_rate_host = np.concatenate([m.growth_rate_host for m in models])
+        self.carrying_capacity_host = np.concatenate([m.carrying_capacity_host for m in models])
+        self.origin = None
+        self.initial_vertices = np.concatenate([m.initial_vertices for m in models])
+        self._upload()
+        counts = lambda name: np.cumsum([0] + [getattr(m, name) for m in models])  # noqa: E731
+        vertex_start, edge_start = counts("num_vertices"), counts("num_edges")
+        world_of = lambda start: wp.array(  # noqa: E731
+            np.repeat(np.arange(len(models), dtype=np.int32), np.diff(start)), dtype=wp.int32, device=device
+        )
+        self.worlds = Worlds(
+            models=models,
+            vertex_start=vertex_start,
+            edge_start=edge_start,
+            triangle_start=counts("num_triangles"),
+            vertex_world=world_of(vertex_start),
+            edge_world=world_of(edge_start),
+        )
+        return self
+
+    def _upload(self) -> None:
+        """The topology and the per-triangle parameters as device arrays."""
+        t = self.topology
+        device = self.device
         arr = lambda data, dtype: wp.array(data, dtype=dtype, device=device)  # noqa: E731
         self.faces = arr(t.faces, wp.vec3i)
         """(T,) vec3i triangle vertex indices."""
@@ -157,6 +295,20 @@ class Model:
     @property
     def has_growth(self) -> bool:
         return bool(np.any(self.growth_rate_host != 0.0))
+
+    def world_state(self, state: State, w: int) -> State:
+        """World w's part of a batch's ``state``: views of its ranges (no copy), laid out as
+        that world's own model's state."""
+        W = self.worlds
+        v, e, t = W.vertices(w), W.edges(w), W.triangles(w)
+        return State(
+            x=state.x[v],
+            v=state.v[v],
+            a=state.a[v],
+            rest_length=state.rest_length[e],
+            bending_rest_length=state.bending_rest_length[e],
+            rest_area=state.rest_area[t],
+        )
 
     @property
     def has_elastic_plasticity(self) -> bool:

@@ -71,7 +71,6 @@ class Simulation:
         self.device_name = wp.get_device(self.device).name
         self.scene = scene
         self.mesh = scene.build_mesh()
-        params = scene.model
         solver = scene.solver
         self.dt = float(solver.dt)
         self.steps_per_frame = int(solver.steps_per_frame)
@@ -82,19 +81,7 @@ class Simulation:
         """The scene's :class:`~cortexwarp.constraints.Constraints` (None without [skull] and
         [self_intersection]); ``mesh`` is the initial mesh, shrunk if ``skull.fit = "shrink"`` had to."""
         # fit_factor: the scale ``skull.fit = "shrink"`` applied about the centroid, or None.
-        self.model = Model(
-            self.mesh.vertices,
-            self.mesh.topology,
-            elastic_stiffness=params.elastic_stiffness,
-            elastic_relaxation_time=params.elastic_relaxation_time,
-            bending_stiffness=params.bending_stiffness,
-            bending_relaxation_time=params.bending_relaxation_time,
-            growth_rate=params.growth_rate,
-            carrying_capacity=params.carrying_capacity,
-            density=params.density,
-            damping=params.damping,
-            device=self.device,
-        )
+        self.model = Model.from_mesh(self.mesh, scene.model, self.device)
         initial = self.model.state()
         shortest_edge = float(np.min(initial.rest_length.numpy())) if self.model.num_edges else 0.0
         self.solver = make_solver(

@@ -17,6 +17,7 @@ from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
+from .kernels.worlds import WorldParams
 from .kernels.growth import rest_refresh_kernel, rest_update_kernel
 from .model import Model, State
 
@@ -29,16 +30,37 @@ class _NewmarkSolver:
     Attributes:
         terms: the :class:`~cortexwarp.kernels.explicit.StepTerms` the step is compiled with;
             a term whose constant makes it vanish (stiffness 0, relaxation time inf,
-            growth rate 0, damping 0) is left out of the kernels.
+            growth rate 0, damping 0) is left out of the kernels. In a batch: every term
+            some world has, ``mixed`` naming those the worlds differ on.
         constant_fields: State fields the step never changes; two alternating states may share them.
+
+    A model of several worlds (:meth:`Model.concatenate`) is stepped in the same launches:
+    ``gamma`` and ``displacement_limit`` are then one value per world, and :meth:`step`
+    takes one dt per world.
     """
 
     name = ""
 
     def __init__(
-        self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None, fuse: bool = False
+        self,
+        model: Model,
+        *,
+        gamma: float | tuple[float, ...],
+        displacement_limit: float | tuple[float, ...],
+        constraints: Constraints | None,
+        fuse: bool = False,
     ):
         self.model = model
+        self.batched = model.worlds is not None
+        """Whether the model is a batch of worlds (kernels indexed by world, one monitor flag per world)."""
+        worlds = model.worlds.models if self.batched else (model,)
+        if self.batched and constraints is not None:
+            raise ValueError("a batch of worlds has no constraints")
+        self._world_terms = tuple(_terms_of(m) for m in worlds)
+        self._world_gamma = _per_world(gamma, len(worlds))
+        self._world_limit = _per_world(displacement_limit, len(worlds))
+        self._active = [1] * len(worlds)
+        self._params_cache: dict = {}
         self.constraints = constraints
         """The scene's :class:`~cortexwarp.constraints.Constraints`, applied after the update and
         before the rest-state update; None: an unconstrained step."""
@@ -51,19 +73,14 @@ class _NewmarkSolver:
         self._starts_correction = self.fuses_constraints and constraints.self_intersection is not None
         """Whether the vertex kernel starts the self-intersection correction (``kernels/collision.py``,
         :func:`~cortexwarp.kernels.collision.start_correction`): one launch less a step."""
-        self.gamma = float(gamma)
-        self.displacement_limit = float(displacement_limit)
-        """A vertex moving further than this in one step [mm] raises :attr:`moved_too_far`."""
-        self.moved_too_far = wp.zeros(1, dtype=wp.int32, device=model.device)
-        """(1,) int32 monitor flag, 1 once some step moved a vertex further than the limit; reset by the caller."""
-        self.terms = StepTerms(
-            elastic=model.elastic_stiffness != 0.0,
-            bending=model.bending_stiffness != 0.0,
-            growth=model.has_growth,
-            elastic_plasticity=model.elastic_stiffness != 0.0 and model.has_elastic_plasticity,
-            bending_plasticity=model.bending_stiffness != 0.0 and model.has_bending_plasticity,
-            damping=model.damping != 0.0,
-        )
+        self.gamma = self._world_gamma[0]
+        """Newmark gamma (the first world's in a batch)."""
+        self.displacement_limit = self._world_limit[0]
+        """A vertex moving further than this in one step [mm] raises :attr:`moved_too_far` (the first world's in a batch)."""
+        self.moved_too_far = wp.zeros(len(worlds), dtype=wp.int32, device=model.device)
+        """(B,) int32 monitor flags, one per world (B = 1 alone): 1 once some step moved a vertex
+        of the world further than its limit; reset by the caller."""
+        self.terms = StepTerms.union(self._world_terms) if self.batched else self._world_terms[0]
         changes = {
             "x": True,
             "v": True,
@@ -85,7 +102,9 @@ class _NewmarkSolver:
         self._skull_moved = wp.zeros(model.num_vertices, dtype=wp.int32, device=model.device) if self._skull_refreshed else None
         """(V,) int32 with :attr:`_skull_refreshed`: 1 for each vertex the skull moved or held in the step, else 0."""
         self._rest_refresh = rest_refresh_kernel(self.terms, skull=self._skull_refreshed)
-        self._edge_kernel = edge_kernel(self.terms, rest_update=constraints is None or self.fuses_constraints)
+        self._edge_kernel = edge_kernel(
+            self.terms, rest_update=constraints is None or self.fuses_constraints, batched=self.batched
+        )
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
         self._elastic_force = wp.empty(model.num_edges if self.terms.elastic else 0, dtype=wp.vec3, device=d)
@@ -103,6 +122,47 @@ class _NewmarkSolver:
     @staticmethod
     def _decay(dt: float, tau: float) -> float:
         return math.exp(-dt / tau) if math.isfinite(tau) else 1.0
+
+    def _world_params(self, w: int, dt: float) -> WorldParams:
+        m = self.model.worlds.models[w] if self.batched else self.model
+        p = WorldParams()
+        p.elastic_stiffness = m.elastic_stiffness
+        p.bending_stiffness = m.bending_stiffness
+        p.elastic_decay = self._decay(dt, m.elastic_relaxation_time)
+        p.bending_decay = self._decay(dt, m.bending_relaxation_time)
+        p.density = m.density
+        p.damping = m.damping
+        p.dt = dt
+        p.gamma = self._world_gamma[w]
+        p.displacement_limit = self._world_limit[w]
+        p.terms = self._world_terms[w].bits()
+        p.active = self._active[w]
+        return p
+
+    def params(self, dt: float | tuple[float, ...]):
+        """The step's :class:`~cortexwarp.kernels.worlds.WorldParams` for a step of ``dt``: by value
+        alone, a device array of one per world in a batch (``dt`` then one per world). Kept per
+        ``dt``: a captured graph reads the same array on every replay."""
+        key = tuple(float(t) for t in dt) if self.batched else float(dt)
+        hit = self._params_cache.get(key)
+        if hit is None:
+            if self.batched:
+                hit = wp.array(
+                    [self._world_params(w, t) for w, t in enumerate(key)], dtype=WorldParams, device=self.model.device
+                )
+            else:
+                hit = self._world_params(0, key)
+            self._params_cache[key] = hit
+        return hit
+
+    def set_active(self, w: int, active: bool) -> None:
+        """Run (True) or stop (False) world ``w`` of a batch: a stopped world's state stays as it is."""
+        self._active[w] = int(active)
+        for key, array in self._params_cache.items():
+            fresh = wp.array(
+                [self._world_params(v, t) for v, t in enumerate(key)], dtype=WorldParams, device=self.model.device
+            )
+            wp.copy(array, fresh)
 
     def _constrain_and_update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The step's end after the update: constraints (if any), then the rest-state update at the final positions.
@@ -202,11 +262,8 @@ class _NewmarkSolver:
                 m.edge_owns,
                 m.growth_rate,
                 m.carrying_capacity,
-                m.elastic_stiffness,
-                m.bending_stiffness,
-                self._decay(dt, m.elastic_relaxation_time),
-                self._decay(dt, m.bending_relaxation_time),
-                dt,
+                self.params(dt),
+                m.worlds.edge_world if self.batched else None,
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -266,7 +323,11 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
             fuse=constraints is not None and not constraints.repels,
         )
         self._vertex_kernel = vertex_kernel(
-            self.terms, skull=self._skull_rule, refreshed=self._skull_refreshed, starts_correction=self._starts_correction
+            self.terms,
+            skull=self._skull_rule,
+            refreshed=self._skull_refreshed,
+            starts_correction=self._starts_correction,
+            batched=self.batched,
         )
 
     @property
@@ -281,9 +342,9 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
         return (self._edge_kernel, self._vertex_kernel, *rest, *self._constraint_kernels())
 
     def step(self, state_in: State, state_out: State, dt: float) -> None:
-        """Advance ``state_in`` by ``dt`` into ``state_out`` (two launches, and those of the
-        self-intersection rule and its rest-state refresh or of the repulsion if the scene has
-        them; no host synchronisation)."""
+        """Advance ``state_in`` by ``dt`` (one per world in a batch) into ``state_out`` (two
+        launches, and those of the self-intersection rule and its rest-state refresh or of the
+        repulsion if the scene has them; no host synchronisation)."""
         m = self.model
         self._launch_edges(state_in, state_out, dt)
         wp.launch(
@@ -296,17 +357,12 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 m.vertex_flaps,
                 m.vertex_triangle_start,
                 m.vertex_triangles,
-                m.density,
-                m.damping,
-                dt,
-                self.gamma,
-                self.displacement_limit,
+                self.params(dt),
+                m.worlds.vertex_world if self.batched else None,
                 self._skull_query(),
                 m.edges,
                 m.flaps,
                 m.edge_triangles,
-                self._decay(dt, m.elastic_relaxation_time),
-                self._decay(dt, m.bending_relaxation_time),
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -590,6 +646,25 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             device=d,
         )
         self._constrain_and_update_rest_state(state_in, state_out, dt)
+
+
+def _terms_of(model: Model) -> StepTerms:
+    """The terms one world's model runs: those whose constants do not make them vanish."""
+    return StepTerms(
+        elastic=model.elastic_stiffness != 0.0,
+        bending=model.bending_stiffness != 0.0,
+        growth=model.has_growth,
+        elastic_plasticity=model.elastic_stiffness != 0.0 and model.has_elastic_plasticity,
+        bending_plasticity=model.bending_stiffness != 0.0 and model.has_bending_plasticity,
+        damping=model.damping != 0.0,
+    )
+
+
+def _per_world(value, count: int) -> tuple[float, ...]:
+    values = tuple(float(v) for v in value) if np.ndim(value) else (float(value),) * count
+    if len(values) != count:
+        raise ValueError(f"{len(values)} values for {count} worlds")
+    return values
 
 
 def make_solver(model: Model, solver, *, displacement_limit: float, constraints: Constraints | None = None) -> _NewmarkSolver:

@@ -43,10 +43,16 @@ from .growth import grow_edge_triangles, grown_length_scale
 from .skull import SkullQuery, SkullRule
 from .newmark import damped_acceleration, predict_position, predict_velocity
 from .springs import relax, spring_force
+from . import worlds as W
+from .worlds import WorldParams, world_has
 
 
 class StepTerms(NamedTuple):
-    """Which physics terms the step is compiled with."""
+    """Which physics terms the step is compiled with: in a batch, those any world has.
+
+    ``mixed``: bit set (:mod:`~cortexwarp.kernels.worlds` term bits) of the terms the
+    batch's worlds differ on; a world without such a term skips it at run time.
+    """
 
     elastic: bool
     bending: bool
@@ -54,10 +60,33 @@ class StepTerms(NamedTuple):
     elastic_plasticity: bool
     bending_plasticity: bool
     damping: bool
+    mixed: int = 0
 
     def names(self) -> tuple[str, ...]:
         """The terms the step runs, in step order."""
-        return ("predict",) + tuple(name for name, on in self._asdict().items() if on)
+        return ("predict",) + tuple(name for name in self._fields[:6] if getattr(self, name))
+
+    def bits(self) -> int:
+        """The terms as a :mod:`~cortexwarp.kernels.worlds` bit set."""
+        on = (
+            (W.ELASTIC, self.elastic),
+            (W.BENDING, self.bending),
+            (W.GROWTH, self.growth),
+            (W.ELASTIC_PLASTICITY, self.elastic_plasticity),
+            (W.BENDING_PLASTICITY, self.bending_plasticity),
+            (W.DAMPING, self.damping),
+            (W.REST_LENGTH_CHANGES, self.rest_length_changes),
+            (W.BENDING_REST_LENGTH_CHANGES, self.bending_rest_length_changes),
+        )
+        return sum(bit for bit, flag in on if flag)
+
+    @staticmethod
+    def union(worlds: "list[StepTerms]") -> "StepTerms":
+        """The terms of a batch: each one any world has, and ``mixed`` where they differ."""
+        bits = [t.bits() for t in worlds]
+        anyof = functools.reduce(lambda x, y: x | y, bits, 0)
+        allof = functools.reduce(lambda x, y: x & y, bits, anyof)
+        return StepTerms(*(any(getattr(t, name) for t in worlds) for name in StepTerms._fields[:6]), mixed=anyof & ~allof)
 
     @property
     def rest_length_changes(self) -> bool:
@@ -87,14 +116,50 @@ def gather(
     return force
 
 
+@wp.func
+def copy_rest_state(
+    e: int,
+    edge_triangles: wp.array(dtype=wp.vec2i),
+    edge_owns: wp.array(dtype=wp.int32),
+    areas: bool,
+    lengths: bool,
+    bending_lengths: bool,
+    rest_length: wp.array(dtype=wp.float32),
+    bending_rest_length: wp.array(dtype=wp.float32),
+    rest_area: wp.array(dtype=wp.float32),
+    rest_length_out: wp.array(dtype=wp.float32),
+    bending_rest_length_out: wp.array(dtype=wp.float32),
+    rest_area_out: wp.array(dtype=wp.float32),
+):
+    """Edge e's part of a stopped world's rest state, copied unchanged to the output state
+    (the fields the step writes: ``areas``, ``lengths``, ``bending_lengths``)."""
+    if areas:
+        tri = edge_triangles[e]
+        owns = edge_owns[e]
+        if (owns & 1) != 0:
+            rest_area_out[tri[0]] = rest_area[tri[0]]
+        if (owns & 2) != 0:
+            rest_area_out[tri[1]] = rest_area[tri[1]]
+    if lengths:
+        rest_length_out[e] = rest_length[e]
+    if bending_lengths:
+        bending_rest_length_out[e] = bending_rest_length[e]
+
+
+def params_arg(batched: bool):
+    """A kernel's parameter type: a :class:`WorldParams` array in a batch, one by value alone."""
+    return wp.array(dtype=WorldParams) if batched else WorldParams
+
+
 @functools.cache
-def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
+def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = False) -> wp.Kernel:
     """Spring forces at x_{n+1} and, with ``rest_update``, the rest-state update at those
     positions, one thread per edge.
 
     A step whose constraints act after its vertex kernel (all but the skull) updates the rest
     state after them (``kernels/growth.py``, :func:`rest_update_kernel`), so it compiles this
-    without it.
+    without it. ``batched``: ``params`` is one :class:`WorldParams` per world, found through
+    ``edge_world``; alone it is the scene's, and ``edge_world`` is not read.
     """
     ELASTIC = terms.elastic
     BENDING = terms.bending
@@ -103,6 +168,9 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
     BEND_PLASTIC = terms.bending_plasticity
     L_CHANGES = terms.rest_length_changes and rest_update
     B_CHANGES = terms.bending_rest_length_changes and rest_update
+    MIXED = terms.mixed
+    BATCHED = batched
+    ParamsArg = params_arg(batched)
 
     @wp.kernel(enable_backward=False, module="unique")
     def explicit_edges(
@@ -113,11 +181,8 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
         edge_owns: wp.array(dtype=wp.int32),
         growth_rate: wp.array(dtype=wp.float32),
         carrying_capacity: wp.array(dtype=wp.float32),
-        elastic_stiffness: float,
-        bending_stiffness: float,
-        elastic_decay: float,
-        bending_decay: float,
-        dt: float,
+        params: ParamsArg,
+        edge_world: wp.array(dtype=wp.int32),
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -134,47 +199,70 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True) -> wp.Kernel:
         bending_force: wp.array(dtype=wp.vec3),
     ):
         e = wp.tid()
+        if wp.static(BATCHED):
+            p = params[edge_world[e]]
+            if p.active == 0:
+                copy_rest_state(
+                    e, edge_triangles, edge_owns, wp.static(GROWTH), wp.static(L_CHANGES), wp.static(B_CHANGES),
+                    rest_length, bending_rest_length, rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
+                )
+                return
+        else:
+            p = params
+        dt = p.dt
         scale = float(1.0)
         if wp.static(GROWTH):
-            scale = grow_edge_triangles(
-                e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
-            )
+            if world_has(p, wp.static(W.GROWTH), wp.static(MIXED)):
+                scale = grow_edge_triangles(
+                    e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
+                )
 
         if wp.static(ELASTIC):
-            ij = edges[e]
-            d = predict_position(x[ij[0]], v[ij[0]], a[ij[0]], dt, 0.0) - predict_position(
-                x[ij[1]], v[ij[1]], a[ij[1]], dt, 0.0
-            )
-            length = wp.length(d)
-            rest = rest_length[e]
-            elastic_force[e] = spring_force(d, length, rest, elastic_stiffness)
-            if wp.static(L_CHANGES):
-                rest = scale * rest
-                if wp.static(EL_PLASTIC):
-                    rest = relax(rest, length, elastic_decay)
-                rest_length_out[e] = rest
-
-        if wp.static(BENDING):
-            pq = flaps[e]
-            if pq[0] >= 0:
-                d = predict_position(x[pq[0]], v[pq[0]], a[pq[0]], dt, 0.0) - predict_position(
-                    x[pq[1]], v[pq[1]], a[pq[1]], dt, 0.0
+            if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
+                ij = edges[e]
+                d = predict_position(x[ij[0]], v[ij[0]], a[ij[0]], dt, 0.0) - predict_position(
+                    x[ij[1]], v[ij[1]], a[ij[1]], dt, 0.0
                 )
                 length = wp.length(d)
-                rest = bending_rest_length[e]
-                bending_force[e] = spring_force(d, length, rest, bending_stiffness)
-                if wp.static(B_CHANGES):
-                    rest = scale * rest
-                    if wp.static(BEND_PLASTIC):
-                        rest = relax(rest, length, bending_decay)
-                    bending_rest_length_out[e] = rest
+                rest = rest_length[e]
+                elastic_force[e] = spring_force(d, length, rest, p.elastic_stiffness)
+                if wp.static(L_CHANGES):
+                    if world_has(p, wp.static(W.REST_LENGTH_CHANGES), wp.static(MIXED)):
+                        rest = scale * rest
+                        if wp.static(EL_PLASTIC):
+                            if world_has(p, wp.static(W.ELASTIC_PLASTICITY), wp.static(MIXED)):
+                                rest = relax(rest, length, p.elastic_decay)
+                        rest_length_out[e] = rest
+
+        if wp.static(BENDING):
+            if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
+                pq = flaps[e]
+                if pq[0] >= 0:
+                    d = predict_position(x[pq[0]], v[pq[0]], a[pq[0]], dt, 0.0) - predict_position(
+                        x[pq[1]], v[pq[1]], a[pq[1]], dt, 0.0
+                    )
+                    length = wp.length(d)
+                    rest = bending_rest_length[e]
+                    bending_force[e] = spring_force(d, length, rest, p.bending_stiffness)
+                    if wp.static(B_CHANGES):
+                        if world_has(p, wp.static(W.BENDING_REST_LENGTH_CHANGES), wp.static(MIXED)):
+                            rest = scale * rest
+                            if wp.static(BEND_PLASTIC):
+                                if world_has(p, wp.static(W.BENDING_PLASTICITY), wp.static(MIXED)):
+                                    rest = relax(rest, length, p.bending_decay)
+                            bending_rest_length_out[e] = rest
 
     return explicit_edges
 
 
 @functools.cache
 def vertex_kernel(
-    terms: StepTerms, *, skull: SkullRule | None = None, refreshed: bool = False, starts_correction: bool = False
+    terms: StepTerms,
+    *,
+    skull: SkullRule | None = None,
+    refreshed: bool = False,
+    starts_correction: bool = False,
+    batched: bool = False,
 ) -> wp.Kernel:
     """Fixed-order force gather and the Newmark update, one thread per vertex; with ``skull``,
     its rule applied to the new position and velocity (moved or held vertices flagged in
@@ -189,7 +277,16 @@ def vertex_kernel(
     ``starts_correction``: the self-intersection rule follows, and each thread starts its
     correction at the vertex's final position (``kernels/collision.py``,
     :func:`~cortexwarp.kernels.collision.start_correction`), which saves the rule a launch over
-    the vertices that would read the positions again."""
+    the vertices that would read the positions again.
+
+    ``batched``: ``params`` is one :class:`WorldParams` per world, found through
+    ``vertex_world``, and ``moved_too_far`` has one flag per world; alone ``vertex_world``
+    is not read. A batch has no skull or self-intersection."""
+    if batched and (skull is not None or starts_correction):
+        raise ValueError("a batched vertex kernel has no skull or self-intersection")
+    BATCHED = batched
+    ParamsArg = params_arg(batched)
+    MIXED = terms.mixed
     SKULL = skull is not None
     SkullArg = SkullQuery if SKULL else wp.int32
     START = starts_correction
@@ -232,18 +329,13 @@ def vertex_kernel(
         vertex_flaps: wp.array(dtype=wp.int32),
         vertex_triangle_start: wp.array(dtype=wp.int32),
         vertex_triangles: wp.array(dtype=wp.int32),
-        density: float,
-        damping: float,
-        dt: float,
-        gamma: float,
-        displacement_limit: float,
+        params: ParamsArg,
+        vertex_world: wp.array(dtype=wp.int32),
         # Model, read only with a skull:
         skull: SkullArg,
         edges: wp.array(dtype=wp.vec2i),
         flaps: wp.array(dtype=wp.vec2i),
         edge_triangles: wp.array(dtype=wp.vec2i),
-        elastic_decay: float,
-        bending_decay: float,
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -272,25 +364,42 @@ def vertex_kernel(
         xi = x[i]
         vi = v[i]
         ai = a[i]
+        w = int(0)
+        if wp.static(BATCHED):
+            w = vertex_world[i]
+            p = params[w]
+            if p.active == 0:
+                x_out[i] = xi
+                v_out[i] = vi
+                a_out[i] = ai
+                return
+        else:
+            p = params
+        dt = p.dt
+        gamma = p.gamma
+        elastic_decay = p.elastic_decay
+        bending_decay = p.bending_decay
         force = wp.vec3(0.0)
         if wp.static(ELASTIC):
-            force += gather(vertex_edge_start, vertex_edges, elastic_force, i)
+            if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
+                force += gather(vertex_edge_start, vertex_edges, elastic_force, i)
         if wp.static(BENDING):
-            force += gather(vertex_flap_start, vertex_flaps, bending_force, i)
+            if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
+                force += gather(vertex_flap_start, vertex_flaps, bending_force, i)
         area = float(0.0)
         for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
             area += rest_area[vertex_triangles[k] // 3]
-        mass = density * area / 3.0
+        mass = p.density * area / 3.0
 
         v_pred = predict_velocity(vi, ai, dt, gamma)
+        a_new = force / mass
         if wp.static(DAMPING):
-            a_new = damped_acceleration(force, mass, v_pred, damping, dt, gamma)
-        else:
-            a_new = force / mass
+            if world_has(p, wp.static(W.DAMPING), wp.static(MIXED)):
+                a_new = damped_acceleration(force, mass, v_pred, p.damping, dt, gamma)
         x_new = predict_position(xi, vi, ai, dt, 0.0)
         v_new = v_pred + (gamma * dt) * a_new
-        if wp.length(x_new - xi) > displacement_limit:
-            moved_too_far[0] = 1
+        if wp.length(x_new - xi) > p.displacement_limit:
+            moved_too_far[w] = 1
         if wp.static(SKULL):
             x_new, v_new, flag = wp.static(constrain)(skull, xi, x_new, v_new)
             if wp.static(FLAGS):

@@ -1,0 +1,68 @@
+"""One world's step parameters, and how a batched kernel finds its world.
+
+A batch of B worlds is one concatenated mesh: world w owns the vertices
+``vertex_start[w] .. vertex_start[w + 1]`` (and likewise its edges and
+triangles), and every index in the model arrays is global, so one kernel
+thread serves one vertex or edge of the whole batch. A thread reads its
+world from a per-element world index (``vertex_world``, ``edge_world``) and
+that world's scalars from a :class:`WorldParams` array. A single scene passes
+its :class:`WorldParams` by value and reads no index.
+
+A term is compiled into a kernel when any world of the batch has it; where
+the worlds differ on a term, a world without it skips it at run time
+(:func:`world_has`), so its arithmetic is exactly that of the scene alone.
+"""
+
+import warp as wp
+
+ELASTIC = 1
+"""Term bit: edge springs (K_c != 0)."""
+BENDING = 2
+"""Term bit: bending springs (K_b != 0)."""
+GROWTH = 4
+"""Term bit: logistic growth (some triangle with m != 0)."""
+ELASTIC_PLASTICITY = 8
+"""Term bit: plastic relaxation of the edge springs (K_c != 0 and tau_ce finite)."""
+BENDING_PLASTICITY = 16
+"""Term bit: plastic relaxation of the bending springs (K_b != 0 and tau_cb finite)."""
+DAMPING = 32
+"""Term bit: mass-proportional damping (c != 0)."""
+REST_LENGTH_CHANGES = 64
+"""Term bit: the elastic rest lengths change (edge springs with growth or plasticity)."""
+BENDING_REST_LENGTH_CHANGES = 128
+"""Term bit: the bending rest lengths change (bending springs with growth or plasticity)."""
+
+
+@wp.struct
+class WorldParams:
+    """One world's scalars for one step of size ``dt``."""
+
+    elastic_stiffness: float
+    """K_c [force]."""
+    bending_stiffness: float
+    """K_b [force]."""
+    elastic_decay: float
+    """exp(-dt / tau_ce) [1]; 1 without elastic plasticity."""
+    bending_decay: float
+    """exp(-dt / tau_cb) [1]; 1 without bending plasticity."""
+    density: float
+    """rho [mass / mm^2]."""
+    damping: float
+    """c [1 / time]."""
+    dt: float
+    """The step [time]."""
+    gamma: float
+    """Newmark gamma [1]."""
+    displacement_limit: float
+    """The monitor's bound on one step's motion of a vertex [mm]."""
+    terms: wp.int32
+    """Bit set of the world's terms (the module's term bits)."""
+    active: wp.int32
+    """1 while the world runs; 0 once it stopped: its threads copy their state unchanged."""
+
+
+@wp.func
+def world_has(p: WorldParams, bit: int, mixed: int):
+    """Whether world ``p`` runs the term ``bit``, known at compile time unless ``mixed`` has the bit
+    (the batch's worlds differ on it); only called where the kernel has the term at all."""
+    return (mixed & bit) == 0 or (p.terms & bit) != 0
