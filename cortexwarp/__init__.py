@@ -34,6 +34,7 @@ _kernels_from_checkout()
 
 __all__ = [
     "MEASURE_NAMES",
+    "Batch",
     "CortexwarpError",
     "MeshError",
     "NumericalError",
@@ -51,6 +52,7 @@ __all__ = [
 _WHERE = {
     "MEASURE_NAMES": "measure",
     "measures": "measure",
+    "Batch": "batch",
     "CortexwarpError": "errors",
     "MeshError": "errors",
     "NumericalError": "errors",

@@ -58,7 +58,8 @@ class _NewmarkSolver:
             raise ValueError("a batch of worlds has no constraints")
         self._world_terms = tuple(_terms_of(m) for m in worlds)
         self._world_gamma = _per_world(gamma, len(worlds))
-        self._world_limit = _per_world(displacement_limit, len(worlds))
+        self.displacement_limits = _per_world(displacement_limit, len(worlds))
+        """Each world's bound on one step's motion of a vertex [mm]."""
         self._active = [1] * len(worlds)
         self._params_cache: dict = {}
         self.constraints = constraints
@@ -75,7 +76,7 @@ class _NewmarkSolver:
         :func:`~cortexwarp.kernels.collision.start_correction`): one launch less a step."""
         self.gamma = self._world_gamma[0]
         """Newmark gamma (the first world's in a batch)."""
-        self.displacement_limit = self._world_limit[0]
+        self.displacement_limit = self.displacement_limits[0]
         """A vertex moving further than this in one step [mm] raises :attr:`moved_too_far` (the first world's in a batch)."""
         self.moved_too_far = wp.zeros(len(worlds), dtype=wp.int32, device=model.device)
         """(B,) int32 monitor flags, one per world (B = 1 alone): 1 once some step moved a vertex
@@ -134,24 +135,22 @@ class _NewmarkSolver:
         p.damping = m.damping
         p.dt = dt
         p.gamma = self._world_gamma[w]
-        p.displacement_limit = self._world_limit[w]
+        p.displacement_limit = self.displacement_limits[w]
         p.terms = self._world_terms[w].bits()
         p.active = self._active[w]
         return p
 
     def params(self, dt: float | tuple[float, ...]):
         """The step's :class:`~cortexwarp.kernels.worlds.WorldParams` for a step of ``dt``: by value
-        alone, a device array of one per world in a batch (``dt`` then one per world). Kept per
-        ``dt``: a captured graph reads the same array on every replay."""
-        key = tuple(float(t) for t in dt) if self.batched else float(dt)
+        alone (from the model's constants as they are now), a device array of one per world in a
+        batch (``dt`` then one per world), kept per ``dt``: a captured graph reads the same array
+        on every replay, and :meth:`set_active` updates it in place."""
+        if not self.batched:
+            return self._world_params(0, float(dt))
+        key = tuple(float(t) for t in dt)
         hit = self._params_cache.get(key)
         if hit is None:
-            if self.batched:
-                hit = wp.array(
-                    [self._world_params(w, t) for w, t in enumerate(key)], dtype=WorldParams, device=self.model.device
-                )
-            else:
-                hit = self._world_params(0, key)
+            hit = wp.array([self._world_params(w, t) for w, t in enumerate(key)], dtype=WorldParams, device=self.model.device)
             self._params_cache[key] = hit
         return hit
 

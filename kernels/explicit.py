@@ -31,6 +31,10 @@ Every term is a compile-time switch: a term switched off, or a skull a scene
 does not have, is not in the generated code at all; without a skull the
 ``skull`` parameter is an unused int, ``constrained`` may be None and the
 rest-state arrays are not read.
+
+Both kernels also step a batch of worlds (``batched``, ``kernels/worlds.py``):
+each thread reads its world's :class:`~cortexwarp.kernels.worlds.WorldParams`,
+a term any world has is compiled, and a world without it skips it at run time.
 """
 
 import functools

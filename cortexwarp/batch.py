@@ -1,0 +1,376 @@
+"""Many worlds in one launch: B scenes stepped by the same kernels on one device.
+
+The worlds are concatenated into one model (:meth:`Model.concatenate`): world w
+owns a contiguous range of the batch's vertices, edges and triangles, found
+through the prefix sums ``world_start``; one kernel thread serves one vertex
+or edge of the whole batch, and one captured graph replays a frame of every
+world. Each world keeps its own parameters, measures and stability monitor:
+a world that fails stops alone, at its last good state, and the others go on.
+A world in a batch gives bit for bit the frames its scene gives alone on the
+same device.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import warp as wp
+
+from . import stability
+from .device import resolve_device
+from .errors import CortexwarpError, NumericalError, SceneError
+from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
+from .kernels.measures import vertex_curvature
+from .kernels.monitor import flag_non_finite_worlds
+from .measure import MeasureEvaluator
+from .model import Model, State
+from .solver import ExplicitNewmarkSolver
+
+__all__ = ["Batch", "RUNNING", "SHARED_KEYS"]
+
+RUNNING = "running"
+""":meth:`Batch.status` of a world that is still stepped."""
+
+SHARED_KEYS = ("solver.integrator", "solver.steps_per_frame")
+"""Keys every scene of a batch must give the same value: one launch sequence steps every world."""
+
+
+def _scene_label(scene, w: int) -> str:
+    return f"scene {w} ({scene.path})" if scene.path is not None else f"scene {w}"
+
+
+def _unsupported(scene) -> list[str]:
+    """What a scene has that a batch cannot step yet, as ``"key: why"`` lines."""
+    found = []
+    if scene.solver.integrator != "newmark-explicit":
+        found.append('solver.integrator: a batch steps "newmark-explicit" only; run implicit scenes alone')
+    if scene.skull is not None:
+        found.append("[skull]: a batch has no skull yet; run scenes with a skull alone")
+    if scene.self_intersection is not None:
+        found.append("[self_intersection]: a batch has no self-intersection yet; run such scenes alone")
+    if scene.solver.adaptive:
+        found.append("solver.adaptive: a batch has no adaptive sub-stepping; set it false or run the scene alone")
+    return found
+
+
+def check_scenes(scenes) -> None:
+    """Raise :class:`SceneError` if ``scenes`` cannot make one batch: none given, the
+    :data:`SHARED_KEYS` differ, or a scene needs what a batch does not step."""
+    if not scenes:
+        raise SceneError(["a batch needs at least one scene"])
+    problems = []
+    for key in SHARED_KEYS:
+        section, name = key.split(".")
+        values = [getattr(getattr(s, section), name) for s in scenes]
+        if len(set(values)) > 1:
+            listed = ", ".join(f"{_scene_label(s, w)}: {v!r}" for w, (s, v) in enumerate(zip(scenes, values)))
+            problems.append(f"{key}: every scene of a batch must have the same value; got {listed}")
+    for w, scene in enumerate(scenes):
+        problems += [f"{_scene_label(scene, w)}: {line}" for line in _unsupported(scene)]
+    if problems:
+        raise SceneError(problems)
+
+
+class Batch:
+    """B scenes on one device, stepped in the same kernel launches.
+
+    Args:
+        scenes: :class:`~cortexwarp.Scene` objects. They may differ in ``[mesh]`` (topology
+            and size included), ``[model]`` and every ``[solver]`` key but
+            :data:`SHARED_KEYS`. Not yet in a batch: ``[skull]``, ``[self_intersection]``,
+            the implicit integrator and ``solver.adaptive`` (a :class:`SceneError` names them).
+        device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
+        graph: replay whole frames as one captured graph, as :class:`~cortexwarp.Simulation` does.
+
+    World w of the batch gives bit for bit the positions, velocities and measures that
+    ``Simulation(scenes[w])`` gives on the same device after the same calls.
+    """
+
+    def __init__(self, scenes, *, device: str | None = None, graph: bool = True):
+        self.scenes = list(scenes)
+        check_scenes(self.scenes)
+        self.device = resolve_device(device)
+        self.device_name = wp.get_device(self.device).name
+        started = time.perf_counter()
+        self.meshes = [scene.build_mesh() for scene in self.scenes]
+        """Each world's initial :class:`~cortexwarp.TriangleMesh`."""
+        worlds = [Model.from_mesh(mesh, scene.model, self.device) for mesh, scene in zip(self.meshes, self.scenes)]
+        self.model = Model.concatenate(worlds)
+        """The batch's :class:`~cortexwarp.model.Model`; ``model.worlds`` its layout and the worlds' own models."""
+        initial = self.model.state()
+        self.steps_per_frame = int(self.scenes[0].solver.steps_per_frame)
+        self.dt = tuple(float(s.solver.dt) for s in self.scenes)
+        """Each world's step [time]."""
+        self._views = [[self.model.world_state(initial, w) for w in range(self.num_worlds)]]
+        limits = []
+        for w, scene in enumerate(self.scenes):
+            rest = self._views[0][w].rest_length
+            shortest = float(np.min(rest.numpy())) if rest.shape[0] else 0.0
+            limits.append(float(scene.solver.max_step_displacement) * shortest)
+        self.solver = ExplicitNewmarkSolver(
+            self.model, gamma=tuple(s.solver.gamma for s in self.scenes), displacement_limit=tuple(limits)
+        )
+        self._states = [initial, initial.clone(share=self.solver.constant_fields)]
+        self._views.append([self.model.world_state(self._states[1], w) for w in range(self.num_worlds)])
+        self._current = 0
+        self._measure = [MeasureEvaluator(m) for m in worlds]
+        self._flags = wp.zeros(self.num_worlds, dtype=wp.int32, device=self.device)
+        self._use_graph = graph
+        self._graphs: dict[int, object] = {}
+        self.step_counts = [0] * self.num_worlds
+        """Steps each world has done (a world that failed: up to its last good state)."""
+        self._status = [RUNNING] * self.num_worlds
+        self._errors: list[NumericalError | None] = [None] * self.num_worlds
+        compile_started = time.perf_counter()
+        monitor_kernels = (flag_non_finite_worlds, vertex_curvature, vertex_kinetic_energy, edge_spring_energy)
+        for kernel in self.solver.kernels + monitor_kernels:
+            wp.load_module(kernel.module, device=self.device)
+        self.compile_time = time.perf_counter() - compile_started
+        """Seconds spent compiling or loading kernels and capturing graphs so far."""
+        self._energy = [stability.energy(m, self._view(w))["kinetic"] for w, m in enumerate(worlds)]
+        self._checked_energy = list(self._energy)
+        self.stable_dt = [
+            stability.estimate_stable_dt(m, self._view(w), gamma=s.solver.gamma)
+            for w, (m, s) in enumerate(zip(worlds, self.scenes))
+        ]
+        """Each world's estimated stability limit of the explicit integrator at its initial state [time]."""
+        self.setup_time = time.perf_counter() - started - self.compile_time
+        """Seconds spent building the worlds and moving them to the device."""
+
+    # -- the layout -------------------------------------------------------------------
+
+    @property
+    def num_worlds(self) -> int:
+        """B, the number of worlds."""
+        return len(self.scenes)
+
+    @property
+    def world_start(self) -> np.ndarray:
+        """(B + 1,) int64 prefix sums of the worlds' vertex counts: world w's vertices are
+        ``world_start[w]:world_start[w + 1]`` of the batch."""
+        return self.model.worlds.vertex_start
+
+    def _view(self, w: int) -> State:
+        """World w's part of the current state, laid out as its own model's state."""
+        return self._views[self._current][w]
+
+    def _world_model(self, w: int) -> Model:
+        return self.model.worlds.models[w]
+
+    # -- stepping -----------------------------------------------------------------
+
+    def _running(self) -> list[int]:
+        return [w for w in range(self.num_worlds) if self._status[w] == RUNNING]
+
+    def _launch_steps(self, n: int) -> None:
+        for _ in range(n):
+            src, dst = self._states[self._current], self._states[1 - self._current]
+            self.solver.step(src, dst, self.dt)
+            self._current = 1 - self._current
+
+    def _frame_graph(self):
+        graph = self._graphs.get(self._current)
+        if graph is None:
+            started = time.perf_counter()
+            start = self._current
+            self.solver.params(self.dt)  # its array exists before the capture records launches that read it
+            wp.capture_begin(device=self.device)
+            try:
+                self._launch_steps(self.steps_per_frame)
+            finally:
+                graph = wp.capture_end(device=self.device)
+            self._current = start  # capture recorded the launches without running them
+            self._graphs[start] = graph
+            self.compile_time += time.perf_counter() - started
+        return graph
+
+    def _advance(self, n: int) -> None:
+        while self._use_graph and n >= self.steps_per_frame:
+            wp.capture_launch(self._frame_graph())
+            if self.steps_per_frame % 2:
+                self._current = 1 - self._current
+            n -= self.steps_per_frame
+        self._launch_steps(n)
+
+    def _motion_problems(self, worlds) -> dict[int, tuple[str, str]]:
+        """The worlds among ``worlds`` whose state is non-finite or moved too far, with (check, detail)."""
+        self._flags.zero_()
+        s = self._states[self._current]
+        wp.launch(
+            flag_non_finite_worlds,
+            dim=self.model.num_vertices,
+            inputs=[self.model.worlds.vertex_world, s.x, s.v],
+            outputs=[self._flags],
+            device=self.device,
+        )
+        non_finite, moved = self._flags.numpy().copy(), self.solver.moved_too_far.numpy().copy()
+        found = {}
+        for w in worlds:
+            if non_finite[w]:
+                found[w] = ("non-finite", "positions or velocities became NaN or infinite")
+            elif moved[w]:
+                limit = self.solver.displacement_limits[w]
+                found[w] = ("displacement", f"more than {limit:.3g} mm, solver.max_step_displacement of the shortest edge")
+        return found
+
+    def _energy_problem(self, w: int) -> tuple[str, str] | None:
+        """The energy check of world w, as :class:`~cortexwarp.Simulation` runs it."""
+        m, s = self._world_model(w), self._view(w)
+        kinetic = stability.energy(m, s)["kinetic"]
+        bound = float(self.scenes[w].solver.max_energy_growth) * max(self._energy[w], stability.energy_floor(m, s))
+        if not kinetic <= bound:
+            return "energy", (
+                f"kinetic energy {kinetic:.4g} against a bound of {bound:.4g}: solver.max_energy_growth times "
+                "the larger of its value at the last check and the energy floor"
+            )
+        self._checked_energy[w] = kinetic
+        return None
+
+    def step(self, n: int = 1, *, check: bool = True) -> None:
+        """Advance every running world ``n`` steps of its own dt.
+
+        With ``check`` (the default), each world's stability monitor runs afterwards, as
+        :meth:`Simulation.step(check=True) <cortexwarp.Simulation.step>` does alone: a world
+        that fails stops at its last good state with its own message (:meth:`status`,
+        :meth:`error`); the others go on. A stopped world stays as it is in later calls.
+        """
+        n = int(n)
+        if n < 0:
+            raise ValueError("n must be >= 0")
+        running = self._running()
+        if not running:
+            return
+        if not check:
+            self._advance(n)
+            for w in running:
+                self.step_counts[w] += n
+            return
+        start, parity = self._states[self._current].clone(), self._current
+        self.solver.moved_too_far.zero_()
+        self._advance(n)
+        problems = self._motion_problems(running)
+        for w in running:
+            if w not in problems:
+                problem = self._energy_problem(w)
+                if problem is not None:
+                    problems[w] = problem
+        located = self._locate(start, parity, n, [w for w, p in problems.items() if p[0] != "energy"])
+        for w in running:
+            if w not in problems:
+                self.step_counts[w] += n
+                self._energy[w] = self._checked_energy[w]
+                continue
+            check_name, detail = problems[w]
+            if check_name == "energy":
+                good = State(**{k: wp.clone(v) for k, v in vars(self.model.world_state(start, w)).items()})
+                bad_step = self.step_counts[w] + n
+                self._view(w).assign(good)
+            else:
+                done, good = located[w]
+                bad_step = self.step_counts[w] + done + 1
+                self.step_counts[w] += done
+            self._stop(w, check_name, detail, bad_step, good)
+
+    def _locate(self, start: State, parity: int, n: int, worlds: list[int]) -> dict[int, tuple[int, State]]:
+        """Replay the ``n`` steps from ``start`` one at a time; for each of ``worlds`` (non-finite or
+        moved too far), the number of its good steps and a copy of its last good state. Each such
+        world is stopped at that state; the others end where the first pass left them."""
+        if not worlds:
+            return {}
+        self._current = parity
+        self._states[parity].assign(start)
+        pending, found = set(worlds), {}
+        for k in range(n):
+            before = self._states[self._current].clone()
+            self.solver.moved_too_far.zero_()
+            self._launch_steps(1)
+            for w in self._motion_problems(sorted(pending)):
+                good = State(**{name: wp.clone(v) for name, v in vars(self.model.world_state(before, w)).items()})
+                self._view(w).assign(good)
+                self.solver.set_active(w, False)
+                found[w] = (k, good)
+                pending.discard(w)
+            if not pending:
+                self._launch_steps(n - k - 1)
+                break
+        if pending:
+            raise CortexwarpError(f"internal: a failure of world(s) {sorted(pending)} did not reproduce when replayed step by step")
+        return found
+
+    def _stop(self, w: int, check: str, detail: str, bad_step: int, good: State) -> None:
+        solver = self.scenes[w].solver
+        frame = (bad_step - 1) // self.steps_per_frame + 1
+        message = stability.instability_message(
+            check=check,
+            step=bad_step,
+            frame=frame,
+            dt=self.dt[w],
+            stable_dt=stability.estimate_stable_dt(self._world_model(w), good, gamma=solver.gamma),
+            integrator=self.solver.name,
+            detail=detail,
+            adaptive=False,
+        )
+        self.solver.set_active(w, False)
+        self._errors[w] = NumericalError(message, step=bad_step, frame=frame, check=check)
+        self._status[w] = f"failed: {message}"
+
+    def finish(self, w: int) -> None:
+        """Stop world ``w`` where it is (its run is done); :meth:`status` then says ``"completed"``."""
+        if self._status[w] == RUNNING:
+            self.solver.set_active(w, False)
+            self._status[w] = "completed"
+
+    # -- reading the worlds ------------------------------------------------------------
+
+    def status(self) -> list[str]:
+        """Per world: ``"running"``, ``"completed"`` (:meth:`finish`) or ``"failed: <message>"``,
+        the message naming the step, the check and the options, as a single run's error does."""
+        return list(self._status)
+
+    def error(self, w: int) -> NumericalError | None:
+        """The :class:`~cortexwarp.errors.NumericalError` that stopped world ``w``, or None."""
+        return self._errors[w]
+
+    def time(self, w: int) -> float:
+        """Model time world ``w`` has reached [time units]: its step count times its dt."""
+        return self.step_counts[w] * self.dt[w]
+
+    def positions(self, w: int) -> np.ndarray:
+        """(V_w, 3) float64 world w's current positions [mm], as :meth:`Simulation.positions`."""
+        return self._view(w).x.numpy().astype(np.float64) + self._world_model(w).origin
+
+    def velocities(self, w: int) -> np.ndarray:
+        """(V_w, 3) float64 world w's current velocities [mm / time]."""
+        return self._view(w).v.numpy().astype(np.float64)
+
+    def faces(self, w: int) -> np.ndarray:
+        """(T_w, 3) int32 world w's triangles (indices into its own vertices)."""
+        return self.meshes[w].faces
+
+    def measures(self, *, per_vertex: bool = False) -> list[dict]:
+        """One dict per world: the measures of its current surface, as :meth:`Simulation.measures`."""
+        return [self.world_measures(w, per_vertex=per_vertex) for w in range(self.num_worlds)]
+
+    def world_measures(self, w: int, *, per_vertex: bool = False) -> dict:
+        """World w's measures alone (see :meth:`measures`)."""
+        return self._measure[w](self._view(w).x, per_vertex=per_vertex)
+
+    @property
+    def device_bytes(self) -> int:
+        """Bytes of device memory the batch's model, states and scratch arrays hold."""
+        seen, total = set(), 0
+
+        def add(value):
+            nonlocal total
+            if isinstance(value, wp.array) and value.ptr is not None and value.ptr not in seen:
+                seen.add(value.ptr)
+                total += value.capacity
+
+        for holder in (self.model, self.solver, *self._states, *self.model.worlds.models, *self._measure):
+            for value in vars(holder).values():
+                add(value)
+        add(self.model.worlds.vertex_world)
+        add(self.model.worlds.edge_world)
+        add(self._flags)
+        return total

@@ -1,0 +1,168 @@
+"""``python -m cortexwarp batch SCENE... --out DIR``: several scenes stepped as one batch.
+
+Each scene gets the run folder ``DIR/<scene file stem>`` (the layout of
+``docs/outputs.md``, as ``cortexwarp SCENE`` writes it), with the same frames
+bit for bit. A world that fails stops alone: its folder keeps every frame
+before the failure and its ``run.json`` says why; the others run to their
+``solver.frames``.
+
+Exit status: 0 every world completed, 2 bad input (a scene, a device, scenes
+that cannot share a batch, two scenes with one name), 3 some world failed
+numerically, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time as _time
+from pathlib import Path
+
+from .errors import CortexwarpError, NumericalError
+
+__all__ = ["main", "run_batch"]
+
+EXIT_INTERRUPTED = 130
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments raise CortexwarpError (one line, exit 2) instead of printing the usage."""
+
+    def error(self, message: str):
+        raise CortexwarpError(f"batch: {message} (see 'cortexwarp batch --help')")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="cortexwarp batch",
+        description="Run several scenes as one batch on one device (the same kernel launches step every "
+        "world) and write one run folder per scene under DIR.",
+        epilog="exit status: 0 every world completed, 2 bad input, 3 some world failed numerically, 130 interrupted",
+    )
+    parser.add_argument("scenes", nargs="+", metavar="SCENE", help="scene files (TOML)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="folder of the run folders, DIR/<scene file stem>")
+    parser.add_argument("--device", metavar="DEVICE", help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
+    return parser
+
+
+class _World:
+    """World w of a batch, read as a run reads a Simulation (for ``runner._write_frame``)."""
+
+    def __init__(self, batch, w: int):
+        self.batch, self.w = batch, w
+
+    @property
+    def step_count(self) -> int:
+        return self.batch.step_counts[self.w]
+
+    @property
+    def time(self) -> float:
+        return self.batch.time(self.w)
+
+    def positions(self):
+        return self.batch.positions(self.w)
+
+    def measures(self, *, per_vertex: bool = False) -> dict:
+        return self.batch.world_measures(self.w, per_vertex=per_vertex)
+
+
+def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> list[str]:
+    """Run ``scenes`` as one :class:`~cortexwarp.Batch`, writing ``out/<scene.name>`` for each.
+
+    Returns each world's final status (``"completed"`` or ``"failed: <message>"``).
+    Raises CortexwarpError for bad input before anything is written, and passes
+    KeyboardInterrupt on after every folder is closed (status ``"interrupted"``).
+    """
+    from .batch import Batch
+    from .figures import measures_figure
+    from .output import RunWriter
+    from .runner import _interrupt_after, _write_frame
+
+    names = [scene.name for scene in scenes]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise CortexwarpError(f"batch: two scenes would share the run folder {Path(out) / twice[0]}; give scene files distinct names")
+    started = _time.perf_counter()
+    batch = Batch(scenes, device=device)
+    folders = [Path(out).absolute() / name for name in names]
+    worlds = [_World(batch, w) for w in range(batch.num_worlds)]
+    frames = [int(scene.solver.frames) for scene in scenes]
+    writers = []
+    open_worlds = set()
+
+    def close(w: int, status: str) -> None:
+        wall = _time.perf_counter() - started
+        with _interrupt_after():
+            writers[w].close(status, compile_time=batch.compile_time, run_time=wall - batch.compile_time, wall_time=wall)
+            if writers[w].frames_written:
+                measures_figure(folders[w])
+        open_worlds.discard(w)
+
+    try:
+        for w, scene in enumerate(scenes):
+            writers.append(
+                RunWriter(
+                    folders[w],
+                    faces=batch.faces(w),
+                    scene_toml=scene.to_toml(),
+                    scene=scene.to_dict(),
+                    frames=frames[w],
+                    mesh_every=scene.output.mesh_every,
+                    formats=scene.output.formats,
+                    device=batch.device,
+                    device_name=batch.device_name,
+                )
+            )
+            open_worlds.add(w)
+            _write_frame(writers[w], worlds[w])
+        for frame in range(1, max(frames) + 1):
+            batch.step(batch.steps_per_frame)
+            status = batch.status()
+            for w in sorted(open_worlds):
+                if status[w] != "running":
+                    message = f"{batch.error(w)} Every frame up to {frame - 1} is in {folders[w]}."
+                    close(w, f"failed: {message}")
+                    if not quiet:
+                        print(f"cortexwarp: error: {names[w]}: {message}", file=sys.stderr)
+                    continue
+                _write_frame(writers[w], worlds[w])
+                if frame == frames[w]:
+                    batch.finish(w)
+                    close(w, "completed")
+                    if not quiet:
+                        print(f"{names[w]}: completed, {frame} frames in {folders[w]}")
+    except KeyboardInterrupt:
+        for w in sorted(open_worlds):
+            close(w, "interrupted")
+        raise
+    except BaseException as e:
+        for w in sorted(open_worlds):
+            close(w, f"failed: {e}")
+        raise
+    return batch.status()
+
+
+def main(argv: list[str]) -> int:
+    """``cortexwarp batch``: return the exit status."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    out = None
+    try:
+        args = _parser().parse_args(argv)
+        out = args.out
+        from .device import resolve_device
+        from .scene import load_scene
+
+        scenes = [load_scene(path) for path in args.scenes]
+        device = resolve_device(args.device) if args.device is not None else None
+        status = run_batch(scenes, out=args.out, device=device, quiet=args.quiet)
+    except CortexwarpError as e:
+        for line in str(e).splitlines() or [""]:
+            print(f"cortexwarp: error: {line}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        where = f"; every finished frame is in {out}" if out is not None else ""
+        print(f"cortexwarp: interrupted{where}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0 if all(s == "completed" for s in status) else NumericalError.exit_code

@@ -1,0 +1,135 @@
+"""cw.Batch: a world in a batch gives bit for bit what its scene gives alone on the same device."""
+
+import json
+
+import numpy as np
+import pytest
+
+import cortexwarp as cw
+from cortexwarp.batch import Batch
+from cortexwarp.errors import SceneError
+
+STEPS = 6
+
+
+def scene(subdivisions=1, *, model=None, solver=None, **mesh):
+    phantom = {"subdivisions": subdivisions, **mesh}
+    return cw.Scene(mesh={"phantom": phantom}, model=model or {}, solver={"steps_per_frame": STEPS, **(solver or {})})
+
+
+# Worlds that differ in mesh (size, shape, seed), in which terms they run and in dt and gamma.
+MIXED = [
+    scene(1, seed=1, model={"growth_rate": 0.02}),
+    scene(2, seed=2, model={"growth_rate": 0.0, "damping": 0.0, "elastic_relaxation_time": float("inf")}, solver={"dt": 0.03}),
+    scene(1, shape="ellipsoid", model={"bending_stiffness": 0.0, "density": 2.0, "growth_rate": 0.01}, solver={"gamma": 0.6}),
+]
+
+
+def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+def test_world_in_batch_matches_it_alone(device):
+    batch = Batch(MIXED, device=device)
+    alone = [cw.Simulation(s, device=device) for s in MIXED]
+    assert batch.solver.terms.mixed != 0  # the worlds differ on terms: the run-time switches are exercised
+    for calls in ((STEPS, True), (1, False), (STEPS + 1, True)):  # a whole frame (the graph), then plain launches
+        batch.step(calls[0], check=calls[1])
+        for sim in alone:
+            sim.step(*calls[:1], check=calls[1])
+        for w, sim in enumerate(alone):
+            assert same_bits(batch.positions(w), sim.positions()), w
+            assert same_bits(batch.velocities(w), sim.velocities()), w
+            assert batch.world_measures(w) == sim.measures(), w
+    assert batch.status() == ["running"] * 3
+    assert batch.step_counts == [2 * STEPS + 2] * 3
+    assert batch.time(1) == alone[1].time
+
+
+def test_layout_is_prefix_sums_of_world_sizes(device):
+    batch = Batch(MIXED[:2], device=device)
+    sizes = [len(m.vertices) for m in batch.meshes]
+    assert list(batch.world_start) == [0, sizes[0], sizes[0] + sizes[1]]
+    world = batch.model.worlds.vertex_world.numpy()
+    assert np.array_equal(world, np.repeat([0, 1], sizes))
+    # Every edge of the concatenated model joins two vertices of one world.
+    edges = batch.model.topology.edges
+    assert np.array_equal(world[edges[:, 0]], world[edges[:, 1]])
+
+
+UNSTABLE = {"model": {"elastic_stiffness": 2000.0}, "solver": {"dt": 3.0}}
+
+
+@pytest.mark.parametrize("check, solver", [("displacement", {}), ("energy", {"max_step_displacement": 1000.0})])
+def test_failing_world_stops_alone(device, check, solver):
+    bad = scene(1, seed=3, model=UNSTABLE["model"], solver={**UNSTABLE["solver"], **solver})
+    scenes = [MIXED[0], bad]
+    batch = Batch(scenes, device=device)
+    good, failing = cw.Simulation(scenes[0], device=device), cw.Simulation(bad, device=device)
+    with pytest.raises(cw.NumericalError) as raised:
+        for _ in range(3):
+            failing.step(STEPS, check=True)
+    for _ in range(3):
+        batch.step(STEPS)
+        good.step(STEPS, check=True)
+    assert raised.value.check == check
+    assert batch.status()[0] == "running"
+    assert batch.status()[1] == f"failed: {raised.value}"
+    assert batch.error(1).step == raised.value.step and batch.error(1).check == check
+    assert batch.step_counts == [3 * STEPS, failing.step_count]
+    assert same_bits(batch.positions(1), failing.positions())  # left at its last good state, as alone
+    assert same_bits(batch.positions(0), good.positions())
+
+
+def test_batch_of_scenes_that_must_share_keys_is_an_input_error():
+    with pytest.raises(SceneError) as raised:
+        Batch([scene(1), scene(1, solver={"steps_per_frame": STEPS + 1})], device="cpu")
+    assert "solver.steps_per_frame" in str(raised.value)
+    with pytest.raises(SceneError) as raised:
+        Batch([scene(1), scene(1, solver={"integrator": "newmark-implicit"})], device="cpu")
+    assert "solver.integrator" in str(raised.value)
+
+
+def test_batch_refuses_what_it_does_not_step_yet():
+    skull = cw.Scene(
+        mesh={"phantom": {"subdivisions": 1}},
+        skull={"ellipsoid": {"center": [0, 0, 0], "radii": [60, 60, 60]}},
+        self_intersection={},
+    )
+    with pytest.raises(SceneError) as raised:
+        Batch([skull], device="cpu")
+    assert "[skull]" in str(raised.value) and "[self_intersection]" in str(raised.value)
+
+
+def test_batch_command_writes_each_scene_s_run_folder(tmp_path, device):
+    """Each world's folder holds the frames and measures the scene's own run writes; a world that
+    fails stops alone with exit status 3 and keeps its frames."""
+    import h5py
+
+    from cortexwarp.cli import main
+
+    def text(mesh, model="", dt=0.05):
+        return f"[mesh.phantom]\n{mesh}\n[model]\n{model}\n[solver]\nframes = 3\nsteps_per_frame = {STEPS}\ndt = {dt}\n[output]\nformats = []\n"
+
+    files = {
+        "small": text("subdivisions = 1\nseed = 4"),
+        "grown": text("subdivisions = 2", "growth_rate = 0.05"),
+        "unstable": text("subdivisions = 1", "elastic_stiffness = 2000.0", dt=3.0),
+    }
+    paths = []
+    for name, text in files.items():
+        paths.append(tmp_path / f"{name}.toml")
+        paths[-1].write_text(text)
+    assert main(["batch", *map(str, paths), "--out", str(tmp_path / "batch"), "--device", device, "-q"]) == 3
+    for path in paths:
+        alone = tmp_path / "alone" / path.stem
+        code = main([str(path), "--out", str(alone), "--device", device, "-q"])
+        assert code == (3 if path.stem == "unstable" else 0)
+        together = tmp_path / "batch" / path.stem
+        with h5py.File(alone / "frames.h5") as a, h5py.File(together / "frames.h5") as b:
+            assert same_bits(a["frames/positions"][()], b["frames/positions"][()]), path.stem
+            assert same_bits(a["frames/step"][()], b["frames/step"][()])
+        assert (alone / "measures.csv").read_text() == (together / "measures.csv").read_text()
+        status_alone = json.loads((alone / "run.json").read_text())["status"]
+        status_batch = json.loads((together / "run.json").read_text())["status"]
+        assert status_batch == status_alone.replace(str(alone), str(together))
