@@ -25,6 +25,7 @@ from .kernels.measures import vertex_curvature
 from .kernels.monitor import flag_non_finite_worlds
 from .measure import MeasureEvaluator
 from .model import Model, State
+from .simulation import FrameStepper
 from .solver import ExplicitNewmarkSolver
 
 __all__ = ["Batch", "RUNNING", "SHARED_KEYS"]
@@ -72,7 +73,7 @@ def check_scenes(scenes) -> None:
         raise SceneError(problems)
 
 
-class Batch:
+class Batch(FrameStepper):
     """B scenes on one device, stepped in the same kernel launches.
 
     Args:
@@ -117,7 +118,7 @@ class Batch:
         self._measure = [MeasureEvaluator(m) for m in worlds]
         self._flags = wp.zeros(self.num_worlds, dtype=wp.int32, device=self.device)
         self._use_graph = graph
-        self._graphs: dict[int, object] = {}
+        self._graphs: dict[tuple[int, int, int], object] = {}
         self.step_counts = [0] * self.num_worlds
         """Steps each world has done (a world that failed: up to its last good state)."""
         self._status = [RUNNING] * self.num_worlds
@@ -163,35 +164,8 @@ class Batch:
     def _running(self) -> list[int]:
         return [w for w in range(self.num_worlds) if self._status[w] == RUNNING]
 
-    def _launch_steps(self, n: int) -> None:
-        for _ in range(n):
-            src, dst = self._states[self._current], self._states[1 - self._current]
-            self.solver.step(src, dst, self.dt)
-            self._current = 1 - self._current
-
-    def _frame_graph(self):
-        graph = self._graphs.get(self._current)
-        if graph is None:
-            started = time.perf_counter()
-            start = self._current
-            self.solver.params(self.dt)  # its array exists before the capture records launches that read it
-            wp.capture_begin(device=self.device)
-            try:
-                self._launch_steps(self.steps_per_frame)
-            finally:
-                graph = wp.capture_end(device=self.device)
-            self._current = start  # capture recorded the launches without running them
-            self._graphs[start] = graph
-            self.compile_time += time.perf_counter() - started
-        return graph
-
-    def _advance(self, n: int) -> None:
-        while self._use_graph and n >= self.steps_per_frame:
-            wp.capture_launch(self._frame_graph())
-            if self.steps_per_frame % 2:
-                self._current = 1 - self._current
-            n -= self.steps_per_frame
-        self._launch_steps(n)
+    def _sub_dt(self, level: int) -> tuple[float, ...]:
+        return tuple(dt / 2**level for dt in self.dt)
 
     def _motion_problems(self, worlds) -> dict[int, tuple[str, str]]:
         """The worlds among ``worlds`` whose state is non-finite or moved too far, with (check, detail)."""
@@ -284,7 +258,7 @@ class Batch:
         for k in range(n):
             before = self._states[self._current].clone()
             self.solver.moved_too_far.zero_()
-            self._launch_steps(1)
+            self._launch_steps(1, self.dt)
             for w in self._motion_problems(sorted(pending)):
                 good = State(**{name: wp.clone(v) for name, v in vars(self.model.world_state(before, w)).items()})
                 self._view(w).assign(good)
@@ -292,7 +266,7 @@ class Batch:
                 found[w] = (k, good)
                 pending.discard(w)
             if not pending:
-                self._launch_steps(n - k - 1)
+                self._launch_steps(n - k - 1, self.dt)
                 break
         if pending:
             raise CortexwarpError(f"internal: a failure of world(s) {sorted(pending)} did not reproduce when replayed step by step")

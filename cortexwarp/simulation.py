@@ -29,7 +29,7 @@ rest, so capture memory (about 10 KB per recorded step on the CPU) is bounded, w
 ``steps_per_frame`` is."""
 
 
-__all__ = ["Simulation", "SimulationState", "Frame"]
+__all__ = ["FrameStepper", "Simulation", "SimulationState", "Frame"]
 
 _DEVICE_FIELDS = ("x", "v", "a", "rest_length", "bending_rest_length", "rest_area")
 _PARAMETERS = ("growth_rate", "carrying_capacity")
@@ -99,7 +99,56 @@ class Frame:
     time: float
 
 
-class Simulation:
+class FrameStepper:
+    """Two alternating states stepped by a solver, in plain launches or in captured graphs of
+    at most :data:`GRAPH_CHUNK` steps; the base of :class:`Simulation` and :class:`~cortexwarp.Batch`.
+
+    Needs ``solver``, ``device``, ``steps_per_frame``, ``_states``, ``_current`` (the parity),
+    ``_graphs`` (a dict), ``_use_graph`` and ``compile_time``, and :meth:`_sub_dt`.
+    """
+
+    def _sub_dt(self, level: int):
+        """The solver's dt argument for a sub-step of level ``level`` (dt / 2**level)."""
+        raise NotImplementedError
+
+    def _launch_steps(self, n: int, dt: float) -> None:
+        for _ in range(n):
+            src, dst = self._states[self._current], self._states[1 - self._current]
+            self.solver.step(src, dst, dt)
+            self._current = 1 - self._current
+
+    def _graph(self, count: int, level: int):
+        """The captured graph of ``count`` sub-steps of dt / 2**level from the current parity."""
+        key = (level, self._current, count)
+        graph = self._graphs.get(key)
+        if graph is None:
+            started = time.perf_counter()
+            start = self._current
+            self.solver.params(self._sub_dt(level))  # a batch's parameter array exists before the capture reads it
+            wp.capture_begin(device=self.device)
+            try:
+                self._launch_steps(count, self._sub_dt(level))
+            finally:
+                graph = wp.capture_end(device=self.device)
+            self._current = start  # capture recorded the launches without running them
+            self._graphs[key] = graph
+            self.compile_time += time.perf_counter() - started
+        return graph
+
+    def _advance(self, n: int, level: int = 0) -> None:
+        """n steps of dt, each as 2**level sub-steps of dt / 2**level."""
+        substeps, dt = 2**level, self._sub_dt(level)
+        if self._use_graph and n >= self.steps_per_frame:
+            chunks, rest = divmod(self.steps_per_frame * substeps, GRAPH_CHUNK)
+            for _ in range(n // self.steps_per_frame):
+                for count in (GRAPH_CHUNK,) * chunks + ((rest,) if rest else ()):
+                    wp.capture_launch(self._graph(count, level))
+                    self._current = (self._current + count) % 2
+            n %= self.steps_per_frame
+        self._launch_steps(n * substeps, dt)
+
+
+class Simulation(FrameStepper):
     """A scene's model and state on one device.
 
     Args:
@@ -198,40 +247,8 @@ class Simulation:
         """Model time [time units] reached: step_count * dt."""
         return self.step_count * self.dt
 
-    def _launch_steps(self, n: int, dt: float) -> None:
-        for _ in range(n):
-            src, dst = self._states[self._current], self._states[1 - self._current]
-            self.solver.step(src, dst, dt)
-            self._current = 1 - self._current
-
-    def _graph(self, count: int, level: int):
-        """The captured graph of ``count`` sub-steps of dt / 2**level from the current parity."""
-        key = (level, self._current, count)
-        graph = self._graphs.get(key)
-        if graph is None:
-            started = time.perf_counter()
-            start = self._current
-            wp.capture_begin(device=self.device)
-            try:
-                self._launch_steps(count, self.dt / 2**level)
-            finally:
-                graph = wp.capture_end(device=self.device)
-            self._current = start  # capture recorded the launches without running them
-            self._graphs[key] = graph
-            self.compile_time += time.perf_counter() - started
-        return graph
-
-    def _advance(self, n: int, level: int = 0) -> None:
-        """n steps of dt, each as 2**level sub-steps of dt / 2**level."""
-        substeps, dt = 2**level, self.dt / 2**level
-        if self._use_graph and n >= self.steps_per_frame:
-            chunks, rest = divmod(self.steps_per_frame * substeps, GRAPH_CHUNK)
-            for _ in range(n // self.steps_per_frame):
-                for count in (GRAPH_CHUNK,) * chunks + ((rest,) if rest else ()):
-                    wp.capture_launch(self._graph(count, level))
-                    self._current = (self._current + count) % 2
-            n %= self.steps_per_frame
-        self._launch_steps(n * substeps, dt)
+    def _sub_dt(self, level: int) -> float:
+        return self.dt / 2**level
 
     def _problem(self, *, energy: bool = True) -> tuple[str, str] | None:
         """The first monitor check that fails for the current state, as (check, detail), or None.
