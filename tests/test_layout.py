@@ -131,3 +131,20 @@ def test_the_license_file_matches_the_package_metadata():
     text = (ROOT / "LICENSE").read_text()
     assert declared == "MIT" and text.startswith("MIT License")
     assert "the cortexwarp authors" in text
+
+
+def test_cited_sections_exist():
+    # "docs/model.md, *The step*": the page must have a heading that starts with the section's name.
+    cited = re.compile(r"([A-Za-z0-9_-]+\.md)\)?`*, \*([^*\n]+)\*")
+    pages = {p.name: p for p in [*(ROOT / "docs").glob("*.md"), ROOT / "benchmarks" / "README.md"] if p.name != "README.md"}
+    missing = []
+    for path in tracked_files():
+        if path.suffix not in {".py", ".md"} or not path.is_file():
+            continue
+        for name, section in cited.findall(path.read_text(encoding="utf-8")):
+            if name not in pages:
+                continue
+            headings = [line.lstrip("#").strip().lower() for line in pages[name].read_text().splitlines() if line.startswith("#")]
+            if not any(h.startswith(section.lower()) for h in headings):
+                missing.append(f"{path.relative_to(ROOT)}: {name}, *{section}*")
+    assert not missing, "cited sections that the page does not have:\n" + "\n".join(missing)
