@@ -9,7 +9,7 @@ The fit file (``docs/inverse.md``)::
     time = 1000.0                  # model time of the comparison (default: the scene's end)
     parameter = "growth_rate"      # or "carrying_capacity"
     field = "regions"              # "regions", "triangles" (with smoothness) or "basis"
-    labels = "regions.npy"         # regions: an integer label per triangle
+    labels = "regions.npy"         # regions: any label source of the scenes (integer .npy, .annot, .label.gii)
     bounds = [0.0, 0.01]
     optimizer = "lbfgs"            # or "adam"
     max_iterations = 50
@@ -86,7 +86,7 @@ _KEYS = {
     "time": "a model time > 0",
     "parameter": "one of " + ", ".join(f'"{p}"' for p in PARAMETERS),
     "field": "one of " + ", ".join(f'"{f}"' for f in FIELDS),
-    "labels": "a .npy file of one integer label per triangle",
+    "labels": "a label file (an integer .npy per triangle or per vertex, .annot, .label, .label.gii)",
     "bounds": "[low, high], two finite numbers, 0 <= low < high",
     "optimizer": "one of " + ", ".join(f'"{o}"' for o in OPTIMIZERS),
     "max_iterations": "an integer >= 1",
@@ -262,12 +262,12 @@ def _make_field(spec: FitSpec, mesh, low: float, high: float, start: float) -> t
     T = len(mesh.faces)
     s = (start - low) / (high - low)
     if spec.field == "regions":
-        labels = _labels(spec, T)
+        labels, names = _labels(spec, mesh)
         regions, index = np.unique(labels, return_inverse=True)
         matrix = np.zeros((T, len(regions)))
         matrix[np.arange(T), index] = 1.0
         field = _Field("regions", matrix, low, high, clip=False)
-        field.regions = regions
+        field.regions = tuple(names[r] if r >= 0 else "outside every region" for r in regions)
         return field, np.full(len(regions), s)
     if spec.field == "triangles":
         edge_triangles = mesh.topology.edge_triangles
@@ -280,18 +280,14 @@ def _make_field(spec: FitSpec, mesh, low: float, high: float, start: float) -> t
     return _Field("basis", matrix, low, high, clip=True), z
 
 
-def _labels(spec: FitSpec, num_triangles: int) -> np.ndarray:
-    where = f"{spec.path}: fit.labels"
+def _labels(spec: FitSpec, mesh) -> tuple[np.ndarray, tuple[str, ...]]:
+    """(T,) region index per triangle and the region names, from any label source the scenes take."""
+    from .fields import FieldError, triangle_labels
+
     try:
-        labels = np.load(spec.labels, allow_pickle=False)
-    except Exception as e:  # any failure to read the array is a bad file
-        raise CortexwarpError(f"{where}: cannot read {spec.labels} as a .npy array: {e}") from None
-    if labels.ndim != 1 or labels.size != num_triangles or not np.issubdtype(labels.dtype, np.integer):
-        raise CortexwarpError(
-            f"{where}: {spec.labels} holds a {labels.dtype} array of shape {labels.shape}; "
-            f"valid: one integer label per triangle, shape ({num_triangles},)"
-        )
-    return labels
+        return triangle_labels(spec.labels, mesh.vertices, mesh.faces)
+    except FieldError as e:
+        raise CortexwarpError(f"{spec.path}: fit.labels: {e}") from None
 
 
 # --------------------------------------------------------------------------- the fit
@@ -480,7 +476,7 @@ def fit(spec: FitSpec, out, *, device: str | None = None, resume: bool = False, 
     mesh = engine.sim.mesh
     faces_same = target.faces.shape == mesh.faces.shape and np.array_equal(target.faces, mesh.faces)
     kind, loss = _target_loss(spec, mesh, target, faces_same)
-    scene_values = np.broadcast_to(np.asarray(getattr(scene.model, spec.parameter), dtype=np.float64), (len(mesh.faces),))
+    scene_values = getattr(engine.model, f"{spec.parameter}_host").astype(np.float64)
     if spec.bounds is not None:
         low, high = spec.bounds
     else:
@@ -523,7 +519,7 @@ def fit(spec: FitSpec, out, *, device: str | None = None, resume: bool = False, 
         "bounds": [low, high], "checkpoint_every": engine.checkpoint_every, "gradient_memory_bytes": engine.memory,
     }
     if spec.field == "regions":
-        summary["regions"] = {str(int(r)): float(low + (high - low) * zr) for r, zr in zip(field.regions, z)}
+        summary["regions"] = {name: float(low + (high - low) * zr) for name, zr in zip(field.regions, z)}
     _write_gifti(spec, scene, mesh, fitted, out)
     _loss_figure(log.rows, out / "loss.png")
     _comparison_figure(positions, mesh.faces, target, out / "comparison.png")

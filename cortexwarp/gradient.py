@@ -272,6 +272,10 @@ class RunGradient:
         self._x0 = wp.zeros(V, dtype=wp.vec3, device=d, requires_grad=True)
         self._init_rest = _state(m, requires_grad=True)
         self._use_graph = bool(graph)
+        kernels = [A.predict_kernel, self._forces, self._newmark, self._rest, A.accumulate, A.shift_positions,
+                   A.initial_rest_lengths, A.initial_rest_areas, *(self._skull_kernels or ())]
+        for kernel in kernels:  # before any graph capture
+            wp.load_module(kernel.module, device=d)
         self._tapes: dict[int, wp.Tape] = {}
         self._graphs: dict[tuple[str, int], object] = {}
         pool = self._pool

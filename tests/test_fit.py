@@ -161,3 +161,32 @@ def test_a_fit_never_writes_into_a_folder_it_did_not_make(problem, tmp_path, cap
     assert main(["fit", str(_fit_file(root, "ok.toml")), "--out", str(out), "--device", "cpu", "-q"]) == 2
     assert "not empty" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["mine.txt"]
+
+
+@pytest.mark.parametrize("kind", ["regions", "triangles", "basis"])
+def test_parametrisations_map_gradients_back_exactly(problem, kind):
+    """The chain rule of each field (values, their pullback and the smoothness penalty) against finite differences."""
+    from cortexwarp.fit import _make_field, load_fit
+
+    root, _ = problem
+    keys = {"field": kind, "smoothness": 0.5}
+    if kind != "regions":
+        keys["labels"] = None
+    spec = load_fit(_fit_file(root, f"field_{kind}.toml", **keys))
+    mesh = cw.load_scene(root / "scene.toml").build_mesh()
+    field, z = _make_field(spec, mesh, 0.1, 0.9, 0.4)
+    np.testing.assert_allclose(field.values(z), 0.4)
+    rng = np.random.default_rng(0)
+    z = z + rng.uniform(-0.05, 0.05, z.shape)
+    weights = rng.normal(size=len(mesh.faces))
+
+    def objective(z):
+        penalty, _ = field.penalty(z)
+        return float(weights @ field.values(z)) + penalty
+
+    gradient = field.pullback(z, weights) + field.penalty(z)[1]
+    d = rng.normal(size=z.shape)
+    h = 1e-6
+    assert float(gradient @ d) == pytest.approx((objective(z + h * d) - objective(z - h * d)) / (2 * h), rel=1e-6)
+    if kind == "triangles":
+        assert field.penalty(z)[0] > 0.0 and field.penalty(np.full_like(z, 0.3))[0] == 0.0
