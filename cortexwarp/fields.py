@@ -31,7 +31,6 @@ message the scene turns into its one-line problem.
 
 from __future__ import annotations
 
-import gzip
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -39,6 +38,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .surfaces import load_gifti
 
 __all__ = [
     "Bump",
@@ -77,18 +78,6 @@ def _nibabel():
         return require("nibabel", "reading GIfTI and FreeSurfer files")
     except CortexwarpError as e:
         raise FieldError(str(e)) from None
-
-
-def load_gifti(path: Path):
-    """The GIfTI image in ``path`` (``.gii`` or gzipped ``.gii.gz``)."""
-    nibabel = _nibabel()
-    if path.name.lower().endswith(".gz"):
-        with gzip.open(path, "rb") as stream:
-            return nibabel.GiftiImage.from_bytes(stream.read())
-    image = nibabel.load(path)
-    if not isinstance(image, nibabel.GiftiImage):
-        raise FieldError(f"{path}: not a GIfTI image")
-    return image
 
 
 def _one_line(exc: Exception) -> str:

@@ -13,6 +13,8 @@ file name (case-insensitive):
   header (nibabel's ``image.affine``: the sform if set, else the qform); needs
   the ``nifti`` extra. Trailing axes of length 1 (a 4-D image holding one
   volume) are dropped.
+- ``.mgz`` / ``.mgh``: a FreeSurfer volume (``aseg.mgz``, ``aparc+aseg.mgz``)
+  with the vox2ras affine of its header, read like NIfTI.
 
 The image may be boolean, integer or floating-point (finite). Without
 ``labels`` every non-zero voxel is forbidden; with ``labels`` (a segmentation)
@@ -36,7 +38,7 @@ from .errors import CortexwarpError, MeshError
 __all__ = ["MASK_SUFFIXES", "MaskError", "VoxelMask", "load_mask", "load_skull_surface"]
 
 #: The file name endings of the mask formats, matched case-insensitively.
-MASK_SUFFIXES: tuple[str, ...] = (".npy", ".npz", ".h5", ".hdf5", ".nii", ".nii.gz")
+MASK_SUFFIXES: tuple[str, ...] = (".npy", ".npz", ".h5", ".hdf5", ".nii", ".nii.gz", ".mgz", ".mgh")
 
 _VALID = ", ".join(MASK_SUFFIXES)
 
@@ -232,8 +234,8 @@ def _nibabel(name: str):
 def _read_nifti(path: Path, name: str):
     nibabel = _nibabel(name)
     image = nibabel.load(path)
-    if not isinstance(image, (nibabel.Nifti1Image, nibabel.Nifti2Image)):
-        raise MaskError(f"{name}: not a NIfTI image")
+    if not isinstance(image, (nibabel.Nifti1Image, nibabel.Nifti2Image, nibabel.MGHImage)):
+        raise MaskError(f"{name}: not a NIfTI or FreeSurfer MGH image")
     data = np.asanyarray(image.dataobj)
     while data.ndim > 3 and data.shape[-1] == 1:
         data = data[..., 0]
@@ -247,6 +249,8 @@ _READERS = {
     ".hdf5": (_read_hdf5, "HDF5"),
     ".nii": (_read_nifti, "NIfTI"),
     ".nii.gz": (_read_nifti, "NIfTI"),
+    ".mgz": (_read_nifti, "FreeSurfer MGH"),
+    ".mgh": (_read_nifti, "FreeSurfer MGH"),
 }
 
 

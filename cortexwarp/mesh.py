@@ -34,7 +34,7 @@ _DEGENERATE_RTOL = 1e-12
 
 _FREESURFER_SUFFIXES = (".pial", ".white", ".smoothwm", ".orig", ".sphere", ".inflated")
 _SUPPORTED = (
-    ".ply, .obj, .off, .stl, .vtk, .vtu, .gii (GIfTI) and FreeSurfer surfaces "
+    ".ply, .obj, .off, .stl, .vtk, .vtu, .gii and .gii.gz (GIfTI), .mesh (MEDIT) and FreeSurfer surfaces "
     "(lh.pial, rh.white, *.pial, *.white, *.smoothwm, *.orig, *.sphere, *.inflated)"
 )
 _ONLY_TRIANGLES = "only triangle meshes are supported (triangulate the surface first)"
@@ -94,9 +94,10 @@ class TriangleMesh:
 
         Formats, chosen by file name: PLY, OBJ, OFF, STL (identical vertex
         copies merged exactly), VTK and VTU (triangle cells), and with the
-        ``nifti`` extra GIfTI ``.gii`` and FreeSurfer surfaces (``lh.pial``,
+        ``nifti`` extra GIfTI ``.gii`` or gzipped ``.gii.gz`` and FreeSurfer surfaces (``lh.pial``,
         ``rh.white``, ``*.pial``, ``*.white``, ``*.smoothwm``, ``*.orig``,
-        ``*.sphere``, ``*.inflated``). Only triangles are accepted: a file
+        ``*.sphere``, ``*.inflated``), and MEDIT ``.mesh`` (its triangles, or the boundary of
+        its tetrahedra: :mod:`cortexwarp.surfaces`). Only triangles are accepted: a file
         with quads or other polygons is an error.
 
         Args:
@@ -310,7 +311,10 @@ def _reader_for(path: Path, name: str):
         ".vtk": (_read_vtk, "VTK"),
         ".vtu": (_read_vtk, "VTU"),
         ".gii": (_read_gifti, "GIfTI"),
+        ".mesh": (_read_medit, "MEDIT"),
     }
+    if path.name.lower().endswith(".gii.gz"):
+        return _read_gifti, "gzipped GIfTI"
     if suffix in readers:
         return readers[suffix]
     if suffix in _FREESURFER_SUFFIXES or path.name.startswith(("lh.", "rh.")):
@@ -553,19 +557,19 @@ def _nibabel(name: str):
 
 
 def _read_gifti(path: Path, name: str):
-    nibabel = _nibabel(name)
-    image = nibabel.load(path)
-    if not isinstance(image, nibabel.GiftiImage):
-        raise MeshError(f"{name}: not a GIfTI image")
-    arrays = {}
-    for intent in ("NIFTI_INTENT_POINTSET", "NIFTI_INTENT_TRIANGLE"):
-        found = image.get_arrays_from_intent(intent)
-        if len(found) != 1:
-            raise MeshError(
-                f"{name}: a GIfTI surface needs exactly one {intent} data array, found {len(found)}"
-            )
-        arrays[intent] = found[0].data
-    return arrays["NIFTI_INTENT_POINTSET"], arrays["NIFTI_INTENT_TRIANGLE"]
+    from .surfaces import read_gifti_surface
+
+    _nibabel(name)
+    try:
+        return read_gifti_surface(path)
+    except ValueError as exc:
+        raise MeshError(f"{name}: {_one_line(exc)}") from None
+
+
+def _read_medit(path: Path, name: str):
+    from .surfaces import read_medit
+
+    return read_medit(path, name)
 
 
 def _read_freesurfer(path: Path, name: str):

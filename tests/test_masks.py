@@ -64,6 +64,9 @@ def write_mask(path, image, affine):
         write_npz(path, mask=image, affine=affine)
     elif name.endswith((".h5", ".hdf5")):
         write_h5(path, image, affine)
+    elif name.endswith((".mgz", ".mgh")):
+        nibabel = pytest.importorskip("nibabel")
+        nibabel.save(nibabel.MGHImage(image.astype(np.int32), affine), str(path))
     else:
         write_nifti(path, image, affine)
     return None
@@ -90,8 +93,8 @@ def test_every_format_round_trips(tmp_path, suffix):
     assert mask.forbidden.dtype == np.bool_ and mask.forbidden.shape == mask.shape == (5, 6, 7)
     assert np.array_equal(mask.forbidden, image != 0)
     assert mask.affine.dtype == np.float64 and mask.affine.shape == (4, 4)
-    # NIfTI stores the affine in float32; the others keep float64 exactly.
-    tol = 1e-6 if ".nii" in suffix else 0.0
+    # NIfTI and MGH store the affine in float32; the others keep float64 exactly.
+    tol = 1e-6 if suffix.startswith((".nii", ".mg")) else 0.0
     assert np.allclose(mask.affine, affine, rtol=0, atol=tol)
     # The centre of voxel (i, j, k) maps back to (i, j, k) through the loaded affine.
     ijk = np.array([[4, 1, 6, 1], [0, 5, 2, 1]], dtype=np.float64)
