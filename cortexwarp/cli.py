@@ -54,6 +54,7 @@ def _error(message: str) -> None:
 SUBCOMMANDS = {
     "phantom": "cortexwarp.phantom_command",
     "reproduce": "cortexwarp.reproduce",
+    "check": "cortexwarp.check",
 }
 
 

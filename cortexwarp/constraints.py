@@ -504,7 +504,8 @@ def build_constraints(scene, mesh, *, origin: np.ndarray, device: str):
             listed = ", ".join(f"({t}, {u})" for t, u in pairs[:5])
             raise MeshError(
                 f"{mesh.name}: the initial mesh intersects itself: {count} pairs of triangles that share no vertex "
-                f"intersect (first: {listed}); valid: a surface without self-intersections"
+                f"intersect (first: {listed}); valid: a surface without self-intersections, or set "
+                '[self_intersection] initial = "repair" to untangle it locally (cortexwarp check MESH shows them)'
             )
     constraints = Constraints(skull=skull, self_intersection=self_intersection, num_vertices=mesh.num_vertices, device=device)
     return constraints, mesh, fit_factor

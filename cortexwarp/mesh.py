@@ -71,16 +71,19 @@ class TriangleMesh:
         _check_degenerate(v, f, diagonal, self.name)
         _check_duplicates(f, self.name)
         topology = _topology(f, len(v), self.name, dropped)
-        if topology.is_closed:
-            volume = _signed_volume(v, f)
-            if volume < 0:
-                f = f[:, [0, 2, 1]]
-                topology = _topology(f, len(v), self.name, dropped)
-                self._note(
-                    f"flipped inward-facing normals: the closed surface had signed volume "
-                    f"{volume:.6g} < 0; reversed the winding of all {len(f)} triangles",
-                    logging.WARNING,
+        inward, volumes = _inward_components(v, f, topology)
+        if inward.any():
+            f = f.copy()
+            f[inward] = f[inward][:, [0, 2, 1]]
+            topology = _topology(f, len(v), self.name, dropped)
+            if inward.all():
+                what = f"the closed surface had signed volume {volumes[0]:.6g} < 0; reversed the winding of all {len(f)} triangles"
+            else:
+                what = (
+                    f"{len(volumes)} closed components had negative signed volume (first {volumes[0]:.6g}); "
+                    f"reversed the winding of their {int(inward.sum())} triangles"
                 )
+            self._note(f"flipped inward-facing normals: {what}", logging.WARNING)
         self.topology: Topology = topology
         self.vertices = v
         self.faces = topology.faces  # (T, 3) int32, shared with the topology
@@ -290,6 +293,27 @@ def _topology(f: np.ndarray, num_vertices: int, name: str, dropped: int) -> Topo
     except MeshError as exc:
         where = f" (vertex indices after dropping {dropped} unreferenced vertices)" if dropped else ""
         raise MeshError(f"{name}: {exc}{where}") from None
+
+
+def _inward_components(v: np.ndarray, f: np.ndarray, topology: Topology) -> tuple[np.ndarray, list[float]]:
+    """(T,) bool: the triangles of closed connected components with negative signed volume,
+    and those volumes; each component (two hemispheres in one file) is oriented on its own."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = topology.edges
+    count, label = connected_components(csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v))), directed=False)
+    triangle_label = label[f[:, 0]]
+    open_label = np.unique(label[e[topology.edge_triangles[:, 1] < 0].reshape(-1)])
+    inward = np.zeros(len(f), dtype=bool)
+    volumes = []
+    for c in np.setdiff1d(np.arange(count), open_label):
+        mine = triangle_label == c
+        volume = _signed_volume(v, f[mine])
+        if mine.any() and volume < 0:
+            inward |= mine
+            volumes.append(volume)
+    return inward, volumes
 
 
 def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:

@@ -113,6 +113,8 @@ class RunWriter:
         device_name: the device's human-readable name.
         triangle_fields: per-triangle parameters in use, name -> (T,) values, written
             to ``/mesh/<name>``; ``growth_rate`` and ``carrying_capacity`` as the run gives them.
+        initial_repair: what ``[self_intersection] initial = "repair"`` did to the initial mesh
+            (``run.json``'s ``initial_repair``), or None.
 
     Raises:
         CortexwarpError: the folder or a file in it cannot be created.
@@ -131,6 +133,7 @@ class RunWriter:
         device: str,
         device_name: str,
         triangle_fields: Mapping[str, np.ndarray] | None = None,
+        initial_repair: Mapping[str, Any] | None = None,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
         if unknown:
@@ -172,6 +175,7 @@ class RunWriter:
             "steps": 0,
             "frames_written": 0,
             "final_measures": None,
+            "initial_repair": _jsonable(initial_repair),
             "scene": _jsonable(scene),
         }
         self._lock = None

@@ -132,6 +132,8 @@ def run(
     warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
     if warning and not quiet:
         print(f"cortexwarp: warning: {warning}", file=sys.stderr)
+    if sim.repair is not None and not quiet:
+        print(f"cortexwarp: note: {sim.mesh.name}: {sim.repair.summary()}", file=sys.stderr)
     if sim.fit_factor is not None and not quiet:
         print(f"cortexwarp: note: {sim.mesh.name}: {fit_note(sim.fit_factor)}", file=sys.stderr)
     frames = int(scene.solver.frames)
@@ -149,6 +151,7 @@ def run(
         device=sim.device,
         device_name=sim.device_name,
         triangle_fields={"growth_rate": sim.model.growth_rate_host, "carrying_capacity": sim.model.carrying_capacity_host},
+        initial_repair=sim.repair.to_dict() if sim.repair is not None else None,
     )
 
     def close(status: str) -> tuple[float, float, float]:

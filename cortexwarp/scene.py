@@ -700,6 +700,10 @@ class SelfIntersectionParams:
     thickness: float = _key(0.0, _Number(lo=0))
     """Range of the repulsion between non-adjacent parts of the surface [length]; 0: none."""
 
+    initial: str = _key("error", _Choice(("error", "repair")))
+    """An initial mesh that intersects itself: ``"error"`` refuses it; ``"repair"`` untangles it by
+    local smoothing first (:func:`cortexwarp.repair.repair_self_intersections`) and reports what moved."""
+
     max_passes: int = _key(8, _Number(lo=1, integer=True))
     """Correction passes per step; then every moved vertex of a triangle pair that still
     intersects is put back to its position at the previous step."""

@@ -125,6 +125,14 @@ class Simulation:
         self.scene = scene
         self.mesh = scene.build_mesh()
         fields = scene.model_fields(self.mesh)  # per-triangle fields on the mesh as built, before any shrink
+        self.repair = None
+        """The :class:`~cortexwarp.repair.RepairResult` of ``[self_intersection] initial = "repair"``, or None."""
+        si = scene.self_intersection
+        if si is not None and si.enabled and si.initial == "repair":
+            from .repair import repair_self_intersections
+
+            self.repair = repair_self_intersections(self.mesh, device=self.device)
+            self.mesh = self.repair.mesh
         params = scene.model
         solver = scene.solver
         self._dt = float(solver.dt)

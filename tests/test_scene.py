@@ -755,7 +755,7 @@ def test_skull_and_self_intersection_problems_are_reported_at_once(tmp_path):
             'skull.fit: must be one of "error", "shrink", got "squeeze"',
             "skull.labels: must be a non-empty list of distinct integers, got [1, 1]",
             "skull.affine: must be a 4 x 4 matrix, a list of 4 rows of 4 numbers (voxel index -> world [mm]), got [[1, 0], [0, 1]]",
-            "skull.mask: unknown file type: seg.png; valid: the path of a voxel mask file (.npy, .npz, .h5, .hdf5, .nii, .nii.gz)",
+            "skull.mask: unknown file type: seg.png; valid: the path of a voxel mask file (.npy, .npz, .h5, .hdf5, .nii, .nii.gz, .mgz, .mgh)",
             f"skull.surface: file not found: {tmp_path / 'none.ply'} (a relative path is relative to the folder of the scene file); "
             "valid: the path of a closed surface file",
             'skull.margn: unknown key; did you mean "margin"?',
@@ -943,7 +943,7 @@ def test_constraint_sections_round_trip(tmp_path, monkeypatch):
         "margin": 0.75,
         "fit": "shrink",
     }
-    assert d["self_intersection"] == {"enabled": False, "thickness": 0.2, "max_passes": 3}
+    assert d["self_intersection"] == {"enabled": False, "thickness": 0.2, "initial": "error", "max_passes": 3}
     assert list(d) == ["mesh", "model", "solver", "output", "skull", "self_intersection"]
     import json
 
