@@ -45,6 +45,9 @@ class MeshReport:
     """Per connected component: ``triangles``, ``closed``, ``genus``, ``boundaries`` (boundary loops)."""
     self_intersections: int
     first_pairs: list[tuple[int, int]]
+    near_pairs: int
+    """Pairs that do not intersect but lie closer than ``clearance`` (the run's default rule)."""
+    clearance: float
     shortest_edge: float
     longest_edge: float
     area: float
@@ -64,6 +67,12 @@ class MeshReport:
             out.append(
                 f"{self.self_intersections} pairs of triangles intersect (first: {listed}): a run with [self_intersection] "
                 'refuses it; set [self_intersection] initial = "repair", or write a repaired copy with --repair OUT'
+            )
+        if self.near_pairs:
+            out.append(
+                f"{self.near_pairs} more pairs lie closer than the default self_intersection.clearance "
+                f"{self.clearance:.3g}: a run with [self_intersection] refuses them; set a smaller clearance, "
+                'initial = "repair", or --repair OUT'
             )
         if self.stable_dt < PAPER_DT:
             out.append(
@@ -107,6 +116,7 @@ class MeshReport:
             lines.append(f"    ... ({len(self.components)} in all)")
         lines += [
             f"  self-intersecting   {self.self_intersections} pairs of triangles",
+            f"  closer than {self.clearance:.3g}  {self.near_pairs} more pairs (the default self_intersection.clearance)",
             f"  shortest edge       {self.shortest_edge:.4g}",
             f"  longest edge        {self.longest_edge:.4g}",
             f"  area                {self.area:.6g}",
@@ -164,7 +174,7 @@ def _stable_dt(mesh) -> float:
 
 def inspect_mesh(mesh, *, device: str = "cpu") -> MeshReport:
     """The :class:`MeshReport` of a :class:`~cortexwarp.TriangleMesh`."""
-    from .repair import intersecting_pairs
+    from .repair import default_clearance, intersecting_pairs
 
     x = mesh.vertices
     e = mesh.topology.edges
@@ -172,6 +182,11 @@ def inspect_mesh(mesh, *, device: str = "cpu") -> MeshReport:
     p = x[mesh.faces]
     area = float(0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
     pairs = intersecting_pairs(x, mesh.faces, device=device)
+    try:
+        clearance = default_clearance()(mesh, x)
+    except CortexwarpError:
+        clearance = 0.0  # outside the rule's range: the run says so itself
+    near = len(intersecting_pairs(x, mesh.faces, clearance=clearance, device=device)) - len(pairs) if clearance else 0
     return MeshReport(
         name=mesh.name,
         vertices=mesh.num_vertices,
@@ -180,6 +195,8 @@ def inspect_mesh(mesh, *, device: str = "cpu") -> MeshReport:
         components=_components(mesh),
         self_intersections=len(pairs),
         first_pairs=[(int(t), int(u)) for t, u in pairs[:5]],
+        near_pairs=near,
+        clearance=clearance,
         shortest_edge=float(lengths.min()),
         longest_edge=float(lengths.max()),
         area=area,

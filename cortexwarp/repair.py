@@ -1,7 +1,7 @@
 """Untangling a surface that intersects itself, before a run.
 
 :func:`intersecting_pairs` finds every pair of triangles that share no vertex and
-intersect, with the exact test the run's ``[self_intersection]`` rule uses
+intersect (or lie closer than the rule's clearance), with the exact test the run's ``[self_intersection]`` rule uses
 (``kernels/collision.py``, on float32 positions relative to the centroid, as the
 run checks its initial mesh). :func:`repair_self_intersections` smooths the
 surface only around those pairs, in a neighbourhood that grows when smoothing
@@ -78,8 +78,9 @@ class RepairResult:
         }
 
 
-def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray, *, device: str = "cpu") -> np.ndarray:
-    """(P, 2) int64 every pair (t, u), t < u, of triangles that share no vertex and intersect, sorted.
+def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray, *, clearance: float = 0.0, device: str = "cpu") -> np.ndarray:
+    """(P, 2) int64 every pair (t, u), t < u, of triangles that share no vertex and intersect (or,
+    with ``clearance`` [length] > 0, lie closer than it), sorted.
 
     The exact test of the ``[self_intersection]`` rule, run on ``device`` at float32 positions
     relative to the centroid (as the run tests its initial mesh).
@@ -98,7 +99,9 @@ def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray, *, device: str =
     found = wp.zeros(1, dtype=wp.vec2i, device=device)
     for _ in range(2):  # count, then gather all of them
         count.zero_()
-        wp.launch(C.find_intersections, dim=T, inputs=[bvh.id, tris, x, lowers, uppers], outputs=[count, found], device=device)
+        wp.launch(
+            C.find_intersections, dim=T, inputs=[bvh.id, tris, float(clearance), x, lowers, uppers], outputs=[count, found], device=device
+        )
         total = int(count.numpy()[0])
         if total <= len(found):
             break
@@ -115,8 +118,28 @@ def _adjacency(edges: np.ndarray, num_vertices: int):
     return csr_matrix((ones, (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(num_vertices, num_vertices))
 
 
-def repair_self_intersections(mesh, *, device: str = "cpu") -> RepairResult:
+def default_clearance(params=None):
+    """The clearance rule of ``[self_intersection]`` (``params``, default: the section's defaults) as a
+    function of a mesh's vertices [length] (:func:`cortexwarp.constraints.clearance_for`)."""
+    from types import SimpleNamespace
+
+    from .constraints import clearance_for
+    from .scene import SelfIntersectionParams
+
+    params = params if params is not None else SelfIntersectionParams()
+
+    def rule(mesh, vertices: np.ndarray) -> float:
+        return clearance_for(params, SimpleNamespace(vertices=vertices, topology=mesh.topology, name=mesh.name), mesh.name)
+
+    return rule
+
+
+def repair_self_intersections(mesh, *, clearance=None, device: str = "cpu") -> RepairResult:
     """Untangle ``mesh`` (a :class:`~cortexwarp.TriangleMesh`) by local smoothing (module docstring).
+
+    ``clearance``: a function (mesh, (V, 3) vertices) -> the distance [length] below which two
+    triangles that share no vertex count as touching, evaluated on the surface of each round; None:
+    the run's default rule (:func:`default_clearance`), so that the result passes the run's initial check.
 
     Each round takes the vertices of the triangles that intersect, grown by one ring of
     neighbours and one more every ``ROUNDS_PER_RING`` rounds, and moves each of them
@@ -127,7 +150,8 @@ def repair_self_intersections(mesh, *, device: str = "cpu") -> RepairResult:
     from .mesh import TriangleMesh
 
     faces = mesh.faces
-    pairs = intersecting_pairs(mesh.vertices, faces, device=device)
+    clearance = clearance if clearance is not None else default_clearance()
+    pairs = intersecting_pairs(mesh.vertices, faces, clearance=clearance(mesh, mesh.vertices), device=device)
     if not len(pairs):
         return RepairResult(mesh, 0, 0, 0.0, 0)
     original = np.array(mesh.vertices, dtype=np.float64)
@@ -152,7 +176,7 @@ def repair_self_intersections(mesh, *, device: str = "cpu") -> RepairResult:
             mean = (adjacency @ x) / degree[:, None]
             x[region] += WEIGHT * (mean[region] - x[region])
         rounds += 1
-        pairs = intersecting_pairs(x, faces, device=device)
+        pairs = intersecting_pairs(x, faces, clearance=clearance(mesh, x), device=device)
     repaired = TriangleMesh(x, faces, name=mesh.name)
     repaired.notes = [*mesh.notes]
     shift = np.linalg.norm(x - original, axis=1)

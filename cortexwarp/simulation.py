@@ -129,9 +129,9 @@ class Simulation:
         """The :class:`~cortexwarp.repair.RepairResult` of ``[self_intersection] initial = "repair"``, or None."""
         si = scene.self_intersection
         if si is not None and si.enabled and si.initial == "repair":
-            from .repair import repair_self_intersections
+            from .repair import default_clearance, repair_self_intersections
 
-            self.repair = repair_self_intersections(self.mesh, device=self.device)
+            self.repair = repair_self_intersections(self.mesh, clearance=default_clearance(si), device=self.device)
             self.mesh = self.repair.mesh
         params = scene.model
         solver = scene.solver
@@ -551,7 +551,7 @@ class Simulation:
         """
         result = self._measure(self.device_state.x, per_vertex=per_vertex)
         if self.constraints is not None:
-            result.update(self.constraints.measures(self.device_state.x))
+            result.update(self.constraints.measures(self.device_state.x, self.model.origin))
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt
