@@ -34,7 +34,7 @@ _DEGENERATE_RTOL = 1e-12
 
 _FREESURFER_SUFFIXES = (".pial", ".white", ".smoothwm", ".orig", ".sphere", ".inflated")
 _SUPPORTED = (
-    ".ply, .obj, .off, .stl, .vtk, .vtu, .gii (GIfTI) and FreeSurfer surfaces "
+    ".ply, .obj, .off, .stl, .vtk, .vtu, .gii and .gii.gz (GIfTI), .mesh (MEDIT) and FreeSurfer surfaces "
     "(lh.pial, rh.white, *.pial, *.white, *.smoothwm, *.orig, *.sphere, *.inflated)"
 )
 _ONLY_TRIANGLES = "only triangle meshes are supported (triangulate the surface first)"
@@ -71,16 +71,19 @@ class TriangleMesh:
         _check_degenerate(v, f, diagonal, self.name)
         _check_duplicates(f, self.name)
         topology = _topology(f, len(v), self.name, dropped)
-        if topology.is_closed:
-            volume = _signed_volume(v, f)
-            if volume < 0:
-                f = f[:, [0, 2, 1]]
-                topology = _topology(f, len(v), self.name, dropped)
-                self._note(
-                    f"flipped inward-facing normals: the closed surface had signed volume "
-                    f"{volume:.6g} < 0; reversed the winding of all {len(f)} triangles",
-                    logging.WARNING,
+        inward, volumes = _inward_components(v, f, topology)
+        if inward.any():
+            f = f.copy()
+            f[inward] = f[inward][:, [0, 2, 1]]
+            topology = _topology(f, len(v), self.name, dropped)
+            if inward.all():
+                what = f"the closed surface had signed volume {volumes[0]:.6g} < 0; reversed the winding of all {len(f)} triangles"
+            else:
+                what = (
+                    f"{len(volumes)} closed components had negative signed volume (first {volumes[0]:.6g}); "
+                    f"reversed the winding of their {int(inward.sum())} triangles"
                 )
+            self._note(f"flipped inward-facing normals: {what}", logging.WARNING)
         self.topology: Topology = topology
         self.vertices = v
         self.faces = topology.faces  # (T, 3) int32, shared with the topology
@@ -94,9 +97,10 @@ class TriangleMesh:
 
         Formats, chosen by file name: PLY, OBJ, OFF, STL (identical vertex
         copies merged exactly), VTK and VTU (triangle cells), and with the
-        ``nifti`` extra GIfTI ``.gii`` and FreeSurfer surfaces (``lh.pial``,
+        ``nifti`` extra GIfTI ``.gii`` or gzipped ``.gii.gz`` and FreeSurfer surfaces (``lh.pial``,
         ``rh.white``, ``*.pial``, ``*.white``, ``*.smoothwm``, ``*.orig``,
-        ``*.sphere``, ``*.inflated``). Only triangles are accepted: a file
+        ``*.sphere``, ``*.inflated``), and MEDIT ``.mesh`` (its triangles, or the boundary of
+        its tetrahedra: :mod:`cortexwarp.surfaces`). Only triangles are accepted: a file
         with quads or other polygons is an error.
 
         Args:
@@ -291,6 +295,27 @@ def _topology(f: np.ndarray, num_vertices: int, name: str, dropped: int) -> Topo
         raise MeshError(f"{name}: {exc}{where}") from None
 
 
+def _inward_components(v: np.ndarray, f: np.ndarray, topology: Topology) -> tuple[np.ndarray, list[float]]:
+    """(T,) bool: the triangles of closed connected components with negative signed volume,
+    and those volumes; each component (two hemispheres in one file) is oriented on its own."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = topology.edges
+    count, label = connected_components(csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v))), directed=False)
+    triangle_label = label[f[:, 0]]
+    open_label = np.unique(label[e[topology.edge_triangles[:, 1] < 0].reshape(-1)])
+    inward = np.zeros(len(f), dtype=bool)
+    volumes = []
+    for c in np.setdiff1d(np.arange(count), open_label):
+        mine = triangle_label == c
+        volume = _signed_volume(v, f[mine])
+        if mine.any() and volume < 0:
+            inward |= mine
+            volumes.append(volume)
+    return inward, volumes
+
+
 def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
     """Volume enclosed by a closed surface, positive for outward normals."""
     p = v - v.mean(axis=0)
@@ -310,7 +335,10 @@ def _reader_for(path: Path, name: str):
         ".vtk": (_read_vtk, "VTK"),
         ".vtu": (_read_vtk, "VTU"),
         ".gii": (_read_gifti, "GIfTI"),
+        ".mesh": (_read_medit, "MEDIT"),
     }
+    if path.name.lower().endswith(".gii.gz"):
+        return _read_gifti, "gzipped GIfTI"
     if suffix in readers:
         return readers[suffix]
     if suffix in _FREESURFER_SUFFIXES or path.name.startswith(("lh.", "rh.")):
@@ -553,19 +581,19 @@ def _nibabel(name: str):
 
 
 def _read_gifti(path: Path, name: str):
-    nibabel = _nibabel(name)
-    image = nibabel.load(path)
-    if not isinstance(image, nibabel.GiftiImage):
-        raise MeshError(f"{name}: not a GIfTI image")
-    arrays = {}
-    for intent in ("NIFTI_INTENT_POINTSET", "NIFTI_INTENT_TRIANGLE"):
-        found = image.get_arrays_from_intent(intent)
-        if len(found) != 1:
-            raise MeshError(
-                f"{name}: a GIfTI surface needs exactly one {intent} data array, found {len(found)}"
-            )
-        arrays[intent] = found[0].data
-    return arrays["NIFTI_INTENT_POINTSET"], arrays["NIFTI_INTENT_TRIANGLE"]
+    from .surfaces import read_gifti_surface
+
+    _nibabel(name)
+    try:
+        return read_gifti_surface(path)
+    except ValueError as exc:
+        raise MeshError(f"{name}: {_one_line(exc)}") from None
+
+
+def _read_medit(path: Path, name: str):
+    from .surfaces import read_medit
+
+    return read_medit(path, name)
 
 
 def _read_freesurfer(path: Path, name: str):
