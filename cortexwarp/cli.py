@@ -63,8 +63,8 @@ SUBCOMMANDS = {
 def main(argv: list[str] | None = None) -> int:
     """Run the command with ``argv`` (default: ``sys.argv[1:]``); return the exit status.
 
-    ``cortexwarp phantom ...`` and ``cortexwarp reproduce ...`` are subcommands (each has its
-    own ``--help``); a scene file named like one is given as ``./phantom``.
+    The names in :data:`SUBCOMMANDS` are subcommands (each has its own ``--help``); a scene
+    file named like one is given as ``./phantom``.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] in SUBCOMMANDS:
