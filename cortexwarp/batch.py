@@ -96,7 +96,10 @@ class Batch(FrameStepper):
         started = time.perf_counter()
         self.meshes = [scene.build_mesh() for scene in self.scenes]
         """Each world's initial :class:`~cortexwarp.TriangleMesh`."""
-        worlds = [Model.from_mesh(mesh, scene.model, self.device) for mesh, scene in zip(self.meshes, self.scenes)]
+        worlds = [
+            Model.from_mesh(mesh, scene.model, self.device, fields=scene.model_fields(mesh))
+            for mesh, scene in zip(self.meshes, self.scenes)
+        ]
         self.model = Model.concatenate(worlds)
         """The batch's :class:`~cortexwarp.model.Model`; ``model.worlds`` its layout and the worlds' own models."""
         initial = self.model.state()

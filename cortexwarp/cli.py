@@ -26,7 +26,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="cortexwarp",
         description="Simulate the folding of a growing cortical surface and write a run folder "
         "(frames.h5, measures.csv, series.pvd, final.ply, run.json).",
-        epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help', 'cortexwarp batch --help'. "
+        epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help', 'cortexwarp show --help', "
+        "'cortexwarp batch --help'. "
         "exit status: 0 done, 2 bad input, 3 numerical failure (NaN or inf), 130 interrupted",
     )
     parser.add_argument("scene", nargs="?", metavar="SCENE", help="scene file (TOML); without it the built-in default scene runs")
@@ -54,15 +55,18 @@ def _error(message: str) -> None:
 SUBCOMMANDS = {
     "phantom": "cortexwarp.phantom_command",
     "reproduce": "cortexwarp.reproduce",
-    "batch": "cortexwarp.batch_command",
+    "check": "cortexwarp.check",
+    "show": "cortexwarp.show",
+    "fit": "cortexwarp.fit",  # fit a growth field to a target surface (docs/inverse.md)
+    "batch": "cortexwarp.batch_command",  # several scenes in the same launches (docs/batch.md)
 }
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command with ``argv`` (default: ``sys.argv[1:]``); return the exit status.
 
-    ``cortexwarp phantom ...`` and ``cortexwarp reproduce ...`` are subcommands (each has its
-    own ``--help``); a scene file named like one is given as ``./phantom``.
+    The names in :data:`SUBCOMMANDS` are subcommands (each has its own ``--help``); a scene
+    file named like one is given as ``./phantom``.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] in SUBCOMMANDS:

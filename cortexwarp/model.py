@@ -214,9 +214,14 @@ class Model:
         self._upload()
 
     @classmethod
-    def from_mesh(cls, mesh, params, device: str) -> Model:
+    def from_mesh(cls, mesh, params, device: str, *, fields: dict | None = None) -> Model:
         """The model of ``mesh`` (a :class:`~cortexwarp.TriangleMesh`) with the constants of
-        ``params`` (a scene's ``[model]``, :class:`~cortexwarp.scene.ModelParams`) on ``device``."""
+        ``params`` (a scene's ``[model]``, :class:`~cortexwarp.scene.ModelParams`) on ``device``.
+
+        ``fields``: ``growth_rate`` and ``carrying_capacity`` as numbers or (T,) arrays, in place
+        of ``params``' (:meth:`Scene.model_fields <cortexwarp.Scene.model_fields>` evaluates a
+        scene's fields on its mesh)."""
+        fields = fields or {}
         return cls(
             mesh.vertices,
             mesh.topology,
@@ -224,8 +229,8 @@ class Model:
             elastic_relaxation_time=params.elastic_relaxation_time,
             bending_stiffness=params.bending_stiffness,
             bending_relaxation_time=params.bending_relaxation_time,
-            growth_rate=params.growth_rate,
-            carrying_capacity=params.carrying_capacity,
+            growth_rate=fields.get("growth_rate", params.growth_rate),
+            carrying_capacity=fields.get("carrying_capacity", params.carrying_capacity),
             density=params.density,
             damping=params.damping,
             device=device,

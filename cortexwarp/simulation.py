@@ -173,6 +173,15 @@ class Simulation(FrameStepper):
         self.device_name = wp.get_device(self.device).name
         self.scene = scene
         self.mesh = scene.build_mesh()
+        fields = scene.model_fields(self.mesh)  # per-triangle fields on the mesh as built, before any shrink
+        self.repair = None
+        """The :class:`~cortexwarp.repair.RepairResult` of ``[self_intersection] initial = "repair"``, or None."""
+        si = scene.self_intersection
+        if si is not None and si.enabled and si.initial == "repair":
+            from .repair import default_clearance, repair_self_intersections
+
+            self.repair = repair_self_intersections(self.mesh, clearance=default_clearance(si), device=self.device)
+            self.mesh = self.repair.mesh
         solver = scene.solver
         self._dt = float(solver.dt)
         self._steps_per_frame = int(solver.steps_per_frame)
@@ -183,7 +192,7 @@ class Simulation(FrameStepper):
         """The scene's :class:`~cortexwarp.constraints.Constraints` (None without [skull] and
         [self_intersection]); ``mesh`` is the initial mesh, shrunk if ``skull.fit = "shrink"`` had to."""
         # fit_factor: the scale ``skull.fit = "shrink"`` applied about the centroid, or None.
-        self.model = Model.from_mesh(self.mesh, scene.model, self.device)
+        self.model = Model.from_mesh(self.mesh, scene.model, self.device, fields=fields)
         initial = self.model.state()
         shortest_edge = float(np.min(initial.rest_length.numpy())) if self.model.num_edges else 0.0
         self.solver = make_solver(
@@ -546,7 +555,7 @@ class Simulation(FrameStepper):
         """
         result = self._measure(self.device_state.x, per_vertex=per_vertex)
         if self.constraints is not None:
-            result.update(self.constraints.measures(self.device_state.x))
+            result.update(self.constraints.measures(self.device_state.x, self.model.origin))
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt
