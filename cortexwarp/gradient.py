@@ -179,16 +179,17 @@ def gradient_memory(num_vertices: int, num_edges: int, num_triangles: int, steps
     """Bytes of device memory a gradient of ``steps`` steps holds in checkpoints and its recorded
     segment (what :attr:`RunGradient.memory` reports, without building one).
 
-    A state is 36 V + 8 E + 4 T bytes; the segment holds checkpoint_every + 1 states with their
-    adjoints and, per step, a force and an area per vertex (and, with constraints, the position
-    and velocity before them), with adjoints; the checkpoints are ceil(steps / checkpoint_every)
-    states. With checkpoint_every = sqrt(steps) both grow as sqrt(steps).
+    A state is 36 V + 8 E + 4 T bytes; the segment holds checkpoint_every + 2 states with their
+    adjoints and, per step, a force and an area per vertex (and, with constraints, the prediction
+    and the velocity before them, and one V-vector more), with adjoints; the checkpoints are
+    ceil(steps / checkpoint_every) states. With checkpoint_every = sqrt(steps) both grow as sqrt(steps).
     """
     K = int(checkpoint_every or max(1, round(math.sqrt(max(steps, 1)))))
     V, E, T = num_vertices, num_edges, num_triangles
     state = 36 * V + 8 * E + 4 * T
     per_step = 2 * (12 * V + 4 * V) + (2 * 2 * 12 * V if constrained else 0)
-    return 2 * (K + 1) * state + K * per_step + max(1, math.ceil(steps / K)) * state
+    extra = 2 * 2 * 12 * V if constrained else 0  # the last prediction row and the unused v, a outputs
+    return 2 * (K + 2) * state + K * per_step + extra + max(1, math.ceil(steps / K)) * state
 
 
 def _row(block: State, j: int) -> State:
@@ -247,24 +248,27 @@ class RunGradient:
         self.self_intersection = c.self_intersection if c is not None else None
         self._constrained = c.constrained if c is not None else None
         self._forces = A.force_kernel(terms)
-        self._newmark = A.newmark_kernel(terms.damping)
-        self._rest = A.rest_kernel(terms)
+        self._finish = A.finish_kernel(terms, newmark=c is None)
         self._skull_kernels = A.skull_kernels(self.skull.rule) if self.skull is not None else None
         self._elastic_decay = self.sim.solver._decay(self.dt, m.elastic_relaxation_time)
         self._bending_decay = self.sim.solver._decay(self.dt, m.bending_relaxation_time)
         K = self.checkpoint_every
-        self._pool = _state(m, rows=K + 1, requires_grad=True)
-        """The recorded segment's K + 1 states, with their adjoints."""
+        self._pool = _state(m, rows=K + 2, requires_grad=True)
+        """The recorded segment's K + 1 states, with their adjoints, and one more: without constraints
+        x_{n+1} is the prediction x~_n, which step n - 1 writes into row n + 1."""
         constrained = c is not None
         V = m.num_vertices
-        self._x_pred = wp.zeros((K, V), dtype=wp.vec3, device=d, requires_grad=True) if constrained else None
+        self._x_pred = wp.zeros((K + 1, V), dtype=wp.vec3, device=d, requires_grad=True) if constrained else None
         self._v_pred = wp.zeros((K, V), dtype=wp.vec3, device=d, requires_grad=True) if constrained else None
-        """(K, V) positions and velocities of each step before its constraints (with constraints)."""
+        """(K + 1, V) and (K, V): each step's prediction x~ and its velocity before the constraints (with constraints)."""
+        self._unused = wp.zeros(V, dtype=wp.vec3, device=d, requires_grad=True) if constrained else None
+        """The finishing kernel's v and a outputs, which only a step without constraints writes."""
         self._force = wp.zeros((K, V), dtype=wp.vec3, device=d, requires_grad=True)
         self._area = wp.zeros((K, V), dtype=wp.float32, device=d, requires_grad=True)
         """(K, V) each step's spring force per vertex and the vertex's rest area (sums the adjoint reads)."""
         segments = max(1, math.ceil(self.steps / K))
-        self._checkpoints = [_state(m) for _ in range(segments)]
+        self._checkpoints = _state(m, rows=segments)
+        """(segments, n) blocks: the state at the start of each segment."""
         self.growth_rate = wp.zeros(m.num_triangles, dtype=wp.float32, device=d, requires_grad=True)
         self.carrying_capacity = wp.zeros(m.num_triangles, dtype=wp.float32, device=d, requires_grad=True)
         self._carry = _state(m)
@@ -272,15 +276,16 @@ class RunGradient:
         self._x0 = wp.zeros(V, dtype=wp.vec3, device=d, requires_grad=True)
         self._init_rest = _state(m, requires_grad=True)
         self._use_graph = bool(graph)
-        kernels = [A.predict_kernel, self._forces, self._newmark, self._rest, A.accumulate, A.shift_positions,
+        kernels = [A.predict_kernel, self._forces, A.newmark_kernel, self._finish, A.accumulate, A.copy_state, A.shift_positions,
                    A.initial_rest_lengths, A.initial_rest_areas, *(self._skull_kernels or ())]
         for kernel in kernels:  # before any graph capture
             wp.load_module(kernel.module, device=d)
         self._tapes: dict[int, wp.Tape] = {}
         self._graphs: dict[tuple[str, int], object] = {}
         pool = self._pool
-        self.memory = _bytes(*[getattr(pool, f) for f in _FIELDS], self._x_pred, self._v_pred, self._force, self._area) + sum(
-            _bytes(*[getattr(s, f) for f in _FIELDS]) for s in self._checkpoints
+        self.memory = _bytes(*[getattr(pool, f) for f in _FIELDS], self._x_pred, self._v_pred, self._unused, self._force,
+                             self._area) + sum(
+            _bytes(getattr(self._checkpoints, f)) for f in _FIELDS
         )
         """Bytes of device memory the checkpoints and the recorded segment hold (with adjoints)."""
 
@@ -291,14 +296,18 @@ class RunGradient:
         if tape is not None:
             tape.record_launch(kernel, dim, 0, inputs, outputs, self.device)
 
+    def _pred(self, j: int) -> wp.array:
+        """Step j's prediction x~_j: its own row with constraints, else row j + 1 of the states (x_{j+1} = x~_j)."""
+        return self._x_pred[j] if self._x_pred is not None else self._pool.x[j + 1]
+
     def _step(self, src: State, dst: State, j: int, tape) -> None:
         """One step from ``src`` into ``dst`` (``j``: the step's row in the segment), recorded on ``tape`` if given."""
         m, dt = self.model, self.dt
         V = m.num_vertices
         constrained = self._x_pred is not None
-        x_pred = self._x_pred[j] if constrained else dst.x
-        v_pred = self._v_pred[j] if constrained else dst.v
-        self._launch(tape, A.predict_kernel, V, [dt, src.x, src.v, src.a], [x_pred])
+        x_pred = self._pred(j)
+        if j == 0:
+            self._launch(tape, A.predict_kernel, V, [dt, src.x, src.v, src.a], [x_pred])
         force, area = self._force[j], self._area[j]
         self._launch(
             tape, self._forces, V,
@@ -307,8 +316,11 @@ class RunGradient:
              src.rest_length, src.bending_rest_length, src.rest_area, x_pred],
             [force, area],
         )
-        self._launch(tape, self._newmark, V, [m.density, m.damping, dt, self.gamma, src.v, src.a, force, area], [v_pred, dst.a])
+        v_in, a_in, v_out, a_out = src.v, src.a, dst.v, dst.a
         if constrained:
+            v_pred = self._v_pred[j]
+            self._launch(tape, A.newmark_kernel, V, [m.density, m.damping, dt, self.gamma, src.v, src.a, force, area],
+                         [v_pred, dst.a])
             if self.skull is not None:
                 forward, adjoint = self._skull_kernels
                 q = self.skull.query
@@ -324,14 +336,16 @@ class RunGradient:
                 wp.copy(dst.x, x_pred)
                 wp.copy(dst.v, v_pred)
                 if tape is not None:
-                    tape.record_func(lambda: (_add(x_pred.grad, dst.x.grad), _add(v_pred.grad, dst.v.grad)), arrays=[])
+                    tape.record_func(lambda: (_add(dst.x.grad, x_pred.grad), _add(dst.v.grad, v_pred.grad)), arrays=[])
             if self.self_intersection is not None:
                 self.self_intersection.apply(src.x, dst.x, dst.v, self._constrained)
+            v_in, a_in, v_out, a_out = dst.v, dst.a, self._unused, self._unused
         self._launch(
-            tape, self._rest, m.num_edges,
-            [m.edges, m.flaps, m.edge_triangles, m.edge_owns, self.growth_rate, self.carrying_capacity,
-             self._elastic_decay, self._bending_decay, dt, dst.x, src.rest_length, src.bending_rest_length, src.rest_area],
-            [dst.rest_length, dst.bending_rest_length, dst.rest_area],
+            tape, self._finish, max(V, m.num_edges),
+            [V, m.num_edges, m.edges, m.flaps, m.edge_triangles, m.edge_owns, self.growth_rate, self.carrying_capacity,
+             self._elastic_decay, self._bending_decay, m.density, m.damping, dt, self.gamma, dst.x, v_in, a_in, force,
+             area, src.rest_length, src.bending_rest_length, src.rest_area],
+            [v_out, a_out, dst.rest_length, dst.bending_rest_length, dst.rest_area, self._pred(j + 1)],
         )
 
     def _segment(self, length: int, tape=None) -> None:
@@ -354,11 +368,47 @@ class RunGradient:
             self._graphs[key] = graph
         wp.capture_launch(graph)
 
+    def _copy(self, src: State, dst: State) -> None:
+        m = self.model
+        wp.launch(A.copy_state, dim=max(m.num_vertices, m.num_edges, m.num_triangles),
+                  inputs=[m.num_vertices, m.num_edges, m.num_triangles, *(getattr(src, f) for f in _FIELDS)],
+                  outputs=[getattr(dst, f) for f in _FIELDS], device=self.device)
+
+    def _grads(self, j: int) -> State:
+        """Row j of the recorded segment's adjoints."""
+        return State(**{name: getattr(self._pool, name).grad[j] for name in _FIELDS})
+
+    def _zero_grads(self) -> None:
+        for name in _FIELDS:
+            getattr(self._pool, name).grad.zero_()
+        for scratch in (self._x_pred, self._v_pred, self._unused, self._force, self._area):
+            if scratch is not None:
+                scratch.grad.zero_()
+
     def _forward(self, length: int) -> None:
+        """The segment's steps from row 0 (the recomputation before its adjoint)."""
         self._replay("forward", length, lambda: self._segment(length))
 
+    def _advance(self, length: int) -> None:
+        """The segment's steps, then its last state into row 0 (the checkpointing forward pass)."""
+
+        def body():
+            self._segment(length)
+            self._copy(_row(self._pool, length), _row(self._pool, 0))
+
+        self._replay("advance", length, body)
+
     def _backward(self, length: int) -> None:
-        self._replay("backward", length, self._tapes[length].backward)
+        """The segment's adjoint, its start's adjoint into the carry, and the next (earlier, whole)
+        segment's adjoints cleared and seeded with it."""
+
+        def body():
+            self._tapes[length].backward()
+            self._copy(self._grads(0), self._carry)
+            self._zero_grads()
+            self._copy(self._carry, self._grads(self.checkpoint_every))
+
+        self._replay("backward", length, body)
 
     # -- the passes ---------------------------------------------------------------------
 
@@ -424,12 +474,17 @@ class RunGradient:
             evaluate(0, pool.x[0])
         for s in range(math.ceil(total / K)):
             start, length = s * K, min(K, total - s * K)
-            self._checkpoints[s].assign(_row(pool, 0))
-            self._forward(length)
-            for step in steps:
-                if start < step <= start + length:
+            self._copy(_row(pool, 0), _row(self._checkpoints, s))
+            inside = [step for step in steps if start < step < start + length]
+            if inside:  # the states inside the segment are read before row 0 is overwritten
+                self._forward(length)
+                for step in inside:
                     evaluate(step, pool.x[step - start])
-            _row(pool, 0).assign(_row(pool, length))
+                self._copy(_row(pool, length), _row(pool, 0))
+            else:
+                self._advance(length)
+            if start + length in steps:
+                evaluate(start + length, pool.x[0])
         if not np.all(np.isfinite([values[s] for s in steps])):
             raise NumericalError("grad: the loss is not finite; the run became unstable", step=total)
         return initial, values, adjoint, positions
@@ -463,27 +518,20 @@ class RunGradient:
         carry = self._carry
         for name in _FIELDS:
             getattr(carry, name).zero_()
+        self._zero_grads()
         for s in reversed(range(segments)):
             start, length = s * K, min(K, total - s * K)
-            for name in _FIELDS:
-                getattr(pool, name).grad.zero_()
-            for scratch in (self._x_pred, self._v_pred, self._force, self._area):
-                if scratch is not None:
-                    scratch.grad.zero_()
-            _row(pool, 0).assign(self._checkpoints[s])
+            self._copy(_row(self._checkpoints, s), _row(pool, 0))
             if length in self._tapes:
                 self._forward(length)
             else:
                 # Record the segment's launches once, running them (the arrays are the pool's, whatever the segment).
                 self._tapes[length] = wp.Tape()
                 self._segment(length, self._tapes[length])
-            end = State(**{name: getattr(pool, name).grad[length] for name in _FIELDS})
-            end.assign(carry)
             for step, adjoint in adjoints.items():
                 if start < step <= start + length:
                     _add(adjoint, pool.x.grad[step - start])
             self._backward(length)
-            carry.assign(State(**{name: getattr(pool, name).grad[0] for name in _FIELDS}))
         if 0 in adjoints:
             _add(adjoints[0], carry.x)
         arrays = {}

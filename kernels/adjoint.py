@@ -4,17 +4,17 @@ The production step (``kernels/explicit.py``) fuses everything into two kernels 
 rest lengths in place around the vertices the skull moved; Warp's adjoints need kernels that
 never overwrite their inputs, so here one step from state n to n+1 is
 
-1. :func:`predict_kernel`, per vertex: x~ = x_n + dt v_n + dt^2/2 a_n, which is x_{n+1} before
-   the constraints (with beta = 0 the springs are evaluated there);
+1. the prediction x~ = x_n + dt v_n + dt^2/2 a_n, which is x_{n+1} before the constraints (with
+   beta = 0 the springs are evaluated there): the previous step's :func:`finish_kernel` computes
+   it, and :func:`predict_kernel` at the start of a recorded segment;
 2. :func:`force_kernel`, per vertex: the spring forces of its edges and flaps at x~, gathered
-   in the production step's order, and its rest area; :func:`newmark_kernel`, per vertex: the
-   mass from that area and the Newmark update of v and a (the unconstrained v_{n+1});
-3. with a skull, :func:`skull_forward_kernel` applies the scene's rule (the production
-   function) and :func:`skull_adjoint_kernel` is its hand-written backward (the projection's
-   Jacobian, see there); the self-intersection rule runs as in production and counts as a
-   fixed displacement in the backward pass (no kernel here);
-4. :func:`rest_kernel`, per edge: logistic growth of its triangles, rest-length growth and both
-   plasticities at the final positions x_{n+1}.
+   in the production step's order, and its rest area;
+3. the Newmark update of v and a with the mass from that area: in :func:`finish_kernel` for a
+   step without constraints, else :func:`newmark_kernel`, after which the skull's rule
+   (:func:`skull_kernels`: the production function forward, the projection's Jacobian backward)
+   and the self-intersection rule (as in production; a fixed displacement backward) act;
+4. :func:`finish_kernel`, per edge: logistic growth of its triangles, rest-length growth and both
+   plasticities at the final positions x_{n+1}; per vertex: the next prediction.
 
 Every function the values come from is the production one (``springs.py``, ``newmark.py``,
 ``growth.py``), called in the same order on the same float32 values, so a run of these kernels
@@ -118,54 +118,65 @@ def force_kernel(terms) -> wp.Kernel:
     return grad_forces
 
 
-@functools.cache
-def newmark_kernel(damping: bool) -> wp.Kernel:
+@wp.func
+def newmark_update(v: wp.vec3, a: wp.vec3, force: wp.vec3, area: float, density: float, damping: float, dt: float, gamma: float):
+    """(v_{n+1}, a_{n+1}) of a vertex from its force at x~ and its rest area; the mass is rho A_i / 3.
+
+    With damping 0 the damped formula (F / m - 0 v~) / 1 is F / m bit for bit, the undamped step's value.
+    """
+    mass = density * area / 3.0
+    v_pred = predict_velocity(v, a, dt, gamma)
+    a_new = damped_acceleration(force, mass, v_pred, damping, dt, gamma)
+    return v_pred + (gamma * dt) * a_new, a_new
+
+
+@wp.kernel
+def newmark_kernel(
+    # Model:
+    density: float,
+    damping: float,
+    dt: float,
+    gamma: float,
+    # State in:
+    v: wp.array(dtype=wp.vec3),
+    a: wp.array(dtype=wp.vec3),
+    force: wp.array(dtype=wp.vec3),
+    area: wp.array(dtype=wp.float32),
+    # State out:
+    v_out: wp.array(dtype=wp.vec3),
+    a_out: wp.array(dtype=wp.vec3),
+):
     """The Newmark update of v and a from the forces and areas of :func:`force_kernel`, one thread
-    per vertex; the mass is rho A_i / 3."""
-    DAMPING = damping
-
-    @wp.kernel(module="unique")
-    def grad_newmark(
-        # Model:
-        density: float,
-        damping: float,
-        dt: float,
-        gamma: float,
-        # State in:
-        v: wp.array(dtype=wp.vec3),
-        a: wp.array(dtype=wp.vec3),
-        force: wp.array(dtype=wp.vec3),
-        area: wp.array(dtype=wp.float32),
-        # State out:
-        v_out: wp.array(dtype=wp.vec3),
-        a_out: wp.array(dtype=wp.vec3),
-    ):
-        i = wp.tid()
-        mass = density * area[i] / 3.0
-        v_pred = predict_velocity(v[i], a[i], dt, gamma)
-        if wp.static(DAMPING):
-            a_new = damped_acceleration(force[i], mass, v_pred, damping, dt, gamma)
-        else:
-            a_new = force[i] / mass
-        v_out[i] = v_pred + (gamma * dt) * a_new
-        a_out[i] = a_new
-
-    return grad_newmark
+    per vertex (a step with constraints, which then act on x~ and v_{n+1})."""
+    i = wp.tid()
+    v_new, a_new = newmark_update(v[i], a[i], force[i], area[i], density, damping, dt, gamma)
+    v_out[i] = v_new
+    a_out[i] = a_new
 
 
 @functools.cache
-def rest_kernel(terms) -> wp.Kernel:
-    """The rest-state update at the final positions ``x``, one thread per edge; every output entry
-    is written (a term that is off copies its input), so each state of a recorded run is whole."""
+def finish_kernel(terms, *, newmark: bool) -> wp.Kernel:
+    """The step's end, one thread per vertex and per edge (dim = max(V, E)).
+
+    Per edge: the rest-state update at the final positions ``x`` (logistic growth, rest-length
+    growth, plasticity); every output entry is written (a term that is off copies its input), so
+    each state of a recorded run is whole. Per vertex: the next step's prediction
+    x~_{n+1} = x_{n+1} + dt v_{n+1} + dt^2/2 a_{n+1}, and, with ``newmark`` (a step without
+    constraints, where x_{n+1} = x~_n), first the Newmark update of v and a from the forces and
+    areas of :func:`force_kernel`. So a step without constraints is two launches, as in production.
+    """
     GROWTH = terms.growth
     EL_PLASTIC = terms.elastic_plasticity
     BEND_PLASTIC = terms.bending_plasticity
     L_CHANGES = terms.rest_length_changes
     B_CHANGES = terms.bending_rest_length_changes
+    NEWMARK = newmark
 
     @wp.kernel(module="unique")
-    def grad_rest(
+    def grad_finish(
         # Model:
+        num_vertices: int,
+        num_edges: int,
         edges: wp.array(dtype=wp.vec2i),
         flaps: wp.array(dtype=wp.vec2i),
         edge_triangles: wp.array(dtype=wp.vec2i),
@@ -174,47 +185,67 @@ def rest_kernel(terms) -> wp.Kernel:
         carrying_capacity: wp.array(dtype=wp.float32),
         elastic_decay: float,
         bending_decay: float,
+        density: float,
+        damping: float,
         dt: float,
-        # State in:
+        gamma: float,
+        # State in (v_in, a_in, force and area read with ``newmark``, else v and a of the state out):
         x: wp.array(dtype=wp.vec3),
+        v_in: wp.array(dtype=wp.vec3),
+        a_in: wp.array(dtype=wp.vec3),
+        force: wp.array(dtype=wp.vec3),
+        area: wp.array(dtype=wp.float32),
         rest_length: wp.array(dtype=wp.float32),
         bending_rest_length: wp.array(dtype=wp.float32),
         rest_area: wp.array(dtype=wp.float32),
-        # State out:
+        # State out (v_out and a_out written with ``newmark``):
+        v_out: wp.array(dtype=wp.vec3),
+        a_out: wp.array(dtype=wp.vec3),
         rest_length_out: wp.array(dtype=wp.float32),
         bending_rest_length_out: wp.array(dtype=wp.float32),
         rest_area_out: wp.array(dtype=wp.float32),
+        x_pred_next: wp.array(dtype=wp.vec3),
     ):
-        e = wp.tid()
-        scale = float(1.0)
-        if wp.static(GROWTH):
-            scale = grow_edge_triangles(
-                e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
-            )
-        else:
-            tri = edge_triangles[e]
-            owns = edge_owns[e]
-            if (owns & 1) != 0:
-                rest_area_out[tri[0]] = rest_area[tri[0]]
-            if (owns & 2) != 0:
-                rest_area_out[tri[1]] = rest_area[tri[1]]
-        ij = edges[e]
-        rest = rest_length[e]
-        if wp.static(L_CHANGES):
-            rest = scale * rest
-            if wp.static(EL_PLASTIC):
-                rest = relax(rest, wp.length(x[ij[0]] - x[ij[1]]), elastic_decay)
-        rest_length_out[e] = rest
-        pq = flaps[e]
-        bend = bending_rest_length[e]
-        if wp.static(B_CHANGES):
-            if pq[0] >= 0:
-                bend = scale * bend
-                if wp.static(BEND_PLASTIC):
-                    bend = relax(bend, wp.length(x[pq[0]] - x[pq[1]]), bending_decay)
-        bending_rest_length_out[e] = bend
+        t = wp.tid()
+        if t < num_vertices:
+            vi = v_in[t]
+            ai = a_in[t]
+            if wp.static(NEWMARK):
+                vi, ai = newmark_update(vi, ai, force[t], area[t], density, damping, dt, gamma)
+                v_out[t] = vi
+                a_out[t] = ai
+            x_pred_next[t] = predict_position(x[t], vi, ai, dt, 0.0)
+        if t < num_edges:
+            e = t
+            scale = float(1.0)
+            if wp.static(GROWTH):
+                scale = grow_edge_triangles(
+                    e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
+                )
+            else:
+                tri = edge_triangles[e]
+                owns = edge_owns[e]
+                if (owns & 1) != 0:
+                    rest_area_out[tri[0]] = rest_area[tri[0]]
+                if (owns & 2) != 0:
+                    rest_area_out[tri[1]] = rest_area[tri[1]]
+            ij = edges[e]
+            rest = rest_length[e]
+            if wp.static(L_CHANGES):
+                rest = scale * rest
+                if wp.static(EL_PLASTIC):
+                    rest = relax(rest, wp.length(x[ij[0]] - x[ij[1]]), elastic_decay)
+            rest_length_out[e] = rest
+            pq = flaps[e]
+            bend = bending_rest_length[e]
+            if wp.static(B_CHANGES):
+                if pq[0] >= 0:
+                    bend = scale * bend
+                    if wp.static(BEND_PLASTIC):
+                        bend = relax(bend, wp.length(x[pq[0]] - x[pq[1]]), bending_decay)
+            bending_rest_length_out[e] = bend
 
-    return grad_rest
+    return grad_finish
 
 
 @wp.kernel
@@ -261,6 +292,39 @@ def shift_positions(
     """x_out = x + offset [mm]: device positions to the mesh's coordinates."""
     i = wp.tid()
     x_out[i] = x[i] + offset
+
+
+@wp.kernel(enable_backward=False)
+def copy_state(
+    num_vertices: int,
+    num_edges: int,
+    num_triangles: int,
+    # In:
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    a: wp.array(dtype=wp.vec3),
+    rest_length: wp.array(dtype=wp.float32),
+    bending_rest_length: wp.array(dtype=wp.float32),
+    rest_area: wp.array(dtype=wp.float32),
+    # Out:
+    x_out: wp.array(dtype=wp.vec3),
+    v_out: wp.array(dtype=wp.vec3),
+    a_out: wp.array(dtype=wp.vec3),
+    rest_length_out: wp.array(dtype=wp.float32),
+    bending_rest_length_out: wp.array(dtype=wp.float32),
+    rest_area_out: wp.array(dtype=wp.float32),
+):
+    """Every field of a state (or of its adjoint) into another, one launch; dim = max(V, E, T)."""
+    t = wp.tid()
+    if t < num_vertices:
+        x_out[t] = x[t]
+        v_out[t] = v[t]
+        a_out[t] = a[t]
+    if t < num_edges:
+        rest_length_out[t] = rest_length[t]
+        bending_rest_length_out[t] = bending_rest_length[t]
+    if t < num_triangles:
+        rest_area_out[t] = rest_area[t]
 
 
 @wp.kernel(enable_backward=False)

@@ -121,7 +121,9 @@ def test_checkpointing_changes_neither_loss_nor_gradient_and_bounds_memory(devic
         results[every] = engine({40: loss})
         m = engine.model
         assert engine.memory == gradient_memory(m.num_vertices, m.num_edges, m.num_triangles, 40, checkpoint_every=every)
-    for every in (1, 40):
+    # Plain launches instead of captured graphs: the same numbers.
+    results["plain"] = RunGradient(scene, steps=40, device=device, checkpoint_every=6, graph=False)({40: loss})
+    for every in (1, 40, "plain"):
         assert results[every].loss == results[6].loss
         np.testing.assert_allclose(results[every]["growth_rate"], results[6]["growth_rate"], rtol=1e-5, atol=1e-12)
     # sqrt(N) checkpoints: memory grows as sqrt(N), and the phantom's 20,000-step gradient fits 2 GB.
