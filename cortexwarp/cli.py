@@ -1,5 +1,5 @@
 """The command: ``python -m cortexwarp [SCENE] [--device D] [--out DIR] [-o KEY=VALUE ...] [--quiet]``,
-and its subcommands ``phantom`` (write the phantom's surface and masks) and ``reproduce``
+and its subcommands ``phantom`` (write the phantom's surface and masks), ``batch`` (several scenes as one batch) and ``reproduce``
 (the paper's experiments and figures).
 
 Exit status: 0 the run completed, 1 a file could not be written (full disk; the frames
@@ -31,7 +31,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="cortexwarp",
         description="Simulate the folding of a growing cortical surface and write a run folder "
         "(frames.h5, measures.csv, series.pvd, final.ply, run.json).",
-        epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help', 'cortexwarp show --help'. "
+        epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help', 'cortexwarp show --help', "
+        "'cortexwarp batch --help'. "
         "exit status: 0 done, 1 write error (full disk), 2 bad input, 3 numerical failure (NaN or inf), "
         "130/143/129 interrupted by SIGINT/SIGTERM/SIGHUP",
     )
@@ -62,19 +63,21 @@ def _error(message: str) -> None:
 SUBCOMMANDS = {
     "phantom": "cortexwarp.phantom_command",
     "reproduce": "cortexwarp.reproduce",
+    "check": "cortexwarp.check",
     "show": "cortexwarp.show",
     "fit": "cortexwarp.fit",  # fit a growth field to a target surface (docs/inverse.md)
+    "batch": "cortexwarp.batch_command",  # several scenes in the same launches (docs/batch.md)
 }
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command with ``argv`` (default: ``sys.argv[1:]``); return the exit status.
 
-    ``cortexwarp phantom ...`` and ``cortexwarp reproduce ...`` are subcommands (each has its
-    own ``--help``); a scene file named like one is given as ``./phantom``. Warnings of the
-    libraries underneath (a font without a glyph, a reader's overflow) are not shown: each
-    problem is cortexwarp's own line. Output piped into a reader that stopped (``| head``)
-    ends the command quietly, exit status 1.
+    The names in :data:`SUBCOMMANDS` are subcommands (each has its own ``--help``); a scene
+    file named like one is given as ``./phantom``. Warnings of the libraries underneath (a
+    font without a glyph, a reader's overflow) are not shown: each problem is cortexwarp's
+    own line. Output piped into a reader that stopped (``| head``) ends the command quietly,
+    exit status 1.
     """
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore")

@@ -31,7 +31,6 @@ message the scene turns into its one-line problem.
 
 from __future__ import annotations
 
-import gzip
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from .errors import not_valid
+from .surfaces import load_gifti
 
 __all__ = [
     "Bump",
@@ -79,18 +79,6 @@ def _nibabel():
         return require("nibabel", "reading GIfTI and FreeSurfer files")
     except CortexwarpError as e:
         raise FieldError(str(e)) from None
-
-
-def load_gifti(path: Path):
-    """The GIfTI image in ``path`` (``.gii`` or gzipped ``.gii.gz``)."""
-    nibabel = _nibabel()
-    if path.name.lower().endswith(".gz"):
-        with gzip.open(path, "rb") as stream:
-            return nibabel.GiftiImage.from_bytes(stream.read())
-    image = nibabel.load(path)
-    if not isinstance(image, nibabel.GiftiImage):
-        raise FieldError(f"{path}: not a GIfTI image")
-    return image
 
 
 def read_overlay(path: str | os.PathLike) -> np.ndarray:

@@ -144,6 +144,8 @@ def run(
     warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
     if warning:
         notes.append(("warning", warning))
+    if sim.repair is not None:
+        notes.append(("note", f"{sim.mesh.name}: {sim.repair.summary()}"))
     if sim.fit_factor is not None:
         notes.append(("note", f"{sim.mesh.name}: {fit_note(sim.fit_factor)}"))
     frames = int(scene.solver.frames)
@@ -161,6 +163,7 @@ def run(
         device=sim.device,
         device_name=sim.device_name,
         triangle_fields={"growth_rate": sim.model.growth_rate_host, "carrying_capacity": sim.model.carrying_capacity_host},
+        initial_repair=sim.repair.to_dict() if sim.repair is not None else None,
         overwrite=overwrite,
     )
 
