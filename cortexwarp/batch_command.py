@@ -14,7 +14,6 @@ numerically, 130 interrupted.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time as _time
 from pathlib import Path
@@ -22,8 +21,6 @@ from pathlib import Path
 from .errors import CortexwarpError, NumericalError
 
 __all__ = ["main", "run_batch"]
-
-EXIT_INTERRUPTED = 130
 
 
 class _Parser(argparse.ArgumentParser):
@@ -75,10 +72,11 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
     Raises CortexwarpError for bad input before anything is written, and passes
     KeyboardInterrupt on after every folder is closed (status ``"interrupted"``).
     """
+    from . import signals
     from .batch import Batch
-    from .figures import measures_figure
+    from .cli import draw_measures
     from .output import RunWriter
-    from .runner import _interrupt_after, _write_frame
+    from .runner import _write_frame
 
     names = [scene.name for scene in scenes]
     twice = sorted({n for n in names if names.count(n) > 1})
@@ -92,12 +90,13 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
     writers = []
     open_worlds = set()
 
-    def close(w: int, status: str) -> None:
+    def close(w: int, status: str, signal: str | None = None) -> None:
         wall = _time.perf_counter() - started
-        with _interrupt_after():
-            writers[w].close(status, compile_time=batch.compile_time, run_time=wall - batch.compile_time, wall_time=wall)
-            if writers[w].frames_written:
-                measures_figure(folders[w])
+        with signals.deferred():
+            writers[w].close(
+                status, compile_time=batch.compile_time, run_time=wall - batch.compile_time, wall_time=wall, signal=signal
+            )
+        draw_measures(folders[w])
         open_worlds.discard(w)
 
     try:
@@ -133,9 +132,9 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
                     close(w, "completed")
                     if not quiet:
                         print(f"{names[w]}: completed, {frame} frames in {folders[w]}")
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         for w in sorted(open_worlds):
-            close(w, "interrupted")
+            close(w, "interrupted", getattr(e, "name", "SIGINT"))
         raise
     except BaseException as e:
         for w in sorted(open_worlds):
@@ -146,7 +145,15 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
 
 def main(argv: list[str]) -> int:
     """``cortexwarp batch``: return the exit status."""
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    from . import signals
+
+    with signals.handled():
+        return _main(argv)
+
+
+def _main(argv: list[str]) -> int:
+    from . import signals
+
     out = None
     try:
         args = _parser().parse_args(argv)
@@ -161,8 +168,9 @@ def main(argv: list[str]) -> int:
         for line in str(e).splitlines() or [""]:
             print(f"cortexwarp: error: {line}", file=sys.stderr)
         return e.exit_code
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
+        stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
         where = f"; every finished frame is in {out}" if out is not None else ""
-        print(f"cortexwarp: interrupted{where}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        print(f"cortexwarp: {stop}{where}", file=sys.stderr)
+        return stop.exit_code
     return 0 if all(s == "completed" for s in status) else NumericalError.exit_code

@@ -80,8 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     exit status 1.
     """
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore")
-        warnings.filterwarnings("default", module=r"cortexwarp(\.|$)")
+        warnings.simplefilter("ignore")  # cortexwarp reports through its own lines, never warnings
         try:
             return _main(argv)
         except BrokenPipeError:

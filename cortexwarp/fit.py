@@ -535,7 +535,7 @@ def _forward_run(scene, parameter, fitted, out, device, quiet) -> None:
     from .runner import run
 
     fitted_scene = scene.with_overrides({f"model.{parameter}": np.asarray(fitted, dtype=np.float64)})
-    run(fitted_scene, out=out, device=device, quiet=quiet)
+    run(fitted_scene, out=out, device=device, quiet=quiet, overwrite=True)  # the fit's own run: a resumed fit redoes it
 
 
 def _write_gifti(spec, scene, mesh, fitted, out: Path) -> None:

@@ -184,15 +184,15 @@ def _forbidden(image: np.ndarray, labels: Any, name: str, field: str) -> np.ndar
 
 
 def _read_npy(path: Path, name: str):
-    image = np.load(path, allow_pickle=False)
-    if not isinstance(image, np.ndarray):
-        image.close()
-        raise MaskError(f"{name}: is a .npz archive, not a .npy array; name it .npz")
+    with open(path, "rb") as stream:  # closed also where numpy fails on it
+        image = np.load(stream, allow_pickle=False)
+        if not isinstance(image, np.ndarray):
+            raise MaskError(f"{name}: is a .npz archive, not a .npy array; name it .npz")
     return image, "the array", None, "affine"
 
 
 def _read_npz(path: Path, name: str):
-    with np.load(path, allow_pickle=False) as archive:
+    with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as archive:
         if not isinstance(archive, np.lib.npyio.NpzFile):
             raise MaskError(f"{name}: is a .npy array, not a .npz archive of arrays mask and affine")
         missing = [a for a in ("mask", "affine") if a not in archive.files]

@@ -376,6 +376,13 @@ def _read_ply(path: Path, name: str):
 def _read_stl(path: Path, name: str):
     import trimesh
 
+    data = path.read_bytes()
+    if not data.lstrip()[:5].lower() == b"solid":  # binary: an 80-byte header, a count, 50 bytes a triangle
+        declared = int.from_bytes(data[80:84], "little") if len(data) >= 84 else None
+        if declared is None or len(data) != 84 + 50 * declared:
+            what = f"{len(data)} bytes" if declared is None else f"{len(data)} bytes declaring {declared} triangles"
+            raise MeshError(f"{name}: not a valid STL file (not ASCII STL, and as binary STL {what}: a binary STL "
+                            "has 84 + 50 bytes per triangle)")
     loaded = trimesh.load_mesh(path, file_type="stl", process=False)
     corners = np.asarray(loaded.vertices, dtype=np.float64)[np.asarray(loaded.faces)].reshape(-1, 3)
     # STL stores every triangle with its own vertex copies: merge bit-identical

@@ -23,6 +23,10 @@ from .errors import CortexwarpError
 
 __all__ = ["main"]
 
+DEFAULT_SUBDIVISIONS = 5
+DEFAULT_CARRYING_CAPACITY = 3.0
+"""The scene defaults' resolution and carrying capacity k [mm^2], the pair the scene's parameters are set for."""
+
 #: File formats the command can write: ``--format`` values and the file each gives.
 FORMATS = {"ply": "cortex.ply", "vtu": "cortex.vtu", "npz": "masks.npz", "nifti": "masks.nii.gz"}
 
@@ -44,7 +48,7 @@ def _parser() -> argparse.ArgumentParser:
         epilog="exit status: 0 written, 2 bad arguments or a file that cannot be written",
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="folder to write into (created if missing)")
-    parser.add_argument("--subdivisions", type=int, default=5, metavar="N",
+    parser.add_argument("--subdivisions", type=int, default=DEFAULT_SUBDIVISIONS, metavar="N",
                         help="icosphere level, 0 to 9: 20 * 4^N triangles (default 5: 20,480)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the smooth shape variation, >= 0 (default 0)")
     parser.add_argument("--voxel", type=float, default=1.0, metavar="MM", help="voxel edge of the masks [mm] (default 1)")
@@ -113,6 +117,20 @@ mask = "{mask}"
 
 [self_intersection]
 enabled = true
+{_model_section(args.subdivisions)}"""
+
+
+def _model_section(subdivisions: int) -> str:
+    """``[model]`` for a phantom of another resolution than the default: the carrying capacity
+    k is an area per triangle, so it scales with the triangles' area (4 times larger per level
+    fewer) to keep the growth the default scene has (k about 5 times the initial mean area);
+    with the default's k = 3 mm^2 a coarse phantom would shrink instead of folding."""
+    if subdivisions == DEFAULT_SUBDIVISIONS:
+        return ""
+    k = DEFAULT_CARRYING_CAPACITY * 4.0 ** (DEFAULT_SUBDIVISIONS - subdivisions)
+    return f"""
+[model]
+carrying_capacity = {k:g}   # mm^2 per triangle: {DEFAULT_CARRYING_CAPACITY:g} at --subdivisions {DEFAULT_SUBDIVISIONS}, x4 per level fewer
 """
 
 
@@ -146,6 +164,18 @@ def _write(out: Path, args: argparse.Namespace, formats: list[str]) -> list[Path
 
 def main(argv: list[str]) -> int:
     """Run ``cortexwarp phantom`` with ``argv`` (the arguments after ``phantom``); return the exit status."""
+    from . import signals
+
+    with signals.handled():
+        try:
+            return _main(argv)
+        except KeyboardInterrupt as e:
+            stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
+            print(f"cortexwarp phantom: {stop}; the files it was writing may be incomplete", file=sys.stderr)
+            return stop.exit_code
+
+
+def _main(argv: list[str]) -> int:
     try:
         try:
             args = _parser().parse_args(argv)

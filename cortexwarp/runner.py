@@ -140,6 +140,11 @@ def run(
     folder = resolve_out(scene, out)
     check_run_folder(folder, overwrite=overwrite)  # before the mesh is loaded: a refusal is quick
     sim = Simulation(scene, device=device)
+    if sim.mesh.topology.boundary_vertex.all():
+        raise CortexwarpError(
+            f"{sim.mesh.name}: every vertex of its {sim.mesh.num_triangles} triangle(s) lies on the boundary; the "
+            "curvature measures a run writes need interior vertices (a single triangle or strip has none)"
+        )
     notes = []
     warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
     if warning:

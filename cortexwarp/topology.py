@@ -72,12 +72,44 @@ def _csr(owner: np.ndarray, code: np.ndarray, n: int) -> tuple[np.ndarray, np.nd
     return start.astype(np.int32), code[order].astype(np.int32)
 
 
+def _check_fans(faces: np.ndarray, edges: np.ndarray, edge_triangles: np.ndarray, num_vertices: int) -> None:
+    """Raise MeshError where a vertex's triangles form more than one fan (a pinched,
+    non-manifold vertex: two sheets touching at one point). ``edges`` and ``edge_triangles``
+    are the interior edges and their two triangles."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    T = len(faces)
+    if T == 0:
+        return
+    # Nodes are corners 3 t + c; across an interior edge, each end point's corners in its two
+    # triangles are one fan.
+    joins = []
+    for side in range(2):
+        x = edges[:, side]
+        ends = [3 * edge_triangles[:, k] + np.argmax(faces[edge_triangles[:, k]] == x[:, None], axis=1) for k in range(2)]
+        joins.append(np.stack(ends, axis=1))
+    joins = np.concatenate(joins) if joins else np.zeros((0, 2), dtype=np.int64)
+    graph = coo_matrix((np.ones(len(joins)), (joins[:, 0], joins[:, 1])), shape=(3 * T, 3 * T))
+    _, fan = connected_components(graph, directed=False)
+    pairs = np.unique(faces.reshape(-1).astype(np.int64) * (3 * T) + fan)  # (vertex, fan), each once
+    fans = np.bincount(pairs // (3 * T), minlength=num_vertices)
+    pinched = np.flatnonzero(fans > 1)
+    if len(pinched):
+        v = int(pinched[0])
+        raise MeshError(
+            f"non-manifold vertex {v}: its triangles form {int(fans[v])} separate fans (two sheets touching at one "
+            f"point); {len(pinched)} such vertex(es); separate the sheets or remove the pinch"
+        )
+
+
 def build_topology(faces: np.ndarray, num_vertices: int) -> Topology:
     """Build the topology of a consistently oriented manifold triangle mesh.
 
     Raises :class:`MeshError` (message without a file name) for an edge in more
     than two triangles, two triangles that run an edge the same way
-    (inconsistent orientation) and a flap with p == q.
+    (inconsistent orientation), a flap with p == q and a pinched vertex (its
+    triangles form two or more fans).
     """
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     T = len(faces)
@@ -128,6 +160,8 @@ def build_topology(faces: np.ndarray, num_vertices: int) -> Topology:
             f"flap with p == q: triangles {edge_triangles[e, 0]} and {edge_triangles[e, 1]} "
             f"are folded onto each other across edge ({edges[e, 0]}, {edges[e, 1]})"
         )
+
+    _check_fans(faces, edges[idx], edge_triangles[idx], num_vertices)
 
     eid = np.arange(E)
     vertex_edge_start, vertex_edges = _csr(

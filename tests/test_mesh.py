@@ -545,7 +545,7 @@ def test_unknown_format(tmp_path):
         ("bad.obj", b"v 0 0 zero\n", "not a valid OBJ file (line 1"),
         ("bad.off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n", "it ends early"),
         ("bad2.off", b"PLY\n", "the first line must start with OFF"),
-        ("empty.stl", b"", "no vertices"),
+        ("empty.stl", b"", "not a valid STL file"),
     ],
 )
 def test_unreadable_files(tmp_path, filename, content, expected):

@@ -299,4 +299,4 @@ def test_a_run_records_the_constraint_measures_per_frame(device, tmp_path):
     with open(result.out / "measures.csv", newline="") as f:
         header = next(csv.reader(f))
     assert {"skull_violations", "self_intersections", "constrained_vertices"} <= set(header)
-    assert (result.out / "measures.png").stat().st_size > 10_000  # every run draws its measures
+    assert not (result.out / "measures.png").exists()  # a run writes data; the command draws the figure
