@@ -51,7 +51,7 @@ __all__ = ["RunWriter", "Run", "open_run", "PER_VERTEX_MEASURES"]
 #: Per-vertex entries of a frame's measures; every other entry is a scalar measure.
 PER_VERTEX_MEASURES = ("gaussian_curvature", "mean_curvature")
 
-_SNAPSHOT_FORMATS = ("vtu", "ply")
+_SNAPSHOT_FORMATS = ("vtu", "ply", "gifti", "freesurfer")
 _STALE = (re.compile(r"frame_\d+\.vtu"), re.compile(r"frame_\d+\.ply"))
 
 
@@ -108,13 +108,15 @@ class RunWriter:
         frames: the last frame index the run will reach (frames after frame 0);
             that frame always gets a mesh snapshot.
         mesh_every: frames between mesh snapshots (≥ 1).
-        formats: snapshot formats, any of ``"vtu"`` and ``"ply"``.
+        formats: snapshot formats, any of ``"vtu"``, ``"ply"``, ``"gifti"`` and ``"freesurfer"``
+            (the last two: :class:`cortexwarp.surfaces.FieldFiles`).
         device: the Warp device alias of the run, e.g. ``"cpu"`` or ``"cuda:0"``.
         device_name: the device's human-readable name.
         triangle_fields: per-triangle parameters in use, name -> (T,) values, written
             to ``/mesh/<name>``; ``growth_rate`` and ``carrying_capacity`` as the run gives them.
         initial_repair: what ``[self_intersection] initial = "repair"`` did to the initial mesh
             (``run.json``'s ``initial_repair``), or None.
+        coordinate_scale: the scene's ``mesh.scale``, undone in the GIfTI and FreeSurfer files.
 
     Raises:
         CortexwarpError: the folder or a file in it cannot be created.
@@ -134,6 +136,7 @@ class RunWriter:
         device_name: str,
         triangle_fields: Mapping[str, np.ndarray] | None = None,
         initial_repair: Mapping[str, Any] | None = None,
+        coordinate_scale: float = 1.0,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
         if unknown:
@@ -179,6 +182,11 @@ class RunWriter:
             "scene": _jsonable(scene),
         }
         self._lock = None
+        from .surfaces import FieldFiles
+
+        self._field_files = FieldFiles(
+            self.out, self.faces, formats=self.formats, coordinate_scale=coordinate_scale, triangle_fields=triangle_fields
+        )
         try:
             self.out.mkdir(parents=True, exist_ok=True)
             self._lock = _lock_folder(self.out)
@@ -285,6 +293,7 @@ class RunWriter:
             "gaussian_curvature": "per-vertex Gaussian curvature K, 1/length^2, (F, V); NaN on boundary vertices",
             "mean_curvature": "per-vertex mean curvature H, 1/length, (F, V); NaN on boundary vertices",
             "vertex_area": "per-vertex area, a third of the areas of its triangles, length^2, (F, V)",
+            "constrained": "1 where a constraint moved or held the vertex during the frame's steps, else 0, (F, V)",
         }
         described += [(f"frames/{k}", (nv,), np.float32, texts.get(k, f"per-vertex {k}, (F, V)")) for k in fields]
         described += [(f"measures/{k}", (), np.float64, f"{k} at each frame, (F,)") for k in names]
@@ -299,10 +308,13 @@ class RunWriter:
     def _snapshot(self, frame: int, time: float) -> None:
         positions, fields = self._last
         mesh = meshio.Mesh(positions.astype(np.float32), [("triangle", self.faces)], point_data=fields)
+        field_files = self._field_files
+        field_files.snapshot(frame, positions, fields)
         if "vtu" in self.formats:
             rel = f"vtu/frame_{frame:05d}.vtu"
             (self.out / "vtu").mkdir(exist_ok=True)
-            meshio.write(self.out / rel, mesh, file_format="vtu")
+            point_data = {**fields, **field_files.point_data(positions)}
+            meshio.write(self.out / rel, meshio.Mesh(mesh.points, mesh.cells, point_data=point_data), file_format="vtu")
             self._snapshots.append((time, rel))
             self._write_pvd()
         if "ply" in self.formats:
@@ -360,6 +372,7 @@ class RunWriter:
                     file_format="ply",
                     binary=True,
                 )
+                self._field_files.final(positions, fields)
         finally:
             self._release()
             self._info.update(
@@ -390,6 +403,7 @@ class RunWriter:
         """Remove snapshots and ``final.ply`` left by an earlier run in this folder."""
         (self.out / "final.ply").unlink(missing_ok=True)
         (self.out / "series.pvd").unlink(missing_ok=True)
+        self._field_files.remove_stale(self.out)
         for sub, pattern in zip(("vtu", "ply"), _STALE):
             folder = self.out / sub
             if folder.is_dir():

@@ -152,6 +152,7 @@ def run(
         device_name=sim.device_name,
         triangle_fields={"growth_rate": sim.model.growth_rate_host, "carrying_capacity": sim.model.carrying_capacity_host},
         initial_repair=sim.repair.to_dict() if sim.repair is not None else None,
+        coordinate_scale=getattr(scene.mesh, "scale", 1.0),
     )
 
     def close(status: str) -> tuple[float, float, float]:

@@ -612,8 +612,10 @@ class OutputParams:
     mesh_every: int = _key(10, _Number(lo=1, integer=True))
     """Frames between two mesh snapshots."""
 
-    formats: tuple[str, ...] = _key(("vtu",), _Distinct(("vtu", "ply")))
-    """Snapshot formats: ``"vtu"`` (ParaView series) and/or ``"ply"``; empty: no snapshots."""
+    formats: tuple[str, ...] = _key(("vtu",), _Distinct(("vtu", "ply", "gifti", "freesurfer")))
+    """Snapshot formats: ``"vtu"`` (ParaView series), ``"ply"``, ``"gifti"`` (GIfTI surfaces and
+    per-vertex overlays for Freeview and Connectome Workbench) and ``"freesurfer"`` (a FreeSurfer
+    surface and morph files of the last frame); empty: no snapshots."""
 
     checkpoint_every: int = _key(10, _Number(lo=0, integer=True))
     """Frames between two checkpoints (``checkpoints/frame_NNNNN.npz``, what ``--resume``

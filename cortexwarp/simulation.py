@@ -547,11 +547,14 @@ class Simulation:
         (vertices a constraint moved or held during the last ``step`` call), and with
         ``[self_intersection]`` ``correction_passes`` (correction passes run during that call)
         and ``fallback_steps`` (its steps that ran out of passes, or of room for their hits, and put
-        every moved vertex back).
+        every moved vertex back). With constraints and ``per_vertex``, ``constrained`` is the (V,)
+        flag, 1.0 for each vertex a constraint moved or held during the last ``step`` call.
         """
         result = self._measure(self.device_state.x, per_vertex=per_vertex)
         if self.constraints is not None:
             result.update(self.constraints.measures(self.device_state.x, self.model.origin))
+            if per_vertex:
+                result["constrained"] = self.constraints.constrained.numpy().astype(np.float64)
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt

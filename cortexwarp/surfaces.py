@@ -23,7 +23,16 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_gifti_surface", "read_medit", "write_gifti_overlay", "write_surface", "tetrahedra_boundary"]
+__all__ = [
+    "FieldFiles",
+    "read_gifti_surface",
+    "read_medit",
+    "tetrahedra_boundary",
+    "vertex_means",
+    "write_gifti_overlay",
+    "write_gifti_surface",
+    "write_surface",
+]
 
 _POINTSET, _TRIANGLE = 1008, 1009  # NIFTI_INTENT_POINTSET, NIFTI_INTENT_TRIANGLE
 
@@ -156,3 +165,95 @@ def write_surface(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarr
             f"{path}: unknown surface format; valid: .gii, .gii.gz, .mesh, FreeSurfer (lh.*, *.pial, ...), .ply, .obj, .off, .stl, .vtk, .vtu"
         )
     return path
+
+
+def vertex_means(values: np.ndarray, faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    """(V,) float64: each vertex's mean of the per-triangle ``values`` (T,) of its triangles."""
+    faces = np.asarray(faces).reshape(-1)
+    total = np.bincount(faces, weights=np.repeat(np.asarray(values, dtype=np.float64), 3), minlength=num_vertices)
+    return total / np.maximum(np.bincount(faces, minlength=num_vertices), 1)
+
+
+#: ``output.formats`` that :class:`FieldFiles` writes.
+FIELD_FORMATS = ("gifti", "freesurfer")
+
+
+class FieldFiles:
+    """A run folder's files for the field's tools (Freeview, Connectome Workbench): ``output.formats``
+    ``"gifti"`` and ``"freesurfer"`` (layout in ``docs/outputs.md``).
+
+    Coordinates and displacements are in the input file's units (divided by ``coordinate_scale``,
+    the scene's ``mesh.scale``), so the surfaces overlay the input; curvatures are in the
+    simulation's units (1/mm, 1/mm²).
+
+    Args:
+        out: the run folder.
+        faces: (T, 3) int32 triangles.
+        formats: the run's formats; those of :data:`FIELD_FORMATS` are written.
+        coordinate_scale: the factor the input's coordinates were multiplied by.
+        triangle_fields: per-triangle parameters in use (T,), written per vertex as overlays
+            (each vertex the mean of its triangles).
+    """
+
+    def __init__(self, out: Path, faces: np.ndarray, *, formats, coordinate_scale: float = 1.0, triangle_fields=None):
+        self.out = Path(out)
+        self.faces = np.asarray(faces, dtype=np.int32)
+        self.gifti = "gifti" in formats
+        self.freesurfer = "freesurfer" in formats
+        self.scale = float(coordinate_scale)
+        self.triangle_fields = dict(triangle_fields or {})
+        self.initial: np.ndarray | None = None
+        self.series: dict[str, list[np.ndarray]] = {}
+
+    def vertex_fields(self, positions: np.ndarray, fields) -> dict[str, np.ndarray]:
+        """The per-vertex overlays of a frame: its measures, ``displacement`` (distance from frame 0,
+        input units) and each triangle field averaged to the vertices."""
+        if self.initial is None:
+            self.initial = np.array(positions, dtype=np.float64)
+        out = {name: np.asarray(v, dtype=np.float32) for name, v in fields.items()}
+        out["displacement"] = (np.linalg.norm(positions - self.initial, axis=1) / self.scale).astype(np.float32)
+        for name, values in self.triangle_fields.items():
+            out[name] = vertex_means(values, self.faces, len(positions)).astype(np.float32)
+        return out
+
+    def point_data(self, positions: np.ndarray) -> dict[str, np.ndarray]:
+        """The point data a ``.vtu`` snapshot adds: ``displacement`` (V, 3) from frame 0 [mm] and each
+        triangle field averaged to the vertices (V,)."""
+        out = {name: vertex_means(values, self.faces, len(positions)).astype(np.float32) for name, values in self.triangle_fields.items()}
+        out["displacement"] = (positions - self.initial).astype(np.float32)
+        return out
+
+    def snapshot(self, frame: int, positions: np.ndarray, fields) -> None:
+        """``gifti/frame_NNNNN.surf.gii``, and the overlays kept for the time series."""
+        overlays = self.vertex_fields(positions, fields)
+        if not self.gifti:
+            return
+        (self.out / "gifti").mkdir(exist_ok=True)
+        write_gifti_surface(self.out / f"gifti/frame_{frame:05d}.surf.gii", positions / self.scale, self.faces)
+        for name, values in overlays.items():
+            self.series.setdefault(name, []).append(values)
+
+    def final(self, positions: np.ndarray, fields) -> None:
+        """The last frame: ``final.surf.gii`` with ``final.<name>.shape.gii`` overlays and the snapshots'
+        time series ``gifti/series.<name>.func.gii``; ``freesurfer/final`` with morph files ``freesurfer/final.<name>``."""
+        overlays = self.vertex_fields(positions, fields)
+        coordinates = positions / self.scale
+        if self.gifti:
+            write_gifti_surface(self.out / "final.surf.gii", coordinates, self.faces)
+            for name, values in overlays.items():
+                write_gifti_overlay(self.out / f"final.{name}.shape.gii", values, name=name)
+            for name, rows in self.series.items():
+                write_gifti_overlay(self.out / f"gifti/series.{name}.func.gii", np.stack(rows), name=name)
+        if self.freesurfer:
+            nibabel = _nibabel("writing FreeSurfer files")
+            (self.out / "freesurfer").mkdir(exist_ok=True)
+            nibabel.freesurfer.write_geometry(self.out / "freesurfer/final", coordinates.astype(np.float64), self.faces)
+            for name, values in overlays.items():
+                nibabel.freesurfer.write_morph_data(self.out / f"freesurfer/final.{name}", np.nan_to_num(values))
+
+    @staticmethod
+    def remove_stale(out: Path) -> None:
+        """Remove the files of an earlier run's field formats from ``out``."""
+        for pattern in ("final.surf.gii", "final.*.shape.gii", "gifti/*.gii", "freesurfer/final*"):
+            for path in Path(out).glob(pattern):
+                path.unlink()
