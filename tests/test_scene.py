@@ -180,7 +180,7 @@ def test_every_problem_of_a_file_is_reported_at_once(tmp_path):
         "solver.steps_per_frame: must be an integer >= 1, got 2.5",
         "output.dir: must be a folder path (a string), got 3",
         "output.mesh_every: must be an integer >= 1, got 0",
-        'output.formats: must be a list of distinct values from "vtu", "ply", got ["vtu", "vtu"]',
+        'output.formats: must be a list of distinct values from "vtu", "ply", "gifti", "freesurfer", got ["vtu", "vtu"]',
         'modle: unknown section; did you mean "model"?',
     ]
     assert sorted(problems) == sorted(f"{f}: {line}" for line in expected)
@@ -484,7 +484,7 @@ def test_override_errors():
             "-o damping: expected a dotted key section.key, e.g. model.growth_rate",
             "-o solver.dt: expected KEY=VALUE, e.g. -o model.growth_rate=0.004",
             "-o model..x: expected a dotted key section.key, e.g. model.growth_rate",
-            '-o output.formats: must be a list of distinct values from "vtu", "ply", got "[vtu]"',
+            '-o output.formats: must be a list of distinct values from "vtu", "ply", "gifti", "freesurfer", got "[vtu]"',
             "-o solver.gamma: must be a number in [0.5, 1], got true",
         ]
     )
