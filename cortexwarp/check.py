@@ -116,7 +116,7 @@ class MeshReport:
             lines.append(f"    ... ({len(self.components)} in all)")
         lines += [
             f"  self-intersecting   {self.self_intersections} pairs of triangles",
-            f"  closer than {self.clearance:.3g}  {self.near_pairs} more pairs (the default self_intersection.clearance)",
+            f"  too close           {self.near_pairs} more pairs, closer than {self.clearance:.3g} (the default self_intersection.clearance)",
             f"  shortest edge       {self.shortest_edge:.4g}",
             f"  longest edge        {self.longest_edge:.4g}",
             f"  area                {self.area:.6g}",
