@@ -55,8 +55,6 @@ __all__ = [
 
 #: Overlay formats by name ending; any other name is read as FreeSurfer morph data.
 OVERLAY_KINDS = ".npy, .gii, .gii.gz, .mgh, .mgz or FreeSurfer morph data (lh.curv, lh.thickness, *.sulc, ...)"
-#: Label formats by name ending.
-LABEL_SUFFIXES = (".annot", ".label", ".label.gii", ".label.gii.gz", ".npy")
 _LABEL_KINDS = ".annot, .label, .label.gii or an integer .npy"
 
 _BASES = ("value", "file", "labels")
@@ -285,15 +283,6 @@ class Field:
         if self.bumps:
             out["bumps"] = [{"center": list(b.center), "radius": b.radius, "amplitude": b.amplitude} for b in self.bumps]
         return out
-
-    def describe(self) -> str:
-        """A short text for summaries: the base and the number of bumps."""
-        base = (
-            f"{self.value:g}" if self.value is not None
-            else f"file {self.file.name}" if self.file is not None
-            else f"regions of {self.labels.name}"
-        )  # fmt: skip
-        return base + (f" + {len(self.bumps)} bump(s)" if self.bumps else "")
 
     def per_triangle(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         """(T,) float64 values of the field on a mesh; FieldError for a wrong length or values out of range."""

@@ -174,10 +174,6 @@ def vertex_means(values: np.ndarray, faces: np.ndarray, num_vertices: int) -> np
     return total / np.maximum(np.bincount(faces, minlength=num_vertices), 1)
 
 
-#: ``output.formats`` that :class:`FieldFiles` writes.
-FIELD_FORMATS = ("gifti", "freesurfer")
-
-
 class FieldFiles:
     """A run folder's files for the field's tools (Freeview, Connectome Workbench): ``output.formats``
     ``"gifti"`` and ``"freesurfer"`` (layout in ``docs/outputs.md``).
@@ -189,7 +185,7 @@ class FieldFiles:
     Args:
         out: the run folder.
         faces: (T, 3) int32 triangles.
-        formats: the run's formats; those of :data:`FIELD_FORMATS` are written.
+        formats: the run's formats; ``"gifti"`` and ``"freesurfer"`` are written here.
         coordinate_scale: the factor the input's coordinates were multiplied by.
         triangle_fields: per-triangle parameters in use (T,), written per vertex as overlays
             (each vertex the mean of its triangles).
