@@ -45,6 +45,7 @@ __all__ = [
     "make_phantom",
     "measures",
     "run",
+    "sweep",
 ]
 
 _WHERE = {
@@ -60,6 +61,7 @@ _WHERE = {
     "TriangleMesh": "mesh",
     "make_phantom": "phantom",
     "run": "runner",
+    "sweep": "sweeps",
 }
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from .errors import CortexwarpError
 from .render import CAMERAS, Camera, colorbar, render
 
-__all__ = ["FramePositions", "Run", "figure3", "figure4", "figure5", "figure6", "load_run", "measures_figure"]
+__all__ = ["FramePositions", "Run", "figure3", "figure4", "figure5", "figure6", "load_run", "measures_figure", "sweep_figures"]
 
 _MEASURE_LABELS = {
     # name -> (panel title, axis label with unit)
@@ -578,3 +578,115 @@ def figure6(
     """
     fig = _figure6(load_run(original), load_run(perturbed), patch_center, patch_radius, camera, device)
     return _save(fig, path)
+
+
+# ----------------------------------------------------------------------------- sweeps
+
+SHEET_MEMBERS = 64
+"""The contact sheet of a sweep shows at most this many members (the first, in member order)."""
+
+SHEET_PIXELS = 200
+"""Longer side [pixels] of each picture on a contact sheet."""
+
+
+def _is_seed_axis(key: str) -> bool:
+    """A seeds axis (``mesh.phantom.seed``): the members it tells apart are repeats, not a variable."""
+    return key.rsplit(".", 1)[-1] == "seed"
+
+
+def _numeric(values) -> bool:
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+
+
+def _axis_figure(rows: Sequence[Mapping], axis: str, others: Sequence[str], measures: Sequence[str], grouped: bool):
+    from .stats import mean_interval
+
+    Figure = _matplotlib().Figure
+    done = [r for r in rows if r["status"] == "done"]
+    groups: dict[tuple, list[Mapping]] = {}
+    for row in done:
+        groups.setdefault(tuple(row[k] for k in others), []).append(row)
+    columns = min(len(measures), 3)
+    panels = math.ceil(len(measures) / columns)
+    fig = Figure(figsize=(3.8 * columns, 2.9 * panels + 0.5), layout="constrained")
+    fig.suptitle(f"final measures against {axis}: mean and 95% interval across seeds ({len(done)} members done)")
+    for index, name in enumerate(measures):
+        ax = fig.add_subplot(panels, columns, index + 1)
+        for number, (label, members) in enumerate(sorted(groups.items(), key=lambda item: str(item[0]))):
+            xs = sorted({r[axis] for r in members})
+            stats = [mean_interval([r[name] for r in members if r[axis] == x and r.get(name) is not None]) for x in xs]
+            mean = np.array([s[0] for s in stats])
+            colour = f"C{number % 10}"
+            text = ", ".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in zip(others, label)) or None
+            ax.plot(xs, mean, "o-" if grouped else "o", color=colour, linewidth=1.2, markersize=3, label=text)
+            ax.fill_between(xs, [s[1] for s in stats], [s[2] for s in stats], color=colour, alpha=0.2, linewidth=0)
+        title, unit = _MEASURE_LABELS.get(name, (name.replace("_", " "), name.replace("_", " ")))
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(axis)
+        ax.set_ylabel(unit)
+        ax.grid(True, alpha=0.3)
+        if index == 0 and 1 < len(groups) <= 8:
+            ax.legend(fontsize=7)
+    return fig
+
+
+def _contact_sheet(folders: Sequence[tuple[str, Path]], device):
+    Figure = _matplotlib().Figure
+    runs = [(label, load_run(folder)) for label, folder in folders]
+    finals = [run.positions[-1] for _, run in runs]
+    value_range = _symmetric_range([run.mean_curvature[-1] for _, run in runs])
+    framing = _framing(finals, _largest(finals), "lateral")
+    scale = SHEET_PIXELS / max(framing.width, framing.height)
+    width, height = max(1, round(framing.width * scale)), max(1, round(framing.height * scale))
+    columns = min(len(runs), 8)
+    rows = math.ceil(len(runs) / columns)
+    panel = 1.9
+    fig = Figure(figsize=(panel * columns + 0.8, panel * rows * height / width + 0.7), layout="constrained")
+    grid = fig.add_gridspec(rows, columns + 1, width_ratios=[1.0] * columns + [0.06])
+    for index, ((label, run), final) in enumerate(zip(runs, finals)):
+        image = render(final, run.faces, run.mean_curvature[-1], camera=framing.camera, width=width, height=height,
+                       extent=framing.extent, value_range=value_range, device=device)
+        ax = fig.add_subplot(grid[index // columns, index % columns])
+        _image_axes(ax, image)
+        ax.set_title(label, fontsize=5)
+    _colour_bar(fig, fig.add_subplot(grid[:, -1]), _coolwarm(), value_range, "mean curvature H [1/mm]")
+    fig.suptitle("final surfaces, one scale, coloured by mean curvature", fontsize=10)
+    return fig
+
+
+def sweep_figures(
+    out, rows: Sequence[Mapping], axes: Sequence[str], measures: Sequence[str], *, grouped: bool = True, device: str | None = "cpu"
+) -> list[Path]:
+    """A sweep's figures in ``out/figures/``: ``<axis>.png`` for each numeric axis that is not a
+    seeds axis (every final measure against it, the mean and the 95% Student-t interval over the
+    members that share the other non-seed axes' values, one line per such combination), and
+    ``contact_sheet.png`` (the final surfaces of the first :data:`SHEET_MEMBERS` members done,
+    one scale, coloured by mean curvature H [1/mm]).
+
+    Args:
+        out: the sweep folder (members in ``out/members/<member>``).
+        rows: the rows of ``sweep.csv`` as dicts.
+        axes: the axes (dotted scene keys).
+        measures: the final measures to plot.
+        grouped: False (random draws, where no two members share values): every member is one
+            point, nothing is averaged.
+        device: Warp device that renders.
+
+    Returns:
+        The paths written.
+    """
+    out = Path(out)
+    written = []
+    done = [r for r in rows if r["status"] == "done"]
+    if not done:
+        return written
+    plotted = [name for name in measures if any(r.get(name) is not None for r in done)]
+    variables = [k for k in axes if not _is_seed_axis(k) and len({str(r[k]) for r in rows}) > 1]
+    for axis in variables:
+        if not _numeric(r[axis] for r in rows) or not plotted:
+            continue
+        others = [k for k in variables if k != axis] if grouped else []
+        written.append(_save(_axis_figure(rows, axis, others, plotted, grouped), out / "figures" / f"{axis}.png"))
+    sheet = [(r["member"], out / "members" / r["member"]) for r in done[:SHEET_MEMBERS]]
+    written.append(_save(_contact_sheet(sheet, device), out / "figures" / "contact_sheet.png"))
+    return written
