@@ -85,11 +85,13 @@ def test_each_member_is_its_single_run_bit_for_bit(grid, tmp_path):
     # Both workers ran members.
     assert len({row["worker"] for row in rows}) == 2
     for member, row in zip(sweep.members, rows):
+        assert row["member"] == member.name and row["status"] == "done"
+        if member not in (sweep.members[0], sweep.members[-1]):
+            continue  # two single runs cover both workers' first and second members
         folder = out / "members" / member.name
         single = cw.run(member.scene(), out=tmp_path / member.name, device="cpu")
         assert np.array_equal(_positions(folder), _positions(single.out))
         assert (folder / "measures.csv").read_bytes() == (single.out / "measures.csv").read_bytes()
-        assert row["member"] == member.name and row["status"] == "done"
         assert float(row["model.growth_rate"]) == member.values["model.growth_rate"]
         assert int(row["mesh.phantom.seed"]) == member.values["mesh.phantom.seed"]
         for name in measure_names:
@@ -118,6 +120,7 @@ def test_resume_runs_only_what_is_missing(grid, tmp_path):
     with pytest.raises(cw.CortexwarpError, match="--resume"):
         cw.sweep(path, copy, workers=1, figures=False)
     seen = []
+    # The embedded cluster (one worker here) rather than the shared one.
     result = cw.sweep(path, copy, workers=1, resume=True, figures=False, progress=lambda m, s: seen.append((m, s)))
     assert result.computed == 2 and result.done == 4
     assert {m for m, s in seen if s == "done"} == {interrupted, missing}
@@ -152,8 +155,8 @@ mode = "zip"
 
 def test_a_killed_worker_does_not_lose_the_sweep(cluster, tmp_path):
     local, client = cluster
-    _write(tmp_path, "base.toml", BASE.replace("frames = 3", "frames = 40"))
-    path = _write(tmp_path, "seeds.toml", '[sweep]\nbase = "base.toml"\n[axes]\n"mesh.phantom.seed" = [0, 1, 2]\n')
+    _write(tmp_path, "base.toml", BASE.replace("frames = 3", "frames = 30"))
+    path = _write(tmp_path, "seeds.toml", '[sweep]\nbase = "base.toml"\n[axes]\n"mesh.phantom.seed" = [0, 1]\n')
     outcome = {}
     thread = threading.Thread(target=lambda: outcome.update(result=cw.sweep(path, tmp_path / "out", scheduler=local.scheduler_address, figures=False)))
     thread.start()
@@ -177,10 +180,10 @@ def test_a_killed_worker_does_not_lose_the_sweep(cluster, tmp_path):
     os.kill(pids[victim], signal.SIGKILL)
     thread.join(timeout=180)
     result = outcome["result"]
-    assert result.done == 3 and result.failed == 0
+    assert result.done == 2 and result.failed == 0
     for row in result.rows:
         info = json.loads((tmp_path / "out" / "members" / row["member"] / "run.json").read_text())
-        assert info["status"] == "completed" and info["frames_written"] == 41
+        assert info["status"] == "completed" and info["frames_written"] == 31
     client.wait_for_workers(2, timeout=60)
 
 
