@@ -1,4 +1,4 @@
-"""Surface measures of the spec: total area, mean |K|, mean |H|, gyrification index.
+"""Surface measures (docs/model.md, *Measures*): total area, mean |K|, mean |H|, gyrification index.
 
 Per-vertex area, K and H are computed on the device
 (:func:`cortexwarp.kernels.measures.vertex_curvature`); the area-weighted sums
@@ -113,7 +113,7 @@ def measures(vertices, faces=None, *, device: str | None = "cpu", per_vertex: bo
     """
     from .mesh import TriangleMesh
     from .model import Model
-    from .simulation import resolve_device
+    from .device import resolve_device
 
     mesh = vertices if isinstance(vertices, TriangleMesh) else TriangleMesh(vertices, faces)
     device = resolve_device(device)

@@ -73,24 +73,17 @@ _ALLOWED_SWEEP_KEYS = ("base", "mode", "samples", "seed")
 
 
 def _dask_cuda():
-    """dask-cuda, imported on first use; CortexwarpError with the install command where it is missing."""
-    try:
-        import dask_cuda
-    except ImportError:
-        raise CortexwarpError(
-            "one Dask worker per GPU needs dask-cuda: pip install dask-cuda "
-            "(or give one GPU with --device cuda:N)"
-        ) from None
-    return dask_cuda
+    """dask-cuda (one Dask worker per GPU), imported on first use."""
+    from .optional import require
+
+    return require("dask_cuda", "one Dask worker per GPU")
 
 
 def _distributed():
-    """dask.distributed, imported on first use; CortexwarpError with the install command where it is missing."""
-    try:
-        import distributed
-    except ImportError:
-        raise CortexwarpError('sweeps run on Dask: pip install "cortexwarp[sweep]" (or pip install "dask[distributed]")') from None
-    return distributed
+    """dask.distributed, imported on first use."""
+    from .optional import require
+
+    return require("distributed", "cortexwarp sweep")
 
 
 # ---------------------------------------------------------------------------
@@ -573,7 +566,7 @@ def _start(scheduler: str | None, workers: int | None, device: str | None, devic
         count = len(client.scheduler_info().get("workers", {}))
         kind = "cuda" if device and device.startswith("cuda") else "cpu"
         return _Plan(client, None, device, max(count, 1), kind, f"the cluster at {scheduler} ({count} workers)")
-    from .simulation import resolve_device
+    from .device import resolve_device
 
     if devices:
         ids = _cuda_ids(devices)
