@@ -21,7 +21,7 @@ import numpy as np
 from .errors import CortexwarpError
 from .render import CAMERAS, Camera, colorbar, render
 
-__all__ = ["FramePositions", "Run", "figure3", "figure4", "figure5", "figure6", "load_run", "measures_figure", "sweep_figures"]
+__all__ = ["FramePositions", "Run", "figure3", "figure4", "figure5", "figure6", "load_run", "measures_figure", "sweep_figures", "seeds_figure", "difference_figure"]
 
 _MEASURE_LABELS = {
     # name -> (panel title, axis label with unit)
@@ -690,3 +690,76 @@ def sweep_figures(
     sheet = [(r["member"], out / "members" / r["member"]) for r in done[:SHEET_MEMBERS]]
     written.append(_save(_contact_sheet(sheet, device), out / "figures" / "contact_sheet.png"))
     return written
+
+
+_BAND_MEASURES = ("mean_abs_gaussian_curvature", "mean_abs_mean_curvature", "area", "gyrification_index")
+
+
+def seeds_figure(runs: Mapping[str, Sequence], path) -> Path:
+    """Mean |K|, mean |H|, total area and gyrification index against frame for several runs over
+    seeds: per run the mean across its seeds and the Student-t 95% interval as a band.
+
+    Args:
+        runs: label -> the run folders (or :class:`Run`) of its seeds.
+        path: the PNG file to write.
+
+    Returns:
+        The path written.
+    """
+    from .stats import mean_interval
+
+    Figure = _matplotlib().Figure
+    loaded = {label: [load_run(r) for r in folders] for label, folders in runs.items()}
+    fig = Figure(figsize=(11.0, 7.6), layout="constrained")
+    seeds = sorted({len(v) for v in loaded.values()})
+    fig.suptitle(f"measures against frame: mean and 95% interval across {'/'.join(map(str, seeds))} seeds")
+    for index, name in enumerate(_BAND_MEASURES):
+        ax = fig.add_subplot(2, 2, index + 1)
+        for number, (label, members) in enumerate(loaded.items()):
+            frames = min(len(r.measures[name]) for r in members)
+            values = np.array([r.measures[name][:frames] for r in members])
+            stats = np.array([mean_interval(values[:, f]) for f in range(frames)])
+            colour = f"C{number % 10}"
+            ax.plot(np.arange(frames), stats[:, 0], color=colour, linewidth=1.2, label=label)
+            if len(members) > 1:
+                ax.fill_between(np.arange(frames), stats[:, 1], stats[:, 2], color=colour, alpha=0.2, linewidth=0)
+        title, unit = _MEASURE_LABELS[name]
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("frame")
+        ax.set_ylabel(unit)
+        ax.grid(True, alpha=0.3)
+        if index == 0:
+            ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def difference_figure(frames: Sequence[int], series: Mapping[str, Mapping], path, *, title: str, ylabel: str) -> Path:
+    """Paired differences against frame, each with its 95% interval as a band and the zero line.
+
+    Args:
+        frames: the frame numbers.
+        series: label -> ``{"mean_difference": [...], "ci95": [[low, high], ...]}`` per frame
+            (as :func:`cortexwarp.stats.paired` gives them, one per frame).
+        path: the PNG file to write.
+        title, ylabel: the figure's title and the y axis label.
+
+    Returns:
+        The path written.
+    """
+    Figure = _matplotlib().Figure
+    fig = Figure(figsize=(7.5, 4.2), layout="constrained")
+    ax = fig.add_subplot(1, 1, 1)
+    x = np.asarray(frames)
+    for number, (label, s) in enumerate(series.items()):
+        mean = np.array([np.nan if v is None else v for v in s["mean_difference"]], dtype=float)
+        low = np.array([np.nan if c[0] is None else c[0] for c in s["ci95"]], dtype=float)
+        high = np.array([np.nan if c[1] is None else c[1] for c in s["ci95"]], dtype=float)
+        ax.plot(x, mean, color=f"C{number}", linewidth=1.3, label=label)
+        ax.fill_between(x, low, high, color=f"C{number}", alpha=0.2, linewidth=0)
+    ax.axhline(0.0, color="black", linewidth=0.8)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("frame")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)

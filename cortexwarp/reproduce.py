@@ -177,17 +177,33 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--only", metavar="NAMES", help=f"comma-separated runs (default all: {', '.join(RUNS)})")
     parser.add_argument("--reuse", action="store_true", help="keep runs already completed in DIR (resume)")
     parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
+    seeds = parser.add_argument_group("across seeds (one sweep on Dask: docs/sweeps.md)")
+    seeds.add_argument("--seeds", type=int, metavar="N", help="run the six scenes over phantom seeds 0 .. N-1 and judge each hypothesis across them")
+    seeds.add_argument("--scheduler", metavar="ADDRESS", help="with --seeds: a running Dask scheduler (default: a local cluster)")
+    seeds.add_argument("--workers", type=int, metavar="N", help="with --seeds: workers of the local cluster")
+    seeds.add_argument("--batch", type=int, metavar="B", help="with --seeds: runs per Dask task")
     args = parser.parse_args(argv)
     try:
         import warp as wp
 
         wp.config.log_level = wp.LOG_WARNING
-        summary = reproduce(
-            args.out, device=args.device, overrides=args.overrides, only=args.only.split(",") if args.only else None,
-            reuse=args.reuse, quiet=args.quiet,
-        )
+        if args.seeds is not None:
+            if args.only:
+                raise CortexwarpError("--only and --seeds: the hypotheses across seeds need all six runs; leave --only out")
+            from .ensemble import reproduce_seeds
+
+            summary = reproduce_seeds(
+                args.out, args.seeds, device=args.device, overrides=args.overrides, scheduler=args.scheduler,
+                workers=args.workers, batch=args.batch, reuse=args.reuse, quiet=args.quiet,
+            )
+        else:
+            summary = reproduce(
+                args.out, device=args.device, overrides=args.overrides, only=args.only.split(",") if args.only else None,
+                reuse=args.reuse, quiet=args.quiet,
+            )
     except CortexwarpError as e:
-        print(f"cortexwarp: error: {e}", file=sys.stderr)
+        for line in str(e).splitlines() or [""]:
+            print(f"cortexwarp: error: {line}", file=sys.stderr)
         return e.exit_code
     if not args.quiet:
         for h in summary["hypotheses"] or []:

@@ -539,9 +539,71 @@ def _cuda_ids(devices: Sequence[str]) -> list[int]:
     return ids
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """The embedded cluster a sweep starts.
+
+    Attributes:
+        kind: ``"cpu"`` or ``"cuda"`` (picks :data:`DEFAULT_BATCH`).
+        workers: worker processes, one thread each.
+        gpus: the GPUs (CUDA indices), one worker each; None on the CPU.
+        cuda_cluster: start dask-cuda's LocalCUDACluster (each worker sees its own card only).
+        task_device: the Warp device each task runs on (``"cuda:0"`` in a LocalCUDACluster,
+            where every worker's card is its cuda:0).
+        note: a line for the user (GPUs left idle for want of dask-cuda), or None.
+    """
+
+    kind: str
+    workers: int
+    gpus: tuple[int, ...] | None
+    cuda_cluster: bool
+    task_device: str
+    note: str | None = None
+
+
+def _layout(available: Sequence[str], device: str | None, devices: Sequence[str] | None, workers: int | None,
+            has_dask_cuda: bool, cores: int) -> _Layout:
+    """The embedded cluster for the options, on a host whose Warp devices are ``available``
+    (``["cpu", "cuda:0", ...]``): one worker per core on the CPU, one per GPU on GPUs (all of
+    them unless ``device``, ``devices`` or ``workers`` restrict it). Bad options raise CortexwarpError."""
+    if workers is not None and workers < 1:
+        raise CortexwarpError(f"--workers: must be at least 1, got {workers}")
+    if device is not None and devices:
+        raise CortexwarpError("--device and --devices: give one of them")
+    gpus = [int(d.split(":")[1]) for d in available if d.startswith("cuda:")]
+    note = None
+    if devices:
+        ids = _cuda_ids(devices)
+        missing = [f"cuda:{i}" for i in ids if i not in gpus]
+        if missing:
+            raise CortexwarpError(f"--devices: {', '.join(missing)} not available; valid: {', '.join(available[1:]) or 'no GPU here'}")
+        if len(ids) > 1 and not has_dask_cuda:
+            _dask_cuda()  # raises, with the install command
+    elif device is None:
+        ids = gpus or None
+        if ids and len(ids) > 1 and not has_dask_cuda:
+            note = (f"{len(ids)} GPUs, but one worker per GPU needs dask-cuda (pip install dask-cuda); running on cuda:0 only")
+            ids = ids[:1]
+    else:
+        name = "cuda:0" if device == "cuda" else device
+        if name not in available:
+            raise CortexwarpError(f"device {device!r} is not available; valid: {', '.join(available)}")
+        ids = None if name == "cpu" else [int(name.split(":")[1])]
+    if ids is None:
+        return _Layout("cpu", workers or cores, None, False, "cpu")
+    if workers is not None:
+        if workers > len(ids):
+            raise CortexwarpError(f"--workers: {workers}, but only {len(ids)} GPU{'s' if len(ids) > 1 else ''} (one worker per GPU)")
+        ids = ids[:workers]
+    if len(ids) == 1 and not has_dask_cuda:
+        return _Layout("cuda", 1, tuple(ids), False, f"cuda:{ids[0]}", note)
+    return _Layout("cuda", len(ids), tuple(ids), True, "cuda:0", note)
+
+
 @dataclass
 class _Plan:
-    """Where the members run: the cluster, the device each task uses, how many workers."""
+    """Where the members run: the client, the embedded cluster (None with a scheduler), the
+    device each task uses (None: each worker's default), the workers, the device kind."""
 
     client: Any
     cluster: Any
@@ -551,14 +613,25 @@ class _Plan:
     description: str
 
 
-def _start(scheduler: str | None, workers: int | None, device: str | None, devices: Sequence[str] | None, quiet: bool) -> _Plan:
-    """Connect to ``scheduler`` or start an embedded cluster for the device(s)."""
+def _start(scheduler: str | None, workers: int | None, device: str | None, devices: Sequence[str] | None) -> _Plan:
+    """Connect to ``scheduler`` or start the embedded cluster of :func:`_layout`; a cluster that
+    does not start is a CortexwarpError."""
+    try:
+        return _start_cluster(scheduler, workers, device, devices)
+    except CortexwarpError:
+        raise
+    except Exception as e:
+        raise CortexwarpError(
+            f"the local Dask cluster did not start ({type(e).__name__}: {e}); from a script, call cw.sweep "
+            "under `if __name__ == \"__main__\":` (Dask starts its workers by running the script's module again)"
+        ) from None
+
+
+def _start_cluster(scheduler, workers, device, devices) -> _Plan:
     distributed = _distributed()
-    if workers is not None and workers < 1:
-        raise CortexwarpError(f"--workers: must be at least 1, got {workers}")
-    if device is not None and devices:
-        raise CortexwarpError("--device and --devices: give one of them")
     if scheduler is not None:
+        if devices:
+            raise CortexwarpError("--devices and --scheduler: the cluster's own workers pick their GPUs; give --device or neither")
         try:
             client = distributed.Client(scheduler, timeout="20s")
         except (OSError, TimeoutError, ValueError) as e:
@@ -566,56 +639,31 @@ def _start(scheduler: str | None, workers: int | None, device: str | None, devic
         count = len(client.scheduler_info().get("workers", {}))
         kind = "cuda" if device and device.startswith("cuda") else "cpu"
         return _Plan(client, None, device, max(count, 1), kind, f"the cluster at {scheduler} ({count} workers)")
+    import warp as wp
+
     from .device import resolve_device
 
-    if devices:
-        ids = _cuda_ids(devices)
-        for i in ids:
-            resolve_device(f"cuda:{i}")
+    resolve_device(None)  # initialises Warp quietly
+    available = ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+    layout = _layout(available, device, devices, workers, _has_dask_cuda(), _cpu_count())
+    if layout.note:
+        print(f"cortexwarp: note: {layout.note}", file=sys.stderr)
+    options = dict(n_workers=layout.workers, threads_per_worker=1, dashboard_address=None, memory_limit=0)
+    if layout.cuda_cluster:
+        cluster = _dask_cuda().LocalCUDACluster(CUDA_VISIBLE_DEVICES=",".join(str(i) for i in layout.gpus), **options)
     else:
-        chosen = resolve_device(device)
-        ids = None if chosen == "cpu" else ([int(chosen.split(":")[1])] if device is not None else _all_gpus())
-    if ids is None:
-        count = workers or _cpu_count()
-        cluster = distributed.LocalCluster(
-            n_workers=count, threads_per_worker=1, processes=True, dashboard_address=None, memory_limit=0
-        )
-        return _Plan(distributed.Client(cluster), cluster, "cpu", count, "cpu", f"{count} CPU worker{'s' if count > 1 else ''}")
-    if workers is not None:
-        if workers > len(ids):
-            raise CortexwarpError(f"--workers: {workers}, but only {len(ids)} GPU{'s' if len(ids) > 1 else ''} (one worker per GPU)")
-        ids = ids[:workers]
-    names = ", ".join(f"cuda:{i}" for i in ids)
-    if len(ids) == 1 and not _has_dask_cuda():
-        cluster = distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None, memory_limit=0)
-        return _Plan(distributed.Client(cluster), cluster, f"cuda:{ids[0]}", 1, "cuda", f"1 GPU worker ({names})")
-    cluster = _dask_cuda().LocalCUDACluster(
-        CUDA_VISIBLE_DEVICES=",".join(str(i) for i in ids), n_workers=len(ids), threads_per_worker=1, dashboard_address=None,
-        memory_limit=0,
-    )
-    # Each worker sees only its own card (CUDA_VISIBLE_DEVICES rotated), as cuda:0.
-    return _Plan(distributed.Client(cluster), cluster, "cuda:0", len(ids), "cuda", f"{len(ids)} GPU workers ({names})")
+        cluster = distributed.LocalCluster(processes=True, **options)
+    if layout.gpus is None:
+        what = f"{layout.workers} CPU worker{'s' if layout.workers > 1 else ''}"
+    else:
+        what = f"{layout.workers} GPU worker{'s' if layout.workers > 1 else ''} ({', '.join(f'cuda:{i}' for i in layout.gpus)})"
+    return _Plan(distributed.Client(cluster), cluster, layout.task_device, layout.workers, layout.kind, what)
 
 
 def _has_dask_cuda() -> bool:
     import importlib.util
 
     return importlib.util.find_spec("dask_cuda") is not None
-
-
-def _all_gpus() -> list[int]:
-    """Every GPU's index where dask-cuda can put one worker on each, else the first GPU only."""
-    import warp as wp
-
-    count = wp.get_cuda_device_count()
-    if count > 1 and not _has_dask_cuda():
-        print(
-            f"cortexwarp: note: {count} GPUs, but one worker per GPU needs dask-cuda (pip install dask-cuda); "
-            "running on cuda:0 only",
-            file=sys.stderr,
-        )
-        return [0]
-    return list(range(count))
 
 
 def _cpu_count() -> int:
@@ -731,13 +779,16 @@ def _final_measure_names(records: Sequence[dict]) -> list[str]:
 
 
 def _rows(sweep: Sweep, records: Mapping[str, dict]) -> tuple[list[dict], list[str]]:
-    axes = list(sweep.axes) if sweep.path is not None else list(dict.fromkeys(k for m in sweep.members for k in m.values))
+    axes = list(sweep.axes)
     measures = _final_measure_names(list(records.values()))
-    columns = ["member", "status", *axes, *measures, "device", "worker", "wall_time", "message"]
+    scenes = len({m.base for m in sweep.members}) > 1  # members of several base scenes: name each one's
+    columns = ["member", "status", *axes, *measures, *(["scene"] if scenes else []), "device", "worker", "wall_time", "message"]
     rows = []
     for member in sweep.members:
         record = records[member.name]
         row = {"member": member.name, "status": record["status"]}
+        if scenes:
+            row["scene"] = member.base.stem
         row.update({k: member.values.get(k) for k in axes})
         row.update({k: record["final_measures"].get(k) for k in measures})
         row.update(device=record.get("device"), worker=record.get("worker"), wall_time=record.get("wall_time"), message=record.get("message", ""))
@@ -867,7 +918,7 @@ def sweep(
     if progress is None and not quiet:
         bar = SweepProgress(sys.stderr, len(todo))
         progress = bar.update
-    plan = _start(scheduler, workers, device, devices, quiet) if todo else None
+    plan = _start(scheduler, workers, device, devices) if todo else None
     try:
         if todo:
             size = batch or max(1, min(DEFAULT_BATCH[plan.kind], math.ceil(len(todo) / plan.workers)))
@@ -953,11 +1004,18 @@ def _execute(plan: _Plan, todo: Sequence[_Task], size: int, progress) -> dict[st
 
 
 def _stop(plan: _Plan) -> None:
+    import logging
+
+    # A worker that takes long to exit is killed by its nanny; that is no news to the user.
+    nanny = logging.getLogger("distributed.nanny")
+    level = nanny.level
+    nanny.setLevel(logging.ERROR)
     try:
         plan.client.close()
-    finally:
         if plan.cluster is not None:
             plan.cluster.close()
+    finally:
+        nanny.setLevel(level)
 
 
 # ---------------------------------------------------------------------------

@@ -48,20 +48,12 @@ def _write(folder: Path, name: str, text: str) -> Path:
 
 
 @pytest.fixture(scope="module")
-def cluster():
-    """Two single-threaded worker processes, as the embedded cluster makes them (one per core)."""
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, memory_limit=0) as c:
-        with distributed.Client(c) as client:
-            yield c, client
-
-
-@pytest.fixture(scope="module")
-def grid(cluster, tmp_path_factory):
+def grid(dask_cluster, tmp_path_factory):
     """A 2 x 2 grid swept once on the cluster: (sweep folder, result, sweep file)."""
     folder = tmp_path_factory.mktemp("grid")
     _write(folder, "base.toml", BASE)
     path = _write(folder, "grid.toml", GRID)
-    result = cw.sweep(path, folder / "out", scheduler=cluster[0].scheduler_address, figures=True)
+    result = cw.sweep(path, folder / "out", scheduler=dask_cluster[0].scheduler_address, figures=True)
     return folder / "out", result, path
 
 
@@ -130,7 +122,7 @@ def test_resume_runs_only_what_is_missing(grid, tmp_path):
         assert np.array_equal(_positions(copy / "members" / n), _positions(out / "members" / n))
 
 
-def test_a_member_that_blows_up_is_reported_and_the_rest_finish(cluster, tmp_path, capsys):
+def test_a_member_that_blows_up_is_reported_and_the_rest_finish(dask_cluster, tmp_path, capsys):
     _write(tmp_path, "base.toml", BASE)
     # Stiff springs at twice the explicit stability limit: the second member goes unstable in frame 2.
     path = _write(tmp_path, "zip.toml", """
@@ -141,7 +133,7 @@ mode = "zip"
 "model.elastic_stiffness" = [1.0, 1e3, 2.0]
 "solver.dt" = [0.05, 2.0, 0.05]
 """)
-    code = S.main([str(path), "--out", str(tmp_path / "out"), "--scheduler", cluster[0].scheduler_address, "--quiet"])
+    code = S.main([str(path), "--out", str(tmp_path / "out"), "--scheduler", dask_cluster[0].scheduler_address, "--quiet"])
     assert code == S.EXIT_FAILED
     with open(tmp_path / "out" / "sweep.csv", newline="") as f:
         rows = {row["member"]: row for row in csv.DictReader(f)}
@@ -153,8 +145,8 @@ mode = "zip"
     assert f"member {bad} failed" in err and "Traceback" not in err
 
 
-def test_a_killed_worker_does_not_lose_the_sweep(cluster, tmp_path):
-    local, client = cluster
+def test_a_killed_worker_does_not_lose_the_sweep(dask_cluster, tmp_path):
+    local, client = dask_cluster
     _write(tmp_path, "base.toml", BASE.replace("frames = 3", "frames = 30"))
     path = _write(tmp_path, "seeds.toml", '[sweep]\nbase = "base.toml"\n[axes]\n"mesh.phantom.seed" = [0, 1]\n')
     outcome = {}
@@ -239,3 +231,50 @@ def test_modes_and_member_names(tmp_path):
         assert 0.001 <= m.values["model.growth_rate"] <= 0.005 and m.values["mesh.phantom.seed"] in range(4)
     other = S.load_sweep(_write(tmp_path, "r2.toml", text.replace("seed = 7", "seed = 8")))
     assert [m.values for m in other.members] != [m.values for m in first.members]
+
+
+GPUS8 = ["cpu"] + [f"cuda:{i}" for i in range(8)]
+
+
+def test_the_embedded_cluster_puts_one_worker_on_each_gpu():
+    """The cluster layout of issue 22, judged without GPUs: what the embedded cluster would start."""
+    every = S._layout(GPUS8, None, None, None, True, cores=2)
+    assert (every.kind, every.workers, every.gpus, every.cuda_cluster, every.task_device) == ("cuda", 8, tuple(range(8)), True, "cuda:0")
+    chosen = S._layout(GPUS8, None, ["cuda:0", "cuda:2"], None, True, cores=2)
+    assert chosen.gpus == (0, 2) and chosen.workers == 2 and chosen.cuda_cluster
+    assert S._layout(GPUS8, None, None, 3, True, cores=2).gpus == (0, 1, 2)
+    one = S._layout(GPUS8, "cuda:5", None, None, False, cores=2)
+    assert one.gpus == (5,) and not one.cuda_cluster and one.task_device == "cuda:5"
+    alone = S._layout(GPUS8, None, None, None, False, cores=2)  # no dask-cuda: one GPU, and a note saying why
+    assert alone.gpus == (0,) and "pip install dask-cuda" in alone.note
+    cpu = S._layout(["cpu"], None, None, None, False, cores=2)
+    assert (cpu.kind, cpu.workers, cpu.gpus, cpu.task_device) == ("cpu", 2, None, "cpu")
+    assert S._layout(GPUS8, "cpu", None, 3, True, cores=2).workers == 3
+    for args, message in [
+        ((GPUS8, None, ["cuda:0", "cuda:9"], None, True), "cuda:9 not available"),
+        ((GPUS8, None, ["cuda:1", "cuda:1"], None, True), "named twice"),
+        ((GPUS8, None, ["cpu"], None, True), "not a GPU"),
+        ((GPUS8, None, ["cuda:0", "cuda:1"], 3, True), "--workers: 3, but only 2 GPUs"),
+        ((GPUS8, None, ["cuda:0", "cuda:1"], None, False), "pip install dask-cuda"),
+        ((GPUS8, "cuda:0", ["cuda:1"], None, True), "give one of them"),
+        ((["cpu"], "cuda", None, None, True), "not available"),
+        ((["cpu"], None, None, 0, True), "at least 1"),
+    ]:
+        with pytest.raises(cw.CortexwarpError, match=message):
+            S._layout(*args, cores=2)
+
+
+@pytest.mark.skipif(not S._has_dask_cuda(), reason="dask-cuda is not installed")
+def test_one_worker_per_gpu_with_dask_cuda(tmp_path):
+    import warp as wp
+
+    if not wp.is_cuda_available():
+        pytest.skip("no GPU")
+    _write(tmp_path, "base.toml", BASE)
+    path = _write(tmp_path, "seeds.toml", '[sweep]\nbase = "base.toml"\n[axes]\n"mesh.phantom.seed" = [0, 1, 2, 3]\n')
+    gpus = wp.get_cuda_device_count()
+    result = cw.sweep(path, tmp_path / "out", devices=[f"cuda:{i}" for i in range(gpus)], figures=False)
+    assert result.done == 4 and len({row["worker"] for row in result.rows}) == min(gpus, 4)
+    for member in S.load_sweep(path).members:
+        single = cw.run(member.scene(), out=tmp_path / member.name, device="cuda:0")
+        assert np.array_equal(_positions(tmp_path / "out" / "members" / member.name), _positions(single.out))
