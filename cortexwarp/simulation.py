@@ -124,6 +124,7 @@ class Simulation:
         self.device_name = wp.get_device(self.device).name
         self.scene = scene
         self.mesh = scene.build_mesh()
+        fields = scene.model_fields(self.mesh)  # per-triangle fields on the mesh as built, before any shrink
         params = scene.model
         solver = scene.solver
         self._dt = float(solver.dt)
@@ -142,8 +143,8 @@ class Simulation:
             elastic_relaxation_time=params.elastic_relaxation_time,
             bending_stiffness=params.bending_stiffness,
             bending_relaxation_time=params.bending_relaxation_time,
-            growth_rate=params.growth_rate,
-            carrying_capacity=params.carrying_capacity,
+            growth_rate=fields["growth_rate"],
+            carrying_capacity=fields["carrying_capacity"],
             density=params.density,
             damping=params.damping,
             device=self.device,
@@ -542,7 +543,7 @@ class Simulation:
         """
         result = self._measure(self.device_state.x, per_vertex=per_vertex)
         if self.constraints is not None:
-            result.update(self.constraints.measures(self.device_state.x))
+            result.update(self.constraints.measures(self.device_state.x, self.model.origin))
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt
