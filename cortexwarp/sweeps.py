@@ -919,6 +919,7 @@ def sweep(
         bar = SweepProgress(sys.stderr, len(todo))
         progress = bar.update
     plan = _start(scheduler, workers, device, devices) if todo else None
+    size = None
     try:
         if todo:
             size = batch or max(1, min(DEFAULT_BATCH[plan.kind], math.ceil(len(todo) / plan.workers)))
@@ -944,7 +945,7 @@ def sweep(
         "cluster": None if plan is None else plan.description,
         "scheduler": scheduler,
         "device": device if not devices else list(devices),
-        "batch": batch,
+        "batch": size,
         "finished": _time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "wall_time": _time.perf_counter() - started,
         "versions": _versions(),

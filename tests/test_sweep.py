@@ -278,3 +278,18 @@ def test_one_worker_per_gpu_with_dask_cuda(tmp_path):
     for member in S.load_sweep(path).members:
         single = cw.run(member.scene(), out=tmp_path / member.name, device="cuda:0")
         assert np.array_equal(_positions(tmp_path / "out" / "members" / member.name), _positions(single.out))
+
+
+def test_progress_line_counts_done_running_failed():
+    import io
+
+    stream = io.StringIO()
+    bar = S.SweepProgress(stream, total=4)
+    bar.update("a", "running")
+    bar.update("b", "running")
+    bar.update("a", "done")
+    bar.update("b", "failed")
+    bar.update("c", "running")
+    lines = stream.getvalue().splitlines()  # not a terminal: a line at each tenth reached
+    assert lines[0].startswith("members 0/4") and "running 1" in lines[0] and "ETA --" in lines[0]
+    assert "members 2/4" in lines[-1] and "done 1  running 0  failed 1" in lines[-1] and "ETA --" not in lines[-1]
