@@ -93,11 +93,11 @@ def hypotheses_across_seeds(runs: Mapping[str, list], *, patch_center, patch_rad
     """The paper's three hypotheses judged across seeds, from loaded runs.
 
     Args:
-        runs: run name (each of :data:`cortexwarp.reproduce.RUNS`) -> its runs, one per seed,
+        runs: run name (each of :data:`cortexwarp.paper.RUNS`) -> its runs, one per seed,
             in the same seed order for every run (:class:`cortexwarp.figures.Run`).
         patch_center, patch_radius: the perturbed patch (hypothesis 3 compares far from it).
     """
-    from .reproduce import FAR_FROM_PATCH, _correlation
+    from .paper import FAR_FROM_PATCH, correlation
     from .stats import paired
 
     out = []
@@ -167,7 +167,7 @@ def hypotheses_across_seeds(runs: Mapping[str, list], *, patch_center, patch_rad
             if original.mean_curvature.shape[1] != perturbed.mean_curvature.shape[1]:
                 raise CortexwarpError(f"{original.folder} and {perturbed.folder}: the original and perturbed runs have different meshes")
             far = np.linalg.norm(original.positions[0] - np.asarray(patch_center), axis=1) > FAR_FROM_PATCH * patch_radius
-            correlations[side].append(_correlation(original.mean_curvature[-1][far], perturbed.mean_curvature[-1][far]))
+            correlations[side].append(correlation(original.mean_curvature[-1][far], perturbed.mean_curvature[-1][far]))
     h3 = paired(correlations["skull"], correlations["noskull"])
     mean_skull = float(np.mean(correlations["skull"]))
     out.append({
@@ -213,7 +213,7 @@ def reproduce_seeds(
     """
     from . import figures
     from .output import _jsonable, _replace_text
-    from .reproduce import RUNS, scene_dir
+    from .paper import RUNS, scene_dir
     from .sweeps import Member, members_sweep, sweep
 
     if not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1:

@@ -22,34 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CortexwarpError
+from .paper import FAR_FROM_PATCH, RUNS, correlation, scene_dir
 
 __all__ = ["RUNS", "hypotheses", "main", "reproduce", "scene_dir"]
 
-RUNS = ("skull-m0.002", "noskull-m0.002", "skull-m0.004", "noskull-m0.004", "skull-perturbed", "noskull-perturbed")
-"""Run names, each ``scenes/paper/<name>.toml``."""
-
-FAR_FROM_PATCH = 3.0
-"""Hypothesis 3 compares H maps at vertices farther than this many patch radii from the patch."""
-
-
-def scene_dir() -> Path:
-    """The paper's scenes: ``scenes/paper/``, installed with the package (``cortexwarp/scenes``)
-    or beside it in a source checkout."""
-    here = Path(__file__).resolve().parent
-    for folder in (here / "scenes" / "paper", here.parent / "scenes" / "paper"):
-        if folder.is_dir():
-            return folder
-    raise CortexwarpError(f"the paper's scenes are missing: neither {here / 'scenes' / 'paper'} nor {here.parent / 'scenes' / 'paper'} exists")
-
-
 def _final(run) -> dict:
     return {name: float(values[-1]) for name, values in run.measures.items()}
-
-
-def _correlation(a: np.ndarray, b: np.ndarray) -> float:
-    keep = np.isfinite(a) & np.isfinite(b)
-    a, b = a[keep] - a[keep].mean(), b[keep] - b[keep].mean()
-    return float(a @ b / math.sqrt((a @ a) * (b @ b)))
 
 
 def hypotheses(runs: dict, *, patch_center, patch_radius: float) -> list[dict]:
@@ -94,7 +72,7 @@ def hypotheses(runs: dict, *, patch_center, patch_radius: float) -> list[dict]:
         if original.mean_curvature.shape != perturbed.mean_curvature.shape:
             raise CortexwarpError(f"{side}: the original and perturbed runs have different meshes")
         far = np.linalg.norm(original.positions[0] - np.asarray(patch_center), axis=1) > FAR_FROM_PATCH * patch_radius
-        correlations[side] = _correlation(original.mean_curvature[-1][far], perturbed.mean_curvature[-1][far])
+        correlations[side] = correlation(original.mean_curvature[-1][far], perturbed.mean_curvature[-1][far])
     out.append({
         "hypothesis": 3,
         "claim": "a small change of initial geometry (a patch pushed about 2 mm in) changes the folding pattern "
