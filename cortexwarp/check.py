@@ -161,14 +161,7 @@ def _stable_dt(mesh) -> float:
     from .simulation import resolve_device
     from .stability import estimate_stable_dt
 
-    params = ModelParams()
-    model = Model(
-        mesh.vertices, mesh.topology, device=resolve_device("cpu"),
-        **{name: getattr(params, name) for name in (
-            "elastic_stiffness", "elastic_relaxation_time", "bending_stiffness", "bending_relaxation_time",
-            "growth_rate", "carrying_capacity", "density", "damping",
-        )},
-    )  # fmt: skip
+    model = Model.from_mesh(mesh, ModelParams(), resolve_device("cpu"))
     return estimate_stable_dt(model, model.state())
 
 
