@@ -55,15 +55,19 @@ __all__ = ["RunWriter", "Run", "open_run", "run_status", "check_run_folder", "PE
 #: Per-vertex entries of a frame's measures; every other entry is a scalar measure.
 PER_VERTEX_MEASURES = ("gaussian_curvature", "mean_curvature")
 
-_SNAPSHOT_FORMATS = ("vtu", "ply")
+_SNAPSHOT_FORMATS = ("vtu", "ply", "gifti", "freesurfer")
 _RUN_SUBFOLDERS = {
     "vtu": re.compile(r"frame_\d+\.vtu"),
     "ply": re.compile(r"frame_\d+\.ply"),
     "checkpoints": re.compile(r"frame_\d+\.npz"),
+    "gifti": re.compile(r"(frame_\d+\.surf|series\..+\.func)\.gii"),
+    "freesurfer": re.compile(r"final(\..+)?"),
 }
-"""The run's files in its subfolders: snapshots and checkpoints."""
-_RUN_FILES = ("frames.h5", "measures.csv", "run.json", "run.log", "final.ply", "series.pvd", "measures.png")
-"""The files a run writes at the top of its folder; with the snapshots these make up a run."""
+"""The run's files in its subfolders: snapshots, checkpoints, the field formats' files."""
+_RUN_FILES = re.compile(
+    r"frames\.h5|measures\.csv|run\.json|run\.log|final\.ply|series\.pvd|measures\.png|final\.surf\.gii|final\..+\.shape\.gii"
+)
+"""The files a run writes at the top of its folder; with those of its subfolders these make up a run."""
 _STAGING = ".partial-"
 """Prefix of the hidden folder inside the run folder where a run that replaces another one writes."""
 _RESERVE = ".reserve"
@@ -74,7 +78,7 @@ still mark ``run.json`` and close ``frames.h5`` cleanly on a full disk."""
 
 def _run_files(folder: Path) -> list[Path]:
     """The files of a run in ``folder`` (paths relative to it): those a run writes, nothing else."""
-    found = [Path(name) for name in _RUN_FILES if (folder / name).is_file()]
+    found = [Path(p.name) for p in sorted(folder.iterdir()) if _RUN_FILES.fullmatch(p.name) and p.is_file()]
     for sub, pattern in _RUN_SUBFOLDERS.items():
         if (folder / sub).is_dir():
             found += [Path(sub) / p.name for p in sorted((folder / sub).iterdir()) if pattern.fullmatch(p.name)]
@@ -222,13 +226,15 @@ class RunWriter:
         frames: the last frame index the run will reach (frames after frame 0);
             that frame always gets a mesh snapshot.
         mesh_every: frames between mesh snapshots (≥ 1).
-        formats: snapshot formats, any of ``"vtu"`` and ``"ply"``.
+        formats: snapshot formats, any of ``"vtu"``, ``"ply"``, ``"gifti"`` and ``"freesurfer"``
+            (the last two: :class:`cortexwarp.surfaces.FieldFiles`).
         device: the Warp device alias of the run, e.g. ``"cpu"`` or ``"cuda:0"``.
         device_name: the device's human-readable name.
         triangle_fields: per-triangle parameters in use, name -> (T,) values, written
             to ``/mesh/<name>``; ``growth_rate`` and ``carrying_capacity`` as the run gives them.
         initial_repair: what ``[self_intersection] initial = "repair"`` did to the initial mesh
             (``run.json``'s ``initial_repair``), or None.
+        coordinate_scale: the scene's ``mesh.scale``, undone in the GIfTI and FreeSurfer files.
         overwrite: replace an earlier run in ``out`` (see above).
 
     Raises:
@@ -251,6 +257,7 @@ class RunWriter:
         device_name: str,
         triangle_fields: Mapping[str, np.ndarray] | None = None,
         initial_repair: Mapping[str, Any] | None = None,
+        coordinate_scale: float = 1.0,
         overwrite: bool = False,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
@@ -322,6 +329,11 @@ class RunWriter:
             if earlier:
                 self.out = self.target / f"{_STAGING}{os.getpid()}"
             self.out.mkdir(exist_ok=True)
+            from .surfaces import FieldFiles
+
+            self._field_files = FieldFiles(
+                self.out, self.faces, formats=self.formats, coordinate_scale=coordinate_scale, triangle_fields=triangle_fields
+            )
             self._reserve = _reserve(self.out)
             self._write_info()
             self._log_file = open(self.out / "run.log", "w", encoding="utf-8")
@@ -501,6 +513,7 @@ class RunWriter:
             "gaussian_curvature": "per-vertex Gaussian curvature K, 1/length^2, (F, V); NaN on boundary vertices",
             "mean_curvature": "per-vertex mean curvature H, 1/length, (F, V); NaN on boundary vertices",
             "vertex_area": "per-vertex area, a third of the areas of its triangles, length^2, (F, V)",
+            "constrained": "1 where a constraint moved or held the vertex during the frame's steps, else 0, (F, V)",
         }
         described += [(f"frames/{k}", (nv,), np.float32, texts.get(k, f"per-vertex {k}, (F, V)")) for k in fields]
         described += [(f"measures/{k}", (), np.float64, f"{k} at each frame, (F,)") for k in names]
@@ -515,13 +528,18 @@ class RunWriter:
     def _snapshot(self, frame: int, time: float) -> None:
         positions, fields = self._last
         mesh = meshio.Mesh(positions.astype(np.float32), [("triangle", self.faces)], point_data=fields)
-        for fmt in self.formats:
+        with self._writing(f"gifti/frame_{frame:05d}.surf.gii"):
+            self._field_files.snapshot(frame, positions, fields)
+        for fmt in ("vtu", "ply"):
+            if fmt not in self.formats:
+                continue
             rel = f"{fmt}/frame_{frame:05d}.{fmt}"
             try:
                 with self._writing(rel):
                     (self.out / fmt).mkdir(exist_ok=True)
                     if fmt == "vtu":
-                        meshio.write(self.out / rel, mesh, file_format="vtu")
+                        point_data = {**fields, **self._field_files.point_data(positions)}
+                        meshio.write(self.out / rel, meshio.Mesh(mesh.points, mesh.cells, point_data=point_data), file_format="vtu")
                     else:
                         meshio.write(self.out / rel, mesh, file_format="ply", binary=True)
             except WriteError:
@@ -600,6 +618,8 @@ class RunWriter:
                 except WriteError:
                     (self.out / "final.ply").unlink(missing_ok=True)
                     raise
+                with self._writing("final.surf.gii"):
+                    self._field_files.final(positions, fields)
         except WriteError:
             pass  # recorded in _write_error; the files are still closed and run.json marked
         finally:
