@@ -497,7 +497,7 @@ def _run_member(task: _Task, device: str | None) -> dict:
         if done is not None:
             return _record(task, "done", "", done, 0.0, skipped=True)
         _event({"member": task.name, "state": "running"})
-        run(scene, out=folder, device=device, quiet=True)
+        run(scene, out=folder, device=device, quiet=True, overwrite=True)  # the member's own folder: a rerun replaces it
         status, message = "done", ""
     except CortexwarpError as e:
         status, message = "failed", str(e).splitlines()[0] if str(e) else type(e).__name__
