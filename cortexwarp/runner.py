@@ -6,9 +6,11 @@ writers load when a run starts.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
+import threading
 import time as _time
 from dataclasses import dataclass
 from pathlib import Path
@@ -139,7 +141,8 @@ def run(
     started = _time.perf_counter()
     folder = resolve_out(scene, out)
     check_run_folder(folder, overwrite=overwrite)  # before the mesh is loaded: a refusal is quick
-    sim = Simulation(scene, device=device)
+    with _slow_notice("loading and checking the mesh, building the model on the device", quiet):
+        sim = Simulation(scene, device=device)
     if sim.mesh.topology.boundary_vertex.all():
         raise CortexwarpError(
             f"{sim.mesh.name}: every vertex of its {sim.mesh.num_triangles} triangle(s) lies on the boundary; the "
@@ -243,6 +246,29 @@ def run(
     if not quiet:
         print(summary(result), file=sys.stdout)
     return result
+
+
+SLOW_SETUP = 10.0
+"""Seconds of setup (a large mesh loaded and checked) after which the command says what it is doing."""
+
+
+@contextlib.contextmanager
+def _slow_notice(what: str, quiet: bool):
+    """Print ``cortexwarp: <what> ...`` on stderr where the block takes longer than
+    :data:`SLOW_SETUP` seconds, and how long it took once it is done; nothing where ``quiet``."""
+    if quiet:
+        yield
+        return
+    started = _time.perf_counter()
+    timer = threading.Timer(SLOW_SETUP, lambda: print(f"cortexwarp: {what} ...", file=sys.stderr, flush=True))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+    if _time.perf_counter() - started >= SLOW_SETUP:
+        print(f"cortexwarp: {what}: done in {_time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
 
 
 def _write_frame(writer, sim) -> dict[str, float]:

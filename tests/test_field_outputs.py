@@ -115,7 +115,14 @@ def test_a_rerun_without_gifti_removes_the_earlier_files(finished, tmp_path):
     shutil.copytree(finished[0].out, folder)
     assert (folder / "final.surf.gii").exists()
     faces = finished[1].faces
-    writer = RunWriter(folder, faces=faces, scene_toml="", scene={}, frames=1, mesh_every=1, formats=["vtu"], device="cpu", device_name="cpu")
-    writer.close("interrupted")
+    writer = RunWriter(
+        folder, faces=faces, scene_toml="", scene={}, frames=1, mesh_every=1, formats=["vtu"], device="cpu", device_name="cpu",
+        overwrite=True,
+    )
+    nv = int(faces.max()) + 1
+    curvature = np.zeros(nv)
+    writer.write_frame(step=0, time=0.0, positions=np.random.default_rng(0).normal(size=(nv, 3)),
+                       measures={"gaussian_curvature": curvature, "mean_curvature": curvature, "area": 1.0})
+    writer.close("interrupted")  # a frame written: the new run replaces the earlier one, its field files too
     assert not (folder / "final.surf.gii").exists() and not list(folder.glob("final.*.shape.gii"))
     assert not list((folder / "gifti").glob("*.gii")) and not list((folder / "freesurfer").glob("final*"))

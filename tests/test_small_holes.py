@@ -117,3 +117,14 @@ def test_the_phantom_scene_scales_k_with_the_resolution(tmp_path, subdivisions):
     d = default.vertices[default.faces]
     default_ratio = 3.0 / (0.5 * np.linalg.norm(np.cross(d[:, 1] - d[:, 0], d[:, 2] - d[:, 0]), axis=1).mean())
     assert scene.model.carrying_capacity / mean_area == pytest.approx(default_ratio, rel=0.05)
+
+
+def test_a_slow_setup_says_what_it_is_doing(tmp_path, device, monkeypatch, capsys):
+    # A large mesh takes a while to load and check before frame 0: the command says so.
+    from cortexwarp import runner
+
+    monkeypatch.setattr(runner, "SLOW_SETUP", 0.0)
+    cw.run(cw.Scene(mesh={"phantom": {"subdivisions": 1}}, solver={"frames": 1, "steps_per_frame": 1}),
+           out=tmp_path / "R", device=device, quiet=False)
+    err = capsys.readouterr().err
+    assert "cortexwarp: loading and checking the mesh, building the model on the device: done in" in err
