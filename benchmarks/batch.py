@@ -13,6 +13,7 @@ per measurement (to stdout, or appended to ``--json FILE``), a table at the end.
 
     python benchmarks/batch.py --json batch.jsonl                   # B = 1, 16, 64, 256, 1024 on GPUs, 1, 4 on the CPU
     python benchmarks/batch.py --devices cpu --worlds 1,2,4 --json batch-cpu.jsonl
+    python benchmarks/batch.py --variants none,ellipsoid --json batch.jsonl   # each world in its own skull too
 
 Meshes: ``--seeds N`` distinct phantoms are built (each takes about a second
 on the host) and world w has seed ``w % N``; worlds with equal seeds are
@@ -25,17 +26,31 @@ import argparse
 import platform
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import warp as wp
 
 import cortexwarp as cw
-from step import emit  # benchmarks/step.py, beside this script
+from step import emit, skull_sections  # benchmarks/step.py, beside this script
 
 
-def measure(meshes: list, worlds: int, device: str, frames: int, steps_per_frame: int) -> dict:
+VARIANTS = ("none", "ellipsoid")
+"""``none``: unconstrained worlds; ``ellipsoid``: each world in its own ellipsoid skull around an
+inner forbidden ellipsoid, as ``benchmarks/step.py`` builds them (the mesh shrunk to fit where
+it must, ``skull.fit = "shrink"``)."""
+
+
+def measure(meshes: list, worlds: int, device: str, frames: int, steps_per_frame: int, variant: str = "none") -> dict:
     t0 = time.perf_counter()
-    scenes = [cw.Scene(mesh=meshes[w % len(meshes)], solver={"steps_per_frame": steps_per_frame}) for w in range(worlds)]
+    sections = [skull_sections(variant, mesh, Path(".")) for mesh in meshes]
+    for section in sections:
+        if "skull" in section:
+            section["skull"]["fit"] = "shrink"  # the fetal phantom's lobes may reach past the ellipsoid
+    scenes = [
+        cw.Scene(mesh=meshes[w % len(meshes)], solver={"steps_per_frame": steps_per_frame}, **sections[w % len(meshes)])
+        for w in range(worlds)
+    ]
     batch = cw.Batch(scenes, device=device)
     setup = time.perf_counter() - t0
     compile_before = batch.compile_time
@@ -55,7 +70,7 @@ def measure(meshes: list, worlds: int, device: str, frames: int, steps_per_frame
     assert all(s == "running" for s in batch.status()), batch.status()
     return {
         "benchmark": "batch",
-        "variant": "none",
+        "variant": variant,
         "device": device,
         "device_name": batch.device_name,
         "worlds": worlds,
@@ -89,7 +104,12 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=None, help="timed frames (default 10 on GPU, 2 on CPU)")
     parser.add_argument("--steps-per-frame", type=int, default=None, help="steps per graph (default 100 on GPU, 5 on CPU)")
     parser.add_argument("--json", default=None, help="append JSON lines to this file instead of stdout")
+    parser.add_argument("--variants", default="none", help=f"comma-separated: {', '.join(VARIANTS)}")
     args = parser.parse_args(argv)
+    variants = args.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}")
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     devices = args.devices.split(",") if args.devices else ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
@@ -100,23 +120,24 @@ def main(argv=None) -> int:
         sizes = args.worlds or ("1,16,64,256,1024" if gpu else "1,4")
         frames = args.frames or (10 if gpu else 2)
         spf = args.steps_per_frame or (100 if gpu else 5)
-        single = None  # us per step of B = 1 on this device, once measured
-        for worlds in (int(b) for b in sizes.split(",")):
-            row = measure(meshes, worlds, device, frames, spf)
-            if worlds == 1:
-                single = row["us_per_batched_step"]
-            row["throughput_vs_1"] = worlds * single / row["us_per_batched_step"] if single else None
-            rows.append(row)
-            emit(row, args.json)
+        for variant in variants:
+            single = None  # us per step of B = 1 on this device, once measured
+            for worlds in (int(b) for b in sizes.split(",")):
+                row = measure(meshes, worlds, device, frames, spf, variant)
+                if worlds == 1:
+                    single = row["us_per_batched_step"]
+                row["throughput_vs_1"] = worlds * single / row["us_per_batched_step"] if single else None
+                rows.append(row)
+                emit(row, args.json)
     print(
-        f"\n{'device':28s} {'B':>5s} {'triangles':>10s} {'us/step':>10s} {'ns/tri-step':>12s} {'x B=1':>8s} "
+        f"\n{'device':28s} {'variant':10s} {'B':>5s} {'triangles':>10s} {'us/step':>10s} {'ns/tri-step':>12s} {'x B=1':>8s} "
         f"{'bytes/tri':>10s} {'check ms':>9s} {'setup s':>8s}",
         file=sys.stderr,
     )
     for r in rows:
         throughput = r["throughput_vs_1"] if r["throughput_vs_1"] is not None else float("nan")
         print(
-            f"{r['device'] + ' ' + r['device_name']:28.28s} {r['worlds']:5d} {r['triangles']:10d} {r['us_per_batched_step']:10.2f} "
+            f"{r['device'] + ' ' + r['device_name']:28.28s} {r['variant']:10s} {r['worlds']:5d} {r['triangles']:10d} {r['us_per_batched_step']:10.2f} "
             f"{r['ns_per_triangle_step']:12.4f} {throughput:8.2f} {r['device_bytes_per_triangle']:10.1f} "
             f"{r['check_ms_per_frame']:9.2f} {r['setup_s']:8.1f}",
             file=sys.stderr,

@@ -4,7 +4,7 @@ The worlds are concatenated into one model (:meth:`Model.concatenate`): world w
 owns a contiguous range of the batch's vertices, edges and triangles, found
 through the prefix sums ``world_start``; one kernel thread serves one vertex
 or edge of the whole batch, and one captured graph replays a frame of every
-world. Each world keeps its own parameters, measures and stability monitor:
+world. Each world keeps its own parameters, skull, measures and stability monitor:
 a world that fails stops alone, at its last good state, and the others go on.
 A world in a batch gives bit for bit the frames its scene gives alone on the
 same device.
@@ -19,6 +19,7 @@ import warp as wp
 
 from . import stability
 from .device import resolve_device
+from .constraints import Constraints, WorldSkulls, build_constraints
 from .errors import CortexwarpError, NumericalError, SceneError
 from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
 from .kernels.measures import vertex_curvature
@@ -46,8 +47,6 @@ def _unsupported(scene) -> list[str]:
     found = []
     if scene.solver.integrator != "newmark-explicit":
         found.append('solver.integrator: a batch steps "newmark-explicit" only; run implicit scenes alone')
-    if scene.skull is not None:
-        found.append("[skull]: a batch has no skull yet; run scenes with a skull alone")
     if scene.self_intersection is not None:
         found.append("[self_intersection]: a batch has no self-intersection yet; run such scenes alone")
     if scene.solver.adaptive:
@@ -79,8 +78,9 @@ class Batch(FrameStepper):
     Args:
         scenes: :class:`~cortexwarp.Scene` objects. They may differ in ``[mesh]`` (topology
             and size included), ``[model]`` and every ``[solver]`` key but
-            :data:`SHARED_KEYS`. Not yet in a batch: ``[skull]``, ``[self_intersection]``,
-            the implicit integrator and ``solver.adaptive`` (a :class:`SceneError` names them).
+            :data:`SHARED_KEYS`, and ``[skull]`` (each world its own mask, surface or
+            ellipsoids, or none). Not yet in a batch: ``[self_intersection]``, the implicit
+            integrator and ``solver.adaptive`` (a :class:`SceneError` names them).
         device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
         graph: replay whole frames as one captured graph, as :class:`~cortexwarp.Simulation` does.
 
@@ -94,14 +94,30 @@ class Batch(FrameStepper):
         self.device = resolve_device(device)
         self.device_name = wp.get_device(self.device).name
         started = time.perf_counter()
-        self.meshes = [scene.build_mesh() for scene in self.scenes]
-        """Each world's initial :class:`~cortexwarp.TriangleMesh`."""
+        self.meshes, self._constraints, self.fit_factors, fields = [], [], [], []
+        for scene in self.scenes:
+            mesh = scene.build_mesh()
+            fields.append(scene.model_fields(mesh))  # on the mesh as built, before any shrink
+            constraints, mesh, fit = build_constraints(scene, mesh, origin=mesh.vertices.mean(axis=0), device=self.device)
+            self.meshes.append(mesh)
+            self._constraints.append(constraints)
+            self.fit_factors.append(fit)
+        """``meshes``: each world's initial :class:`~cortexwarp.TriangleMesh` (shrunk where
+        ``skull.fit = "shrink"`` had to); ``fit_factors``: the scale that applied, or None."""
         worlds = [
-            Model.from_mesh(mesh, scene.model, self.device, fields=scene.model_fields(mesh))
-            for mesh, scene in zip(self.meshes, self.scenes)
+            Model.from_mesh(mesh, scene.model, self.device, fields=f) for mesh, scene, f in zip(self.meshes, self.scenes, fields)
         ]
         self.model = Model.concatenate(worlds)
         """The batch's :class:`~cortexwarp.model.Model`; ``model.worlds`` its layout and the worlds' own models."""
+        self.constraints = None
+        """The worlds' skulls as the step reads them (a :class:`~cortexwarp.constraints.Constraints`
+        of :class:`~cortexwarp.constraints.WorldSkulls`), or None when no world has one."""
+        if any(c is not None for c in self._constraints):
+            skulls = WorldSkulls([c.skull if c is not None else None for c in self._constraints], device=self.device)
+            self.constraints = Constraints(skull=skulls, self_intersection=None, num_vertices=self.model.num_vertices, device=self.device)
+            for w, c in enumerate(self._constraints):
+                if c is not None:
+                    c.constrained = self.constraints.constrained[self.model.worlds.vertices(w)]
         initial = self.model.state()
         self.steps_per_frame = int(self.scenes[0].solver.steps_per_frame)
         self.dt = tuple(float(s.solver.dt) for s in self.scenes)
@@ -113,7 +129,10 @@ class Batch(FrameStepper):
             shortest = float(np.min(rest.numpy())) if rest.shape[0] else 0.0
             limits.append(float(scene.solver.max_step_displacement) * shortest)
         self.solver = ExplicitNewmarkSolver(
-            self.model, gamma=tuple(s.solver.gamma for s in self.scenes), displacement_limit=tuple(limits)
+            self.model,
+            gamma=tuple(s.solver.gamma for s in self.scenes),
+            displacement_limit=tuple(limits),
+            constraints=self.constraints,
         )
         self._states = [initial, initial.clone(share=self.solver.constant_fields)]
         self._views.append([self.model.world_state(self._states[1], w) for w in range(self.num_worlds)])
@@ -218,6 +237,8 @@ class Batch(FrameStepper):
         running = self._running()
         if not running:
             return
+        if self.constraints is not None:
+            self.constraints.reset()
         if not check:
             self._advance(n)
             for w in running:
@@ -331,7 +352,10 @@ class Batch(FrameStepper):
 
     def world_measures(self, w: int, *, per_vertex: bool = False) -> dict:
         """World w's measures alone (see :meth:`measures`)."""
-        return self._measure[w](self._view(w).x, per_vertex=per_vertex)
+        result = self._measure[w](self._view(w).x, per_vertex=per_vertex)
+        if self._constraints[w] is not None:
+            result.update(self._constraints[w].measures(self._view(w).x, self._world_model(w).origin))
+        return result
 
     @property
     def device_bytes(self) -> int:
@@ -350,4 +374,7 @@ class Batch(FrameStepper):
         add(self.model.worlds.vertex_world)
         add(self.model.worlds.edge_world)
         add(self._flags)
+        if self.constraints is not None:
+            add(self.constraints.constrained)
+            add(self.constraints.skull.query)
         return total

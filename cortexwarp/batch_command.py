@@ -76,9 +76,11 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
     KeyboardInterrupt on after every folder is closed (status ``"interrupted"``).
     """
     from .batch import Batch
+    from .constraints import fit_note
     from .figures import measures_figure
     from .output import RunWriter
     from .runner import _interrupt_after, _write_frame
+    from .stability import stable_dt_warning
 
     names = [scene.name for scene in scenes]
     twice = sorted({n for n in names if names.count(n) > 1})
@@ -86,6 +88,13 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
         raise CortexwarpError(f"batch: two scenes would share the run folder {Path(out) / twice[0]}; give scene files distinct names")
     started = _time.perf_counter()
     batch = Batch(scenes, device=device)
+    if not quiet:
+        for w, name in enumerate(names):
+            warning = stable_dt_warning(batch.dt[w], batch.stable_dt[w], batch.solver.name)
+            if warning:
+                print(f"cortexwarp: warning: {name}: {warning}", file=sys.stderr)
+            if batch.fit_factors[w] is not None:
+                print(f"cortexwarp: note: {name}: {fit_note(batch.fit_factors[w])}", file=sys.stderr)
     folders = [Path(out).absolute() / name for name in names]
     worlds = [_World(batch, w) for w in range(batch.num_worlds)]
     frames = [int(scene.solver.frames) for scene in scenes]

@@ -23,7 +23,7 @@ from .kernels import collision as C
 from .kernels import measures as M
 from .kernels import skull as S
 
-__all__ = ["Constraints", "SelfIntersection", "Skull", "build_constraints", "clearance_for", "fit_note"]
+__all__ = ["Constraints", "SelfIntersection", "Skull", "WorldSkulls", "build_constraints", "clearance_for", "fit_note"]
 
 SHRINK_FACTOR = 0.99
 """``skull.fit = "shrink"`` scales the mesh about its centroid by this factor until it fits."""
@@ -81,6 +81,9 @@ class Skull:
         if ellipsoids:
             self._build_ellipsoids(params.ellipsoid, params.inner_ellipsoid, origin)
         self.rule = S.skull_rule(self.kind if self.kind != "ellipsoid" else "none", ellipsoids)
+        self.query.sources = (
+            (S.MASK if self.kind == "mask" else S.SURFACE if self.kind == "surface" else 0) | (S.ELLIPSOIDS if ellipsoids else 0)
+        )
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
@@ -373,6 +376,30 @@ class SelfIntersection:
         count = int(self.pair_count.numpy()[0])
         found = self.found.numpy()[: min(count, self.REPORTED_PAIRS)]
         return count, found[np.lexsort((found[:, 1], found[:, 0]))] if len(found) else found.reshape(0, 2)
+
+
+class WorldSkulls:
+    """The skulls of a batch's worlds, as the fused explicit step reads them: one
+    :class:`~cortexwarp.kernels.skull.SkullQuery` per world (an empty one, no sources, for a
+    world without a skull) and one rule compiled for the sources they have between them.
+
+    Args:
+        skulls: each world's :class:`Skull`, or None.
+        device: Warp device alias.
+    """
+
+    kernels = ()
+    """The kernels it launches on its own: none (the explicit step fuses its rule)."""
+
+    def __init__(self, skulls, *, device: str):
+        self.skulls = list(skulls)
+        sources = 0
+        for skull in self.skulls:
+            sources |= skull.query.sources if skull is not None else 0
+        self.rule = S.worlds_skull_rule(bool(sources & S.MASK), bool(sources & S.SURFACE), bool(sources & S.ELLIPSOIDS))
+        """The batch's :class:`~cortexwarp.kernels.skull.SkullRule` (its ``constrain`` only)."""
+        self.query = wp.array([s.query if s is not None else S.SkullQuery() for s in self.skulls], dtype=S.SkullQuery, device=device)
+        """(B,) the worlds' :class:`~cortexwarp.kernels.skull.SkullQuery` structs."""
 
 
 class Constraints:

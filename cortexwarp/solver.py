@@ -54,8 +54,8 @@ class _NewmarkSolver:
         self.batched = model.worlds is not None
         """Whether the model is a batch of worlds (kernels indexed by world, one monitor flag per world)."""
         worlds = model.worlds.models if self.batched else (model,)
-        if self.batched and constraints is not None:
-            raise ValueError("a batch of worlds has no constraints")
+        if self.batched and constraints is not None and constraints.self_intersection is not None:
+            raise ValueError("a batch of worlds has no self-intersection")
         self._world_terms = tuple(_terms_of(m) for m in worlds)
         self._world_gamma = _per_world(gamma, len(worlds))
         self.displacement_limits = _per_world(displacement_limit, len(worlds))

@@ -284,15 +284,18 @@ def vertex_kernel(
     the vertices that would read the positions again.
 
     ``batched``: ``params`` is one :class:`WorldParams` per world, found through
-    ``vertex_world``, and ``moved_too_far`` has one flag per world; alone ``vertex_world``
-    is not read. A batch has no skull or self-intersection."""
-    if batched and (skull is not None or starts_correction):
-        raise ValueError("a batched vertex kernel has no skull or self-intersection")
+    ``vertex_world``, ``moved_too_far`` has one flag per world and ``skull`` (with a skull
+    rule, :func:`~cortexwarp.kernels.skull.worlds_skull_rule`) one
+    :class:`~cortexwarp.kernels.skull.SkullQuery` per world; alone ``vertex_world`` is not
+    read. A batch has no self-intersection."""
+    if batched and (refreshed or starts_correction):
+        raise ValueError("a batched vertex kernel has no self-intersection")
     BATCHED = batched
     ParamsArg = params_arg(batched)
     MIXED = terms.mixed
     SKULL = skull is not None
-    SkullArg = SkullQuery if SKULL else wp.int32
+    QueryArg = SkullQuery if SKULL else wp.int32
+    SkullArg = wp.array(dtype=SkullQuery) if SKULL and BATCHED else QueryArg
     START = starts_correction
     StartArg = StepStart if START else wp.int32
     constrain = skull.constrain if SKULL else None
@@ -306,7 +309,7 @@ def vertex_kernel(
 
     @wp.func
     def final_position(
-        skull: SkullArg, x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), j: int, dt: float
+        skull: QueryArg, x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), j: int, dt: float
     ):
         """Vertex j's position after this step and the skull's rule, as its own thread computes it."""
         p, unused_v, unused_flag = wp.static(constrain)(skull, x[j], predict_position(x[j], v[j], a[j], dt, 0.0), v[j])
@@ -318,10 +321,12 @@ def vertex_kernel(
         edge_triangles: wp.array(dtype=wp.vec2i),
         rest_area: wp.array(dtype=wp.float32),
         rest_area_out: wp.array(dtype=wp.float32),
+        grows: bool,
     ):
         scale = float(1.0)
         if wp.static(GROWTH):
-            scale = grown_length_scale(e, edge_triangles, rest_area, rest_area_out)
+            if grows:
+                scale = grown_length_scale(e, edge_triangles, rest_area, rest_area_out)
         return scale
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -405,29 +410,43 @@ def vertex_kernel(
         if wp.length(x_new - xi) > p.displacement_limit:
             moved_too_far[w] = 1
         if wp.static(SKULL):
-            x_new, v_new, flag = wp.static(constrain)(skull, xi, x_new, v_new)
+            if wp.static(BATCHED):
+                sq = skull[w]
+            else:
+                sq = skull
+            x_new, v_new, flag = wp.static(constrain)(sq, xi, x_new, v_new)
             if wp.static(FLAGS):
                 skull_moved[i] = flag
             if flag != 0:
                 constrained[i] = 1
                 # The edge kernel relaxed these rest lengths to the unconstrained lengths: redo
                 # them at the final ones (a neighbour moved too writes the same value).
+                # In a batch, only where the world has the term (world_has).
+                grows = world_has(p, wp.static(W.GROWTH), wp.static(MIXED))
+                relaxes = world_has(p, wp.static(W.REST_LENGTH_CHANGES), wp.static(MIXED)) and world_has(
+                    p, wp.static(W.ELASTIC_PLASTICITY), wp.static(MIXED)
+                )
+                bends = world_has(p, wp.static(W.BENDING_REST_LENGTH_CHANGES), wp.static(MIXED)) and world_has(
+                    p, wp.static(W.BENDING_PLASTICITY), wp.static(MIXED)
+                )
                 if wp.static(EL_PLASTIC):
-                    for k in range(vertex_edge_start[i], vertex_edge_start[i + 1]):
-                        e = vertex_edges[k] >> 1
-                        ij = edges[e]
-                        other = final_position(skull, x, v, a, ij[0] + ij[1] - i, dt)
-                        scale = edge_scale(e, edge_triangles, rest_area, rest_area_out)
-                        rest_length_out[e] = relax(scale * rest_length[e], wp.length(x_new - other), elastic_decay)
+                    if relaxes:
+                        for k in range(vertex_edge_start[i], vertex_edge_start[i + 1]):
+                            e = vertex_edges[k] >> 1
+                            ij = edges[e]
+                            other = final_position(sq, x, v, a, ij[0] + ij[1] - i, dt)
+                            scale = edge_scale(e, edge_triangles, rest_area, rest_area_out, grows)
+                            rest_length_out[e] = relax(scale * rest_length[e], wp.length(x_new - other), elastic_decay)
                 if wp.static(BEND_PLASTIC):
-                    for k in range(vertex_flap_start[i], vertex_flap_start[i + 1]):
-                        e = vertex_flaps[k] >> 1
-                        pq = flaps[e]
-                        other = final_position(skull, x, v, a, pq[0] + pq[1] - i, dt)
-                        scale = edge_scale(e, edge_triangles, rest_area, rest_area_out)
-                        bending_rest_length_out[e] = relax(
-                            scale * bending_rest_length[e], wp.length(x_new - other), bending_decay
-                        )
+                    if bends:
+                        for k in range(vertex_flap_start[i], vertex_flap_start[i + 1]):
+                            e = vertex_flaps[k] >> 1
+                            pq = flaps[e]
+                            other = final_position(sq, x, v, a, pq[0] + pq[1] - i, dt)
+                            scale = edge_scale(e, edge_triangles, rest_area, rest_area_out, grows)
+                            bending_rest_length_out[e] = relax(
+                                scale * bending_rest_length[e], wp.length(x_new - other), bending_decay
+                            )
         if wp.static(START):
             start_correction(step_start, i, xi, x_new)
         x_out[i] = x_new

@@ -42,6 +42,13 @@ from typing import NamedTuple
 
 import warp as wp
 
+MASK = 1
+"""Source bit of :attr:`SkullQuery.sources`: a voxel mask."""
+SURFACE = 2
+"""Source bit: a closed surface."""
+ELLIPSOIDS = 4
+"""Source bit: an outer and/or an inner ellipsoid."""
+
 PROJECTION_TRIES = 8
 """Projection attempts of a mask vertex before it is held at its previous position."""
 ROUNDING_GUARD = 1.0e-3
@@ -89,6 +96,10 @@ class SkullQuery:
     outer_radii: wp.vec3
     inner_center: wp.vec3
     inner_radii: wp.vec3
+    # In a batch:
+    sources: wp.int32
+    """Bit set of the skull's sources (:data:`MASK`, :data:`SURFACE`, :data:`ELLIPSOIDS`); 0: the
+    world has no skull. Read only by a batch's rule (:func:`worlds_skull_rule`)."""
 
 
 # --------------------------------------------------------------------------- voxel masks
@@ -330,6 +341,42 @@ def ellipsoids_constrain(s: SkullQuery, start: wp.vec3, end: wp.vec3, velocity: 
 # --------------------------------------------------------------------------- one skull's rule
 
 
+@wp.func
+def has_source(s: SkullQuery, bit: int, per_world: bool):
+    """Whether the rule applies the source ``bit``: always alone (the rule is compiled for the
+    skull's own sources), per :attr:`SkullQuery.sources` in a batch (``per_world``)."""
+    return not per_world or (s.sources & bit) != 0
+
+
+@functools.cache
+def _constrain(mask: bool, surface: bool, ellipsoids: bool, *, per_world: bool) -> wp.Function:
+    """``constrain(s, start, p, v) -> (p, v, flag)`` of the sources compiled in; ``per_world``:
+    each world applies only those its own skull has."""
+    MASK_ON = mask
+    SURFACE_ON = surface
+    ELLIPSOIDS_ON = ellipsoids
+    PER_WORLD = per_world
+
+    @wp.func
+    def constrain(s: SkullQuery, start: wp.vec3, end: wp.vec3, velocity: wp.vec3):
+        p = end
+        v = velocity
+        flag = int(0)
+        if wp.static(MASK_ON):
+            if has_source(s, wp.static(MASK), wp.static(PER_WORLD)):
+                p, v, flag = mask_constrain(s, start, p, v)
+        if wp.static(SURFACE_ON):
+            if has_source(s, wp.static(SURFACE), wp.static(PER_WORLD)):
+                p, v, flag = surface_constrain(s, start, p, v)
+        if wp.static(ELLIPSOIDS_ON):
+            if has_source(s, wp.static(ELLIPSOIDS), wp.static(PER_WORLD)):
+                p, v, moved = ellipsoids_constrain(s, start, p, v)
+                flag = flag | moved
+        return p, v, flag
+
+    return constrain
+
+
 class SkullRule(NamedTuple):
     """The functions and kernels of one skull's sources (from :func:`skull_rule`).
 
@@ -351,20 +398,7 @@ def skull_rule(source: str, ellipsoids: bool) -> SkullRule:
     MASK = source == "mask"
     SURFACE = source == "surface"
     ELLIPSOIDS = ellipsoids
-
-    @wp.func
-    def constrain(s: SkullQuery, start: wp.vec3, end: wp.vec3, velocity: wp.vec3):
-        p = end
-        v = velocity
-        flag = int(0)
-        if wp.static(MASK):
-            p, v, flag = mask_constrain(s, start, p, v)
-        if wp.static(SURFACE):
-            p, v, flag = surface_constrain(s, start, p, v)
-        if wp.static(ELLIPSOIDS):
-            p, v, moved = ellipsoids_constrain(s, start, p, v)
-            flag = flag | moved
-        return p, v, flag
+    constrain = _constrain(MASK, SURFACE, ELLIPSOIDS, per_world=False)
 
     @wp.func
     def forbidden(s: SkullQuery, x: wp.vec3):
@@ -412,3 +446,13 @@ def skull_rule(source: str, ellipsoids: bool) -> SkullRule:
             forbidden_out[i] = 1
 
     return SkullRule(constrain, project_skull, flag_skull_violations)
+
+
+@functools.cache
+def worlds_skull_rule(mask: bool, surface: bool, ellipsoids: bool) -> SkullRule:
+    """The rule of a batch whose worlds' skulls have these sources between them, for the fused
+    explicit step: each world applies the sources of its own skull (:attr:`SkullQuery.sources`),
+    in the order and with the arithmetic of :func:`skull_rule`, and a world without a skull none.
+    ``project`` and ``flag_violations`` are None: each world checks its forbidden vertices with
+    its own skull's rule."""
+    return SkullRule(_constrain(mask, surface, ellipsoids, per_world=True), None, None)

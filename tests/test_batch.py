@@ -91,14 +91,58 @@ def test_batch_of_scenes_that_must_share_keys_is_an_input_error():
 
 
 def test_batch_refuses_what_it_does_not_step_yet():
-    skull = cw.Scene(
-        mesh={"phantom": {"subdivisions": 1}},
-        skull={"ellipsoid": {"center": [0, 0, 0], "radii": [60, 60, 60]}},
-        self_intersection={},
-    )
+    contact = cw.Scene(mesh={"phantom": {"subdivisions": 1}}, self_intersection={}, solver={"adaptive": True})
     with pytest.raises(SceneError) as raised:
-        Batch([skull], device="cpu")
-    assert "[skull]" in str(raised.value) and "[self_intersection]" in str(raised.value)
+        Batch([contact], device="cpu")
+    assert "[self_intersection]" in str(raised.value) and "solver.adaptive" in str(raised.value)
+
+
+def fast_growth(mesh) -> dict:
+    """Growth 100 times the paper's toward 10 times the mean triangle area: the surface meets its skull."""
+    p = mesh.vertices[mesh.faces]
+    mean_area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).mean()
+    return {"growth_rate": 0.2, "carrying_capacity": 10.0 * mean_area}
+
+
+def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path):
+    """An ellipsoid skull with an inner ellipsoid, a voxel mask and no skull, on different meshes
+    and terms: the batch compiles the sources of all, each world applies its own."""
+    a, b, c = (cw.make_phantom(subdivisions=s, seed=s) for s in (1, 2, 1))
+    centre, reach = b.vertices.mean(axis=0), np.abs(b.vertices - b.vertices.mean(axis=0)).max(axis=0)
+    shape = np.ceil(2.4 * reach).astype(int) + 4
+    affine = np.eye(4)
+    affine[:3, 3] = centre - (shape - 1) / 2.0
+    index = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1)
+    np.savez(tmp_path / "mask.npz", mask=np.sum(((index + affine[:3, 3] - centre) / (1.1 * reach)) ** 2, axis=-1) > 1.0, affine=affine)
+    ca, ra = a.vertices.mean(axis=0), np.abs(a.vertices - a.vertices.mean(axis=0)).max(axis=0)
+    ellipsoids = {
+        "ellipsoid": {"center": list(ca), "radii": list(1.05 * ra)},
+        "inner_ellipsoid": {"center": list(ca), "radii": list(0.2 * ra)},
+        "fit": "shrink",
+        "margin": 0.2,
+    }
+    solver = {"steps_per_frame": 20}
+    scenes = [
+        cw.Scene(mesh=a, model=fast_growth(a), skull=ellipsoids, solver=solver),
+        cw.Scene(mesh=b, model={**fast_growth(b), "bending_relaxation_time": float("inf")}, skull={"mask": str(tmp_path / "mask.npz"), "fit": "shrink"}, solver=solver),
+        cw.Scene(mesh=c, model=fast_growth(c), solver=solver),
+    ]
+    batch = Batch(scenes, device=device)
+    alone = [cw.Simulation(s, device=device) for s in scenes]
+    assert batch.fit_factors[0] == alone[0].fit_factor is not None
+    constrained = [0, 0]
+    for _ in range(20):
+        batch.step(20)
+        for sim in alone:
+            sim.step(20, check=True)
+        for w, sim in enumerate(alone):
+            assert same_bits(batch.positions(w), sim.positions()), w
+            assert same_bits(batch.velocities(w), sim.velocities()), w
+            assert batch.world_measures(w) == sim.measures(), w
+        for w in range(2):
+            constrained[w] = max(constrained[w], batch.world_measures(w)["constrained_vertices"])
+    assert min(constrained) > 0  # both skulls acted
+    assert "constrained_vertices" not in batch.world_measures(2)
 
 
 def test_batch_command_writes_each_scene_s_run_folder(tmp_path, device):
