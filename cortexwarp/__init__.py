@@ -26,6 +26,7 @@ __all__ = [
     "measures",
     "open_run",
     "run",
+    "sweep",
 ]
 
 _WHERE = {
@@ -44,6 +45,7 @@ _WHERE = {
     "make_phantom": "phantom",
     "run": "runner",
     "open_run": "output",
+    "sweep": "sweeps",
 }
 
 

@@ -27,7 +27,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Simulate the folding of a growing cortical surface and write a run folder "
         "(frames.h5, measures.csv, series.pvd, final.ply, run.json).",
         epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help', 'cortexwarp show --help', "
-        "'cortexwarp batch --help'. "
+        "'cortexwarp batch --help', 'cortexwarp sweep --help', 'cortexwarp check --help'. "
         "exit status: 0 done, 2 bad input, 3 numerical failure (NaN or inf), 130 interrupted",
     )
     parser.add_argument("scene", nargs="?", metavar="SCENE", help="scene file (TOML); without it the built-in default scene runs")
@@ -59,6 +59,7 @@ SUBCOMMANDS = {
     "show": "cortexwarp.show",
     "fit": "cortexwarp.fit",  # fit a growth field to a target surface (docs/inverse.md)
     "batch": "cortexwarp.batch_command",  # several scenes in the same launches (docs/batch.md)
+    "sweep": "cortexwarp.sweeps",
 }
 
 
