@@ -26,7 +26,7 @@ from .kernels.measures import vertex_curvature
 from .kernels.monitor import flag_non_finite_worlds
 from .measure import MeasureEvaluator
 from .model import Model, State
-from .simulation import FrameStepper
+from .simulation import FrameStepper, surface_measures
 from .solver import ExplicitNewmarkSolver
 
 __all__ = ["Batch", "RUNNING", "SHARED_KEYS"]
@@ -352,10 +352,9 @@ class Batch(FrameStepper):
 
     def world_measures(self, w: int, *, per_vertex: bool = False) -> dict:
         """World w's measures alone (see :meth:`measures`)."""
-        result = self._measure[w](self._view(w).x, per_vertex=per_vertex)
-        if self._constraints[w] is not None:
-            result.update(self._constraints[w].measures(self._view(w).x, self._world_model(w).origin))
-        return result
+        return surface_measures(
+            self._measure[w], self._constraints[w], self._view(w).x, self._world_model(w).origin, per_vertex=per_vertex
+        )
 
     @property
     def device_bytes(self) -> int:

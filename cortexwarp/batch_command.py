@@ -110,7 +110,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
         open_worlds.discard(w)
 
     try:
-        for w, scene in enumerate(scenes):
+        for w, (scene, world) in enumerate(zip(scenes, batch.model.worlds.models)):
             writers.append(
                 RunWriter(
                     folders[w],
@@ -122,6 +122,8 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
                     formats=scene.output.formats,
                     device=batch.device,
                     device_name=batch.device_name,
+                    triangle_fields={"growth_rate": world.growth_rate_host, "carrying_capacity": world.carrying_capacity_host},
+                    coordinate_scale=getattr(scene.mesh, "scale", 1.0),
                 )
             )
             open_worlds.add(w)

@@ -99,6 +99,18 @@ class Frame:
     time: float
 
 
+def surface_measures(evaluator: MeasureEvaluator, constraints, x: wp.array, origin: np.ndarray, *, per_vertex: bool) -> dict:
+    """The measures of device positions ``x`` (relative to ``origin`` [mm]): the surface's from
+    ``evaluator``, and with ``constraints`` theirs, with ``per_vertex`` also the (V,) float64
+    ``constrained`` flags (1.0 for each vertex a constraint moved or held since their reset)."""
+    result = evaluator(x, per_vertex=per_vertex)
+    if constraints is not None:
+        result.update(constraints.measures(x, origin))
+        if per_vertex:
+            result["constrained"] = constraints.constrained.numpy().astype(np.float64)
+    return result
+
+
 class FrameStepper:
     """Two alternating states stepped by a solver, in plain launches or in captured graphs of
     at most :data:`GRAPH_CHUNK` steps; the base of :class:`Simulation` and :class:`~cortexwarp.Batch`.
@@ -554,11 +566,7 @@ class Simulation(FrameStepper):
         every moved vertex back). With constraints and ``per_vertex``, ``constrained`` is the (V,)
         flag, 1.0 for each vertex a constraint moved or held during the last ``step`` call.
         """
-        result = self._measure(self.device_state.x, per_vertex=per_vertex)
-        if self.constraints is not None:
-            result.update(self.constraints.measures(self.device_state.x, self.model.origin))
-            if per_vertex:
-                result["constrained"] = self.constraints.constrained.numpy().astype(np.float64)
+        result = surface_measures(self._measure, self.constraints, self.device_state.x, self.model.origin, per_vertex=per_vertex)
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt
