@@ -22,9 +22,12 @@ other (a Verlet list):
    correction puts vertices back to.
 3. :func:`test_pairs` tests the listed pairs (the first test of a step every
    pair, a later one those with a triangle the last correction moved): a
-   float32 test rejects pairs whose boxes do not touch, and the exact test
-   :func:`triangles_meet` (orientation predicates in float64, no tolerance)
-   decides the rest. Each intersecting pair is appended to the step's hits.
+   float32 test rejects pairs whose boxes are further apart than the
+   clearance, the exact test :func:`triangles_meet` (orientation predicates
+   in float64, no tolerance) finds those that intersect, and a float32
+   distance those closer than the clearance (:func:`contact`). Each pair that
+   intersects, or lies closer than the clearance with a vertex the step
+   moved, is appended to the step's hits.
 4. :func:`put_back_hits`: the six vertices of every hit of the last test go
    back to their position at the start of the step (valid: the previous step
    ended without an intersection) with zero velocity, flagged for the
@@ -39,7 +42,8 @@ has nothing to test.
 
 Each pass that finds a pair puts back at least one vertex that had moved (a
 pair whose six vertices are all back intersected at the start of the step,
-which cannot be), so the loop always ends. That argument needs a predicate
+which cannot be, and a pair closer than the clearance is a hit only with a
+moved vertex), so the loop always ends. That argument needs a predicate
 that calls a pair intersecting only when it (nearly exactly) touches: a
 false positive at a distance, on a pair the list did not hold when its state
 was accepted, would be found again at the start-of-step positions once the

@@ -11,7 +11,8 @@ import trimesh
 
 import cortexwarp as cw
 from cortexwarp.constraints import CLEARANCE_OF_SHORTEST_EDGE, clearance_for
-from constraint_checks import intersecting_pairs, mask_violations, pairs_closer_than
+from constraint_checks import ellipsoid_inside, ellipsoid_outside, intersecting_pairs, mask_violations, pairs_closer_than
+from test_skull import extent, fast_growth
 
 PAPER = Path(__file__).resolve().parent.parent / "scenes" / "paper"
 OFFSET = np.array([60.0, 50.0, 40.0])
@@ -90,6 +91,29 @@ def test_contact_far_from_the_origin_keeps_the_clearance_in_every_written_frame(
     assert measures["constrained_vertices"].max() > 0 and measures["correction_passes"].sum() > 0  # in contact
     _, gaps = pairs_closer_than(frames[-1], faces, 2.0 * clearance)
     assert len(gaps) > 0  # pressed into contact: pairs held just past the clearance
+
+
+def test_a_skull_far_from_the_origin_keeps_its_margin_in_every_written_frame(device, tmp_path):
+    # The ellipsoid phantom around OFFSET growing fast into a tight outer ellipsoid and around an
+    # inner one, with a margin, and pressed against itself: every written vertex keeps the margin
+    # up to the rounding of its coordinates, and no written pair comes closer than the clearance.
+    base = cw.make_phantom(subdivisions=2, shape="ellipsoid")
+    mesh = cw.TriangleMesh(base.vertices + OFFSET, base.faces, name="phantom")
+    c, r = extent(mesh)
+    margin = 0.3
+    skull = {"ellipsoid": {"center": list(c), "radii": list(1.04 * r)}, "inner_ellipsoid": {"center": list(c), "radii": list(0.3 * r)}, "margin": margin}
+    scene = cw.Scene(
+        mesh=mesh, model=fast_growth(mesh), solver={"frames": 6, "steps_per_frame": 100}, output={"formats": []},
+        skull=skull, self_intersection={},
+    )
+    cw.run(scene, out=tmp_path / "run", device=device)
+    frames, measures = written_frames(tmp_path / "run")
+    rounding = 2.0**-24 * np.abs(frames).max() * np.sqrt(3.0)  # the most a written vertex moved
+    for x in frames:
+        assert not ellipsoid_outside(x, c, 1.04 * r - margin + 2 * rounding).any()
+        assert not ellipsoid_inside(x, c, 0.3 * r + margin - 2 * rounding).any()
+    assert not measures["skull_violations"].any() and measures["constrained_vertices"].max() > 0.2 * mesh.num_vertices
+    assert_frames_keep_the_clearance(frames, mesh.faces, clearance_of(scene, mesh), measures)
 
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in PAPER.glob("*.toml")))
