@@ -567,7 +567,7 @@ class SolverParams:
 
     newton_tolerance: float = _key(1e-6, _Number(lo=0, lo_open=True))
     """Relative residual at which a step's Newton solve stops [1]:
-    ||M a - F|| <= newton_tolerance * max(||F_spring||, ||M a||), 2-norms over all vertices."""
+    ||M a - F|| <= newton_tolerance * (||F_spring|| + ||M a||), 2-norms over all vertices."""
 
     newton_max_iterations: int = _key(8, _Number(lo=1, integer=True))
     """Most Newton iterations per step; a solve that has not converged by then is a failure."""
@@ -614,6 +614,10 @@ class OutputParams:
 
     formats: tuple[str, ...] = _key(("vtu",), _Distinct(("vtu", "ply")))
     """Snapshot formats: ``"vtu"`` (ParaView series) and/or ``"ply"``; empty: no snapshots."""
+
+    checkpoint_every: int = _key(10, _Number(lo=0, integer=True))
+    """Frames between two checkpoints (``checkpoints/frame_NNNNN.npz``, what ``--resume``
+    continues from); the last frame always gets one; 0: none."""
 
 
 @dataclass(frozen=True)
@@ -699,6 +703,10 @@ class SelfIntersectionParams:
 
     thickness: float = _key(0.0, _Number(lo=0))
     """Range of the repulsion between non-adjacent parts of the surface [length]; 0: none."""
+
+    initial: str = _key("error", _Choice(("error", "repair")))
+    """An initial mesh that intersects itself: ``"error"`` refuses it; ``"repair"`` untangles it by
+    local smoothing first (:func:`cortexwarp.repair.repair_self_intersections`) and reports what moved."""
 
     max_passes: int = _key(8, _Number(lo=1, integer=True))
     """Correction passes per step; then every moved vertex of a triangle pair that still
