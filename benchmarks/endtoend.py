@@ -11,9 +11,11 @@ device, as every one here does, waits for the steps before it):
 
 - ``step_s``: :meth:`Simulation.step`, the frames' steps and their stability check
   (graph captures left out: they count as compile time);
-- ``surface_measures_s``: area, mean |K|, mean |H| and the gyrification index
-  (the curvature kernel, the host sums and the convex hull), of which
-  ``convex_hull_s`` is the hull (Qhull, on the host);
+- ``surface_measures_s``: area, mean |K| and mean |H| (the curvature kernel and
+  the host sums) and the start of the gyrification index;
+- ``convex_hull_s``: the gyrification index's convex hull (Qhull), which the run
+  computes on a worker thread while the device steps the next frame (the
+  main thread's wait for it, if any, is in ``other_s``);
 - ``constraint_measures_s``: ``skull_violations``, ``self_intersections`` and
   the constraint counts (the BVH search on the written coordinates);
 - ``write_s``: :meth:`RunWriter.write_frame` (``frames.h5``, ``measures.csv``,
@@ -89,9 +91,7 @@ def measure_run(path: Path, device: str, overrides: list[str]) -> dict:
         with timed_parts(totals):
             result = cw.run(scene, out=Path(folder) / "timed", device=device)
         wall = time.perf_counter() - started
-    parts = {k: v for k, v in totals.items() if k != "figure_s"}
-    inner = parts["convex_hull_s"]  # inside surface_measures_s
-    counted = sum(parts.values()) - inner
+    counted = sum(v for k, v in totals.items() if k not in ("figure_s", "convex_hull_s"))  # the hull runs beside
     mesh = scene.build_mesh()
     return {
         "benchmark": "endtoend",

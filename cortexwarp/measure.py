@@ -35,6 +35,12 @@ def convex_hull_area(points: np.ndarray) -> float:
         return float("nan")
 
 
+def _gyrification_index(area: float, positions: np.ndarray) -> float:
+    """area / convex-hull area of ``positions`` [1] (NaN where the hull fails), without NumPy warnings."""
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        return area / convex_hull_area(positions)
+
+
 def summarize(
     positions: np.ndarray,
     vertex_area: np.ndarray,
@@ -42,10 +48,13 @@ def summarize(
     mean_curvature: np.ndarray,
     *,
     per_vertex: bool,
+    hull=None,
 ) -> dict:
     """The measure dictionary from per-vertex quantities (boundary vertices carry NaN curvature).
 
     A surface that has blown up to infinity gets NaN measures, without NumPy warnings.
+    ``hull``: a :class:`concurrent.futures.Executor` to compute the gyrification index's convex
+    hull in (the measures' largest cost, on the host); its value is then a Future of the float.
     """
     area = vertex_area.astype(np.float64)
     interior = np.isfinite(gaussian_curvature) & np.isfinite(mean_curvature)
@@ -56,8 +65,11 @@ def summarize(
             "area": total,
             "mean_abs_gaussian_curvature": float(np.abs(gaussian_curvature[interior].astype(np.float64)) @ weight / weight.sum()),
             "mean_abs_mean_curvature": float(np.abs(mean_curvature[interior].astype(np.float64)) @ weight / weight.sum()),
-            "gyrification_index": total / convex_hull_area(positions),
         }
+    if hull is None:
+        result["gyrification_index"] = _gyrification_index(total, positions)
+    else:
+        result["gyrification_index"] = hull.submit(_gyrification_index, total, positions)
     if per_vertex:
         result["gaussian_curvature"] = gaussian_curvature
         result["mean_curvature"] = mean_curvature
@@ -75,7 +87,7 @@ class MeasureEvaluator:
         self._k = wp.empty(n, dtype=wp.float32, device=d)
         self._h = wp.empty(n, dtype=wp.float32, device=d)
 
-    def __call__(self, x: wp.array, *, per_vertex: bool = False) -> dict:
+    def __call__(self, x: wp.array, *, per_vertex: bool = False, hull=None) -> dict:
         m = self.model
         wp.launch(
             vertex_curvature,
@@ -91,6 +103,7 @@ class MeasureEvaluator:
             self._k.numpy().copy(),
             self._h.numpy().copy(),
             per_vertex=per_vertex,
+            hull=hull,
         )
 
 

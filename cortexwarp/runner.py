@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 import time as _time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TextIO
@@ -96,8 +97,11 @@ def run(
     """Run ``scene`` and write its run folder (layout in ``docs/outputs.md``).
 
     Frame 0 is the initial mesh; each further frame is ``scene.solver.steps_per_frame``
-    steps later, up to ``scene.solver.frames``. Every frame is on disk before the next
-    one is computed.
+    steps later, up to ``scene.solver.frames``. Each frame is read from the device after
+    its steps and written after the next frame's steps, during which the host computes its
+    convex hull (the gyrification index, the measures' largest cost): every frame is on disk
+    before the one after the next is computed, and a run that stops (a numerical failure,
+    an interrupt) first writes every frame it finished.
 
     Args:
         scene: a :class:`~cortexwarp.Scene`.
@@ -168,50 +172,73 @@ def run(
         return compile_time, wall - compile_time, wall
 
     frame = 0
-    warned_newton = warned_fallback = False
-    try:
-        stepping = 0.0  # wall seconds inside sim.step, compiling left out
-        framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
-        measures = _write_frame(writer, sim)
+    warned = set()
+    stepping = 0.0  # wall seconds inside sim.step, compiling left out
+    framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
+
+    def write(done: int) -> dict[str, float]:
+        """Write the pending frame, number ``done``; then the first warning of each kind and the
+        progress callback. Returns its scalar measures."""
+        nonlocal pending
+        this, pending = pending, None  # an interrupt after the write must not write it again
+        measures = _write_frame(writer, this)
+        if measures.get("fallback_steps") and not quiet and "fallback" not in warned:
+            warned.add("fallback")
+            print(
+                f"cortexwarp: warning: frame {done}: {measures['fallback_steps']:.0f} steps ended with every moved "
+                "vertex put back (self-intersection passes ran out: self_intersection.max_passes); "
+                "later frames may too: see fallback_steps in measures.csv",
+                file=sys.stderr,
+            )
+        if measures.get("newton_failed_steps") and not quiet and "newton" not in warned:
+            warned.add("newton")
+            print(
+                f"cortexwarp: warning: frame {done}: {measures['newton_failed_steps']:.0f} implicit steps stopped "
+                f"above solver.newton_tolerance (largest relative residual {measures['newton_residual']:.3g}); "
+                "later frames may too: see newton_failed_steps in measures.csv",
+                file=sys.stderr,
+            )
         if progress is not None:
-            progress(FrameProgress(0, frames, sim.step_count, sim.time, measures, None, None))
+            if done == 0:
+                progress(FrameProgress(0, frames, this.step, this.time, measures, None, None))
+            else:
+                stepped = frame  # frames stepped so far (one more than written while a frame is pending)
+                rate = stepped * sim.steps_per_frame / stepping if stepping > 0 else math.inf
+                progress(FrameProgress(done, frames, this.step, this.time, measures, rate, framing / stepped * (frames - done)))
+        return measures
+
+    # Frame k is read from the device right after its steps, and written (with its measures)
+    # after the steps of frame k + 1, during which its convex hull is computed on the host.
+    hulls = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cortexwarp-hull")
+    pending = None
+    try:
+        pending = _read_frame(sim, hulls)  # frame 0
         for frame in range(1, frames + 1):
             t0, c0 = _time.perf_counter(), sim.compile_time
             try:
                 sim.step(sim.steps_per_frame, check=True)
             except NumericalError as e:
+                write(frame - 1)
                 raise NumericalError(
                     f"{e} Every frame up to {frame - 1} is in {folder}.", step=e.step, frame=frame, check=e.check
                 ) from e
             t1, c1 = _time.perf_counter(), sim.compile_time
             stepping += (t1 - t0) - (c1 - c0)
-            measures = _write_frame(writer, sim)
-            if measures.get("fallback_steps") and not quiet and not warned_fallback:
-                warned_fallback = True
-                print(
-                    f"cortexwarp: warning: frame {frame}: {measures['fallback_steps']:.0f} steps ended with every moved "
-                    "vertex put back (self-intersection passes ran out: self_intersection.max_passes); "
-                    "later frames may too: see fallback_steps in measures.csv",
-                    file=sys.stderr,
-                )
-            if measures.get("newton_failed_steps") and not quiet and not warned_newton:
-                warned_newton = True
-                print(
-                    f"cortexwarp: warning: frame {frame}: {measures['newton_failed_steps']:.0f} implicit steps stopped "
-                    f"above solver.newton_tolerance (largest relative residual {measures['newton_residual']:.3g}); "
-                    "later frames may too: see newton_failed_steps in measures.csv",
-                    file=sys.stderr,
-                )
+            write(frame - 1)
+            pending = _read_frame(sim, hulls)
             framing += (_time.perf_counter() - t0) - (sim.compile_time - c0)
-            if progress is not None:
-                rate = frame * sim.steps_per_frame / stepping if stepping > 0 else math.inf
-                progress(FrameProgress(frame, frames, sim.step_count, sim.time, measures, rate, framing / frame * (frames - frame)))
+        measures = write(frames)
     except KeyboardInterrupt:
+        if pending is not None:
+            this, pending = pending, None
+            _write_frame(writer, this)
         close("interrupted")
         raise
     except BaseException as e:
         close(f"failed: {e}")
         raise
+    finally:
+        hulls.shutdown(wait=True, cancel_futures=True)
     compile_time, run_time, wall = close("completed")
     result = RunResult(folder, "completed", writer.frames_written, sim.step_count, compile_time, run_time, wall, measures)
     if not quiet:
@@ -239,11 +266,28 @@ def _interrupt_after():
         raise KeyboardInterrupt
 
 
-def _write_frame(writer, sim) -> dict[str, float]:
-    """Write the simulation's current frame; return its scalar measures."""
-    measures = sim.measures(per_vertex=True)
+@dataclass
+class _Frame:
+    """A frame read from the device: its step, time, positions and measures (the gyrification
+    index a Future while its convex hull is computed)."""
+
+    step: int
+    time: float
+    positions: object
+    measures: dict
+
+
+def _read_frame(sim, hulls) -> _Frame:
+    """The simulation's current frame, its convex hull started in ``hulls`` (an executor)."""
+    measures = sim.measures(per_vertex=True, hull=hulls)
+    return _Frame(sim.step_count, sim.time, sim.positions(), measures)
+
+
+def _write_frame(writer, frame: _Frame) -> dict[str, float]:
+    """Write a frame read by :func:`_read_frame` (waiting for its hull); return its scalar measures."""
+    measures = {k: v.result() if isinstance(v, Future) else v for k, v in frame.measures.items()}
     with _interrupt_after():
-        writer.write_frame(step=sim.step_count, time=sim.time, positions=sim.positions(), measures=measures)
+        writer.write_frame(step=frame.step, time=frame.time, positions=frame.positions, measures=measures)
     return {k: float(v) for k, v in measures.items() if getattr(v, "ndim", 0) == 0}
 
 

@@ -532,7 +532,7 @@ class Simulation:
         """(V, 3) float64 elastic plus bending spring forces at the current positions."""
         return self.solver.spring_forces(self.device_state)
 
-    def measures(self, *, per_vertex: bool = False) -> dict:
+    def measures(self, *, per_vertex: bool = False, hull=None) -> dict:
         """The measures of the current surface (see :func:`cortexwarp.measures`).
 
         With the implicit integrator they also hold the solver's statistics over the steps
@@ -547,9 +547,13 @@ class Simulation:
         (vertices a constraint moved or held during the last ``step`` call), and with
         ``[self_intersection]`` ``correction_passes`` (correction passes run during that call)
         and ``fallback_steps`` (its steps that ran out of passes, or of room for their hits, and put
-        every moved vertex back).
+        every moved vertex back). ``skull_violations`` and ``self_intersections`` are those of the
+        float32 coordinates a run writes (docs/constraints.md, *Measures*).
+
+        ``hull``: a :class:`concurrent.futures.Executor`; the gyrification index is then a Future
+        of its value, its convex hull computed there (the run overlaps it with the next frame's steps).
         """
-        result = self._measure(self.device_state.x, per_vertex=per_vertex)
+        result = self._measure(self.device_state.x, per_vertex=per_vertex, hull=hull)
         if self.constraints is not None:
             result.update(self.constraints.measures(self.device_state.x, self.model.origin))
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
