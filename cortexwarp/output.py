@@ -3,8 +3,8 @@ reader (:func:`open_run`), side by side so that both follow one layout.
 
 The layout is a public contract (other tools read it), documented in one place:
 ``docs/outputs.md`` (``frames.h5``'s datasets, ``measures.csv``, the snapshots,
-``run.json``). Every frame is flushed to disk before the next one is computed, so a
-run that fails or is stopped keeps every finished frame readable.
+``run.json``). Every frame is flushed to disk while the next one is computed (see
+:func:`cortexwarp.run`), so a run that fails or is stopped keeps every finished frame readable.
 """
 
 from __future__ import annotations
