@@ -48,7 +48,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 class _World:
-    """World w of a batch, read as a run reads a Simulation (for ``runner._write_frame``)."""
+    """World w of a batch, read as a run reads a Simulation (for ``runner._read_frame``)."""
 
     def __init__(self, batch, w: int):
         self.batch, self.w = batch, w
@@ -78,7 +78,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
     from .batch import Batch
     from .figures import measures_figure
     from .output import RunWriter
-    from .runner import _interrupt_after, _write_frame
+    from .runner import _interrupt_after, _read_frame, _write_frame
 
     names = [scene.name for scene in scenes]
     twice = sorted({n for n in names if names.count(n) > 1})
@@ -116,7 +116,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
                 )
             )
             open_worlds.add(w)
-            _write_frame(writers[w], worlds[w])
+            _write_frame(writers[w], _read_frame(worlds[w]))
         for frame in range(1, max(frames) + 1):
             batch.step(batch.steps_per_frame)
             status = batch.status()
@@ -127,7 +127,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
                     if not quiet:
                         print(f"cortexwarp: error: {names[w]}: {message}", file=sys.stderr)
                     continue
-                _write_frame(writers[w], worlds[w])
+                _write_frame(writers[w], _read_frame(worlds[w]))
                 if frame == frames[w]:
                     batch.finish(w)
                     close(w, "completed")

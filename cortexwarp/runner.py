@@ -277,9 +277,10 @@ class _Frame:
     measures: dict
 
 
-def _read_frame(sim, hulls) -> _Frame:
-    """The simulation's current frame, its convex hull started in ``hulls`` (an executor)."""
-    measures = sim.measures(per_vertex=True, hull=hulls)
+def _read_frame(sim, hulls=None) -> _Frame:
+    """The simulation's current frame, its convex hull started in ``hulls`` (an executor; None:
+    computed now)."""
+    measures = sim.measures(per_vertex=True) if hulls is None else sim.measures(per_vertex=True, hull=hulls)
     return _Frame(sim.step_count, sim.time, sim.positions(), measures)
 
 
