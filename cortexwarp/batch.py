@@ -350,10 +350,10 @@ class Batch(FrameStepper):
         """One dict per world: the measures of its current surface, as :meth:`Simulation.measures`."""
         return [self.world_measures(w, per_vertex=per_vertex) for w in range(self.num_worlds)]
 
-    def world_measures(self, w: int, *, per_vertex: bool = False) -> dict:
-        """World w's measures alone (see :meth:`measures`)."""
+    def world_measures(self, w: int, *, per_vertex: bool = False, hull=None) -> dict:
+        """World w's measures alone (see :meth:`measures`; ``hull`` as in :meth:`Simulation.measures`)."""
         return surface_measures(
-            self._measure[w], self._constraints[w], self._view(w).x, self._world_model(w).origin, per_vertex=per_vertex
+            self._measure[w], self._constraints[w], self._view(w).x, self._world_model(w).origin, per_vertex=per_vertex, hull=hull
         )
 
     @property

@@ -48,7 +48,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 class _World:
-    """World w of a batch, read as a run reads a Simulation (for ``runner._write_frame``)."""
+    """World w of a batch, read as a run reads a Simulation (for ``runner._read_frame``)."""
 
     def __init__(self, batch, w: int):
         self.batch, self.w = batch, w
@@ -64,8 +64,8 @@ class _World:
     def positions(self):
         return self.batch.positions(self.w)
 
-    def measures(self, *, per_vertex: bool = False) -> dict:
-        return self.batch.world_measures(self.w, per_vertex=per_vertex)
+    def measures(self, *, per_vertex: bool = False, hull=None) -> dict:
+        return self.batch.world_measures(self.w, per_vertex=per_vertex, hull=hull)
 
 
 def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> list[str]:
@@ -79,7 +79,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
     from .constraints import fit_note
     from .figures import measures_figure
     from .output import RunWriter
-    from .runner import _interrupt_after, _write_frame
+    from .runner import _interrupt_after, _read_frame, _write_frame
     from .stability import stable_dt_warning
 
     names = [scene.name for scene in scenes]
@@ -127,7 +127,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
                 )
             )
             open_worlds.add(w)
-            _write_frame(writers[w], worlds[w])
+            _write_frame(writers[w], _read_frame(worlds[w]))
         for frame in range(1, max(frames) + 1):
             batch.step(batch.steps_per_frame)
             status = batch.status()
@@ -138,7 +138,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
                     if not quiet:
                         print(f"cortexwarp: error: {names[w]}: {message}", file=sys.stderr)
                     continue
-                _write_frame(writers[w], worlds[w])
+                _write_frame(writers[w], _read_frame(worlds[w]))
                 if frame == frames[w]:
                     batch.finish(w)
                     close(w, "completed")

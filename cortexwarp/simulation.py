@@ -99,11 +99,14 @@ class Frame:
     time: float
 
 
-def surface_measures(evaluator: MeasureEvaluator, constraints, x: wp.array, origin: np.ndarray, *, per_vertex: bool) -> dict:
+def surface_measures(
+    evaluator: MeasureEvaluator, constraints, x: wp.array, origin: np.ndarray, *, per_vertex: bool, hull=None
+) -> dict:
     """The measures of device positions ``x`` (relative to ``origin`` [mm]): the surface's from
-    ``evaluator``, and with ``constraints`` theirs, with ``per_vertex`` also the (V,) float64
-    ``constrained`` flags (1.0 for each vertex a constraint moved or held since their reset)."""
-    result = evaluator(x, per_vertex=per_vertex)
+    ``evaluator`` (``hull``: see :meth:`Simulation.measures`), and with ``constraints`` theirs,
+    with ``per_vertex`` also the (V,) float64 ``constrained`` flags (1.0 for each vertex a
+    constraint moved or held since their reset)."""
+    result = evaluator(x, per_vertex=per_vertex, hull=hull)
     if constraints is not None:
         result.update(constraints.measures(x, origin))
         if per_vertex:
@@ -548,7 +551,7 @@ class Simulation(FrameStepper):
         """(V, 3) float64 elastic plus bending spring forces at the current positions."""
         return self.solver.spring_forces(self.device_state)
 
-    def measures(self, *, per_vertex: bool = False) -> dict:
+    def measures(self, *, per_vertex: bool = False, hull=None) -> dict:
         """The measures of the current surface (see :func:`cortexwarp.measures`).
 
         With the implicit integrator they also hold the solver's statistics over the steps
@@ -563,10 +566,17 @@ class Simulation(FrameStepper):
         (vertices a constraint moved or held during the last ``step`` call), and with
         ``[self_intersection]`` ``correction_passes`` (correction passes run during that call)
         and ``fallback_steps`` (its steps that ran out of passes, or of room for their hits, and put
-        every moved vertex back). With constraints and ``per_vertex``, ``constrained`` is the (V,)
-        flag, 1.0 for each vertex a constraint moved or held during the last ``step`` call.
+        every moved vertex back). ``skull_violations`` and ``self_intersections`` are those of the
+        float32 coordinates a run writes (docs/constraints.md, *Measures*). With constraints and
+        ``per_vertex``, ``constrained`` is the (V,) flag, 1.0 for each vertex a constraint moved or
+        held during the last ``step`` call.
+
+        ``hull``: a :class:`concurrent.futures.Executor`; the gyrification index is then a Future
+        of its value, its convex hull computed there (the run overlaps it with the next frame's steps).
         """
-        result = surface_measures(self._measure, self.constraints, self.device_state.x, self.model.origin, per_vertex=per_vertex)
+        result = surface_measures(
+            self._measure, self.constraints, self.device_state.x, self.model.origin, per_vertex=per_vertex, hull=hull
+        )
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt
