@@ -87,23 +87,34 @@ def read_overlay(path: str | os.PathLike) -> np.ndarray:
     path = Path(path)
     name = path.name.lower()
     try:
-        if name.endswith(".npy"):
-            data = np.load(path, allow_pickle=False)
-        elif name.endswith((".gii", ".gii.gz")):
-            image = load_gifti(path)
-            arrays = [d for d in image.darrays if d.intent not in (1008, 1009)]  # not POINTSET / TRIANGLE
-            if len(arrays) != 1:
-                raise FieldError(f"{path}: a GIfTI overlay needs exactly one data array, found {len(arrays)}")
-            data = arrays[0].data
-        elif name.endswith((".mgh", ".mgz")):
-            data = np.asanyarray(_nibabel().load(path).dataobj)
-        else:
-            data = _nibabel().freesurfer.read_morph_data(path)
+        with _quiet():
+            data = _read_overlay(path, name)
     except FieldError:
         raise
     except Exception as exc:
         raise FieldError(f"{path}: cannot read as an overlay ({OVERLAY_KINDS}): {_one_line(exc)}") from None
-    data = np.asarray(data)
+    return _checked_overlay(np.asarray(data), path)
+
+
+def _read_overlay(path: Path, name: str) -> np.ndarray:
+    """The raw values of an overlay file, by its name ending (read_overlay handles the errors)."""
+    if name.endswith(".npy"):
+        data = np.load(path, allow_pickle=False)
+    elif name.endswith((".gii", ".gii.gz")):
+        image = load_gifti(path)
+        arrays = [d for d in image.darrays if d.intent not in (1008, 1009)]  # not POINTSET / TRIANGLE
+        if len(arrays) != 1:
+            raise FieldError(f"{path}: a GIfTI overlay needs exactly one data array, found {len(arrays)}")
+        data = arrays[0].data
+    elif name.endswith((".mgh", ".mgz")):
+        data = np.asanyarray(_nibabel().load(path).dataobj)
+    else:
+        data = _nibabel().freesurfer.read_morph_data(path)
+    return data
+
+
+def _checked_overlay(data: np.ndarray, path: Path) -> np.ndarray:
+    """(N,) float64 finite values of an overlay, else FieldError."""
     if data.dtype.kind not in "iuf":
         raise FieldError(f"{path}: an overlay holds numbers, got {data.dtype} values")
     data = np.squeeze(data)
@@ -158,26 +169,44 @@ def read_labels(path: str | os.PathLike) -> LabelFile:
     path = Path(path)
     name = path.name.lower()
     try:
-        if name.endswith(".annot"):
-            labels, _ctab, names = _nibabel().freesurfer.read_annot(path)
-            text = tuple(n.decode("utf-8", "replace") if isinstance(n, bytes) else str(n) for n in names)
-            return LabelFile(np.asarray(labels, dtype=np.int64), text)
-        if name.endswith(".label"):
-            vertices = _nibabel().freesurfer.read_label(path)
-            return LabelFile(None, (_region_name(path),), np.asarray(vertices, dtype=np.int64))
-        if name.endswith((".gii", ".gii.gz")):
-            image = load_gifti(path)
-            if len(image.darrays) != 1:
-                raise FieldError(f"{path}: a GIfTI label file needs exactly one data array, found {len(image.darrays)}")
-            keys = np.asarray(image.darrays[0].data).reshape(-1)
-            table = image.labeltable.get_labels_as_dict() if image.labeltable is not None else {}
-            return _integer_labels(keys, path, {int(k): str(v) for k, v in table.items()})
-        if name.endswith(".npy"):
-            return _integer_labels(np.load(path, allow_pickle=False), path, {})
+        with _quiet():
+            return _read_labels(path, name)
     except FieldError:
         raise
     except Exception as exc:
         raise FieldError(f"{path}: cannot read as labels ({_LABEL_KINDS}): {_one_line(exc)}") from None
+
+
+def _quiet():
+    """Silence the numeric warnings a reader gives on a corrupt file (its error says enough)."""
+    import contextlib
+    import warnings
+
+    stack = contextlib.ExitStack()
+    stack.enter_context(warnings.catch_warnings())
+    warnings.simplefilter("ignore", RuntimeWarning)
+    stack.enter_context(np.errstate(all="ignore"))
+    return stack
+
+
+def _read_labels(path: Path, name: str) -> LabelFile:
+    """The regions of a label file, by its name ending (read_labels handles the errors)."""
+    if name.endswith(".annot"):
+        labels, _ctab, names = _nibabel().freesurfer.read_annot(path)
+        text = tuple(n.decode("utf-8", "replace") if isinstance(n, bytes) else str(n) for n in names)
+        return LabelFile(np.asarray(labels, dtype=np.int64), text)
+    if name.endswith(".label"):
+        vertices = _nibabel().freesurfer.read_label(path)
+        return LabelFile(None, (_region_name(path),), np.asarray(vertices, dtype=np.int64))
+    if name.endswith((".gii", ".gii.gz")):
+        image = load_gifti(path)
+        if len(image.darrays) != 1:
+            raise FieldError(f"{path}: a GIfTI label file needs exactly one data array, found {len(image.darrays)}")
+        keys = np.asarray(image.darrays[0].data).reshape(-1)
+        table = image.labeltable.get_labels_as_dict() if image.labeltable is not None else {}
+        return _integer_labels(keys, path, {int(k): str(v) for k, v in table.items()})
+    if name.endswith(".npy"):
+        return _integer_labels(np.load(path, allow_pickle=False), path, {})
     raise FieldError(f"{path}: unknown label format; valid: {_LABEL_KINDS}")
 
 

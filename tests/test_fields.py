@@ -150,6 +150,9 @@ def _errors(tmp_path, capsys, model_lines, name="bad.toml"):
         ('growth_rate = { file = "missing.npy" }', "file: file not found:"),
         ('growth_rate = { file = "short.npy", default = 1 }', "default goes with labels only"),
         ('growth_rate = { fil = "short.npy" }', "unknown key 'fil' in the field"),
+        ('growth_rate = { labels = "corrupt.annot", values = { a = 0.1 }, default = 0.002 }', "corrupt.annot: cannot read as labels"),
+        ('growth_rate = { file = "corrupt.shape.gii" }', "corrupt.shape.gii: cannot read as an overlay"),
+        ('growth_rate = { labels = "lh.x.label" , default = 0.002, values = { x = 0.1 } }', "the label names vertex 99, but the mesh has 42 vertices"),
         ('carrying_capacity = { value = 3.0, bumps = [{ center = [0, 0, 0], radius = 100, amplitude = -5 }] }',
          "model.carrying_capacity: must be a number > 0 on every triangle"),
     ],
@@ -159,6 +162,9 @@ def test_bad_fields_exit_2_with_one_line(tmp_path, capsys, model_lines, expected
     np.save(tmp_path / "short.npy", np.ones(5))
     np.save(tmp_path / "nan.npy", np.where(np.arange(V) == 3, np.nan, 0.002))
     np.save(tmp_path / "negative.npy", -np.ones(V))
+    (tmp_path / "corrupt.annot").write_bytes(b"not an annotation")
+    (tmp_path / "corrupt.shape.gii").write_text("<GIFTI><broken")
+    (tmp_path / "lh.x.label").write_text("#!ascii label\n2\n1 0 0 0 0\n99 0 0 0 0\n")
     code, err = _errors(tmp_path, capsys, model_lines)
     assert code == 2
     assert len(err) == 1 and err[0].startswith("cortexwarp: error: ") and "bad.toml: model." in err[0], err
