@@ -117,6 +117,7 @@ class RunWriter:
         initial_repair: what ``[self_intersection] initial = "repair"`` did to the initial mesh
             (``run.json``'s ``initial_repair``), or None.
         coordinate_scale: the scene's ``mesh.scale``, undone in the GIfTI and FreeSurfer files.
+        structure: the GIfTI surfaces' ``AnatomicalStructurePrimary`` (``CortexLeft``, ...), or None.
 
     Raises:
         CortexwarpError: the folder or a file in it cannot be created.
@@ -137,6 +138,7 @@ class RunWriter:
         triangle_fields: Mapping[str, np.ndarray] | None = None,
         initial_repair: Mapping[str, Any] | None = None,
         coordinate_scale: float = 1.0,
+        structure: str | None = None,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
         if unknown:
@@ -185,7 +187,8 @@ class RunWriter:
         from .surfaces import FieldFiles
 
         self._field_files = FieldFiles(
-            self.out, self.faces, formats=self.formats, coordinate_scale=coordinate_scale, triangle_fields=triangle_fields
+            self.out, self.faces, formats=self.formats, coordinate_scale=coordinate_scale, triangle_fields=triangle_fields,
+            structure=structure,
         )
         try:
             self.out.mkdir(parents=True, exist_ok=True)

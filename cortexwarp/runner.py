@@ -127,6 +127,7 @@ def run(
     """
     from .constraints import fit_note
     from .output import RunWriter
+    from .surfaces import anatomical_structure
     from .simulation import Simulation
     from .stability import stable_dt_warning
 
@@ -157,6 +158,7 @@ def run(
         triangle_fields={"growth_rate": sim.model.growth_rate_host, "carrying_capacity": sim.model.carrying_capacity_host},
         initial_repair=sim.repair.to_dict() if sim.repair is not None else None,
         coordinate_scale=getattr(scene.mesh, "scale", 1.0),
+        structure=anatomical_structure(getattr(scene.mesh, "source", None)),
     )
 
     def close(status: str) -> tuple[float, float, float]:

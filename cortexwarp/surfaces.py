@@ -25,6 +25,7 @@ import numpy as np
 
 __all__ = [
     "FieldFiles",
+    "anatomical_structure",
     "read_gifti_surface",
     "read_medit",
     "tetrahedra_boundary",
@@ -70,6 +71,27 @@ def read_gifti_surface(path: Path) -> tuple[np.ndarray, np.ndarray]:
             raise ValueError(f"a GIfTI surface needs exactly one {label} data array, found {len(found)}")
         arrays[intent] = found[0].data
     return arrays[_POINTSET], arrays[_TRIANGLE]
+
+
+def anatomical_structure(source) -> str | None:
+    """The Connectome Workbench structure of a surface file: a GIfTI's ``AnatomicalStructurePrimary``,
+    else ``CortexLeft`` / ``CortexRight`` for a name that starts with ``lh.`` / ``rh.``; None when
+    neither says (the phantom, a plain mesh)."""
+    if not isinstance(source, (str, os.PathLike)):
+        return None
+    path = Path(source)
+    if path.name.lower().endswith((".gii", ".gii.gz")):
+        try:
+            image = load_gifti(path)
+            found = [d.meta.get("AnatomicalStructurePrimary") for d in image.darrays if d.intent == _POINTSET]
+            found.append(image.meta.get("AnatomicalStructurePrimary"))
+            structure = next((s for s in found if s), None)
+            if structure:
+                return structure
+        except Exception:  # the run read this file already; a structure it lacks is no error
+            pass
+    hemisphere = path.name[:3].lower()
+    return {"lh.": "CortexLeft", "rh.": "CortexRight"}.get(hemisphere)
 
 
 def write_gifti_surface(path: Path, vertices: np.ndarray, faces: np.ndarray, *, structure: str | None = None) -> None:
@@ -189,15 +211,19 @@ class FieldFiles:
         coordinate_scale: the factor the input's coordinates were multiplied by.
         triangle_fields: per-triangle parameters in use (T,), written per vertex as overlays
             (each vertex the mean of its triangles).
+        structure: the surfaces' ``AnatomicalStructurePrimary`` (:func:`anatomical_structure`), or None.
     """
 
-    def __init__(self, out: Path, faces: np.ndarray, *, formats, coordinate_scale: float = 1.0, triangle_fields=None):
+    def __init__(
+        self, out: Path, faces: np.ndarray, *, formats, coordinate_scale: float = 1.0, triangle_fields=None, structure=None
+    ):
         self.out = Path(out)
         self.faces = np.asarray(faces, dtype=np.int32)
         self.gifti = "gifti" in formats
         self.freesurfer = "freesurfer" in formats
         self.scale = float(coordinate_scale)
         self.triangle_fields = dict(triangle_fields or {})
+        self.structure = structure
         self.initial: np.ndarray | None = None
         self.series: dict[str, list[np.ndarray]] = {}
 
@@ -225,7 +251,9 @@ class FieldFiles:
         if not self.gifti:
             return
         (self.out / "gifti").mkdir(exist_ok=True)
-        write_gifti_surface(self.out / f"gifti/frame_{frame:05d}.surf.gii", positions / self.scale, self.faces)
+        write_gifti_surface(
+            self.out / f"gifti/frame_{frame:05d}.surf.gii", positions / self.scale, self.faces, structure=self.structure
+        )
         for name, values in overlays.items():
             self.series.setdefault(name, []).append(values)
 
@@ -235,7 +263,7 @@ class FieldFiles:
         overlays = self.vertex_fields(positions, fields)
         coordinates = positions / self.scale
         if self.gifti:
-            write_gifti_surface(self.out / "final.surf.gii", coordinates, self.faces)
+            write_gifti_surface(self.out / "final.surf.gii", coordinates, self.faces, structure=self.structure)
             for name, values in overlays.items():
                 write_gifti_overlay(self.out / f"final.{name}.shape.gii", values, name=name)
             for name, rows in self.series.items():

@@ -54,8 +54,9 @@ def test_fsaverage5_example_runs_with_frontal_growth(example, tmp_path):
     expected = np.where(np.isin(regions, [names.index(n) for n in frontal]), 0.004, 0.002).astype(np.float32)
     assert np.array_equal(growth, expected)
     assert 0.2 < np.mean(growth == np.float32(0.004)) < 0.5  # the frontal lobe is a real part of the hemisphere
-    final = nib.load(result.out / "final.surf.gii").get_arrays_from_intent("NIFTI_INTENT_POINTSET")[0].data
-    assert np.allclose(final, positions[-1], atol=1e-4)
+    final = nib.load(result.out / "final.surf.gii").get_arrays_from_intent("NIFTI_INTENT_POINTSET")[0]
+    assert np.allclose(final.data, positions[-1], atol=1e-4)
+    assert final.meta["AnatomicalStructurePrimary"] == "CortexLeft"  # kept from the input, for Connectome Workbench
 
 
 def test_repair_of_a_real_surface_with_hundreds_of_crossings(example):
