@@ -78,8 +78,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
     from .batch import Batch
     from .constraints import fit_note
     from .figures import measures_figure
-    from .output import RunWriter
-    from .runner import _interrupt_after, _read_frame, _write_frame
+    from .runner import _interrupt_after, _read_frame, _write_frame, open_writer
     from .stability import stable_dt_warning
 
     names = [scene.name for scene in scenes]
@@ -112,19 +111,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
     try:
         for w, (scene, world) in enumerate(zip(scenes, batch.model.worlds.models)):
             writers.append(
-                RunWriter(
-                    folders[w],
-                    faces=batch.faces(w),
-                    scene_toml=scene.to_toml(),
-                    scene=scene.to_dict(),
-                    frames=frames[w],
-                    mesh_every=scene.output.mesh_every,
-                    formats=scene.output.formats,
-                    device=batch.device,
-                    device_name=batch.device_name,
-                    triangle_fields={"growth_rate": world.growth_rate_host, "carrying_capacity": world.carrying_capacity_host},
-                    coordinate_scale=getattr(scene.mesh, "scale", 1.0),
-                )
+                open_writer(scene, folders[w], faces=batch.faces(w), model=world, device=batch.device, device_name=batch.device_name)
             )
             open_worlds.add(w)
             _write_frame(writers[w], _read_frame(worlds[w]))

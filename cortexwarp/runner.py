@@ -126,8 +126,6 @@ def run(
         KeyboardInterrupt: passed on after the files are closed (status ``"interrupted"``).
     """
     from .constraints import fit_note
-    from .output import RunWriter
-    from .surfaces import anatomical_structure
     from .simulation import Simulation
     from .stability import stable_dt_warning
 
@@ -145,21 +143,7 @@ def run(
     bar = None
     if progress is None and not quiet:
         progress = bar = ProgressBar(sys.stderr)
-    writer = RunWriter(
-        folder,
-        faces=sim.faces,
-        scene_toml=scene.to_toml(),
-        scene=scene.to_dict(),
-        frames=frames,
-        mesh_every=scene.output.mesh_every,
-        formats=scene.output.formats,
-        device=sim.device,
-        device_name=sim.device_name,
-        triangle_fields={"growth_rate": sim.model.growth_rate_host, "carrying_capacity": sim.model.carrying_capacity_host},
-        initial_repair=sim.repair.to_dict() if sim.repair is not None else None,
-        coordinate_scale=getattr(scene.mesh, "scale", 1.0),
-        structure=anatomical_structure(getattr(scene.mesh, "source", None)),
-    )
+    writer = open_writer(scene, folder, faces=sim.faces, model=sim.model, device=sim.device, device_name=sim.device_name, repair=sim.repair)
 
     def close(status: str) -> tuple[float, float, float]:
         wall = _time.perf_counter() - started
@@ -247,6 +231,30 @@ def run(
     if not quiet:
         print(summary(result), file=sys.stdout)
     return result
+
+
+def open_writer(scene, folder: Path, *, faces, model, device: str, device_name: str, repair=None):
+    """The :class:`~cortexwarp.output.RunWriter` of ``scene``'s run folder ``folder``: its
+    ``faces``, its ``model``'s per-triangle fields, the device, and the initial ``repair``
+    (a :class:`~cortexwarp.repair.RepairResult`, or None). A batch opens one per world."""
+    from .output import RunWriter
+    from .surfaces import anatomical_structure
+
+    return RunWriter(
+        folder,
+        faces=faces,
+        scene_toml=scene.to_toml(),
+        scene=scene.to_dict(),
+        frames=int(scene.solver.frames),
+        mesh_every=scene.output.mesh_every,
+        formats=scene.output.formats,
+        device=device,
+        device_name=device_name,
+        triangle_fields={"growth_rate": model.growth_rate_host, "carrying_capacity": model.carrying_capacity_host},
+        initial_repair=repair.to_dict() if repair is not None else None,
+        coordinate_scale=getattr(scene.mesh, "scale", 1.0),
+        structure=anatomical_structure(getattr(scene.mesh, "source", None)),
+    )
 
 
 @contextlib.contextmanager
