@@ -94,7 +94,8 @@ class MeshReport:
         if len(self.components) > 1:
             out.append(
                 f"{len(self.components)} components: they are simulated together, each growing on its own (regions from "
-                "labels give each its growth), kept apart by [self_intersection]; the measures are of the whole mesh"
+                "labels give each its growth), kept apart by [self_intersection]; each gets its own measures "
+                "(component<c>_area, ...) beside the whole mesh's"
             )
         return out
 

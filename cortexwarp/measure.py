@@ -77,8 +77,26 @@ def summarize(
     return result
 
 
+def vertex_components(topology) -> np.ndarray:
+    """(V,) int64 connected component of each vertex, numbered in the order of their lowest vertex."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e, n = topology.edges, topology.num_vertices
+    _, label = connected_components(csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
+    _, first = np.unique(label, return_index=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(np.argsort(first))] = np.arange(len(first))
+    return rank[label]
+
+
 class MeasureEvaluator:
-    """Evaluates the measures of a :class:`~cortexwarp.model.Model` at given device positions."""
+    """Evaluates the measures of a :class:`~cortexwarp.model.Model` at given device positions.
+
+    A mesh of several connected components also gets each component's measures, as
+    ``component<c>_<name>`` for every name of :data:`MEASURE_NAMES` (component c: the c-th in
+    the order of their lowest vertex index).
+    """
 
     def __init__(self, model):
         self.model = model
@@ -86,6 +104,8 @@ class MeasureEvaluator:
         self._area = wp.empty(n, dtype=wp.float32, device=d)
         self._k = wp.empty(n, dtype=wp.float32, device=d)
         self._h = wp.empty(n, dtype=wp.float32, device=d)
+        labels = vertex_components(model.topology)
+        self._components = [labels == c for c in range(int(labels.max()) + 1)] if n and labels.max() > 0 else []
 
     def __call__(self, x: wp.array, *, per_vertex: bool = False, hull=None) -> dict:
         m = self.model
@@ -97,14 +117,12 @@ class MeasureEvaluator:
             device=m.device,
         )
         # Copies: on the CPU numpy() is a view of device memory the next call overwrites.
-        return summarize(
-            x.numpy().astype(np.float64),
-            self._area.numpy().copy(),
-            self._k.numpy().copy(),
-            self._h.numpy().copy(),
-            per_vertex=per_vertex,
-            hull=hull,
-        )
+        values = (x.numpy().astype(np.float64), self._area.numpy().copy(), self._k.numpy().copy(), self._h.numpy().copy())
+        result = summarize(*values, per_vertex=per_vertex, hull=hull)
+        for c, mine in enumerate(self._components):
+            part = summarize(*(v[mine] for v in values), per_vertex=False, hull=hull)
+            result.update({f"component{c}_{name}": value for name, value in part.items()})
+        return result
 
 
 def measures(vertices, faces=None, *, device: str | None = "cpu", per_vertex: bool = False) -> dict:

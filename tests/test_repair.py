@@ -186,5 +186,13 @@ def test_two_components_grow_apart_without_touching(device, tmp_path):
     rest = sim.rest_areas()
     assert np.allclose(rest[: len(fs)], ref.triangle_areas(sim.mesh.vertices, f)[: len(fs)], rtol=1e-5)
     assert rest[len(fs) :].sum() > 1.5 * rest[: len(fs)].sum()
-    assert sim.measures()["self_intersections"] == 0
+    measures = sim.measures()
+    assert measures["self_intersections"] == 0
     assert len(exact_pairs(sim.positions(), f)) == 0
+    # Each component's measures are those of that component alone.
+    x_now = sim.positions()
+    for c, (vertices, faces) in enumerate(((x_now[: len(xs)], fs), (x_now[len(xs) :], fs))):
+        alone = ref.measures(vertices, faces)
+        for name in ("area", "mean_abs_mean_curvature", "mean_abs_gaussian_curvature", "gyrification_index"):
+            assert measures[f"component{c}_{name}"] == pytest.approx(alone[name], rel=1e-4), (c, name)
+    assert measures["area"] == pytest.approx(measures["component0_area"] + measures["component1_area"], rel=1e-9)
