@@ -6,8 +6,9 @@ and the gradient of a loss of the final positions with respect to the per-triang
 (``cortexwarp.gradient.RunGradient``: the checkpointed forward pass, then each segment recomputed
 and run back through its adjoint, as captured graphs). Both are timed after a first call that
 compiles kernels and captures graphs (timed apart as ``*_first_s``). Each size runs in a process
-of its own, so the device's memory high-water mark (``peak_device_bytes``, CUDA only) is that
-of one gradient; ``memory_bytes`` is what the checkpoints and the recorded segment hold.
+of its own, the gradient first, so the device's memory high-water mark (``peak_device_bytes``,
+CUDA only) is that of one gradient (with its model and constraints); ``*_cpu_s`` are the process's CPU times
+(the fair measure on a shared CPU host, where wall time depends on the load); ``memory_bytes`` is what the checkpoints and the recorded segment hold.
 One JSON object per line goes to ``--json FILE`` (appended) and to stdout.
 
     python benchmarks/grad.py --json grad.jsonl                                  # 5k, 20k, 330k on the first GPU, 20,000 steps
@@ -28,6 +29,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+STABLE_MARGIN = 0.5
+"""The step is the scene's dt, or this fraction of the estimated stability limit where that is
+smaller (finer phantoms are stiffer; as in ``step.py``)."""
 
 
 def _commit() -> str | None:
@@ -46,36 +50,42 @@ def measure(subdivisions: int, steps: int, device: str, scene_file: str | None, 
     import cortexwarp as cw
     from cortexwarp.gradient import RunGradient, VertexDistance
 
+    from cortexwarp.device import resolve_device
+
     scene = cw.load_scene(scene_file) if scene_file else cw.Scene()
     scene = scene.with_overrides({"mesh.phantom.subdivisions": subdivisions})
-    device = cw.Simulation(scene, device=device, graph=False).device  # resolves None
+    device = resolve_device(device)
     cuda = wp.get_device(device).is_cuda
 
     def sync():
         wp.synchronize_device(device)
 
-    sim = cw.Simulation(scene, device=device)
-    per_frame = sim.steps_per_frame
-    started = time.perf_counter()
-    sim.step(per_frame)  # compiles, captures the frame graph
-    sync()
-    forward_first = time.perf_counter() - started
-    started = time.perf_counter()
-    sim.step(steps)
-    sync()
-    forward = time.perf_counter() - started
-    del sim
-
+    # The gradient first, so that the memory pool's high-water mark is the gradient's.
     engine = RunGradient(scene, steps=steps, device=device, checkpoint_every=checkpoint_every)
+    if engine.dt > STABLE_MARGIN * engine.sim.stable_dt:  # finer phantoms are stiffer: keep the step stable
+        scene = scene.with_overrides({"solver.dt": STABLE_MARGIN * engine.sim.stable_dt})
+        del engine
+        engine = RunGradient(scene, steps=steps, device=device, checkpoint_every=checkpoint_every)
     loss = {steps: VertexDistance(engine.sim.mesh.vertices * 1.01)}
     started = time.perf_counter()
     engine(loss)
     sync()
     gradient_first = time.perf_counter() - started
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     g = engine(loss)
     sync()
-    gradient = time.perf_counter() - started
+    gradient, gradient_cpu = time.perf_counter() - started, time.process_time() - cpu
+    peak = wp.get_mempool_used_mem_high(device) if cuda and wp.is_mempool_enabled(device) else None
+
+    sim = cw.Simulation(scene, device=device)
+    started = time.perf_counter()
+    sim.step(sim.steps_per_frame)  # compiles, captures the frame graph
+    sync()
+    forward_first = time.perf_counter() - started
+    started, cpu = time.perf_counter(), time.process_time()
+    sim.step(steps)
+    sync()
+    forward, forward_cpu = time.perf_counter() - started, time.process_time() - cpu
     result = {
         "benchmark": "grad",
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
@@ -87,14 +97,17 @@ def measure(subdivisions: int, steps: int, device: str, scene_file: str | None, 
         "scene": scene_file or "default",
         "triangles": engine.model.num_triangles,
         "steps": steps,
+        "dt": engine.dt,
         "checkpoint_every": g.checkpoint_every,
         "forward_s": forward,
         "gradient_s": gradient,
         "ratio": gradient / forward,
+        "forward_cpu_s": forward_cpu,
+        "gradient_cpu_s": gradient_cpu,
         "forward_first_s": forward_first,
         "gradient_first_s": gradient_first,
         "memory_bytes": engine.memory,
-        "peak_device_bytes": wp.get_mempool_used_mem_high(device) if cuda and wp.is_mempool_enabled(device) else None,
+        "peak_device_bytes": peak,
         "max_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
         "loss": g.loss,
     }

@@ -26,7 +26,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="cortexwarp",
         description="Simulate the folding of a growing cortical surface and write a run folder "
         "(frames.h5, measures.csv, series.pvd, final.ply, run.json).",
-        epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help', 'cortexwarp show --help'. "
+        epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help', 'cortexwarp show --help', 'cortexwarp fit --help'. "
         "exit status: 0 done, 2 bad input, 3 numerical failure (NaN or inf), 130 interrupted",
     )
     parser.add_argument("scene", nargs="?", metavar="SCENE", help="scene file (TOML); without it the built-in default scene runs")

@@ -541,7 +541,7 @@ def _forward_run(scene, parameter, fitted, out, device, quiet) -> None:
 def _write_gifti(spec, scene, mesh, fitted, out: Path) -> None:
     """Where the scene's mesh is a GIfTI file, the fitted field as a per-vertex overlay (area-weighted mean of its triangles)."""
     source = getattr(scene.mesh, "source", None)
-    if source is None or not str(source).endswith(".gii"):
+    if source is None or not str(source).endswith((".gii", ".gii.gz")):
         return
     from .optional import require
 

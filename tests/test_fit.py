@@ -190,3 +190,27 @@ def test_parametrisations_map_gradients_back_exactly(problem, kind):
     assert float(gradient @ d) == pytest.approx((objective(z + h * d) - objective(z - h * d)) / (2 * h), rel=1e-6)
     if kind == "triangles":
         assert field.penalty(z)[0] > 0.0 and field.penalty(np.full_like(z, 0.3))[0] == 0.0
+
+
+def test_a_gifti_mesh_gets_a_gifti_overlay_of_the_fitted_field(device, problem, tmp_path):
+    import nibabel as nib
+
+    root, labels = problem
+    mesh = cw.TriangleMesh.from_file(root / "start.ply")
+    image = nib.gifti.GiftiImage(darrays=[
+        nib.gifti.GiftiDataArray(mesh.vertices.astype(np.float32), intent="NIFTI_INTENT_POINTSET", datatype="NIFTI_TYPE_FLOAT32"),
+        nib.gifti.GiftiDataArray(mesh.faces.astype(np.int32), intent="NIFTI_INTENT_TRIANGLE", datatype="NIFTI_TYPE_INT32"),
+    ])
+    nib.save(image, str(tmp_path / "start.surf.gii"))
+    scene = (root / "scene.toml").read_text().replace('source = "start.ply"', f'source = "{tmp_path / "start.surf.gii"}"')
+    (tmp_path / "scene.toml").write_text(scene)
+    fit_file = _fit_file(root, "gifti.toml", scene=str(tmp_path / "scene.toml"), max_iterations=1)
+    out = tmp_path / "out"
+    assert main(["fit", str(fit_file), "--out", str(out), "--device", device, "-q"]) == 0
+    overlay = nib.load(str(out / "fitted_growth_rate.func.gii")).darrays[0].data
+    fitted = np.load(out / "fitted_growth_rate.npy")
+    assert overlay.shape == (mesh.num_vertices,)
+    # Per vertex: the area-weighted mean of its triangles, so within their range.
+    for i in range(mesh.num_vertices):
+        around = fitted[np.any(mesh.faces == i, axis=1)]
+        assert around.min() - 1e-6 <= overlay[i] <= around.max() + 1e-6
