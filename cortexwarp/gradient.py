@@ -2,7 +2,8 @@
 with respect to the per-triangle growth rate m, the carrying capacity k, or the initial positions.
 
 The step is the explicit Newmark step in kernels Warp differentiates (``kernels/adjoint.py``),
-equal bit for bit to the production step. The gradient is reverse-mode (adjoint): one forward
+equal bit for bit to the production step on the CPU (a GPU compiler may fuse multiply-adds
+differently). The gradient is reverse-mode (adjoint): one forward
 run that keeps a checkpoint of the state every ``checkpoint_every`` steps (about sqrt(N) of
 them), then, segment by segment from the last, the segment's steps recomputed on a ``wp.Tape``
 and its adjoint run back to the checkpoint. Memory holds O(sqrt(N)) states: the checkpoints
@@ -276,7 +277,8 @@ class RunGradient:
         self._x0 = wp.zeros(V, dtype=wp.vec3, device=d, requires_grad=True)
         self._init_rest = _state(m, requires_grad=True)
         self._use_graph = bool(graph)
-        kernels = [A.predict_kernel, self._forces, A.newmark_kernel, self._finish, A.accumulate, A.copy_state, A.shift_positions,
+        kernels = [A.predict_kernel, self._forces, A.newmark_kernel, self._finish, A.accumulate, A.copy_state, A.copy_motion,
+                   A.shift_positions,
                    A.initial_rest_lengths, A.initial_rest_areas, *(self._skull_kernels or ())]
         for kernel in kernels:  # before any graph capture
             wp.load_module(kernel.module, device=d)
@@ -333,8 +335,7 @@ class RunGradient:
                         arrays=[],
                     )
             else:
-                wp.copy(dst.x, x_pred)
-                wp.copy(dst.v, v_pred)
+                wp.launch(A.copy_motion, dim=V, inputs=[x_pred, v_pred], outputs=[dst.x, dst.v], device=self.device)
                 if tape is not None:
                     tape.record_func(lambda: (_add(dst.x.grad, x_pred.grad), _add(dst.v.grad, v_pred.grad)), arrays=[])
             if self.self_intersection is not None:

@@ -328,6 +328,19 @@ def copy_state(
 
 
 @wp.kernel(enable_backward=False)
+def copy_motion(
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    x_out: wp.array(dtype=wp.vec3),
+    v_out: wp.array(dtype=wp.vec3),
+):
+    """x_out = x, v_out = v (values only: ``wp.copy`` would copy the adjoints too)."""
+    i = wp.tid()
+    x_out[i] = x[i]
+    v_out[i] = v[i]
+
+
+@wp.kernel(enable_backward=False)
 def accumulate(
     src: wp.array(dtype=wp.vec3),
     dst: wp.array(dtype=wp.vec3),

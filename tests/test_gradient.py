@@ -190,3 +190,16 @@ def test_bad_requests_are_errors(device):
     implicit = cw.Scene(mesh=cw.TriangleMesh(x, faces), solver={"integrator": "newmark-implicit"})
     with pytest.raises(CortexwarpError, match="newmark-explicit"):
         cw.grad(implicit, VertexDistance(x), device=device)
+
+
+def test_self_intersection_without_contact_leaves_the_gradient_as_it_is(device):
+    # The rule puts nothing back here, and its correction counts as fixed: the same gradient.
+    x, faces = _sphere()
+    model = dict(TERMS["all"], **GROWTH)
+    loss = VertexDistance(_target(x))
+    wrt = ("growth_rate", "initial_positions")
+    free = cw.grad(_scene(x, faces, model), loss, wrt=wrt, device=device)
+    ruled = cw.grad(_scene(x, faces, model, self_intersection={}), loss, wrt=wrt, device=device)
+    assert ruled.loss == free.loss
+    for name in wrt:
+        np.testing.assert_allclose(ruled[name], free[name], rtol=1e-6, atol=1e-12)
