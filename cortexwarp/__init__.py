@@ -12,6 +12,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "MEASURE_NAMES",
+    "Batch",
     "CortexwarpError",
     "MeshError",
     "NumericalError",
@@ -25,11 +26,13 @@ __all__ = [
     "measures",
     "open_run",
     "run",
+    "sweep",
 ]
 
 _WHERE = {
     "MEASURE_NAMES": "measure",
     "measures": "measure",
+    "Batch": "batch",
     "CortexwarpError": "errors",
     "MeshError": "errors",
     "NumericalError": "errors",
@@ -42,6 +45,7 @@ _WHERE = {
     "make_phantom": "phantom",
     "run": "runner",
     "open_run": "output",
+    "sweep": "sweeps",
 }
 
 
