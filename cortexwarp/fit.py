@@ -5,8 +5,8 @@ The fit file (``docs/inverse.md``)::
 
     [fit]
     scene = "scene.toml"           # the forward scene, relative to this file
-    target = "target.ply"          # any mesh format the scenes accept
-    time = 1000.0                  # model time of the comparison (default: the scene's end)
+    target = "target.ply"          # any mesh format the scenes accept (or a list, one per time)
+    time = 1000.0                  # model time of the comparison (default: the scene's end; or a list)
     parameter = "growth_rate"      # or "carrying_capacity"
     field = "regions"              # "regions", "triangles" (with smoothness) or "basis"
     labels = "regions.npy"         # regions: any label source of the scenes (integer .npy, .annot, .label.gii)
@@ -52,9 +52,10 @@ class FitSpec:
 
     path: Path
     scene: Path
-    target: Path
-    time: float | None
-    """Model time of the comparison [time units]; None: the scene's end."""
+    target: tuple[Path, ...]
+    """The target surfaces, one per comparison time."""
+    time: tuple[float, ...] | None
+    """Model times of the comparisons [time units], one per target; None: the scene's end (one target)."""
     parameter: str
     field: str
     labels: Path | None
@@ -82,8 +83,8 @@ class FitSpec:
 
 _KEYS = {
     "scene": "a scene file path (string), relative to the fit file",
-    "target": "a mesh file path (string), relative to the fit file",
-    "time": "a model time > 0",
+    "target": "a mesh file path (string), relative to the fit file, or a list of them (one per time)",
+    "time": "a model time > 0, or a list of them (one per target)",
     "parameter": "one of " + ", ".join(f'"{p}"' for p in PARAMETERS),
     "field": "one of " + ", ".join(f'"{f}"' for f in FIELDS),
     "labels": "a label file (an integer .npy per triangle or per vertex, .annot, .label, .label.gii)",
@@ -151,10 +152,7 @@ def load_fit(path) -> FitSpec:
             return default
         return value
 
-    def file(key, required):
-        value = get(key, lambda v: isinstance(v, str) and v != "", required=required)
-        if value is None:
-            return None
+    def resolve(key, value):
         p = Path(value).expanduser()
         p = p if p.is_absolute() else base / p
         if not p.is_file():
@@ -162,9 +160,22 @@ def load_fit(path) -> FitSpec:
             return None
         return p
 
+    def file(key, required):
+        value = get(key, lambda v: isinstance(v, str) and v != "", required=required)
+        return None if value is None else resolve(key, value)
+
+    def listed(v, check):
+        return check(v) or (isinstance(v, list) and len(v) > 0 and all(map(check, v)))
+
     scene = file("scene", True)
-    target = file("target", True)
-    time = get("time", lambda v: _number(v) and v > 0)
+    targets = get("target", lambda v: listed(v, lambda x: isinstance(x, str) and x != ""), required=True)
+    if targets is not None:
+        targets = [resolve("target", t) for t in (targets if isinstance(targets, list) else [targets])]
+    times = get("time", lambda v: listed(v, lambda x: _number(x) and x > 0))
+    if times is not None:
+        times = times if isinstance(times, list) else [times]
+    if targets is not None and (len(targets) > 1 or times is not None) and len(targets) != len(times or []):
+        problem("time", f"{len(times or [])} times for {len(targets)} targets; give one time per target")
     parameter = get("parameter", lambda v: v in PARAMETERS, "growth_rate")
     field = get("field", lambda v: v in FIELDS, "regions")
     labels = file("labels", field == "regions")
@@ -186,7 +197,8 @@ def load_fit(path) -> FitSpec:
     if problems:
         raise SceneError(problems)
     return FitSpec(
-        path=path, scene=scene, target=target, time=None if time is None else float(time), parameter=parameter,
+        path=path, scene=scene, target=tuple(targets), time=None if times is None else tuple(map(float, times)),
+        parameter=parameter,
         field=field, labels=labels, bounds=None if bounds is None else (float(bounds[0]), float(bounds[1])),
         optimizer=optimizer, max_iterations=int(max_iterations), smoothness=float(smoothness), degree=int(degree),
         initial=None if initial is None else float(initial), learning_rate=float(learning_rate),
@@ -433,15 +445,16 @@ def _adam(objective, z, field, spec, log, first, saved):
     return z, reason
 
 
-def _target_loss(spec: FitSpec, mesh, target, faces_same: bool):
+def _target_loss(spec: FitSpec, mesh, path: Path, target):
     from .gradient import SurfaceDistance, VertexDistance
 
+    faces_same = target.faces.shape == mesh.faces.shape and np.array_equal(target.faces, mesh.faces)
     kind = spec.distance
     if kind == "auto":
         kind = "vertex" if faces_same else "surface"
     if kind == "vertex" and not faces_same:
         raise CortexwarpError(
-            f"{spec.path}: fit.distance: \"vertex\" needs a target with the scene's triangles; {spec.target} has "
+            f"{spec.path}: fit.distance: \"vertex\" needs a target with the scene's triangles; {path} has "
             f"{len(target.vertices)} vertices and {len(target.faces)} triangles, the scene's mesh "
             f"{mesh.num_vertices} and {len(mesh.faces)}; use \"surface\""
         )
@@ -461,21 +474,25 @@ def fit(spec: FitSpec, out, *, device: str | None = None, resume: bool = False, 
 
     out = Path(out)
     scene = load_scene(spec.scene)
-    target = TriangleMesh.from_file(spec.target)
+    targets = [TriangleMesh.from_file(p) for p in spec.target]
     dt = float(scene.solver.dt)
     end = scene.solver.frames * scene.solver.steps_per_frame * dt
-    t = end if spec.time is None else spec.time
-    step = round(t / dt)
-    if step < 1 or abs(step * dt - t) > 1e-6 * max(t, dt):
-        raise CortexwarpError(f"{spec.path}: fit.time: {t:g} is not a whole number >= 1 of steps of dt = {dt:g}")
+    steps = []
+    for t in (end,) if spec.time is None else spec.time:
+        step = round(t / dt)
+        if step < 1 or abs(step * dt - t) > 1e-6 * max(t, dt):
+            raise CortexwarpError(f"{spec.path}: fit.time: {t:g} is not a whole number >= 1 of steps of dt = {dt:g}")
+        steps.append(step)
+    if len(set(steps)) != len(steps):
+        raise CortexwarpError(f"{spec.path}: fit.time: two targets at the same step; give distinct times")
     if out.exists() and not resume and any(out.iterdir()):
         raise CortexwarpError(f"{out}: the folder is not empty; give an empty or new --out, or --resume to go on with its fit")
     if resume and not (out / "fit_state.json").is_file():
         raise CortexwarpError(f"{out}: no fit_state.json to resume from; run without --resume first")
-    engine = RunGradient(scene, steps=step, wrt=(spec.parameter,), device=device, checkpoint_every=spec.checkpoint_every)
+    engine = RunGradient(scene, steps=max(steps), wrt=(spec.parameter,), device=device, checkpoint_every=spec.checkpoint_every)
     mesh = engine.sim.mesh
-    faces_same = target.faces.shape == mesh.faces.shape and np.array_equal(target.faces, mesh.faces)
-    kind, loss = _target_loss(spec, mesh, target, faces_same)
+    losses = [_target_loss(spec, mesh, p, t) for p, t in zip(spec.target, targets)]
+    kinds = sorted({kind for kind, _ in losses})
     scene_values = getattr(engine.model, f"{spec.parameter}_host").astype(np.float64)
     if spec.bounds is not None:
         low, high = spec.bounds
@@ -495,7 +512,7 @@ def fit(spec: FitSpec, out, *, device: str | None = None, resume: bool = False, 
         z = np.asarray(saved["z"], dtype=np.float64)
         first = int(saved["iteration"])
     log = _Log(out, quiet, resume)
-    objective = _Objective(engine, {step: loss}, spec.parameter, field)
+    objective = _Objective(engine, {step: loss for step, (_, loss) in zip(steps, losses)}, spec.parameter, field)
     started = _time.perf_counter()
     if resume:
         objective.scale = log.scale = float(saved.get("scale", 1.0))
@@ -511,10 +528,12 @@ def fit(spec: FitSpec, out, *, device: str | None = None, resume: bool = False, 
     loss_value, _ = objective(z)
     fitted = field.values(z)
     np.save(out / f"fitted_{spec.parameter}.npy", fitted)
-    positions = objective.last[3].positions[step * dt]
+    last = int(np.argmax(steps))
+    positions = objective.last[3].positions[steps[last] * dt]
     summary = {
-        "parameter": spec.parameter, "field": spec.field, "distance": kind, "optimizer": spec.optimizer,
-        "time": step * dt, "loss": loss_value, "iterations": int(log.rows[-1]["iteration"]) if log.rows else 0,
+        "parameter": spec.parameter, "field": spec.field, "distance": kinds[0] if len(kinds) == 1 else kinds,
+        "optimizer": spec.optimizer, "time": [s * dt for s in steps] if len(steps) > 1 else steps[0] * dt,
+        "loss": loss_value, "iterations": int(log.rows[-1]["iteration"]) if log.rows else 0,
         "evaluations": objective.evaluations, "stopped": reason, "fit_seconds": _time.perf_counter() - started,
         "bounds": [low, high], "checkpoint_every": engine.checkpoint_every, "gradient_memory_bytes": engine.memory,
     }
@@ -522,7 +541,7 @@ def fit(spec: FitSpec, out, *, device: str | None = None, resume: bool = False, 
         summary["regions"] = {name: float(low + (high - low) * zr) for name, zr in zip(field.regions, z)}
     _write_gifti(spec, scene, mesh, fitted, out)
     _loss_figure(log.rows, out / "loss.png")
-    _comparison_figure(positions, mesh.faces, target, out / "comparison.png")
+    _comparison_figure(positions, mesh.faces, targets[last], out / "comparison.png")
     (out / "fit.json").write_text(json.dumps(summary, indent=2) + "\n")
     if not quiet:
         print(f"fit: stopped ({reason}) after {summary['iterations']} iterations, loss {loss_value:.6g}; "

@@ -36,7 +36,9 @@ def problem(tmp_path_factory):
     )
     truth = np.where(labels == 1, TRUTH[1], TRUTH[0])
     sim = cw.Simulation(cw.load_scene(root / "scene.toml").with_overrides({"model.growth_rate": truth}), device="cpu")
-    sim.step(STEPS)
+    sim.step(STEPS // 2)
+    _write_mesh(root / "target_mid.ply", sim.positions(), sim.faces)
+    sim.step(STEPS - STEPS // 2)
     x, faces = sim.positions(), sim.faces
     _write_mesh(root / "target.ply", x, faces)
     # The same surface with every triangle split in four: another connectivity.
@@ -114,6 +116,16 @@ def test_fit_to_a_target_of_another_connectivity_converges(device, problem, tmp_
         assert value == pytest.approx(truth, rel=0.05)
 
 
+def test_fit_to_targets_at_two_times(device, problem, tmp_path):
+    root, labels = problem
+    out = tmp_path / "out"
+    fit_file = _fit_file(root, "times.toml", target=["target_mid.ply", "target.ply"], time=[STEPS * 0.025, STEPS * 0.05])
+    assert main(["fit", str(fit_file), "--out", str(out), "--device", device, "-q"]) == 0
+    assert json.loads((out / "fit.json").read_text())["time"] == [STEPS * 0.025, STEPS * 0.05]
+    for value, truth in zip(_regions(out, labels), TRUTH):
+        assert value == pytest.approx(truth, rel=0.05)
+
+
 def test_adam_lowers_the_loss(problem, tmp_path):
     root, _ = problem
     out = tmp_path / "out"
@@ -135,6 +147,7 @@ BAD = {
     "labels without regions": ({"field": "triangles"}, 'fit.labels: only valid with field = "regions"'),
     "wrong label count": ({"labels": "short.npy"}, "fit.labels"),
     "time off the steps": ({"time": 0.123}, "fit.time"),
+    "a time per target": ({"target": ["target.ply", "target_mid.ply"], "time": 5.0}, "fit.time: 1 times for 2 targets"),
 }
 
 

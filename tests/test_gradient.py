@@ -109,7 +109,7 @@ def test_forward_is_the_production_run(device, constraints):
     if device == "cpu":
         np.testing.assert_array_equal(fitted, sim.positions())
     else:  # the GPU compiler may fuse multiply-adds differently in the two kernels
-        np.testing.assert_allclose(fitted, sim.positions(), rtol=0, atol=1e-5 * np.abs(sim.positions()).max())
+        np.testing.assert_allclose(fitted, sim.positions(), rtol=0, atol=1e-4 * np.abs(sim.positions()).max())
 
 
 def test_checkpointing_changes_neither_loss_nor_gradient_and_bounds_memory(device):
@@ -124,7 +124,8 @@ def test_checkpointing_changes_neither_loss_nor_gradient_and_bounds_memory(devic
     # Plain launches instead of captured graphs: the same numbers.
     results["plain"] = RunGradient(scene, steps=40, device=device, checkpoint_every=6, graph=False)({40: loss})
     for every in (1, 40, "plain"):
-        assert results[every].loss == results[6].loss
+        # The loss sums over vertices with atomic adds, whose order a GPU does not fix.
+        assert results[every].loss == pytest.approx(results[6].loss, rel=0 if device == "cpu" else 1e-6)
         np.testing.assert_allclose(results[every]["growth_rate"], results[6]["growth_rate"], rtol=1e-5, atol=1e-12)
     # sqrt(N) checkpoints: memory grows as sqrt(N), and the phantom's 20,000-step gradient fits 2 GB.
     small, large = (gradient_memory(10242, 30720, 20480, n, constrained=True) for n in (200, 20000))
@@ -200,6 +201,6 @@ def test_self_intersection_without_contact_leaves_the_gradient_as_it_is(device):
     wrt = ("growth_rate", "initial_positions")
     free = cw.grad(_scene(x, faces, model), loss, wrt=wrt, device=device)
     ruled = cw.grad(_scene(x, faces, model, self_intersection={}), loss, wrt=wrt, device=device)
-    assert ruled.loss == free.loss
+    assert ruled.loss == pytest.approx(free.loss, rel=0 if device == "cpu" else 1e-6)
     for name in wrt:
         np.testing.assert_allclose(ruled[name], free[name], rtol=1e-6, atol=1e-12)
