@@ -23,6 +23,7 @@ still separate worlds with their own state.
 from __future__ import annotations
 
 import argparse
+import gc
 import platform
 import sys
 import time
@@ -68,7 +69,7 @@ def measure(meshes: list, worlds: int, device: str, frames: int, steps_per_frame
     per_step = float(np.median(times)) / steps_per_frame
     triangles = batch.model.num_triangles
     assert all(s == "running" for s in batch.status()), batch.status()
-    return {
+    row = {
         "benchmark": "batch",
         "variant": variant,
         "device": device,
@@ -93,6 +94,9 @@ def measure(meshes: list, worlds: int, device: str, frames: int, steps_per_frame
         "warp": wp.__version__,
         "host": platform.node(),
     }
+    del batch, scenes
+    gc.collect()  # the next batch size starts with this one's device memory free
+    return row
 
 
 def main(argv=None) -> int:

@@ -46,6 +46,21 @@ def test_world_in_batch_matches_it_alone(device):
     assert batch.time(1) == alone[1].time
 
 
+def test_concatenated_topology_is_the_topology_of_the_disjoint_union():
+    """The batch's topology, offset world by world, is what the topology builder makes of all
+    the worlds' triangles as one mesh (same edges, flaps and incidence lists, in the same order)."""
+    from cortexwarp.model import _concatenate_topologies
+    from cortexwarp.topology import build_topology
+
+    meshes = [cw.make_phantom(subdivisions=s, seed=s) for s in (1, 2, 0)]
+    starts = np.cumsum([0] + [m.num_vertices for m in meshes])
+    union = build_topology(np.concatenate([m.faces + s for m, s in zip(meshes, starts)]), int(starts[-1]))
+    joined = _concatenate_topologies([m.topology for m in meshes])
+    for name in ("faces", "edges", "edge_triangles", "flaps", "vertex_edge_start", "vertex_edges", "vertex_flap_start",
+                 "vertex_flaps", "vertex_triangle_start", "vertex_triangles", "boundary_vertex"):
+        assert np.array_equal(getattr(joined, name), getattr(union, name)), name
+
+
 def test_layout_is_prefix_sums_of_world_sizes(device):
     batch = Batch(MIXED[:2], device=device)
     sizes = [len(m.vertices) for m in batch.meshes]
@@ -78,6 +93,11 @@ def test_failing_world_stops_alone(device, check, solver):
     assert batch.error(1).step == raised.value.step and batch.error(1).check == check
     assert batch.step_counts == [3 * STEPS, failing.step_count]
     assert same_bits(batch.positions(1), failing.positions())  # left at its last good state, as alone
+    assert same_bits(batch.positions(0), good.positions())
+    stopped = batch.positions(1)
+    batch.step(STEPS)  # a stopped world stays as it is; the others go on
+    good.step(STEPS, check=True)
+    assert same_bits(batch.positions(1), stopped) and batch.step_counts[1] == failing.step_count
     assert same_bits(batch.positions(0), good.positions())
 
 
