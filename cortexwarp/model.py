@@ -12,6 +12,7 @@ import math
 import numpy as np
 import warp as wp
 
+from .kernels.worlds import ModelArrays
 from .topology import Topology
 
 __all__ = ["Model", "State", "Worlds"]
@@ -272,6 +273,8 @@ class Model:
             vertex_world=world_of(vertex_start),
             edge_world=world_of(edge_start),
         )
+        self.arrays.vertex_world = self.worlds.vertex_world
+        self.arrays.edge_world = self.worlds.edge_world
         return self
 
     def _upload(self) -> None:
@@ -300,6 +303,11 @@ class Model:
         """(T,) float32 m per triangle [1 / time]."""
         self.carrying_capacity = arr(self.carrying_capacity_host, wp.float32)
         """(T,) float32 k per triangle [mm^2]."""
+        self.arrays = ModelArrays()
+        """These arrays as one :class:`~cortexwarp.kernels.worlds.ModelArrays` struct, as the step kernels read them."""
+        for name in ModelArrays.vars:
+            if name not in ("vertex_world", "edge_world"):
+                setattr(self.arrays, name, getattr(self, name))
         self._built = True
 
     def __setattr__(self, name: str, value) -> None:

@@ -48,7 +48,7 @@ from .skull import SkullQuery, SkullRule
 from .newmark import damped_acceleration, predict_position, predict_velocity
 from .springs import relax, spring_force
 from . import worlds as W
-from .worlds import WorldParams, world_has
+from .worlds import ModelArrays, WorldParams, world_has
 
 
 class StepTerms(NamedTuple):
@@ -179,14 +179,8 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
     @wp.kernel(enable_backward=False, module="unique")
     def explicit_edges(
         # Model:
-        edges: wp.array(dtype=wp.vec2i),
-        flaps: wp.array(dtype=wp.vec2i),
-        edge_triangles: wp.array(dtype=wp.vec2i),
-        edge_owns: wp.array(dtype=wp.int32),
-        growth_rate: wp.array(dtype=wp.float32),
-        carrying_capacity: wp.array(dtype=wp.float32),
+        model: ModelArrays,
         params: ParamsArg,
-        edge_world: wp.array(dtype=wp.int32),
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -204,10 +198,10 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
     ):
         e = wp.tid()
         if wp.static(BATCHED):
-            p = params[edge_world[e]]
+            p = params[model.edge_world[e]]
             if p.active == 0:
                 copy_rest_state(
-                    e, edge_triangles, edge_owns, wp.static(GROWTH), wp.static(L_CHANGES), wp.static(B_CHANGES),
+                    e, model.edge_triangles, model.edge_owns, wp.static(GROWTH), wp.static(L_CHANGES), wp.static(B_CHANGES),
                     rest_length, bending_rest_length, rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
                 )
                 return
@@ -218,12 +212,12 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
         if wp.static(GROWTH):
             if world_has(p, wp.static(W.GROWTH), wp.static(MIXED)):
                 scale = grow_edge_triangles(
-                    e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
+                    e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, rest_area, rest_area_out, dt
                 )
 
         if wp.static(ELASTIC):
             if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
-                ij = edges[e]
+                ij = model.edges[e]
                 d = predict_position(x[ij[0]], v[ij[0]], a[ij[0]], dt, 0.0) - predict_position(
                     x[ij[1]], v[ij[1]], a[ij[1]], dt, 0.0
                 )
@@ -240,7 +234,7 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
 
         if wp.static(BENDING):
             if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
-                pq = flaps[e]
+                pq = model.flaps[e]
                 if pq[0] >= 0:
                     d = predict_position(x[pq[0]], v[pq[0]], a[pq[0]], dt, 0.0) - predict_position(
                         x[pq[1]], v[pq[1]], a[pq[1]], dt, 0.0
@@ -332,19 +326,10 @@ def vertex_kernel(
     @wp.kernel(enable_backward=False, module="unique")
     def explicit_vertices(
         # Model:
-        vertex_edge_start: wp.array(dtype=wp.int32),
-        vertex_edges: wp.array(dtype=wp.int32),
-        vertex_flap_start: wp.array(dtype=wp.int32),
-        vertex_flaps: wp.array(dtype=wp.int32),
-        vertex_triangle_start: wp.array(dtype=wp.int32),
-        vertex_triangles: wp.array(dtype=wp.int32),
+        model: ModelArrays,
         params: ParamsArg,
-        vertex_world: wp.array(dtype=wp.int32),
-        # Model, read only with a skull:
+        # Constraint, read only with a skull:
         skull: SkullArg,
-        edges: wp.array(dtype=wp.vec2i),
-        flaps: wp.array(dtype=wp.vec2i),
-        edge_triangles: wp.array(dtype=wp.vec2i),
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -375,7 +360,7 @@ def vertex_kernel(
         ai = a[i]
         w = int(0)
         if wp.static(BATCHED):
-            w = vertex_world[i]
+            w = model.vertex_world[i]
             p = params[w]
             if p.active == 0:
                 x_out[i] = xi
@@ -391,13 +376,13 @@ def vertex_kernel(
         force = wp.vec3(0.0)
         if wp.static(ELASTIC):
             if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
-                force += gather(vertex_edge_start, vertex_edges, elastic_force, i)
+                force += gather(model.vertex_edge_start, model.vertex_edges, elastic_force, i)
         if wp.static(BENDING):
             if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
-                force += gather(vertex_flap_start, vertex_flaps, bending_force, i)
+                force += gather(model.vertex_flap_start, model.vertex_flaps, bending_force, i)
         area = float(0.0)
-        for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
-            area += rest_area[vertex_triangles[k] // 3]
+        for k in range(model.vertex_triangle_start[i], model.vertex_triangle_start[i + 1]):
+            area += rest_area[model.vertex_triangles[k] // 3]
         mass = p.density * area / 3.0
 
         v_pred = predict_velocity(vi, ai, dt, gamma)
@@ -431,19 +416,19 @@ def vertex_kernel(
                 )
                 if wp.static(EL_PLASTIC):
                     if relaxes:
-                        for k in range(vertex_edge_start[i], vertex_edge_start[i + 1]):
-                            e = vertex_edges[k] >> 1
-                            ij = edges[e]
+                        for k in range(model.vertex_edge_start[i], model.vertex_edge_start[i + 1]):
+                            e = model.vertex_edges[k] >> 1
+                            ij = model.edges[e]
                             other = final_position(sq, x, v, a, ij[0] + ij[1] - i, dt)
-                            scale = edge_scale(e, edge_triangles, rest_area, rest_area_out, grows)
+                            scale = edge_scale(e, model.edge_triangles, rest_area, rest_area_out, grows)
                             rest_length_out[e] = relax(scale * rest_length[e], wp.length(x_new - other), elastic_decay)
                 if wp.static(BEND_PLASTIC):
                     if bends:
-                        for k in range(vertex_flap_start[i], vertex_flap_start[i + 1]):
-                            e = vertex_flaps[k] >> 1
-                            pq = flaps[e]
+                        for k in range(model.vertex_flap_start[i], model.vertex_flap_start[i + 1]):
+                            e = model.vertex_flaps[k] >> 1
+                            pq = model.flaps[e]
                             other = final_position(sq, x, v, a, pq[0] + pq[1] - i, dt)
-                            scale = edge_scale(e, edge_triangles, rest_area, rest_area_out, grows)
+                            scale = edge_scale(e, model.edge_triangles, rest_area, rest_area_out, grows)
                             bending_rest_length_out[e] = relax(
                                 scale * bending_rest_length[e], wp.length(x_new - other), bending_decay
                             )

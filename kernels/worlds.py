@@ -34,6 +34,41 @@ BENDING_REST_LENGTH_CHANGES = 128
 
 
 @wp.struct
+class ModelArrays:
+    """A model's topology and per-triangle parameters on the device, as the step kernels read
+    them (:attr:`Model.arrays <cortexwarp.model.Model.arrays>`; indices global in a batch)."""
+
+    edges: wp.array(dtype=wp.vec2i)
+    """(E,) edge end points (i, j)."""
+    flaps: wp.array(dtype=wp.vec2i)
+    """(E,) flap vertices (p, q), -1 on boundary edges."""
+    edge_triangles: wp.array(dtype=wp.vec2i)
+    """(E,) the edge's triangles, -1 for a missing second one."""
+    edge_owns: wp.array(dtype=wp.int32)
+    """(E,) bit s set: the edge writes the grown rest area of edge_triangles[e, s]."""
+    vertex_edge_start: wp.array(dtype=wp.int32)
+    """(V + 1,) offsets into vertex_edges."""
+    vertex_edges: wp.array(dtype=wp.int32)
+    """(2E,) 2 e + side: the vertex is edges[e, side]."""
+    vertex_flap_start: wp.array(dtype=wp.int32)
+    """(V + 1,) offsets into vertex_flaps."""
+    vertex_flaps: wp.array(dtype=wp.int32)
+    """2 e + side: the vertex is flaps[e, side]."""
+    vertex_triangle_start: wp.array(dtype=wp.int32)
+    """(V + 1,) offsets into vertex_triangles."""
+    vertex_triangles: wp.array(dtype=wp.int32)
+    """(3T,) 3 t + corner: the vertex is faces[t, corner]."""
+    growth_rate: wp.array(dtype=wp.float32)
+    """(T,) m per triangle [1 / time]."""
+    carrying_capacity: wp.array(dtype=wp.float32)
+    """(T,) k per triangle [mm^2]."""
+    vertex_world: wp.array(dtype=wp.int32)
+    """(V,) the world of each vertex in a batch; unset alone."""
+    edge_world: wp.array(dtype=wp.int32)
+    """(E,) the world of each edge in a batch; unset alone."""
+
+
+@wp.struct
 class WorldParams:
     """One world's scalars for one step of size ``dt``."""
 
