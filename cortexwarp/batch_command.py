@@ -68,8 +68,9 @@ class _World:
         return self.batch.world_measures(self.w, per_vertex=per_vertex)
 
 
-def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> list[str]:
-    """Run ``scenes`` as one :class:`~cortexwarp.Batch`, writing ``out/<scene.name>`` for each.
+def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quiet: bool = True) -> list[str]:
+    """Run ``scenes`` as one :class:`~cortexwarp.Batch`, writing ``out/<scene.name>`` for each
+    (or the run folders ``folders``, one per scene, where given).
 
     Returns each world's final status (``"completed"`` or ``"failed: <message>"``).
     Raises CortexwarpError for bad input before anything is written, and passes
@@ -80,13 +81,17 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
     from .output import RunWriter
     from .runner import _interrupt_after, _write_frame
 
-    names = [scene.name for scene in scenes]
-    twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:
-        raise CortexwarpError(f"batch: two scenes would share the run folder {Path(out) / twice[0]}; give scene files distinct names")
+    if folders is None:
+        names = [scene.name for scene in scenes]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise CortexwarpError(f"batch: two scenes would share the run folder {Path(out) / twice[0]}; give scene files distinct names")
+        folders = [Path(out).absolute() / name for name in names]
+    else:
+        folders = [Path(f).absolute() for f in folders]
+        names = [f.name for f in folders]
     started = _time.perf_counter()
     batch = Batch(scenes, device=device)
-    folders = [Path(out).absolute() / name for name in names]
     worlds = [_World(batch, w) for w in range(batch.num_worlds)]
     frames = [int(scene.solver.frames) for scene in scenes]
     writers = []

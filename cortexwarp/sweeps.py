@@ -25,7 +25,8 @@ contact sheet of the final surfaces.
 Members run on ``dask.distributed``: an embedded ``LocalCluster`` (one worker per
 CPU core; on GPUs one worker per card through dask-cuda's ``LocalCUDACluster``)
 or an existing cluster (``--scheduler``). Each Dask task runs a batch of members
-(:func:`_run_batch`). A member that fails is recorded with its message while the
+(:func:`_run_batch`: one :class:`~cortexwarp.Batch` of worlds where they can share
+one, else one run after another). A member that fails is recorded with its message while the
 others go on; a task whose worker is lost is run again by Dask on another worker.
 
 Exit status: 0 every member done, 2 bad input (sweep file, scenes, options),
@@ -471,7 +472,7 @@ def _worker_name() -> str | None:
         return None
 
 
-def _record(task: _Task, status: str, message: str, info: Mapping | None, wall: float, skipped: bool = False) -> dict:
+def _record(task: _Task, status: str, message: str, info: Mapping | None, wall: float) -> dict:
     return {
         "member": task.name,
         "status": status,
@@ -481,22 +482,17 @@ def _record(task: _Task, status: str, message: str, info: Mapping | None, wall: 
         "device_name": ((info or {}).get("device") or {}).get("name"),
         "worker": _worker_name(),
         "wall_time": (info or {}).get("wall_time", wall),
-        "skipped": skipped,
     }
 
 
-def _run_member(task: _Task, device: str | None) -> dict:
-    """Run one member into its folder (or keep it where it is already completed); its record."""
+def _run_member(task: _Task, scene, device: str | None) -> dict:
+    """Run one member's scene into its folder alone; its record."""
     from .runner import run
 
     started = _time.perf_counter()
     folder = Path(task.folder)
+    _event({"member": task.name, "state": "running"})
     try:
-        scene = Member(task.name, Path(task.base), task.values).scene()
-        done = _finished(folder, scene.to_dict())
-        if done is not None:
-            return _record(task, "done", "", done, 0.0, skipped=True)
-        _event({"member": task.name, "state": "running"})
         run(scene, out=folder, device=device, quiet=True)
         status, message = "done", ""
     except CortexwarpError as e:
@@ -514,15 +510,71 @@ def _run_member(task: _Task, device: str | None) -> dict:
 
 
 def _run_batch(tasks: Sequence[_Task], device: str | None) -> list[dict]:
-    """One Dask task: run ``tasks`` on this worker's device, one after another; their records.
+    """One Dask task: run ``tasks`` on this worker's device; their records.
 
-    The one place that turns members into runs: every member gets the same run folder
-    a single run of its scene writes.
+    The one place that turns members into runs. Members that a :class:`~cortexwarp.Batch`
+    can step together (:func:`cortexwarp.batch.check_scenes`) run as one batch of worlds in
+    the same launches; the others one after another through :func:`cortexwarp.run`. Either
+    way each member gets the run folder a single run of its scene writes, bit for bit.
     """
-    records = []
+    records, pending, scenes = [], [], []
     for task in tasks:
-        record = _run_member(task, device)
-        _event({"member": task.name, "state": record["status"]})
+        try:
+            scene = Member(task.name, Path(task.base), task.values).scene()
+        except CortexwarpError as e:
+            records.append(_record(task, "failed", str(e).splitlines()[0], None, 0.0))
+            continue
+        done = _finished(Path(task.folder), scene.to_dict())
+        if done is not None:  # a task run again after its worker was lost keeps what it finished
+            records.append(_record(task, "done", "", done, 0.0))
+        else:
+            pending.append(task)
+            scenes.append(scene)
+    if len(pending) > 1 and _batchable(scenes):
+        records += _run_as_batch(pending, scenes, device)
+    else:
+        for task, scene in zip(pending, scenes):
+            records.append(_run_member(task, scene, device))
+    order = {task.name: i for i, task in enumerate(tasks)}
+    records.sort(key=lambda r: order[r["member"]])
+    return records
+
+
+def _batchable(scenes) -> bool:
+    from .batch import check_scenes
+
+    try:
+        check_scenes(scenes)
+    except SceneError:
+        return False
+    return True
+
+
+def _run_as_batch(tasks: Sequence[_Task], scenes, device: str | None) -> list[dict]:
+    """Run members as one batch of worlds; each member's record from its run.json."""
+    from .batch_command import run_batch
+
+    started = _time.perf_counter()
+    for task in tasks:
+        _event({"member": task.name, "state": "running"})
+    try:
+        statuses = run_batch(scenes, folders=[t.folder for t in tasks], device=device, quiet=True)
+        problem = None
+    except CortexwarpError as e:
+        statuses, problem = ["failed"] * len(tasks), str(e).splitlines()[0]
+    except Exception as e:  # a bug must not end the other tasks
+        statuses, problem = ["failed"] * len(tasks), f"{type(e).__name__}: {e}"
+    records = []
+    for task, status in zip(tasks, statuses):
+        try:
+            info = json.loads((Path(task.folder) / "run.json").read_text())
+        except (OSError, ValueError):
+            info = None
+        ok = status == _DONE
+        message = "" if ok else (problem or status.removeprefix("failed: ").splitlines()[0])
+        record = _record(task, "done" if ok else "failed", message, info, _time.perf_counter() - started)
+        if not ok:
+            record["final_measures"] = {}
         records.append(record)
     return records
 
@@ -912,7 +964,7 @@ def sweep(
         for member in sweep.members:
             info = _finished(Path(tasks[member.name].folder), member.scene().to_dict())
             if info is not None:
-                records[member.name] = _record(tasks[member.name], "done", "", info, 0.0, skipped=True)
+                records[member.name] = _record(tasks[member.name], "done", "", info, 0.0)
     todo = [tasks[m.name] for m in sweep.members if m.name not in records]
     bar = None
     if progress is None and not quiet:

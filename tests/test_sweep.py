@@ -49,11 +49,12 @@ def _write(folder: Path, name: str, text: str) -> Path:
 
 @pytest.fixture(scope="module")
 def grid(dask_cluster, tmp_path_factory):
-    """A 2 x 2 grid swept once on the cluster: (sweep folder, result, sweep file)."""
+    """A 2 x 2 grid swept once on the cluster, two members per task (each task one batch of
+    worlds): (sweep folder, result, sweep file)."""
     folder = tmp_path_factory.mktemp("grid")
     _write(folder, "base.toml", BASE)
     path = _write(folder, "grid.toml", GRID)
-    result = cw.sweep(path, folder / "out", scheduler=dask_cluster[0].scheduler_address, figures=True)
+    result = cw.sweep(path, folder / "out", scheduler=dask_cluster[0].scheduler_address, batch=2, figures=True)
     return folder / "out", result, path
 
 
@@ -133,7 +134,8 @@ mode = "zip"
 "model.elastic_stiffness" = [1.0, 1e3, 2.0]
 "solver.dt" = [0.05, 2.0, 0.05]
 """)
-    code = S.main([str(path), "--out", str(tmp_path / "out"), "--scheduler", dask_cluster[0].scheduler_address, "--quiet"])
+    # All three in one task: one batch of worlds, in which the failing world stops alone.
+    code = S.main([str(path), "--out", str(tmp_path / "out"), "--scheduler", dask_cluster[0].scheduler_address, "--batch", "3", "--quiet"])
     assert code == S.EXIT_FAILED
     with open(tmp_path / "out" / "sweep.csv", newline="") as f:
         rows = {row["member"]: row for row in csv.DictReader(f)}
