@@ -155,9 +155,9 @@ def main(argv=None) -> int:
     parser.add_argument("--members", type=int, default=None, help="members of the sweep (default: cpu 16, gpu 256)")
     parser.add_argument("--workers", default="1,2", help="cpu: worker counts to time (default 1,2)")
     parser.add_argument("--gpus", default="1", help="gpu: GPU counts to time, each 0..G-1 (default 1; e.g. 1,2,4,8)")
-    parser.add_argument("--subdivisions", type=int, default=None, help="phantom subdivisions (default: cpu 3, gpu 5 = 20,480 triangles)")
-    parser.add_argument("--frames", type=int, default=None, help="frames per member (default: cpu 8, gpu 20)")
-    parser.add_argument("--steps-per-frame", type=int, default=None, help="steps per frame (default: cpu 25, gpu 100)")
+    parser.add_argument("--subdivisions", type=int, default=None, help="phantom subdivisions (default: cpu 4, gpu 5 = 20,480 triangles)")
+    parser.add_argument("--frames", type=int, default=None, help="frames per member (default: cpu 10, gpu 20)")
+    parser.add_argument("--steps-per-frame", type=int, default=None, help="steps per frame (default: 100)")
     parser.add_argument("--batch", type=int, default=None, help="members per Dask task (default: the sweep's)")
     parser.add_argument("--stepping-members", type=int, default=4, help="gpu: members timed for the stepping-alone figure")
     parser.add_argument("--keep", metavar="DIR", help="write the sweeps into DIR and keep them (default: a temporary folder)")
@@ -165,9 +165,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     gpu = args.kind == "gpu"
     args.members = args.members or (256 if gpu else 16)
-    args.subdivisions = args.subdivisions if args.subdivisions is not None else (5 if gpu else 3)
-    args.frames = args.frames or (20 if gpu else 8)
-    args.steps_per_frame = args.steps_per_frame or (100 if gpu else 25)
+    args.subdivisions = args.subdivisions if args.subdivisions is not None else (5 if gpu else 4)
+    args.frames = args.frames or (20 if gpu else 10)
+    args.steps_per_frame = args.steps_per_frame or 100
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="cortexwarp-sweep-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
