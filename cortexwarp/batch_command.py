@@ -48,7 +48,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 class _World:
-    """World w of a batch, read as a run reads a Simulation (for ``runner._write_frame``)."""
+    """World w of a batch, read as a run reads a Simulation (for ``runner._read_frame``)."""
 
     def __init__(self, batch, w: int):
         self.batch, self.w = batch, w
@@ -79,7 +79,7 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
     from .batch import Batch
     from .figures import measures_figure
     from .output import RunWriter
-    from .runner import _interrupt_after, _write_frame
+    from .runner import _interrupt_after, _read_frame, _write_frame
 
     if folders is None:
         names = [scene.name for scene in scenes]
@@ -121,7 +121,7 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
                 )
             )
             open_worlds.add(w)
-            _write_frame(writers[w], worlds[w])
+            _write_frame(writers[w], _read_frame(worlds[w]))
         for frame in range(1, max(frames) + 1):
             batch.step(batch.steps_per_frame)
             status = batch.status()
@@ -132,7 +132,7 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
                     if not quiet:
                         print(f"cortexwarp: error: {names[w]}: {message}", file=sys.stderr)
                     continue
-                _write_frame(writers[w], worlds[w])
+                _write_frame(writers[w], _read_frame(worlds[w]))
                 if frame == frames[w]:
                     batch.finish(w)
                     close(w, "completed")
