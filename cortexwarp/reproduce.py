@@ -8,6 +8,11 @@ the skull, m = 0.002 and 0.004, original and perturbed), each into
 figures 3 to 6 and ``DIR/summary.json``: each run's final measures, and each
 hypothesis with the paper's claim, our numbers and the verdict. ``-o``
 overrides apply to every run (the tests use a small phantom and few frames).
+
+    python -m cortexwarp reproduce --seeds N [--scheduler ADDRESS] [--workers N] [--batch B] ...
+
+runs the six scenes over phantom seeds 0 .. N-1 as one sweep on Dask and judges
+each hypothesis across the seeds (:mod:`cortexwarp.ensemble`).
 """
 
 from __future__ import annotations
