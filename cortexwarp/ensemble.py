@@ -207,8 +207,8 @@ def reproduce_seeds(
 
     ``out/members/<run>,seed=<s>/`` holds each run, ``out/sweep.csv`` one row per run and seed;
     ``out/seeds.png`` the four measures against frame (mean and 95% interval across seeds per
-    run), ``out/hypothesis2.png`` the growth-rate effect over frames with its 95% intervals, and
-    figures 3 to 6 as ``cortexwarp reproduce`` draws them, from seed 0.
+    run), ``out/hypothesis2.png`` the growth-rate effect over frames with its 95% intervals,
+    ``out/figures/contact_sheet.png`` the final surfaces.
     ``reuse``: keep members already completed (resume).
     """
     from . import figures
@@ -265,12 +265,6 @@ def reproduce_seeds(
             title=f"Hypothesis 2 over frames: paired differences across {seeds} seeds, bootstrap 95% intervals",
             ylabel="difference of mean |H| [1/mm]",
         )
-        first = {run: loaded[run][0] for run in RUNS}
-        figures.figure3(first["skull-m0.002"], first["noskull-m0.002"], out / "figure3.png", device="cpu")
-        figures.figure4(first["skull-m0.002"], first["noskull-m0.002"], out / "figure4.png")
-        figures.figure5({n: first[n] for n in RUNS[:4]}, out / "figure5.png", device="cpu")
-        figures.figure6(first["skull-m0.002"], first["skull-perturbed"], out / "figure6.png",
-                        patch_center=perturb.center, patch_radius=perturb.radius, device="cpu")
     _replace_text(out / "summary.json", json.dumps(_jsonable(_strict(summary)), indent=2, allow_nan=False) + "\n")
     return summary
 

@@ -44,7 +44,6 @@ import json
 import math
 import os
 import re
-import shutil
 import signal
 import sys
 import threading
@@ -435,10 +434,15 @@ class _Task:
     base: str
     values: dict[str, Any]
     folder: str
+    since: float | None = None
+    """Keep a completed run only if it started at or after this time (seconds since the
+    epoch): with ``--overwrite``, what an earlier sweep left is run again, what this
+    sweep finished before a lost worker's task came back is kept. None: any completed run."""
 
 
-def _finished(folder: Path, scene_dict: Mapping[str, Any] | None = None) -> dict | None:
-    """The run.json of a completed run in ``folder`` (of the same scene, if given), else None."""
+def _finished(folder: Path, scene_dict: Mapping[str, Any] | None = None, since: float | None = None) -> dict | None:
+    """The run.json of a completed run in ``folder`` (of the same scene, if given; started at
+    or after ``since``, if given), else None."""
     try:
         info = json.loads((folder / "run.json").read_text())
     except (OSError, ValueError):
@@ -449,6 +453,15 @@ def _finished(folder: Path, scene_dict: Mapping[str, Any] | None = None) -> dict
         from .output import _jsonable
 
         if info.get("scene") != _jsonable(scene_dict):
+            return None
+    if since is not None:
+        import datetime
+
+        try:
+            started = datetime.datetime.strptime(info.get("started") or "", "%Y-%m-%dT%H:%M:%S%z").timestamp()
+        except ValueError:
+            return None
+        if started < math.floor(since):
             return None
     return info
 
@@ -524,7 +537,7 @@ def _run_batch(tasks: Sequence[_Task], device: str | None) -> list[dict]:
         except CortexwarpError as e:
             records.append(_record(task, "failed", str(e).splitlines()[0], None, 0.0))
             continue
-        done = _finished(Path(task.folder), scene.to_dict())
+        done = _finished(Path(task.folder), scene.to_dict(), task.since)
         if done is not None:  # a task run again after its worker was lost keeps what it finished
             records.append(_record(task, "done", "", done, 0.0))
         else:
@@ -955,12 +968,10 @@ def sweep(
         members_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise CortexwarpError(f"{out}: cannot write the sweep folder: {e.strerror or e}") from None
-    tasks = {m.name: _Task(m.name, str(m.base), dict(m.values), str(members_dir / m.name)) for m in sweep.members}
+    since = _time.time() if overwrite and not resume else None
+    tasks = {m.name: _Task(m.name, str(m.base), dict(m.values), str(members_dir / m.name), since) for m in sweep.members}
     records: dict[str, dict] = {}
-    if overwrite and not resume:
-        for task in tasks.values():
-            shutil.rmtree(task.folder, ignore_errors=True)
-    elif resume:
+    if resume:
         for member in sweep.members:
             info = _finished(Path(tasks[member.name].folder), member.scene().to_dict())
             if info is not None:

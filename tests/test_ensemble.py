@@ -58,7 +58,7 @@ def test_reproduce_across_seeds(dask_cluster, tmp_path):
         assert h3["ours"]["correlation_per_seed_noskull"][s] == single["correlation_of_final_H_noskull"]
     for h in (h1, h2, h3):
         assert h["verdict"] in ("reproduced", "not reproduced") and h["rule"] and h["seeds"] == 2
-    for name in ("seeds.png", "hypothesis2.png", "figure3.png", "figure4.png", "figure5.png", "figure6.png"):
+    for name in ("seeds.png", "hypothesis2.png", "figures/contact_sheet.png"):
         assert (out / name).stat().st_size > 10_000, name
     assert summary["runs"]["skull-m0.002"]["final_measures"]["area"]["mean"] == pytest.approx(
         float(np.mean([r.measures["area"][-1] for r in runs["skull-m0.002"]])), rel=1e-12)

@@ -117,6 +117,9 @@ def test_resume_runs_only_what_is_missing(grid, tmp_path):
     result = cw.sweep(path, copy, workers=1, resume=True, figures=False, progress=lambda m, s: seen.append((m, s)))
     assert result.computed == 2 and result.done == 4
     assert {m for m, s in seen if s == "done"} == {interrupted, missing}
+    # --overwrite runs again what started before the sweep did, and keeps what it finished itself.
+    assert S._finished(copy / "members" / names[0], since=time.time() + 5) is None
+    assert S._finished(copy / "members" / names[0], since=time.time() - 600) is not None
     for n in names:
         if n not in (interrupted, missing):
             assert (copy / "members" / n / "frames.h5").stat().st_mtime_ns == before[n]
