@@ -938,8 +938,8 @@ def sweep(
             cluster, one worker per CPU core, or one per GPU when the device is CUDA.
         workers: workers of the embedded cluster (default: every core, or every GPU).
         batch: members per Dask task (default :data:`DEFAULT_BATCH` of the device kind).
-        device: "cpu", "cuda" or "cuda:N" (None: CUDA if available, else the CPU; with
-            ``scheduler``, each worker's own choice).
+        device: "cpu", "cuda" or "cuda:N": one device (None: every GPU, one worker each, else
+            the CPU; with ``scheduler``, each worker's own default).
         devices: GPUs of the embedded cluster, one worker each (``["cuda:0", "cuda:2"]``).
         resume: keep members whose ``run.json`` says completed for the same scene; run the rest.
         overwrite: run every member again in a folder that holds a sweep.
@@ -1097,7 +1097,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://host:8786 (default: a local cluster)")
     parser.add_argument("--workers", type=int, metavar="N", help="workers of the local cluster (default: one per CPU core, or per GPU)")
     parser.add_argument("--batch", type=int, metavar="B", help=f"members per task (default {DEFAULT_BATCH['cpu']} on the CPU, {DEFAULT_BATCH['cuda']} on a GPU)")
-    parser.add_argument("--device", metavar="DEVICE", help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
+    parser.add_argument("--device", metavar="DEVICE", help="cpu, cuda or cuda:N: one device (default: every GPU, one worker each, else every CPU core)")
     parser.add_argument("--devices", metavar="LIST", help="GPUs of the local cluster, one worker each, e.g. cuda:0,cuda:2")
     parser.add_argument("--resume", action="store_true", help="keep members already completed in DIR; run the rest")
     parser.add_argument("--overwrite", action="store_true", help="run every member again in a folder that holds a sweep")
