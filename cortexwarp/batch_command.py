@@ -64,8 +64,8 @@ class _World:
     def positions(self):
         return self.batch.positions(self.w)
 
-    def measures(self, *, per_vertex: bool = False) -> dict:
-        return self.batch.world_measures(self.w, per_vertex=per_vertex)
+    def measures(self, *, per_vertex: bool = False, hull=None) -> dict:
+        return self.batch.world_measures(self.w, per_vertex=per_vertex, hull=hull)
 
 
 def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quiet: bool = True) -> list[str]:
@@ -77,9 +77,10 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
     KeyboardInterrupt on after every folder is closed (status ``"interrupted"``).
     """
     from .batch import Batch
+    from .constraints import fit_note
     from .figures import measures_figure
-    from .output import RunWriter
-    from .runner import _interrupt_after, _read_frame, _write_frame
+    from .runner import _interrupt_after, _read_frame, _write_frame, open_writer
+    from .stability import stable_dt_warning
 
     if folders is None:
         names = [scene.name for scene in scenes]
@@ -92,6 +93,13 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
         names = [f.name for f in folders]
     started = _time.perf_counter()
     batch = Batch(scenes, device=device)
+    if not quiet:
+        for w, name in enumerate(names):
+            warning = stable_dt_warning(batch.dt[w], batch.stable_dt[w], batch.solver.name)
+            if warning:
+                print(f"cortexwarp: warning: {name}: {warning}", file=sys.stderr)
+            if batch.fit_factors[w] is not None:
+                print(f"cortexwarp: note: {name}: {fit_note(batch.fit_factors[w])}", file=sys.stderr)
     worlds = [_World(batch, w) for w in range(batch.num_worlds)]
     frames = [int(scene.solver.frames) for scene in scenes]
     writers = []
@@ -106,19 +114,9 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
         open_worlds.discard(w)
 
     try:
-        for w, scene in enumerate(scenes):
+        for w, (scene, world) in enumerate(zip(scenes, batch.model.worlds.models)):
             writers.append(
-                RunWriter(
-                    folders[w],
-                    faces=batch.faces(w),
-                    scene_toml=scene.to_toml(),
-                    scene=scene.to_dict(),
-                    frames=frames[w],
-                    mesh_every=scene.output.mesh_every,
-                    formats=scene.output.formats,
-                    device=batch.device,
-                    device_name=batch.device_name,
-                )
+                open_writer(scene, folders[w], faces=batch.faces(w), model=world, device=batch.device, device_name=batch.device_name)
             )
             open_worlds.add(w)
             _write_frame(writers[w], _read_frame(worlds[w]))
