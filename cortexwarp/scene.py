@@ -615,7 +615,7 @@ class OutputParams:
     formats: tuple[str, ...] = _key(("vtu",), _Distinct(("vtu", "ply")))
     """Snapshot formats: ``"vtu"`` (ParaView series) and/or ``"ply"``; empty: no snapshots."""
 
-    checkpoint_every: int = _key(10, _Number(lo=0, integer=True))
+    checkpoint_every: int = _key(20, _Number(lo=0, integer=True))
     """Frames between two checkpoints (``checkpoints/frame_NNNNN.npz``, what ``--resume``
     continues from); the last frame always gets one; 0: none."""
 

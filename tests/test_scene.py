@@ -72,7 +72,7 @@ def test_defaults_are_the_papers_parameters():
     assert (v.max_energy_growth, v.max_step_displacement, v.adaptive) == (10.0, 0.5, False)
     assert type(v.beta) is float and type(v.max_energy_growth) is float and v.adaptive is False
     o = s.output
-    assert (o.dir, o.mesh_every, o.formats, o.checkpoint_every) == (None, 10, ("vtu",), 10)
+    assert (o.dir, o.mesh_every, o.formats, o.checkpoint_every) == (None, 10, ("vtu",), 20)
 
 
 def test_phantom_toml_is_the_default_scene_and_spells_out_every_key():
@@ -536,7 +536,7 @@ def test_to_dict_is_the_resolved_scene():
         "scale": 1.0,
         "phantom": {"shape": "fetal", "subdivisions": 5, "radii": [36.5, 28.75, 23.75], "amplitude": 0.03, "seed": 0},
     }
-    assert d["output"] == {"dir": None, "mesh_every": 10, "formats": ["vtu"], "checkpoint_every": 10}
+    assert d["output"] == {"dir": None, "mesh_every": 10, "formats": ["vtu"], "checkpoint_every": 20}
     assert list(d) == ["mesh", "model", "solver", "output"]
 
 
