@@ -19,7 +19,7 @@ import json
 import os
 import re
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -27,7 +27,17 @@ import numpy as np
 
 from .errors import CortexwarpError
 
-__all__ = ["Checkpoint", "write_checkpoint", "read_checkpoint", "latest_checkpoint", "checkpoint_path", "trajectory_differences"]
+__all__ = [
+    "SimulationState",
+    "Checkpoint",
+    "Restart",
+    "checkpoint_path",
+    "latest_checkpoint",
+    "read_checkpoint",
+    "restart_of",
+    "trajectory_differences",
+    "write_checkpoint",
+]
 
 FOLDER = "checkpoints"
 """The checkpoints' folder inside a run folder."""
@@ -38,6 +48,54 @@ _META_KEYS = ("step", "level", "energy", "last_dt", "solver_stats")
 _FREE_KEYS = ("solver.frames",)
 """Resolved-scene keys a resumed run may change: they do not change the trajectory."""
 _FREE_SECTIONS = ("output.",)
+
+
+@dataclass
+class SimulationState:
+    """A host copy of everything the next steps of a :class:`~cortexwarp.Simulation` depend on
+    (``Simulation.state()``; ``Simulation.set_state()`` puts it back bit for bit). A checkpoint
+    file holds one.
+
+    The arrays are float32 as on the device; positions are relative to ``origin``.
+    V vertices, E edges (as in ``mesh.topology.edges``), T triangles.
+    """
+
+    step: int
+    """Steps done."""
+    x: np.ndarray
+    """(V, 3) float32 positions relative to ``origin`` [mm]."""
+    v: np.ndarray
+    """(V, 3) float32 velocities [mm / time]."""
+    a: np.ndarray
+    """(V, 3) float32 accelerations [mm / time^2]."""
+    rest_length: np.ndarray
+    """(E,) float32 elastic rest lengths [mm]."""
+    bending_rest_length: np.ndarray
+    """(E,) float32 bending rest lengths [mm] (0 on boundary edges)."""
+    rest_area: np.ndarray
+    """(T,) float32 triangle rest areas [mm^2]."""
+    growth_rate: np.ndarray
+    """(T,) float32 growth rate per triangle [1 / time] (it may change between frames)."""
+    carrying_capacity: np.ndarray
+    """(T,) float32 carrying capacity per triangle [mm^2]."""
+    origin: np.ndarray
+    """(3,) float64 the model's origin [mm] (the initial mesh's centroid)."""
+    level: int = 0
+    """Adaptive sub-stepping: the next checked call tries sub-steps of dt / 2**level."""
+    energy: float = 0.0
+    """Stability monitor: the kinetic energy at the last accepted check, its next reference."""
+    last_dt: float | None = None
+    """The sub-step size of the last checked call (the ``dt`` measure), None before one."""
+    solver_stats: dict = field(default_factory=dict)
+    """The solver statistics of the last checked call (measures of the implicit integrator)."""
+    pair_list: dict = field(default_factory=dict)
+    """With ``[self_intersection]``: the rule's pair list (arrays by attribute name), which
+    steps reuse until a vertex has moved too far from where it was built."""
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(V, 3) float64 positions in the mesh's coordinates [mm]."""
+        return self.x.astype(np.float64) + self.origin
 
 
 def checkpoint_path(folder: str | os.PathLike, frame: int) -> Path:
@@ -150,8 +208,6 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
         CortexwarpError: one line naming the file: missing, truncated, damaged, or not a
             checkpoint of this layout.
     """
-    from .simulation import SimulationState
-
     path = Path(path)
     if not path.is_file():
         raise CortexwarpError(f"{path}: checkpoint not found")
@@ -203,3 +259,64 @@ def trajectory_differences(saved: Mapping[str, Any], scene: Mapping[str, Any]) -
     a, b = _flat(_jsonable(saved)), _flat(_jsonable(scene))
     keys = sorted(set(a) | set(b))
     return [k for k in keys if a.get(k) != b.get(k) and k not in _FREE_KEYS and not k.startswith(_FREE_SECTIONS)]
+
+
+# ---------------------------------------------------------------------------
+# Restart from a frame of another run: ``[mesh] source = "runs/a/frames.h5"``, ``frame = N``.
+
+
+@dataclass(frozen=True)
+class Restart:
+    """Where a run whose mesh is another run's frame starts from.
+
+    Attributes:
+        run: the source run folder.
+        frame: the source frame.
+        step, time: the source run's step and model time at that frame.
+        checkpoint: the source run's checkpoint of that frame, whose velocities,
+            accelerations and rest state the new run starts from; None where there is none
+            (or the mesh was scaled, or shrunk to fit a skull): the frame's surface then starts
+            at rest and stress-free, its rest state measured on it.
+    """
+
+    run: Path
+    frame: int
+    step: int
+    time: float
+    checkpoint: Checkpoint | None
+
+    def provenance(self) -> dict:
+        """What ``run.json`` records under ``"source"``."""
+        return {
+            "run": str(self.run),
+            "frame": self.frame,
+            "step": self.step,
+            "time": self.time,
+            "rest_state": "checkpoint" if self.checkpoint is not None else "measured on the frame",
+            "checkpoint": str(self.checkpoint.path) if self.checkpoint is not None else None,
+        }
+
+
+def restart_of(scene, mesh, *, exact: bool) -> Restart | None:
+    """The :class:`Restart` of a scene whose ``mesh.source`` is a run's ``frames.h5``, else None.
+
+    ``mesh`` is the simulation's initial mesh; ``exact``: it is the frame as stored (not scaled,
+    not shrunk), so that a checkpoint of the frame may give its state.
+    """
+    import h5py
+
+    from .mesh import frames_readable
+    from .scene import MeshParams, _is_run_frames
+
+    params = scene.mesh
+    if not isinstance(params, MeshParams) or not _is_run_frames(params.source):
+        return None
+    folder = Path(params.source).parent
+    with h5py.File(params.source, "r", locking=False) as h5:
+        frame = frames_readable(h5) - 1 if params.frame is None else int(params.frame)
+        step, time = int(h5["frames/step"][frame]), float(h5["frames/time"][frame])
+    path = checkpoint_path(folder, frame)
+    checkpoint = read_checkpoint(path) if exact and path.is_file() else None
+    if checkpoint is not None and checkpoint.state.x.shape != np.shape(mesh.vertices):
+        checkpoint = None
+    return Restart(run=folder, frame=frame, step=step, time=time, checkpoint=checkpoint)

@@ -24,7 +24,7 @@ import numpy as np
 from .errors import MeshError
 from .topology import Topology, build_topology
 
-__all__ = ["TriangleMesh", "perturb_patch", "vertex_normals"]
+__all__ = ["TriangleMesh", "perturb_patch", "vertex_normals", "run_frame"]
 
 logger = logging.getLogger("cortexwarp")
 
@@ -633,3 +633,33 @@ def perturb_patch(mesh: TriangleMesh, *, center, radius: float, depth: float) ->
     out = TriangleMesh(moved, mesh.faces, name=f"{mesh.name} perturbed")
     out.notes = [*mesh.notes, f"a patch of radius {radius:g} at {tuple(float(c) for c in center)} pushed in by {depth:g}"]
     return out
+
+
+def frames_readable(h5) -> int:
+    """Frames that every dataset of a run's ``frames.h5`` (an open h5py File) holds whole:
+    where a run was stopped while it wrote a frame, that frame is not counted."""
+    lengths = [ds.shape[0] for group in ("frames", "measures") if group in h5 for ds in h5[group].values()]
+    return min(lengths) if lengths else 0
+
+
+def run_frame(path: str | os.PathLike, frame: int | None = None, *, scale: float = 1.0) -> tuple[TriangleMesh, int]:
+    """Frame ``frame`` (None: the last) of the run whose ``frames.h5`` is ``path``, as a
+    :class:`TriangleMesh` (coordinates times ``scale``) named ``"<path> frame N"``, and N.
+
+    Raises:
+        MeshError: ``path`` is not a readable run ``frames.h5``, or has no frame ``frame``.
+    """
+    import h5py
+
+    path = Path(path)
+    try:
+        with h5py.File(path, "r", locking=False) as h5:
+            count = frames_readable(h5)
+            index = count - 1 if frame is None else int(frame)
+            if not 0 <= index < count:
+                raise MeshError(f"{path}: mesh.frame = {frame}: no such frame; valid: 0 to {count - 1}")
+            vertices = np.asarray(h5["frames/positions"][index], dtype=np.float64) * float(scale)
+            faces = np.asarray(h5["mesh/faces"][()])
+    except (OSError, KeyError) as e:
+        raise MeshError(f"{path}: not a readable run frames.h5 ({e})") from None
+    return TriangleMesh(vertices, faces, name=f"{path} frame {index}"), index

@@ -26,6 +26,7 @@ import numpy as np
 
 from . import __version__
 from .errors import CortexwarpError
+from .mesh import frames_readable
 
 _LOCK = ".lock"
 """The file a run holds locked in its folder while it writes there (removed when it ends)."""
@@ -505,8 +506,7 @@ class Run:
             self.triangle_fields = {name: ds[()] for name, ds in h5["mesh"].items() if name != "faces"}
             frames = h5.get("frames", {})
             scalars = h5.get("measures", {})
-            lengths = [ds.shape[0] for group in (frames, scalars) for ds in group.values()]
-            n = min(lengths) if lengths else 0
+            n = frames_readable(h5)
             self.steps = np.asarray(frames["step"][:n], dtype=np.int64) if "step" in frames else np.zeros(0, np.int64)
             self.times = np.asarray(frames["time"][:n], dtype=np.float64) if "time" in frames else np.zeros(0)
             self.measures = {name: np.asarray(ds[:n], dtype=np.float64) for name, ds in scalars.items()}

@@ -476,6 +476,12 @@ class MeshParams:
     perturb: PerturbParams | None = None
     """A smooth patch pushed inward (``[mesh.perturb]``), for any source; None: none."""
 
+    frame: int | None = _key(None, _OrUnset(_Number(lo=0, integer=True)))
+    """With a run's ``frames.h5`` as ``source``: the frame to start from (0 is that run's
+    initial mesh); not set: its last frame. The rest state comes from that run's
+    checkpoint of the frame where it has one, else it is measured on the frame (see
+    ``docs/outputs.md``, *Restart from a frame*)."""
+
 
 @dataclass(frozen=True)
 class ModelParams:
@@ -1068,6 +1074,9 @@ class Scene:
         """
         from .mesh import TriangleMesh
 
+        if isinstance(self.mesh, MeshParams) and self.mesh.frame is not None and not _is_run_frames(self.mesh.source):
+            where = _Origin(self._label, Path.cwd(), "", True, 0)
+            raise SceneError([where.problem("mesh.frame", "applies only to a run's frames.h5 as mesh.source; remove it")])
         if not isinstance(self.mesh, MeshParams):
             mesh = self.mesh
         elif self.mesh.source == _PHANTOM:
@@ -1076,6 +1085,10 @@ class Scene:
             mesh = make_phantom(**{f.name: getattr(self.mesh.phantom, f.name) for f in dataclasses.fields(PhantomParams)})
             if self.mesh.scale != 1.0:
                 mesh = TriangleMesh(mesh.vertices * self.mesh.scale, mesh.faces, name=f"{mesh.name} * {self.mesh.scale:g}")
+        elif _is_run_frames(self.mesh.source):
+            from .mesh import run_frame
+
+            mesh, _ = run_frame(self.mesh.source, self.mesh.frame, scale=self.mesh.scale)
         else:
             mesh = TriangleMesh.from_file(self.mesh.source, scale=self.mesh.scale)
         label = _Origin(self._label, Path.cwd(), "", True, 0)
@@ -1182,6 +1195,11 @@ def _is_field(value: Any) -> bool:
     from .fields import Field
 
     return isinstance(value, Field)
+
+
+def _is_run_frames(source: Any) -> bool:
+    """Whether a mesh source names a run's ``frames.h5`` (an HDF5 file: restart from one of its frames)."""
+    return isinstance(source, Path) and source.suffix.lower() == ".h5"
 
 
 def _is_triangle_mesh(value: Any) -> bool:

@@ -10,6 +10,7 @@ import numpy as np
 import warp as wp
 
 from . import stability
+from .checkpoint import SimulationState, restart_of
 from .constraints import build_constraints
 from .device import resolve_device
 from .errors import CortexwarpError, NumericalError
@@ -35,53 +36,6 @@ _DEVICE_FIELDS = ("x", "v", "a", "rest_length", "bending_rest_length", "rest_are
 _PARAMETERS = ("growth_rate", "carrying_capacity")
 _LIST_ARRAYS = ("anchor", "delta", "near_pairs", "pair_total", "overflow", "rebuild")
 """The self-intersection rule's arrays that persist from one step to the next (its pair list)."""
-
-
-@dataclasses.dataclass
-class SimulationState:
-    """A host copy of everything the next steps of a :class:`Simulation` depend on
-    (:meth:`Simulation.state`; :meth:`Simulation.set_state` puts it back bit for bit).
-
-    The arrays are float32 as on the device; positions are relative to ``origin``.
-    V vertices, E edges (as in ``mesh.topology.edges``), T triangles.
-    """
-
-    step: int
-    """Steps done."""
-    x: np.ndarray
-    """(V, 3) float32 positions relative to ``origin`` [mm]."""
-    v: np.ndarray
-    """(V, 3) float32 velocities [mm / time]."""
-    a: np.ndarray
-    """(V, 3) float32 accelerations [mm / time^2]."""
-    rest_length: np.ndarray
-    """(E,) float32 elastic rest lengths [mm]."""
-    bending_rest_length: np.ndarray
-    """(E,) float32 bending rest lengths [mm] (0 on boundary edges)."""
-    rest_area: np.ndarray
-    """(T,) float32 triangle rest areas [mm^2]."""
-    growth_rate: np.ndarray
-    """(T,) float32 growth rate per triangle [1 / time] (it may change between frames)."""
-    carrying_capacity: np.ndarray
-    """(T,) float32 carrying capacity per triangle [mm^2]."""
-    origin: np.ndarray
-    """(3,) float64 the model's origin [mm] (the initial mesh's centroid)."""
-    level: int = 0
-    """Adaptive sub-stepping: the next checked call tries sub-steps of dt / 2**level."""
-    energy: float = 0.0
-    """Stability monitor: the kinetic energy at the last accepted check, its next reference."""
-    last_dt: float | None = None
-    """The sub-step size of the last checked call (the ``dt`` measure), None before one."""
-    solver_stats: dict = dataclasses.field(default_factory=dict)
-    """The solver statistics of the last checked call (measures of the implicit integrator)."""
-    pair_list: dict = dataclasses.field(default_factory=dict)
-    """With ``[self_intersection]``: the rule's pair list (arrays by attribute name), which
-    steps reuse until a vertex has moved too far from where it was built."""
-
-    @property
-    def positions(self) -> np.ndarray:
-        """(V, 3) float64 positions in the mesh's coordinates [mm]."""
-        return self.x.astype(np.float64) + self.origin
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,6 +143,14 @@ class Simulation:
         self._checked_energy = self._energy
         self.stable_dt = stability.estimate_stable_dt(self.model, initial, gamma=self.solver.gamma)
         """Estimated stability limit of the explicit integrator at the initial state [time]."""
+        self.restart = restart_of(scene, self.mesh, exact=self.fit_factor is None and getattr(scene.mesh, "scale", 1.0) == 1.0)
+        """Where a scene whose mesh is another run's frame starts from (:class:`~cortexwarp.checkpoint.Restart`),
+        else None; with that frame's checkpoint the state starts as it was there (velocities,
+        accelerations, rest state), at step 0 and with this scene's parameters."""
+        if self.restart is not None and self.restart.checkpoint is not None:
+            saved = self.restart.checkpoint.state
+            own = {name: getattr(self.model, f"{name}_host").copy() for name in _PARAMETERS}
+            self.set_state(dataclasses.replace(saved, step=0, last_dt=None, solver_stats={}, **own))
         self.setup_time = time.perf_counter() - started - self.compile_time
         """Seconds spent building the model and moving it to the device."""
 
