@@ -40,6 +40,14 @@ def _parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a scene key, e.g. -o model.growth_rate=0.004 (repeatable; VALUE is read as TOML)",
     )
+    parser.add_argument(
+        "--resume", action="store_true",
+        help="continue the run in the run folder from its last checkpoint, bit for bit (more frames: -o solver.frames=N)",
+    )
+    parser.add_argument(
+        "--allow-device-change", action="store_true",
+        help="with --resume: continue a checkpoint of the other device kind (frames differ at float32 rounding)",
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     parser.add_argument("--version", action="version", version=f"cortexwarp {__version__}")
     return parser
@@ -94,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
 
         device = resolve_device(args.device) if args.device is not None else None
         out = resolve_out(scene, args.out)
-        run(scene, out=out, device=device, quiet=args.quiet)
+        run(scene, out=out, device=device, quiet=args.quiet, resume=args.resume, allow_device_change=args.allow_device_change)
     except CortexwarpError as e:  # NumericalError included: exit status 3
         _error(str(e))
         return e.exit_code

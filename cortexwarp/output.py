@@ -116,6 +116,12 @@ class RunWriter:
             to ``/mesh/<name>``; ``growth_rate`` and ``carrying_capacity`` as the run gives them.
         initial_repair: what ``[self_intersection] initial = "repair"`` did to the initial mesh
             (``run.json``'s ``initial_repair``), or None.
+        source: where a run restarted from another run's frame comes from (``run.json``'s
+            ``source``), or None.
+        resume_frame: continue the run already in ``out`` after this frame (``--resume``):
+            every file is cut back to frames 0 to ``resume_frame`` and the next
+            :meth:`write_frame` writes frame ``resume_frame + 1``; ``run.json`` keeps its
+            ``started`` and ``source`` and gains an entry in ``resumed``.
 
     Raises:
         CortexwarpError: the folder or a file in it cannot be created.
@@ -135,6 +141,8 @@ class RunWriter:
         device_name: str,
         triangle_fields: Mapping[str, np.ndarray] | None = None,
         initial_repair: Mapping[str, Any] | None = None,
+        source: Mapping[str, Any] | None = None,
+        resume_frame: int | None = None,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
         if unknown:
@@ -177,12 +185,17 @@ class RunWriter:
             "frames_written": 0,
             "final_measures": None,
             "initial_repair": _jsonable(initial_repair),
+            "source": _jsonable(source),
+            "resumed": [],
             "scene": _jsonable(scene),
         }
         self._lock = None
         try:
             self.out.mkdir(parents=True, exist_ok=True)
             self._lock = _lock_folder(self.out)
+            if resume_frame is not None:
+                self._reopen(int(resume_frame))
+                return
             self._remove_stale()
             self._write_info()
             self._h5 = h5py.File(self.out / "frames.h5", "w")
@@ -199,6 +212,58 @@ class RunWriter:
             self._release()
             raise CortexwarpError(f"{self.out}: cannot write the run folder: {e.strerror or e}") from e
         self._csv = csv.writer(self._csv_file)
+
+    def _reopen(self, frame: int) -> None:
+        """Continue the run in this folder after ``frame``: cut every file back to frames 0 to
+        ``frame`` (the later ones are written again), keep ``run.json``'s history."""
+        try:
+            earlier = json.loads((self.out / "run.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            earlier = {}
+        for key in ("started", "source", "resumed", "initial_repair"):
+            if earlier.get(key) is not None:
+                self._info[key] = earlier[key]
+        self._info["resumed"] = [*self._info["resumed"], {"frame": frame, "at": _time.strftime("%Y-%m-%dT%H:%M:%S%z")}]
+        keep = frame + 1
+        csv_path = self.out / "measures.csv"
+        lines = csv_path.read_bytes().splitlines(keepends=True)
+        header = next(csv.reader([lines[0].decode("utf-8")]))
+        self._measure_names = tuple(header[3:])
+        self._h5 = h5py.File(self.out / "frames.h5", "a")
+        h5 = self._h5
+        self._field_names = tuple(k for k in h5["frames"] if k not in ("positions", "step", "time"))
+        for group in ("frames", "measures"):
+            for ds in h5[group].values():
+                ds.resize(keep, axis=0)
+        h5.flush()
+        self._nv = h5["frames/positions"].shape[1]
+        self._last = (
+            np.array(h5["frames/positions"][frame], dtype=np.float64),
+            {k: h5[f"frames/{k}"][frame] for k in self._field_names},
+        )
+        self._info["steps"] = int(h5["frames/step"][frame])
+        self._info["final_measures"] = {k: float(h5[f"measures/{k}"][frame]) for k in self._measure_names}
+        self._csv_end = sum(len(line) for line in lines[: 1 + keep])
+        os.truncate(csv_path, self._csv_end)
+        self._csv_file = open(csv_path, "a", newline="", encoding="utf-8")
+        self._csv = csv.writer(self._csv_file)
+        self.frames_written = self._info["frames_written"] = keep
+        # Snapshots of later frames go, and that of an earlier end that is now midway and off
+        # the mesh_every schedule; the series lists the ones kept.
+        (self.out / "final.ply").unlink(missing_ok=True)
+        ended = frame % self.mesh_every != 0 and frame != self.frames
+        for sub, pattern in zip(("vtu", "ply"), _STALE):
+            folder = self.out / sub
+            for p in sorted(folder.iterdir()) if folder.is_dir() else ():
+                n = int(p.stem.split("_")[1]) if pattern.fullmatch(p.name) else -1
+                if n > frame or (n == frame and ended):
+                    p.unlink()
+        times = h5["frames/time"][:keep]
+        kept = sorted((self.out / "vtu").glob("frame_*.vtu")) if "vtu" in self.formats else []
+        self._snapshots = [(float(times[int(p.stem.split("_")[1])]), f"vtu/{p.name}") for p in kept]
+        if "vtu" in self.formats:
+            self._write_pvd()
+        self._write_info()
 
     # ------------------------------------------------------------------ frames
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TextIO
 
-from .errors import NumericalError
+from .errors import CortexwarpError, NumericalError
 
 __all__ = ["run", "RunResult", "FrameProgress", "resolve_out"]
 
@@ -92,6 +92,8 @@ def run(
     device: str | None = None,
     quiet: bool = True,
     progress: Callable[[FrameProgress], None] | None = None,
+    resume: bool = False,
+    allow_device_change: bool = False,
 ) -> RunResult:
     """Run ``scene`` and write its run folder (layout in ``docs/outputs.md``).
 
@@ -106,6 +108,16 @@ def run(
         quiet: False: a progress bar on stderr and a summary on stdout, as the command shows.
         progress: called with a :class:`FrameProgress` after each frame (instead of the
             progress bar).
+        resume: continue the run in the folder from its last checkpoint (``--resume``;
+            ``docs/outputs.md``, *Checkpoints and --resume*): the frames written are bit for
+            bit those of a run never stopped. Refused (CortexwarpError, nothing touched)
+            without a whole checkpoint, with a scene that changes the trajectory, or from
+            the other device kind unless ``allow_device_change``.
+        allow_device_change: resume a checkpoint of the other device kind (CPU, CUDA);
+            the frames then differ from an uninterrupted run's at float32 rounding level.
+
+    A checkpoint is written after frame 0, every ``scene.output.checkpoint_every`` frames
+    and after the last frame (none with ``checkpoint_every = 0``).
 
     Timings: ``compile_time`` is what the simulation reports as spent loading and
     compiling its kernels and capturing frame graphs, wherever in the run that happened;
@@ -128,7 +140,22 @@ def run(
 
     started = _time.perf_counter()
     folder = resolve_out(scene, out)
+    checkpoint = resume_point(folder, scene) if resume else None  # before the model is built: a refusal is quick
+    if checkpoint is not None:
+        from .device import resolve_device
+
+        device = resolve_device(device)
+        _check_device(checkpoint, device, allow_device_change)
     sim = Simulation(scene, device=device)
+    if checkpoint is not None:
+        from .checkpoint import mesh_digest
+
+        if mesh_digest(sim.mesh.vertices, sim.mesh.faces) != checkpoint.mesh_sha256:
+            raise CortexwarpError(
+                f"{folder}: cannot resume: the scene's initial mesh differs from the run's (its file changed?); "
+                "resume with the run's own mesh, or start a new run folder"
+            )
+        sim.set_state(checkpoint.state)
     warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
     if warning and not quiet:
         print(f"cortexwarp: warning: {warning}", file=sys.stderr)
@@ -152,7 +179,19 @@ def run(
         device_name=sim.device_name,
         triangle_fields={"growth_rate": sim.model.growth_rate_host, "carrying_capacity": sim.model.carrying_capacity_host},
         initial_repair=sim.repair.to_dict() if sim.repair is not None else None,
+        source=sim.restart.provenance() if sim.restart is not None else None,
+        resume_frame=checkpoint.frame if checkpoint is not None else None,
     )
+    scene_dict = scene.to_dict()
+    every = int(scene.output.checkpoint_every)
+
+    def keep(frame: int) -> None:
+        """The checkpoint after ``frame``, where ``output.checkpoint_every`` asks for one."""
+        if every and (frame % every == 0 or frame == frames):
+            from .checkpoint import write_checkpoint
+
+            with _interrupt_after():
+                write_checkpoint(writer.out, sim, frame=frame, scene_dict=scene_dict)
 
     def close(status: str) -> tuple[float, float, float]:
         wall = _time.perf_counter() - started
@@ -167,15 +206,17 @@ def run(
             bar.finish()
         return compile_time, wall - compile_time, wall
 
-    frame = 0
+    first = frame = checkpoint.frame if checkpoint is not None else 0
     warned_newton = warned_fallback = False
     try:
         stepping = 0.0  # wall seconds inside sim.step, compiling left out
         framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
-        measures = _write_frame(writer, sim)
-        if progress is not None:
-            progress(FrameProgress(0, frames, sim.step_count, sim.time, measures, None, None))
-        for frame in range(1, frames + 1):
+        if checkpoint is None:
+            measures = _write_frame(writer, sim)
+            keep(0)
+            if progress is not None:
+                progress(FrameProgress(0, frames, sim.step_count, sim.time, measures, None, None))
+        for frame in range(first + 1, frames + 1):
             t0, c0 = _time.perf_counter(), sim.compile_time
             try:
                 sim.step(sim.steps_per_frame, check=True)
@@ -186,6 +227,7 @@ def run(
             t1, c1 = _time.perf_counter(), sim.compile_time
             stepping += (t1 - t0) - (c1 - c0)
             measures = _write_frame(writer, sim)
+            keep(frame)
             if measures.get("fallback_steps") and not quiet and not warned_fallback:
                 warned_fallback = True
                 print(
@@ -204,8 +246,9 @@ def run(
                 )
             framing += (_time.perf_counter() - t0) - (sim.compile_time - c0)
             if progress is not None:
-                rate = frame * sim.steps_per_frame / stepping if stepping > 0 else math.inf
-                progress(FrameProgress(frame, frames, sim.step_count, sim.time, measures, rate, framing / frame * (frames - frame)))
+                done = frame - first
+                rate = done * sim.steps_per_frame / stepping if stepping > 0 else math.inf
+                progress(FrameProgress(frame, frames, sim.step_count, sim.time, measures, rate, framing / done * (frames - frame)))
     except KeyboardInterrupt:
         close("interrupted")
         raise
@@ -217,6 +260,48 @@ def run(
     if not quiet:
         print(summary(result), file=sys.stdout)
     return result
+
+
+def resume_point(folder: Path, scene):
+    """The last checkpoint of the run in ``folder``, checked against ``scene``.
+
+    Raises:
+        CortexwarpError: no run or no checkpoint there, a damaged one, a scene that differs
+            from the run's in a key that changes the trajectory (named), or no frame left to run.
+    """
+    from .checkpoint import latest_checkpoint, read_checkpoint, trajectory_differences
+
+    if not (folder / "frames.h5").is_file():
+        raise CortexwarpError(f"{folder}: no run to resume (no frames.h5); run without --resume to start one")
+    path = latest_checkpoint(folder)
+    if path is None:
+        raise CortexwarpError(
+            f"{folder}: no checkpoint to resume from (output.checkpoint_every = 0, or the run stopped before its first); "
+            "run without --resume to start again"
+        )
+    checkpoint = read_checkpoint(path)
+    differ = trajectory_differences(checkpoint.scene, scene.to_dict())
+    if differ:
+        raise CortexwarpError(
+            f"{folder}: cannot resume: the scene differs from the run's in {', '.join(differ)}, which change the "
+            "trajectory (only solver.frames and [output] may change); resume with the run's scene, or start a new run folder"
+        )
+    if int(scene.solver.frames) <= checkpoint.frame:
+        raise CortexwarpError(
+            f"{folder}: nothing to resume: the last checkpoint is of frame {checkpoint.frame} and solver.frames is "
+            f"{scene.solver.frames}; raise solver.frames (-o solver.frames=N) to extend the run"
+        )
+    return checkpoint
+
+
+def _check_device(checkpoint, device: str, allowed: bool) -> None:
+    """Refuse a checkpoint of the other device kind unless ``allowed``: its bits would not repeat."""
+    if checkpoint.device_kind != device.split(":")[0] and not allowed:
+        raise CortexwarpError(
+            f"{checkpoint.path}: written on {checkpoint.device} ({checkpoint.device_name}), resuming on {device}: the run "
+            "would continue, but its frames would differ from an uninterrupted run's at float32 rounding level "
+            "(the devices round differently); pass --allow-device-change to continue anyway"
+        )
 
 
 @contextlib.contextmanager

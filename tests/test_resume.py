@@ -129,7 +129,8 @@ def refused(out, capsys, *extra):
 
 def test_a_scene_that_changes_the_trajectory_is_refused_naming_the_keys(stopped, capsys):
     line = refused(stopped, capsys, "-o", "model.growth_rate=0.03", "-o", "solver.dt=0.04")
-    assert "model.growth_rate" in line and "solver.dt" in line and "solver.frames" not in line
+    differ = line.split("differs from the run's in ")[1].split(", which")[0]
+    assert differ == "model.growth_rate, solver.dt"
 
 
 @pytest.mark.parametrize("damage", ["missing", "truncated", "corrupted"])
