@@ -68,6 +68,8 @@ def measure(subdivisions: int, device: str, frames: int, repeats: int, self_inte
         "device": device,
         "device_name": wp.get_device(device).name,
         "host": platform.node(),
+        "date": time.strftime("%Y-%m-%d"),
+        "warp": wp.__version__,
         "triangles": len(sim.faces),
         "self_intersection": self_intersection,
         "steps_per_frame": sim.steps_per_frame,

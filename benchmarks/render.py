@@ -78,6 +78,8 @@ def main(argv=None) -> int:
                 "device": device,
                 "device_name": wp.get_device(device).name,
                 "host": platform.node(),
+        "date": time.strftime("%Y-%m-%d"),
+        "warp": wp.__version__,
                 "format": kind,
                 "triangles": triangles,
                 "frames": frames,

@@ -355,6 +355,8 @@ class Simulation:
         s = self.device_state
         si = self.constraints.self_intersection if self.constraints is not None else None
         pair_list = {name: getattr(si, name).numpy().copy() for name in _LIST_ARRAYS} if si is not None else {}
+        if pair_list:  # only the listed pairs are valid: the rest of the buffer need not be kept
+            pair_list["near_pairs"] = pair_list["near_pairs"][: min(int(pair_list["pair_total"][0]), len(si.near_pairs))]
         return SimulationState(
             step=self.step_count,
             **{name: getattr(s, name).numpy().copy() for name in _DEVICE_FIELDS},
@@ -404,7 +406,10 @@ class Simulation:
             if si is not None:
                 if state.pair_list:
                     for name in _LIST_ARRAYS:
-                        _assign(getattr(si, name), state.pair_list[name], f"pair_list.{name}")
+                        array = getattr(si, name)
+                        if name == "near_pairs":
+                            array = array[: len(state.pair_list[name])]
+                        _assign(array, state.pair_list[name], f"pair_list.{name}")
                 else:
                     si.rebuild.fill_(1)
         if positions is not None:
