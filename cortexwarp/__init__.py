@@ -12,6 +12,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "MEASURE_NAMES",
+    "Batch",
     "CortexwarpError",
     "MeshError",
     "NumericalError",
@@ -30,6 +31,7 @@ __all__ = [
 _WHERE = {
     "MEASURE_NAMES": "measure",
     "measures": "measure",
+    "Batch": "batch",
     "CortexwarpError": "errors",
     "MeshError": "errors",
     "NumericalError": "errors",
