@@ -109,7 +109,7 @@ def run(
         progress: called with a :class:`FrameProgress` after each frame (instead of the
             progress bar).
         resume: continue the run in the folder from its last checkpoint (``--resume``;
-            ``docs/outputs.md``, *Checkpoints and --resume*): the frames written are bit for
+            ``docs/outputs.md``, *Checkpoints and resuming*): the frames written are bit for
             bit those of a run never stopped. Refused (CortexwarpError, nothing touched)
             without a whole checkpoint, with a scene that changes the trajectory, or from
             the other device kind unless ``allow_device_change``.

@@ -480,7 +480,7 @@ class MeshParams:
     """With a run's ``frames.h5`` as ``source``: the frame to start from (0 is that run's
     initial mesh); not set: its last frame. The rest state comes from that run's
     checkpoint of the frame where it has one, else it is measured on the frame (see
-    ``docs/outputs.md``, *Restart from a frame*)."""
+    ``docs/outputs.md``, *Restart from a frame of another run*)."""
 
 
 @dataclass(frozen=True)
