@@ -535,6 +535,7 @@ def test_to_dict_is_the_resolved_scene():
         "source": "phantom",
         "scale": 1.0,
         "phantom": {"shape": "fetal", "subdivisions": 5, "radii": [36.5, 28.75, 23.75], "amplitude": 0.03, "seed": 0},
+        "frame": None,
     }
     assert d["output"] == {"dir": None, "mesh_every": 10, "formats": ["vtu"], "checkpoint_every": 20}
     assert list(d) == ["mesh", "model", "solver", "output"]
