@@ -14,6 +14,8 @@ INSTALL = {
     "imageio": "pip install 'cortexwarp[video]'",
     "imageio_ffmpeg": "pip install 'cortexwarp[video]'",
     "nibabel": "pip install 'cortexwarp[nifti]'",
+    "distributed": "pip install 'cortexwarp[sweep]'",
+    "dask_cuda": "pip install dask-cuda",
 }
 
 

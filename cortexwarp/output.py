@@ -52,7 +52,7 @@ __all__ = ["RunWriter", "Run", "open_run", "PER_VERTEX_MEASURES"]
 #: Per-vertex entries of a frame's measures; every other entry is a scalar measure.
 PER_VERTEX_MEASURES = ("gaussian_curvature", "mean_curvature")
 
-_SNAPSHOT_FORMATS = ("vtu", "ply")
+_SNAPSHOT_FORMATS = ("vtu", "ply", "gifti", "freesurfer")
 _STALE = (re.compile(r"frame_\d+\.vtu"), re.compile(r"frame_\d+\.ply"))
 
 
@@ -109,19 +109,24 @@ class RunWriter:
         frames: the last frame index the run will reach (frames after frame 0);
             that frame always gets a mesh snapshot.
         mesh_every: frames between mesh snapshots (≥ 1).
-        formats: snapshot formats, any of ``"vtu"`` and ``"ply"``.
+        formats: snapshot formats, any of ``"vtu"``, ``"ply"``, ``"gifti"`` and ``"freesurfer"``
+            (the last two: :class:`cortexwarp.surfaces.FieldFiles`).
         device: the Warp device alias of the run, e.g. ``"cpu"`` or ``"cuda:0"``.
         device_name: the device's human-readable name.
         triangle_fields: per-triangle parameters in use, name -> (T,) values, written
             to ``/mesh/<name>``; ``growth_rate`` and ``carrying_capacity`` as the run gives them.
         initial_repair: what ``[self_intersection] initial = "repair"`` did to the initial mesh
             (``run.json``'s ``initial_repair``), or None.
+        coordinate_scale: the scene's ``mesh.scale``, undone in the GIfTI and FreeSurfer files.
         source: where a run restarted from another run's frame comes from (``run.json``'s
             ``source``), or None.
         resume_frame: continue the run already in ``out`` after this frame (``--resume``):
             every file is cut back to frames 0 to ``resume_frame`` and the next
             :meth:`write_frame` writes frame ``resume_frame + 1``; ``run.json`` keeps its
             ``started`` and ``source`` and gains an entry in ``resumed``.
+        initial_positions: with ``resume_frame``, (V, 3) frame 0's positions as the run computed
+            them (float64; frames.h5 holds them as float32), from which the snapshots'
+            ``displacement`` is measured.
 
     Raises:
         CortexwarpError: the folder or a file in it cannot be created.
@@ -141,8 +146,10 @@ class RunWriter:
         device_name: str,
         triangle_fields: Mapping[str, np.ndarray] | None = None,
         initial_repair: Mapping[str, Any] | None = None,
+        coordinate_scale: float = 1.0,
         source: Mapping[str, Any] | None = None,
         resume_frame: int | None = None,
+        initial_positions: np.ndarray | None = None,
     ):
         unknown = [f for f in formats if f not in _SNAPSHOT_FORMATS]
         if unknown:
@@ -190,11 +197,16 @@ class RunWriter:
             "scene": _jsonable(scene),
         }
         self._lock = None
+        from .surfaces import FieldFiles
+
+        self._field_files = FieldFiles(
+            self.out, self.faces, formats=self.formats, coordinate_scale=coordinate_scale, triangle_fields=triangle_fields
+        )
         try:
             self.out.mkdir(parents=True, exist_ok=True)
             self._lock = _lock_folder(self.out)
             if resume_frame is not None:
-                self._reopen(int(resume_frame))
+                self._reopen(int(resume_frame), initial_positions)
                 return
             self._remove_stale()
             self._write_info()
@@ -213,7 +225,7 @@ class RunWriter:
             raise CortexwarpError(f"{self.out}: cannot write the run folder: {e.strerror or e}") from e
         self._csv = csv.writer(self._csv_file)
 
-    def _reopen(self, frame: int) -> None:
+    def _reopen(self, frame: int, initial_positions: np.ndarray | None) -> None:
         """Continue the run in this folder after ``frame``: cut every file back to frames 0 to
         ``frame`` (the later ones are written again), keep ``run.json``'s history."""
         try:
@@ -258,6 +270,16 @@ class RunWriter:
                 n = int(p.stem.split("_")[1]) if pattern.fullmatch(p.name) else -1
                 if n > frame or (n == frame and ended):
                     p.unlink()
+        files = self._field_files
+        files.initial = np.array(h5["frames/positions"][0] if initial_positions is None else initial_positions, dtype=np.float64)
+        for p in sorted((self.out / "gifti").glob("frame_*.surf.gii")):
+            n = int(p.name[len("frame_") :].split(".")[0])
+            if n > frame or (n == frame and ended):
+                p.unlink()
+            elif files.gifti:  # the time series holds the snapshots kept, read back
+                fields = {k: h5[f"frames/{k}"][n] for k in self._field_names}
+                for name, values in files.vertex_fields(np.array(h5["frames/positions"][n], dtype=np.float64), fields).items():
+                    files.series.setdefault(name, []).append(values)
         times = h5["frames/time"][:keep]
         kept = sorted((self.out / "vtu").glob("frame_*.vtu")) if "vtu" in self.formats else []
         self._snapshots = [(float(times[int(p.stem.split("_")[1])]), f"vtu/{p.name}") for p in kept]
@@ -351,6 +373,7 @@ class RunWriter:
             "gaussian_curvature": "per-vertex Gaussian curvature K, 1/length^2, (F, V); NaN on boundary vertices",
             "mean_curvature": "per-vertex mean curvature H, 1/length, (F, V); NaN on boundary vertices",
             "vertex_area": "per-vertex area, a third of the areas of its triangles, length^2, (F, V)",
+            "constrained": "1 where a constraint moved or held the vertex during the frame's steps, else 0, (F, V)",
         }
         described += [(f"frames/{k}", (nv,), np.float32, texts.get(k, f"per-vertex {k}, (F, V)")) for k in fields]
         described += [(f"measures/{k}", (), np.float64, f"{k} at each frame, (F,)") for k in names]
@@ -365,10 +388,13 @@ class RunWriter:
     def _snapshot(self, frame: int, time: float) -> None:
         positions, fields = self._last
         mesh = meshio.Mesh(positions.astype(np.float32), [("triangle", self.faces)], point_data=fields)
+        field_files = self._field_files
+        field_files.snapshot(frame, positions, fields)
         if "vtu" in self.formats:
             rel = f"vtu/frame_{frame:05d}.vtu"
             (self.out / "vtu").mkdir(exist_ok=True)
-            meshio.write(self.out / rel, mesh, file_format="vtu")
+            point_data = {**fields, **field_files.point_data(positions)}
+            meshio.write(self.out / rel, meshio.Mesh(mesh.points, mesh.cells, point_data=point_data), file_format="vtu")
             self._snapshots.append((time, rel))
             self._write_pvd()
         if "ply" in self.formats:
@@ -426,6 +452,7 @@ class RunWriter:
                     file_format="ply",
                     binary=True,
                 )
+                self._field_files.final(positions, fields)
         finally:
             self._release()
             self._info.update(
@@ -456,6 +483,7 @@ class RunWriter:
         """Remove snapshots and ``final.ply`` left by an earlier run in this folder."""
         (self.out / "final.ply").unlink(missing_ok=True)
         (self.out / "series.pvd").unlink(missing_ok=True)
+        self._field_files.remove_stale(self.out)
         for sub, pattern in zip(("vtu", "ply"), _STALE):
             folder = self.out / sub
             if folder.is_dir():

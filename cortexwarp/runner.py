@@ -155,6 +155,7 @@ def run(
                 f"{folder}: cannot resume: the scene's initial mesh differs from the run's (its file changed?); "
                 "resume with the run's own mesh, or start a new run folder"
             )
+        initial_positions = sim.positions()  # frame 0 as the run computed it: the snapshots' displacement is from it
         sim.set_state(checkpoint.state)
     warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
     if warning and not quiet:
@@ -179,8 +180,10 @@ def run(
         device_name=sim.device_name,
         triangle_fields={"growth_rate": sim.model.growth_rate_host, "carrying_capacity": sim.model.carrying_capacity_host},
         initial_repair=sim.repair.to_dict() if sim.repair is not None else None,
+        coordinate_scale=getattr(scene.mesh, "scale", 1.0),
         source=sim.restart.provenance() if sim.restart is not None else None,
         resume_frame=checkpoint.frame if checkpoint is not None else None,
+        initial_positions=initial_positions if checkpoint is not None else None,
     )
     scene_dict = scene.to_dict()
     every = int(scene.output.checkpoint_every)
