@@ -154,22 +154,26 @@ def _fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-def write_checkpoint(folder: str | os.PathLike, sim, *, frame: int, scene_dict: Mapping[str, Any]) -> Path:
+def write_checkpoint(
+    folder: str | os.PathLike, sim, *, frame: int, scene_dict: Mapping[str, Any], state: SimulationState | None = None
+) -> Path:
     """Write the checkpoint of ``sim`` after ``frame`` into the run folder ``folder``, atomically
     (a temporary file, flushed to the disk, renamed over the final name); return its path.
 
     ``scene_dict``: the run's resolved scene (``Scene.to_dict()``), kept to refuse a resume
-    whose scene would change the trajectory.
+    whose scene would change the trajectory. ``state``: the state to keep, taken with
+    ``sim.state()`` at the frame (a run writes a frame after the next frame's steps);
+    None: ``sim``'s current state.
     """
     from .output import _jsonable
 
-    state = sim.state()
+    state = sim.state() if state is None else state
     path = checkpoint_path(folder, frame)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {
         "format": FORMAT,
         "frame": int(frame),
-        "time": sim.time,
+        "time": state.step * sim.dt,
         "device": sim.device,
         "device_name": sim.device_name,
         "scene": _jsonable(scene_dict),
