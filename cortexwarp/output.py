@@ -118,6 +118,7 @@ class RunWriter:
         initial_repair: what ``[self_intersection] initial = "repair"`` did to the initial mesh
             (``run.json``'s ``initial_repair``), or None.
         coordinate_scale: the scene's ``mesh.scale``, undone in the GIfTI and FreeSurfer files.
+        structure: the GIfTI surfaces' ``AnatomicalStructurePrimary`` (``CortexLeft``, ...), or None.
         source: where a run restarted from another run's frame comes from (``run.json``'s
             ``source``), or None.
         resume_frame: continue the run already in ``out`` after this frame (``--resume``):
@@ -147,6 +148,7 @@ class RunWriter:
         triangle_fields: Mapping[str, np.ndarray] | None = None,
         initial_repair: Mapping[str, Any] | None = None,
         coordinate_scale: float = 1.0,
+        structure: str | None = None,
         source: Mapping[str, Any] | None = None,
         resume_frame: int | None = None,
         initial_positions: np.ndarray | None = None,
@@ -200,7 +202,8 @@ class RunWriter:
         from .surfaces import FieldFiles
 
         self._field_files = FieldFiles(
-            self.out, self.faces, formats=self.formats, coordinate_scale=coordinate_scale, triangle_fields=triangle_fields
+            self.out, self.faces, formats=self.formats, coordinate_scale=coordinate_scale, triangle_fields=triangle_fields,
+            structure=structure,
         )
         try:
             self.out.mkdir(parents=True, exist_ok=True)
