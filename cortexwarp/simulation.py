@@ -133,8 +133,8 @@ class Simulation(FrameStepper):
     the growth rate and the carrying capacity, device arrays the step reads, change between
     frames (:meth:`set_parameters`).
 
-    A run on one device is repeatable bit for bit: no step uses atomics or any
-    other order-dependent reduction.
+    A run on one device is repeatable bit for bit: no step has an order-dependent reduction
+    (docs/model.md, *Repeatability*).
     """
 
     def __init__(self, scene, *, device: str | None = None, graph: bool = True):
