@@ -5,8 +5,9 @@ is run again, --resume runs only what is missing; bad sweep files exit 2 with on
 import csv
 import json
 import os
-import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -99,31 +100,38 @@ def test_each_member_is_its_single_run_bit_for_bit(grid, tmp_path):
     assert not (out / "figures" / "mesh.phantom.seed.png").exists()  # seeds are repeats, not a variable
 
 
-def test_resume_runs_only_what_is_missing(grid, tmp_path):
+def test_resume_after_an_interrupt_runs_only_what_is_missing(grid, dask_cluster, tmp_path):
     out, _, path = grid
-    copy = tmp_path / "out"
-    shutil.copytree(out, copy)
     names = [m.name for m in S.load_sweep(path).members]
-    interrupted, missing = names[1], names[2]
-    info = json.loads((copy / "members" / interrupted / "run.json").read_text())
-    info["status"] = "interrupted"  # as a run cut off by Ctrl-C leaves it
-    (copy / "members" / interrupted / "run.json").write_text(json.dumps(info))
-    shutil.rmtree(copy / "members" / missing)
-    before = {n: (copy / "members" / n / "frames.h5").stat().st_mtime_ns for n in names if n != missing}
-    with pytest.raises(cw.CortexwarpError, match="--resume"):
-        cw.sweep(path, copy, workers=1, figures=False)
+    with pytest.raises(cw.CortexwarpError, match="--resume"):  # a folder that holds a sweep
+        cw.sweep(path, out, figures=False)
+    # The command with its embedded cluster (one worker), stopped by Ctrl-C after its first member.
+    again = tmp_path / "out"
+    checkout = str(Path(cw.__file__).resolve().parent.parent)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [checkout, os.environ.get("PYTHONPATH")])))
+    proc = subprocess.Popen([sys.executable, "-m", "cortexwarp", "sweep", str(path), "--out", str(again), "--workers", "1", "-q"],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 180
+    while not any(S._finished(again / "members" / n) for n in names) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == S.EXIT_INTERRUPTED, err
+    assert "--resume" in err and "Traceback" not in err
+    finished = {n for n in names if S._finished(again / "members" / n)}
+    assert 1 <= len(finished) < len(names)
+    before = {n: (again / "members" / n / "frames.h5").stat().st_mtime_ns for n in finished}
     seen = []
-    # The embedded cluster (one worker here) rather than the shared one.
-    result = cw.sweep(path, copy, workers=1, resume=True, figures=False, progress=lambda m, s: seen.append((m, s)))
-    assert result.computed == 2 and result.done == 4
-    assert {m for m, s in seen if s == "done"} == {interrupted, missing}
-    # --overwrite runs again what started before the sweep did, and keeps what it finished itself.
-    assert S._finished(copy / "members" / names[0], since=time.time() + 5) is None
-    assert S._finished(copy / "members" / names[0], since=time.time() - 600) is not None
+    result = cw.sweep(path, again, scheduler=dask_cluster[0].scheduler_address, resume=True, figures=False, progress=lambda m, s: seen.append((m, s)))
+    assert result.computed == len(names) - len(finished) and result.done == len(names)
+    assert {m for m, s in seen if s == "done"} == set(names) - finished
     for n in names:
-        if n not in (interrupted, missing):
-            assert (copy / "members" / n / "frames.h5").stat().st_mtime_ns == before[n]
-        assert np.array_equal(_positions(copy / "members" / n), _positions(out / "members" / n))
+        if n in finished:
+            assert (again / "members" / n / "frames.h5").stat().st_mtime_ns == before[n]
+        assert np.array_equal(_positions(again / "members" / n), _positions(out / "members" / n))
+    # --overwrite runs again what started before the sweep did, and keeps what it finished itself.
+    assert S._finished(again / "members" / names[0], since=time.time() + 5) is None
+    assert S._finished(again / "members" / names[0], since=time.time() - 600) is not None
 
 
 def test_a_member_that_blows_up_is_reported_and_the_rest_finish(dask_cluster, tmp_path, capsys):
