@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TextIO
 
-from .errors import NumericalError
+from .errors import CortexwarpError, NumericalError
 
 __all__ = ["run", "RunResult", "FrameProgress", "resolve_out"]
 
@@ -93,6 +93,8 @@ def run(
     device: str | None = None,
     quiet: bool = True,
     progress: Callable[[FrameProgress], None] | None = None,
+    resume: bool = False,
+    allow_device_change: bool = False,
 ) -> RunResult:
     """Run ``scene`` and write its run folder (layout in ``docs/outputs.md``).
 
@@ -110,6 +112,16 @@ def run(
         quiet: False: a progress bar on stderr and a summary on stdout, as the command shows.
         progress: called with a :class:`FrameProgress` after each frame (instead of the
             progress bar).
+        resume: continue the run in the folder from its last checkpoint (``--resume``;
+            ``docs/outputs.md``, *Checkpoints and resuming*): the frames written are bit for
+            bit those of a run never stopped. Refused (CortexwarpError, nothing touched)
+            without a whole checkpoint, with a scene that changes the trajectory, or from
+            the other device kind unless ``allow_device_change``.
+        allow_device_change: resume a checkpoint of the other device kind (CPU, CUDA);
+            the frames then differ from an uninterrupted run's at float32 rounding level.
+
+    A checkpoint is written after frame 0, every ``scene.output.checkpoint_every`` frames
+    and after the last frame (none with ``checkpoint_every = 0``).
 
     Timings: ``compile_time`` is what the simulation reports as spent loading and
     compiling its kernels and capturing frame graphs, wherever in the run that happened;
@@ -131,7 +143,23 @@ def run(
 
     started = _time.perf_counter()
     folder = resolve_out(scene, out)
+    checkpoint = resume_point(folder, scene) if resume else None  # before the model is built: a refusal is quick
+    if checkpoint is not None:
+        from .device import resolve_device
+
+        device = resolve_device(device)
+        _check_device(checkpoint, device, allow_device_change)
     sim = Simulation(scene, device=device)
+    if checkpoint is not None:
+        from .checkpoint import mesh_digest
+
+        if mesh_digest(sim.mesh.vertices, sim.mesh.faces) != checkpoint.mesh_sha256:
+            raise CortexwarpError(
+                f"{folder}: cannot resume: the scene's initial mesh differs from the run's (its file changed?); "
+                "resume with the run's own mesh, or start a new run folder"
+            )
+        initial_positions = sim.positions()  # frame 0 as the run computed it: the snapshots' displacement is from it
+        sim.set_state(checkpoint.state)
     warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
     if warning and not quiet:
         print(f"cortexwarp: warning: {warning}", file=sys.stderr)
@@ -143,7 +171,19 @@ def run(
     bar = None
     if progress is None and not quiet:
         progress = bar = ProgressBar(sys.stderr)
-    writer = open_writer(scene, folder, faces=sim.faces, model=sim.model, device=sim.device, device_name=sim.device_name, repair=sim.repair)
+    writer = open_writer(
+        scene, folder, faces=sim.faces, model=sim.model, device=sim.device, device_name=sim.device_name, repair=sim.repair,
+        source=sim.restart.provenance() if sim.restart is not None else None,
+        resume_frame=checkpoint.frame if checkpoint is not None else None,
+        initial_positions=initial_positions if checkpoint is not None else None,
+    )
+    scene_dict = scene.to_dict()
+    every = int(scene.output.checkpoint_every)
+    first = checkpoint.frame if checkpoint is not None else 0
+
+    def due(frame: int) -> bool:
+        """Whether ``frame`` gets a checkpoint (``output.checkpoint_every``, and the last frame)."""
+        return bool(every) and (frame % every == 0 or frame == frames)
 
     def close(status: str) -> tuple[float, float, float]:
         wall = _time.perf_counter() - started
@@ -169,6 +209,7 @@ def run(
         nonlocal pending
         this, pending = pending, None  # an interrupt after the write must not write it again
         measures = _write_frame(writer, this)
+        _keep(writer, sim, this, done, scene_dict)
         if measures.get("fallback_steps") and not quiet and "fallback" not in warned:
             warned.add("fallback")
             print(
@@ -189,7 +230,7 @@ def run(
             if done == 0:
                 progress(FrameProgress(0, frames, this.step, this.time, measures, None, None))
             else:
-                stepped = frame  # frames stepped so far (one more than written while a frame is pending)
+                stepped = frame - first  # frames stepped so far (one more than written while a frame is pending)
                 rate = stepped * sim.steps_per_frame / stepping if stepping > 0 else math.inf
                 progress(FrameProgress(done, frames, this.step, this.time, measures, rate, framing / stepped * (frames - done)))
         return measures
@@ -199,26 +240,30 @@ def run(
     hulls = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cortexwarp-hull")
     pending = None
     try:
-        pending = _read_frame(sim, hulls)  # frame 0
-        for frame in range(1, frames + 1):
+        if checkpoint is None:
+            pending = _read_frame(sim, hulls, state=due(0))  # frame 0
+        for frame in range(first + 1, frames + 1):
             t0, c0 = _time.perf_counter(), sim.compile_time
             try:
                 sim.step(sim.steps_per_frame, check=True)
             except NumericalError as e:
-                write(frame - 1)
+                if pending is not None:
+                    write(frame - 1)
                 raise NumericalError(
                     f"{e} Every frame up to {frame - 1} is in {folder}.", step=e.step, frame=frame, check=e.check
                 ) from e
             t1, c1 = _time.perf_counter(), sim.compile_time
             stepping += (t1 - t0) - (c1 - c0)
-            write(frame - 1)
-            pending = _read_frame(sim, hulls)
+            if pending is not None:
+                write(frame - 1)
+            pending = _read_frame(sim, hulls, state=due(frame))
             framing += (_time.perf_counter() - t0) - (sim.compile_time - c0)
         measures = write(frames)
     except KeyboardInterrupt:
         if pending is not None:
             this, pending = pending, None
             _write_frame(writer, this)
+            _keep(writer, sim, this, this.step // sim.steps_per_frame, scene_dict)
         close("interrupted")
         raise
     except BaseException as e:
@@ -233,10 +278,57 @@ def run(
     return result
 
 
-def open_writer(scene, folder: Path, *, faces, model, device: str, device_name: str, repair=None):
+def resume_point(folder: Path, scene):
+    """The last checkpoint of the run in ``folder``, checked against ``scene``.
+
+    Raises:
+        CortexwarpError: no run or no checkpoint there, a damaged one, a scene that differs
+            from the run's in a key that changes the trajectory (named), or no frame left to run.
+    """
+    from .checkpoint import latest_checkpoint, read_checkpoint, trajectory_differences
+
+    if not (folder / "frames.h5").is_file():
+        raise CortexwarpError(f"{folder}: no run to resume (no frames.h5); run without --resume to start one")
+    path = latest_checkpoint(folder)
+    if path is None:
+        raise CortexwarpError(
+            f"{folder}: no checkpoint to resume from (output.checkpoint_every = 0, or the run stopped before its first); "
+            "run without --resume to start again"
+        )
+    checkpoint = read_checkpoint(path)
+    differ = trajectory_differences(checkpoint.scene, scene.to_dict())
+    if differ:
+        raise CortexwarpError(
+            f"{folder}: cannot resume: the scene differs from the run's in {', '.join(differ)}, which change the "
+            "trajectory (only solver.frames and [output] may change); resume with the run's scene, or start a new run folder"
+        )
+    if int(scene.solver.frames) <= checkpoint.frame:
+        raise CortexwarpError(
+            f"{folder}: nothing to resume: the last checkpoint is of frame {checkpoint.frame} and solver.frames is "
+            f"{scene.solver.frames}; raise solver.frames (-o solver.frames=N) to extend the run"
+        )
+    return checkpoint
+
+
+def _check_device(checkpoint, device: str, allowed: bool) -> None:
+    """Refuse a checkpoint of the other device kind unless ``allowed``: its bits would not repeat."""
+    if checkpoint.device_kind != device.split(":")[0] and not allowed:
+        raise CortexwarpError(
+            f"{checkpoint.path}: written on {checkpoint.device} ({checkpoint.device_name}), resuming on {device}: the run "
+            "would continue, but its frames would differ from an uninterrupted run's at float32 rounding level "
+            "(the devices round differently); pass --allow-device-change to continue anyway"
+        )
+
+
+def open_writer(
+    scene, folder: Path, *, faces, model, device: str, device_name: str, repair=None, source=None, resume_frame=None,
+    initial_positions=None,
+):
     """The :class:`~cortexwarp.output.RunWriter` of ``scene``'s run folder ``folder``: its
     ``faces``, its ``model``'s per-triangle fields, the device, and the initial ``repair``
-    (a :class:`~cortexwarp.repair.RepairResult`, or None). A batch opens one per world."""
+    (a :class:`~cortexwarp.repair.RepairResult`, or None). A batch opens one per world.
+    ``source``, ``resume_frame`` and ``initial_positions`` go to the writer as they are (a
+    restart's provenance, a resumed run)."""
     from .output import RunWriter
     from .surfaces import anatomical_structure
 
@@ -254,6 +346,9 @@ def open_writer(scene, folder: Path, *, faces, model, device: str, device_name: 
         initial_repair=repair.to_dict() if repair is not None else None,
         coordinate_scale=getattr(scene.mesh, "scale", 1.0),
         structure=anatomical_structure(getattr(scene.mesh, "source", None)),
+        source=source,
+        resume_frame=resume_frame,
+        initial_positions=initial_positions,
     )
 
 
@@ -286,13 +381,25 @@ class _Frame:
     time: float
     positions: object
     measures: dict
+    state: object = None
+    """The simulation's :class:`~cortexwarp.checkpoint.SimulationState` at the frame, for its
+    checkpoint, or None."""
 
 
-def _read_frame(sim, hulls=None) -> _Frame:
+def _read_frame(sim, hulls=None, *, state: bool = False) -> _Frame:
     """The simulation's current frame, its convex hull started in ``hulls`` (an executor; None:
-    computed now)."""
+    computed now); with ``state``, a host copy of the whole state for the frame's checkpoint."""
     measures = sim.measures(per_vertex=True) if hulls is None else sim.measures(per_vertex=True, hull=hulls)
-    return _Frame(sim.step_count, sim.time, sim.positions(), measures)
+    return _Frame(sim.step_count, sim.time, sim.positions(), measures, sim.state() if state else None)
+
+
+def _keep(writer, sim, frame: _Frame, number: int, scene_dict) -> None:
+    """Write the checkpoint of ``frame`` (number ``number``), now on disk, where it holds a state."""
+    if frame.state is not None:
+        from .checkpoint import write_checkpoint
+
+        with _interrupt_after():
+            write_checkpoint(writer.out, sim, frame=number, scene_dict=scene_dict, state=frame.state)
 
 
 def _write_frame(writer, frame: _Frame) -> dict[str, float]:
