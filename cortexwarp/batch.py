@@ -44,11 +44,15 @@ def _scene_label(scene, w: int) -> str:
 
 def _unsupported(scene) -> list[str]:
     """What a scene has that a batch cannot step yet, as ``"key: why"`` lines."""
+    from .scene import MeshParams, _is_run_frames
+
     found = []
     if scene.solver.integrator != "newmark-explicit":
         found.append('solver.integrator: a batch steps "newmark-explicit" only; run implicit scenes alone')
     if scene.self_intersection is not None:
         found.append("[self_intersection]: a batch has no self-intersection yet; run such scenes alone")
+    if isinstance(scene.mesh, MeshParams) and _is_run_frames(scene.mesh.source):
+        found.append("mesh.source: a batch does not restart from a run's frames.h5 yet; run such scenes alone")
     if scene.solver.adaptive:
         found.append("solver.adaptive: a batch has no adaptive sub-stepping; set it false or run the scene alone")
     return found
@@ -80,7 +84,8 @@ class Batch(FrameStepper):
             and size included), ``[model]`` and every ``[solver]`` key but
             :data:`SHARED_KEYS`, and ``[skull]`` (each world its own mask, surface or
             ellipsoids, or none). Not yet in a batch: ``[self_intersection]``, the implicit
-            integrator and ``solver.adaptive`` (a :class:`SceneError` names them).
+            integrator, ``solver.adaptive`` and a restart from a run's ``frames.h5`` (a
+            :class:`SceneError` names them).
         device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
         graph: replay whole frames as one captured graph, as :class:`~cortexwarp.Simulation` does.
 
