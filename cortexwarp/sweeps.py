@@ -543,14 +543,26 @@ def _run_batch(tasks: Sequence[_Task], device: str | None) -> list[dict]:
         else:
             pending.append(task)
             scenes.append(scene)
-    if len(pending) > 1 and _batchable(scenes):
-        records += _run_as_batch(pending, scenes, device)
+    # A batch writes fresh folders only; a member run again (resumed, or its worker lost)
+    # replaces its own folder through a run of its own.
+    fresh = [i for i, task in enumerate(pending) if not _has_files(Path(task.folder))]
+    if len(fresh) > 1 and _batchable([scenes[i] for i in fresh]):
+        records += _run_as_batch([pending[i] for i in fresh], [scenes[i] for i in fresh], device)
     else:
-        for task, scene in zip(pending, scenes):
+        fresh = []
+    for i, (task, scene) in enumerate(zip(pending, scenes)):
+        if i not in fresh:
             records.append(_run_member(task, scene, device))
     order = {task.name: i for i, task in enumerate(tasks)}
     records.sort(key=lambda r: order[r["member"]])
     return records
+
+
+def _has_files(folder: Path) -> bool:
+    try:
+        return any(folder.iterdir())
+    except OSError:
+        return False
 
 
 def _batchable(scenes) -> bool:
