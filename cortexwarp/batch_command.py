@@ -45,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 class _World:
-    """World w of a batch, read as a run reads a Simulation (for ``runner._write_frame``)."""
+    """World w of a batch, read as a run reads a Simulation (for ``runner._read_frame``)."""
 
     def __init__(self, batch, w: int):
         self.batch, self.w = batch, w
@@ -61,12 +61,13 @@ class _World:
     def positions(self):
         return self.batch.positions(self.w)
 
-    def measures(self, *, per_vertex: bool = False) -> dict:
-        return self.batch.world_measures(self.w, per_vertex=per_vertex)
+    def measures(self, *, per_vertex: bool = False, hull=None) -> dict:
+        return self.batch.world_measures(self.w, per_vertex=per_vertex, hull=hull)
 
 
-def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> list[str]:
-    """Run ``scenes`` as one :class:`~cortexwarp.Batch`, writing ``out/<scene.name>`` for each.
+def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quiet: bool = True) -> list[str]:
+    """Run ``scenes`` as one :class:`~cortexwarp.Batch`, writing ``out/<scene.name>`` for each
+    (or the run folders ``folders``, one per scene, where given).
 
     Returns each world's final status (``"completed"`` or ``"failed: <message>"``).
     Raises CortexwarpError for bad input before anything is written, and passes
@@ -75,16 +76,31 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
     from . import signals
     from .batch import Batch
     from .cli import draw_measures
-    from .output import RunWriter
-    from .runner import _write_frame
+    from .constraints import fit_note
+    from .output import check_run_folder
+    from .runner import _read_frame, _write_frame, open_writer
+    from .stability import stable_dt_warning
 
-    names = [scene.name for scene in scenes]
-    twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:
-        raise CortexwarpError(f"batch: two scenes would share the run folder {Path(out) / twice[0]}; give scene files distinct names")
+    if folders is None:
+        names = [scene.name for scene in scenes]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise CortexwarpError(f"batch: two scenes would share the run folder {Path(out) / twice[0]}; give scene files distinct names")
+        folders = [Path(out).absolute() / name for name in names]
+    else:
+        folders = [Path(f).absolute() for f in folders]
+        names = [f.name for f in folders]
+    for folder in folders:  # before the batch is built: a refusal is quick and touches no folder
+        check_run_folder(folder)
     started = _time.perf_counter()
     batch = Batch(scenes, device=device)
-    folders = [Path(out).absolute() / name for name in names]
+    if not quiet:
+        for w, name in enumerate(names):
+            warning = stable_dt_warning(batch.dt[w], batch.stable_dt[w], batch.solver.name)
+            if warning:
+                print(f"cortexwarp: warning: {name}: {warning}", file=sys.stderr)
+            if batch.fit_factors[w] is not None:
+                print(f"cortexwarp: note: {name}: {fit_note(batch.fit_factors[w])}", file=sys.stderr)
     worlds = [_World(batch, w) for w in range(batch.num_worlds)]
     frames = [int(scene.solver.frames) for scene in scenes]
     writers = []
@@ -100,22 +116,12 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
         open_worlds.discard(w)
 
     try:
-        for w, scene in enumerate(scenes):
+        for w, (scene, world) in enumerate(zip(scenes, batch.model.worlds.models)):
             writers.append(
-                RunWriter(
-                    folders[w],
-                    faces=batch.faces(w),
-                    scene_toml=scene.to_toml(),
-                    scene=scene.to_dict(),
-                    frames=frames[w],
-                    mesh_every=scene.output.mesh_every,
-                    formats=scene.output.formats,
-                    device=batch.device,
-                    device_name=batch.device_name,
-                )
+                open_writer(scene, folders[w], faces=batch.faces(w), model=world, device=batch.device, device_name=batch.device_name)
             )
             open_worlds.add(w)
-            _write_frame(writers[w], worlds[w])
+            _write_frame(writers[w], _read_frame(worlds[w]))
         for frame in range(1, max(frames) + 1):
             batch.step(batch.steps_per_frame)
             status = batch.status()
@@ -126,7 +132,7 @@ def run_batch(scenes, *, out, device: str | None = None, quiet: bool = True) -> 
                     if not quiet:
                         print(f"cortexwarp: error: {names[w]}: {message}", file=sys.stderr)
                     continue
-                _write_frame(writers[w], worlds[w])
+                _write_frame(writers[w], _read_frame(worlds[w]))
                 if frame == frames[w]:
                     batch.finish(w)
                     close(w, "completed")

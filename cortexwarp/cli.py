@@ -32,7 +32,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Simulate the folding of a growing cortical surface and write a run folder "
         "(frames.h5, measures.csv, series.pvd, final.ply, run.json).",
         epilog="subcommands: 'cortexwarp phantom --help', 'cortexwarp reproduce --help', 'cortexwarp show --help', "
-        "'cortexwarp batch --help', 'cortexwarp sweep --help', 'cortexwarp check --help'. "
+        "'cortexwarp batch --help', 'cortexwarp sweep --help', 'cortexwarp check --help', 'cortexwarp fit --help'. "
         "exit status: 0 done, 1 write error (full disk), 2 bad input, 3 numerical failure (NaN or inf), "
         "130/143/129 interrupted by SIGINT/SIGTERM/SIGHUP",
     )
@@ -49,6 +49,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run in the run folder (it is kept until this run has written a frame)")
+    parser.add_argument(
+        "--resume", action="store_true",
+        help="continue the run in the run folder from its last checkpoint, bit for bit (more frames: -o solver.frames=N)",
+    )
+    parser.add_argument(
+        "--allow-device-change", action="store_true",
+        help="with --resume: continue a checkpoint of the other device kind (frames differ at float32 rounding)",
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     parser.add_argument("--version", action="version", version=f"cortexwarp {__version__}")
     return parser
@@ -117,7 +125,10 @@ def _main(argv: list[str] | None) -> int:
             device = resolve_device(args.device) if args.device is not None else None
             out = resolve_out(scene, args.out)
             try:
-                run(scene, out=out, device=device, quiet=args.quiet, overwrite=args.overwrite)
+                run(
+                    scene, out=out, device=device, quiet=args.quiet, resume=args.resume,
+                    allow_device_change=args.allow_device_change, overwrite=args.overwrite,
+                )
             finally:
                 draw_measures(out)
         except CortexwarpError as e:  # NumericalError included: exit status 3

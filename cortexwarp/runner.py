@@ -12,6 +12,7 @@ import os
 import sys
 import threading
 import time as _time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TextIO
@@ -94,13 +95,18 @@ def run(
     device: str | None = None,
     quiet: bool = True,
     progress: Callable[[FrameProgress], None] | None = None,
+    resume: bool = False,
+    allow_device_change: bool = False,
     overwrite: bool = False,
 ) -> RunResult:
     """Run ``scene`` and write its run folder (layout in ``docs/outputs.md``).
 
     Frame 0 is the initial mesh; each further frame is ``scene.solver.steps_per_frame``
-    steps later, up to ``scene.solver.frames``. Every frame is on disk before the next
-    one is computed.
+    steps later, up to ``scene.solver.frames``. Each frame is read from the device after
+    its steps and written after the next frame's steps, during which the host computes its
+    convex hull (the gyrification index, the measures' largest cost): every frame is on disk
+    before the one after the next is computed, and a run that stops (a numerical failure,
+    an interrupt) first writes every frame it finished.
 
     Args:
         scene: a :class:`~cortexwarp.Scene`.
@@ -109,6 +115,13 @@ def run(
         quiet: False: a progress bar on stderr and a summary on stdout, as the command shows.
         progress: called with a :class:`FrameProgress` after each frame (instead of the
             progress bar).
+        resume: continue the run in the folder from its last checkpoint (``--resume``;
+            ``docs/outputs.md``, *Checkpoints and resuming*): the frames written are bit for
+            bit those of a run never stopped. Refused (CortexwarpError, nothing touched)
+            without a whole checkpoint, with a scene that changes the trajectory, or from
+            the other device kind unless ``allow_device_change``.
+        allow_device_change: resume a checkpoint of the other device kind (CPU, CUDA);
+            the frames then differ from an uninterrupted run's at float32 rounding level.
         overwrite: replace an earlier run in the folder (without it, such a folder is an
             input error); the earlier run is replaced only once this one has written a
             frame and closed without a write error (:class:`~cortexwarp.output.RunWriter`).
@@ -117,6 +130,9 @@ def run(
     (:func:`cortexwarp.figures.measures_figure`). Warnings and notes go to ``run.log``
     and ``run.json`` (and to stderr unless ``quiet``).
 
+    A checkpoint is written after frame 0, every ``scene.output.checkpoint_every`` frames
+    and after the last frame (none with ``checkpoint_every = 0``).
+
     Timings: ``compile_time`` is what the simulation reports as spent loading and
     compiling its kernels and capturing frame graphs, wherever in the run that happened;
     ``run_time`` is the rest of the wall time (model setup, steps, measures, writing).
@@ -124,7 +140,7 @@ def run(
 
     Raises:
         CortexwarpError: bad input (scene, mesh, device, a folder holding an earlier run
-            without ``overwrite``); nothing is written when the scene or its mesh is bad.
+            without ``overwrite`` or ``resume``); nothing is written when the scene or its mesh is bad.
         WriteError: a file could not be written (full disk); every earlier frame is kept.
         NumericalError: the stability monitor fired (NaN or infinity, a too large step,
             energy growth; see :meth:`Simulation.step`); its message names the frame, the
@@ -134,13 +150,21 @@ def run(
             ``signal`` the signal's name: :class:`~cortexwarp.signals.Interrupted`).
     """
     from .constraints import fit_note
-    from .output import RunWriter, check_run_folder
     from .simulation import Simulation
     from .stability import stable_dt_warning
 
     started = _time.perf_counter()
     folder = resolve_out(scene, out)
-    check_run_folder(folder, overwrite=overwrite)  # before the mesh is loaded: a refusal is quick
+    checkpoint = resume_point(folder, scene) if resume else None  # before the model is built: a refusal is quick
+    if checkpoint is None:
+        from .output import check_run_folder
+
+        check_run_folder(folder, overwrite=overwrite)
+    if checkpoint is not None:
+        from .device import resolve_device
+
+        device = resolve_device(device)
+        _check_device(checkpoint, device, allow_device_change)
     with _slow_notice("loading and checking the mesh, building the model on the device", quiet):
         sim = Simulation(scene, device=device)
     if sim.mesh.topology.boundary_vertex.all():
@@ -148,6 +172,16 @@ def run(
             f"{sim.mesh.name}: every vertex of its {sim.mesh.num_triangles} triangle(s) lies on the boundary; the "
             "curvature measures a run writes need interior vertices (a single triangle or strip has none)"
         )
+    if checkpoint is not None:
+        from .checkpoint import mesh_digest
+
+        if mesh_digest(sim.mesh.vertices, sim.mesh.faces) != checkpoint.mesh_sha256:
+            raise CortexwarpError(
+                f"{folder}: cannot resume: the scene's initial mesh differs from the run's (its file changed?); "
+                "resume with the run's own mesh, or start a new run folder"
+            )
+        initial_positions = sim.positions()  # frame 0 as the run computed it: the snapshots' displacement is from it
+        sim.set_state(checkpoint.state)
     notes = []
     warning = stable_dt_warning(sim.dt, sim.stable_dt, sim.solver.name)
     if warning:
@@ -160,21 +194,20 @@ def run(
     bar = None
     if progress is None and not quiet:
         progress = bar = ProgressBar(sys.stderr)
-    writer = RunWriter(
-        folder,
-        faces=sim.faces,
-        scene_toml=scene.to_toml(),
-        scene=scene.to_dict(),
-        frames=frames,
-        mesh_every=scene.output.mesh_every,
-        formats=scene.output.formats,
-        device=sim.device,
-        device_name=sim.device_name,
-        triangle_fields={"growth_rate": sim.model.growth_rate_host, "carrying_capacity": sim.model.carrying_capacity_host},
-        initial_repair=sim.repair.to_dict() if sim.repair is not None else None,
-        coordinate_scale=getattr(scene.mesh, "scale", 1.0),
+    writer = open_writer(
+        scene, folder, faces=sim.faces, model=sim.model, device=sim.device, device_name=sim.device_name, repair=sim.repair,
+        source=sim.restart.provenance() if sim.restart is not None else None,
+        resume_frame=checkpoint.frame if checkpoint is not None else None,
+        initial_positions=initial_positions if checkpoint is not None else None,
         overwrite=overwrite,
     )
+    scene_dict = scene.to_dict()
+    every = int(scene.output.checkpoint_every)
+    first = checkpoint.frame if checkpoint is not None else 0
+
+    def due(frame: int) -> bool:
+        """Whether ``frame`` gets a checkpoint (``output.checkpoint_every``, and the last frame)."""
+        return bool(every) and (frame % every == 0 or frame == frames)
 
     def report(kind: str, message: str) -> None:
         writer.log(kind, message)
@@ -195,57 +228,160 @@ def run(
         return compile_time, wall - compile_time, wall
 
     frame = 0
-    warned_newton = warned_fallback = False
+    warned = set()
+    stepping = 0.0  # wall seconds inside sim.step, compiling left out
+    framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
+
+    def write(done: int) -> dict[str, float]:
+        """Write the pending frame, number ``done``; then the first warning of each kind and the
+        progress callback. Returns its scalar measures."""
+        nonlocal pending
+        this, pending = pending, None  # an interrupt after the write must not write it again
+        measures = _write_frame(writer, this)
+        _keep(writer, sim, this, done, scene_dict)
+        if measures.get("fallback_steps") and "fallback" not in warned:
+            warned.add("fallback")
+            report(
+                "warning",
+                f"frame {done}: {measures['fallback_steps']:.0f} steps ended with every moved "
+                "vertex put back (self-intersection passes ran out: self_intersection.max_passes); "
+                "later frames may too: see fallback_steps in measures.csv",
+            )
+        if measures.get("newton_failed_steps") and "newton" not in warned:
+            warned.add("newton")
+            report(
+                "warning",
+                f"frame {done}: {measures['newton_failed_steps']:.0f} implicit steps stopped "
+                f"above solver.newton_tolerance (largest relative residual {measures['newton_residual']:.3g}); "
+                "later frames may too: see newton_failed_steps in measures.csv",
+            )
+        if progress is not None:
+            if done == 0:
+                progress(FrameProgress(0, frames, this.step, this.time, measures, None, None))
+            else:
+                stepped = frame - first  # frames stepped so far (one more than written while a frame is pending)
+                rate = stepped * sim.steps_per_frame / stepping if stepping > 0 else math.inf
+                progress(FrameProgress(done, frames, this.step, this.time, measures, rate, framing / stepped * (frames - done)))
+        return measures
+
+    # Frame k is read from the device right after its steps, and written (with its measures)
+    # after the steps of frame k + 1, during which its convex hull is computed on the host.
+    hulls = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cortexwarp-hull")
+    pending = None
     try:
         for kind, message in notes:
             report(kind, message)
-        stepping = 0.0  # wall seconds inside sim.step, compiling left out
-        framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
-        measures = _write_frame(writer, sim)
-        if progress is not None:
-            progress(FrameProgress(0, frames, sim.step_count, sim.time, measures, None, None))
-        for frame in range(1, frames + 1):
+        if checkpoint is None:
+            pending = _read_frame(sim, hulls, state=due(0))  # frame 0
+        for frame in range(first + 1, frames + 1):
             t0, c0 = _time.perf_counter(), sim.compile_time
             try:
                 sim.step(sim.steps_per_frame, check=True)
             except NumericalError as e:
+                if pending is not None:
+                    write(frame - 1)
                 raise NumericalError(
                     f"{e} Every frame up to {frame - 1} is in {folder}.", step=e.step, frame=frame, check=e.check
                 ) from e
             t1, c1 = _time.perf_counter(), sim.compile_time
             stepping += (t1 - t0) - (c1 - c0)
-            measures = _write_frame(writer, sim)
-            if measures.get("fallback_steps") and not warned_fallback:
-                warned_fallback = True
-                report(
-                    "warning",
-                    f"frame {frame}: {measures['fallback_steps']:.0f} steps ended with every moved "
-                    "vertex put back (self-intersection passes ran out: self_intersection.max_passes); "
-                    "later frames may too: see fallback_steps in measures.csv",
-                )
-            if measures.get("newton_failed_steps") and not warned_newton:
-                warned_newton = True
-                report(
-                    "warning",
-                    f"frame {frame}: {measures['newton_failed_steps']:.0f} implicit steps stopped "
-                    f"above solver.newton_tolerance (largest relative residual {measures['newton_residual']:.3g}); "
-                    "later frames may too: see newton_failed_steps in measures.csv",
-                )
+            if pending is not None:
+                write(frame - 1)
+            pending = _read_frame(sim, hulls, state=due(frame))
             framing += (_time.perf_counter() - t0) - (sim.compile_time - c0)
-            if progress is not None:
-                rate = frame * sim.steps_per_frame / stepping if stepping > 0 else math.inf
-                progress(FrameProgress(frame, frames, sim.step_count, sim.time, measures, rate, framing / frame * (frames - frame)))
+        measures = write(frames)
     except KeyboardInterrupt as e:
+        if pending is not None:
+            this, pending = pending, None
+            _write_frame(writer, this)
+            _keep(writer, sim, this, this.step // sim.steps_per_frame, scene_dict)
         close("interrupted", getattr(e, "name", "SIGINT"))
         raise
     except BaseException as e:
         close(f"failed: {e}")
         raise
+    finally:
+        hulls.shutdown(wait=True, cancel_futures=True)
     compile_time, run_time, wall = close("completed")
     result = RunResult(folder, "completed", writer.frames_written, sim.step_count, compile_time, run_time, wall, measures)
     if not quiet:
         print(summary(result), file=sys.stdout)
     return result
+
+
+def resume_point(folder: Path, scene):
+    """The last checkpoint of the run in ``folder``, checked against ``scene``.
+
+    Raises:
+        CortexwarpError: no run or no checkpoint there, a damaged one, a scene that differs
+            from the run's in a key that changes the trajectory (named), or no frame left to run.
+    """
+    from .checkpoint import latest_checkpoint, read_checkpoint, trajectory_differences
+
+    if not (folder / "frames.h5").is_file():
+        raise CortexwarpError(f"{folder}: no run to resume (no frames.h5); run without --resume to start one")
+    path = latest_checkpoint(folder)
+    if path is None:
+        raise CortexwarpError(
+            f"{folder}: no checkpoint to resume from (output.checkpoint_every = 0, or the run stopped before its first); "
+            "run without --resume to start again"
+        )
+    checkpoint = read_checkpoint(path)
+    differ = trajectory_differences(checkpoint.scene, scene.to_dict())
+    if differ:
+        raise CortexwarpError(
+            f"{folder}: cannot resume: the scene differs from the run's in {', '.join(differ)}, which change the "
+            "trajectory (only solver.frames and [output] may change); resume with the run's scene, or start a new run folder"
+        )
+    if int(scene.solver.frames) <= checkpoint.frame:
+        raise CortexwarpError(
+            f"{folder}: nothing to resume: the last checkpoint is of frame {checkpoint.frame} and solver.frames is "
+            f"{scene.solver.frames}; raise solver.frames (-o solver.frames=N) to extend the run"
+        )
+    return checkpoint
+
+
+def _check_device(checkpoint, device: str, allowed: bool) -> None:
+    """Refuse a checkpoint of the other device kind unless ``allowed``: its bits would not repeat."""
+    if checkpoint.device_kind != device.split(":")[0] and not allowed:
+        raise CortexwarpError(
+            f"{checkpoint.path}: written on {checkpoint.device} ({checkpoint.device_name}), resuming on {device}: the run "
+            "would continue, but its frames would differ from an uninterrupted run's at float32 rounding level "
+            "(the devices round differently); pass --allow-device-change to continue anyway"
+        )
+
+
+def open_writer(
+    scene, folder: Path, *, faces, model, device: str, device_name: str, repair=None, source=None, resume_frame=None,
+    initial_positions=None, overwrite: bool = False,
+):
+    """The :class:`~cortexwarp.output.RunWriter` of ``scene``'s run folder ``folder``: its
+    ``faces``, its ``model``'s per-triangle fields, the device, and the initial ``repair``
+    (a :class:`~cortexwarp.repair.RepairResult`, or None). A batch opens one per world.
+    ``source``, ``resume_frame``, ``initial_positions`` and ``overwrite`` go to the writer as
+    they are (a restart's provenance, a resumed run, replacing an earlier run)."""
+    from .output import RunWriter
+    from .surfaces import anatomical_structure
+
+    return RunWriter(
+        folder,
+        faces=faces,
+        scene_toml=scene.to_toml(),
+        scene=scene.to_dict(),
+        frames=int(scene.solver.frames),
+        mesh_every=scene.output.mesh_every,
+        formats=scene.output.formats,
+        device=device,
+        device_name=device_name,
+        triangle_fields={"growth_rate": model.growth_rate_host, "carrying_capacity": model.carrying_capacity_host},
+        initial_repair=repair.to_dict() if repair is not None else None,
+        coordinate_scale=getattr(scene.mesh, "scale", 1.0),
+        structure=anatomical_structure(getattr(scene.mesh, "source", None)),
+        source=source,
+        resume_frame=resume_frame,
+        initial_positions=initial_positions,
+        overwrite=overwrite,
+    )
 
 
 SLOW_SETUP = 10.0
@@ -271,11 +407,41 @@ def _slow_notice(what: str, quiet: bool):
         print(f"cortexwarp: {what}: done in {_time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
 
 
-def _write_frame(writer, sim) -> dict[str, float]:
-    """Write the simulation's current frame; return its scalar measures."""
-    measures = sim.measures(per_vertex=True)
+@dataclass
+class _Frame:
+    """A frame read from the device: its step, time, positions and measures (the gyrification
+    index a Future while its convex hull is computed)."""
+
+    step: int
+    time: float
+    positions: object
+    measures: dict
+    state: object = None
+    """The simulation's :class:`~cortexwarp.checkpoint.SimulationState` at the frame, for its
+    checkpoint, or None."""
+
+
+def _read_frame(sim, hulls=None, *, state: bool = False) -> _Frame:
+    """The simulation's current frame, its convex hull started in ``hulls`` (an executor; None:
+    computed now); with ``state``, a host copy of the whole state for the frame's checkpoint."""
+    measures = sim.measures(per_vertex=True) if hulls is None else sim.measures(per_vertex=True, hull=hulls)
+    return _Frame(sim.step_count, sim.time, sim.positions(), measures, sim.state() if state else None)
+
+
+def _keep(writer, sim, frame: _Frame, number: int, scene_dict) -> None:
+    """Write the checkpoint of ``frame`` (number ``number``), now on disk, where it holds a state."""
+    if frame.state is not None:
+        from .checkpoint import write_checkpoint
+
+        with signals.deferred():
+            write_checkpoint(writer.out, sim, frame=number, scene_dict=scene_dict, state=frame.state)
+
+
+def _write_frame(writer, frame: _Frame) -> dict[str, float]:
+    """Write a frame read by :func:`_read_frame` (waiting for its hull); return its scalar measures."""
+    measures = {k: v.result() if isinstance(v, Future) else v for k, v in frame.measures.items()}
     with signals.deferred():
-        writer.write_frame(step=sim.step_count, time=sim.time, positions=sim.positions(), measures=measures)
+        writer.write_frame(step=frame.step, time=frame.time, positions=frame.positions, measures=measures)
     return {k: float(v) for k, v in measures.items() if getattr(v, "ndim", 0) == 0}
 
 

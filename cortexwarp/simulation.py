@@ -10,6 +10,7 @@ import numpy as np
 import warp as wp
 
 from . import stability
+from .checkpoint import SimulationState, restart_of
 from .constraints import build_constraints
 from .device import resolve_device
 from .errors import CortexwarpError, NumericalError
@@ -37,53 +38,6 @@ _LIST_ARRAYS = ("anchor", "delta", "near_pairs", "pair_total", "overflow", "rebu
 """The self-intersection rule's arrays that persist from one step to the next (its pair list)."""
 
 
-@dataclasses.dataclass
-class SimulationState:
-    """A host copy of everything the next steps of a :class:`Simulation` depend on
-    (:meth:`Simulation.state`; :meth:`Simulation.set_state` puts it back bit for bit).
-
-    The arrays are float32 as on the device; positions are relative to ``origin``.
-    V vertices, E edges (as in ``mesh.topology.edges``), T triangles.
-    """
-
-    step: int
-    """Steps done."""
-    x: np.ndarray
-    """(V, 3) float32 positions relative to ``origin`` [mm]."""
-    v: np.ndarray
-    """(V, 3) float32 velocities [mm / time]."""
-    a: np.ndarray
-    """(V, 3) float32 accelerations [mm / time^2]."""
-    rest_length: np.ndarray
-    """(E,) float32 elastic rest lengths [mm]."""
-    bending_rest_length: np.ndarray
-    """(E,) float32 bending rest lengths [mm] (0 on boundary edges)."""
-    rest_area: np.ndarray
-    """(T,) float32 triangle rest areas [mm^2]."""
-    growth_rate: np.ndarray
-    """(T,) float32 growth rate per triangle [1 / time] (it may change between frames)."""
-    carrying_capacity: np.ndarray
-    """(T,) float32 carrying capacity per triangle [mm^2]."""
-    origin: np.ndarray
-    """(3,) float64 the model's origin [mm] (the initial mesh's centroid)."""
-    level: int = 0
-    """Adaptive sub-stepping: the next checked call tries sub-steps of dt / 2**level."""
-    energy: float = 0.0
-    """Stability monitor: the kinetic energy at the last accepted check, its next reference."""
-    last_dt: float | None = None
-    """The sub-step size of the last checked call (the ``dt`` measure), None before one."""
-    solver_stats: dict = dataclasses.field(default_factory=dict)
-    """The solver statistics of the last checked call (measures of the implicit integrator)."""
-    pair_list: dict = dataclasses.field(default_factory=dict)
-    """With ``[self_intersection]``: the rule's pair list (arrays by attribute name), which
-    steps reuse until a vertex has moved too far from where it was built."""
-
-    @property
-    def positions(self) -> np.ndarray:
-        """(V, 3) float64 positions in the mesh's coordinates [mm]."""
-        return self.x.astype(np.float64) + self.origin
-
-
 @dataclasses.dataclass(frozen=True)
 class Frame:
     """What :meth:`Simulation.frames` yields after each frame's steps.
@@ -97,6 +51,21 @@ class Frame:
     index: int
     step: int
     time: float
+
+
+def surface_measures(
+    evaluator: MeasureEvaluator, constraints, x: wp.array, origin: np.ndarray, *, per_vertex: bool, hull=None
+) -> dict:
+    """The measures of device positions ``x`` (relative to ``origin`` [mm]): the surface's from
+    ``evaluator`` (``hull``: see :meth:`Simulation.measures`), and with ``constraints`` theirs,
+    with ``per_vertex`` also the (V,) float64 ``constrained`` flags (1.0 for each vertex a
+    constraint moved or held since their reset)."""
+    result = evaluator(x, per_vertex=per_vertex, hull=hull)
+    if constraints is not None:
+        result.update(constraints.measures(x, origin))
+        if per_vertex:
+            result["constrained"] = constraints.constrained.numpy().astype(np.float64)
+    return result
 
 
 class FrameStepper:
@@ -164,8 +133,8 @@ class Simulation(FrameStepper):
     the growth rate and the carrying capacity, device arrays the step reads, change between
     frames (:meth:`set_parameters`).
 
-    A run on one device is repeatable bit for bit: no step uses atomics or any
-    other order-dependent reduction.
+    A run on one device is repeatable bit for bit: no step has an order-dependent reduction
+    (docs/model.md, *Repeatability*).
     """
 
     def __init__(self, scene, *, device: str | None = None, graph: bool = True):
@@ -225,6 +194,14 @@ class Simulation(FrameStepper):
         self._checked_energy = self._energy
         self.stable_dt = stability.estimate_stable_dt(self.model, initial, gamma=self.solver.gamma)
         """Estimated stability limit of the explicit integrator at the initial state [time]."""
+        self.restart = restart_of(scene, self.mesh, exact=self.fit_factor is None and getattr(scene.mesh, "scale", 1.0) == 1.0)
+        """Where a scene whose mesh is another run's frame starts from (:class:`~cortexwarp.checkpoint.Restart`),
+        else None; with that frame's checkpoint the state starts as it was there (velocities,
+        accelerations, rest state), at step 0 and with this scene's parameters."""
+        if self.restart is not None and self.restart.checkpoint is not None:
+            saved = self.restart.checkpoint.state
+            own = {name: getattr(self.model, f"{name}_host").copy() for name in _PARAMETERS}
+            self.set_state(dataclasses.replace(saved, step=0, last_dt=None, solver_stats={}, **own))
         self.setup_time = time.perf_counter() - started - self.compile_time
         """Seconds spent building the model and moving it to the device."""
 
@@ -397,6 +374,8 @@ class Simulation(FrameStepper):
         s = self.device_state
         si = self.constraints.self_intersection if self.constraints is not None else None
         pair_list = {name: getattr(si, name).numpy().copy() for name in _LIST_ARRAYS} if si is not None else {}
+        if pair_list:  # only the listed pairs are valid: the rest of the buffer need not be kept
+            pair_list["near_pairs"] = pair_list["near_pairs"][: min(int(pair_list["pair_total"][0]), len(si.near_pairs))]
         return SimulationState(
             step=self.step_count,
             **{name: getattr(s, name).numpy().copy() for name in _DEVICE_FIELDS},
@@ -446,7 +425,10 @@ class Simulation(FrameStepper):
             if si is not None:
                 if state.pair_list:
                     for name in _LIST_ARRAYS:
-                        _assign(getattr(si, name), state.pair_list[name], f"pair_list.{name}")
+                        array = getattr(si, name)
+                        if name == "near_pairs":
+                            array = array[: len(state.pair_list[name])]
+                        _assign(array, state.pair_list[name], f"pair_list.{name}")
                 else:
                     si.rebuild.fill_(1)
         if positions is not None:
@@ -536,7 +518,7 @@ class Simulation(FrameStepper):
         """(V, 3) float64 elastic plus bending spring forces at the current positions."""
         return self.solver.spring_forces(self.device_state)
 
-    def measures(self, *, per_vertex: bool = False) -> dict:
+    def measures(self, *, per_vertex: bool = False, hull=None) -> dict:
         """The measures of the current surface (see :func:`cortexwarp.measures`).
 
         With the implicit integrator they also hold the solver's statistics over the steps
@@ -551,14 +533,17 @@ class Simulation(FrameStepper):
         (vertices a constraint moved or held during the last ``step`` call), and with
         ``[self_intersection]`` ``correction_passes`` (correction passes run during that call)
         and ``fallback_steps`` (its steps that ran out of passes, or of room for their hits, and put
-        every moved vertex back). With constraints and ``per_vertex``, ``constrained`` is the (V,)
-        flag, 1.0 for each vertex a constraint moved or held during the last ``step`` call.
+        every moved vertex back). ``skull_violations`` and ``self_intersections`` are those of the
+        float32 coordinates a run writes (docs/constraints.md, *Measures*). With constraints and
+        ``per_vertex``, ``constrained`` is the (V,) flag, 1.0 for each vertex a constraint moved or
+        held during the last ``step`` call.
+
+        ``hull``: a :class:`concurrent.futures.Executor`; the gyrification index is then a Future
+        of its value, its convex hull computed there (the run overlaps it with the next frame's steps).
         """
-        result = self._measure(self.device_state.x, per_vertex=per_vertex)
-        if self.constraints is not None:
-            result.update(self.constraints.measures(self.device_state.x, self.model.origin))
-            if per_vertex:
-                result["constrained"] = self.constraints.constrained.numpy().astype(np.float64)
+        result = surface_measures(
+            self._measure, self.constraints, self.device_state.x, self.model.origin, per_vertex=per_vertex, hull=hull
+        )
         result.update({k: v for k, v in self._solver_stats.items() if k != "steps"})
         if self.adaptive:
             result["dt"] = self.dt_history[-1][1] if self.dt_history else self.dt

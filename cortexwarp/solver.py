@@ -54,8 +54,8 @@ class _NewmarkSolver:
         self.batched = model.worlds is not None
         """Whether the model is a batch of worlds (kernels indexed by world, one monitor flag per world)."""
         worlds = model.worlds.models if self.batched else (model,)
-        if self.batched and constraints is not None:
-            raise ValueError("a batch of worlds has no constraints")
+        if self.batched and constraints is not None and constraints.self_intersection is not None:
+            raise ValueError("a batch of worlds has no self-intersection")
         self._world_terms = tuple(_terms_of(m) for m in worlds)
         self._world_gamma = _per_world(gamma, len(worlds))
         self.displacement_limits = _per_world(displacement_limit, len(worlds))
@@ -255,14 +255,8 @@ class _NewmarkSolver:
             self._edge_kernel,
             dim=m.num_edges,
             inputs=[
-                m.edges,
-                m.flaps,
-                m.edge_triangles,
-                m.edge_owns,
-                m.growth_rate,
-                m.carrying_capacity,
+                m.arrays,
                 self.params(dt),
-                m.worlds.edge_world if self.batched else None,
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -350,18 +344,9 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
             self._vertex_kernel,
             dim=m.num_vertices,
             inputs=[
-                m.vertex_edge_start,
-                m.vertex_edges,
-                m.vertex_flap_start,
-                m.vertex_flaps,
-                m.vertex_triangle_start,
-                m.vertex_triangles,
+                m.arrays,
                 self.params(dt),
-                m.worlds.vertex_world if self.batched else None,
                 self._skull_query(),
-                m.edges,
-                m.flaps,
-                m.edge_triangles,
                 state_in.x,
                 state_in.v,
                 state_in.a,

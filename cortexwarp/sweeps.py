@@ -25,7 +25,8 @@ contact sheet of the final surfaces.
 Members run on ``dask.distributed``: an embedded ``LocalCluster`` (one worker per
 CPU core; on GPUs one worker per card through dask-cuda's ``LocalCUDACluster``)
 or an existing cluster (``--scheduler``). Each Dask task runs a batch of members
-(:func:`_run_batch`). A member that fails is recorded with its message while the
+(:func:`_run_batch`: one :class:`~cortexwarp.Batch` of worlds where they can share
+one, else one run after another). A member that fails is recorded with its message while the
 others go on; a task whose worker is lost is run again by Dask on another worker.
 
 Exit status: 0 every member done, 2 bad input (sweep file, scenes, options),
@@ -43,7 +44,6 @@ import json
 import math
 import os
 import re
-import shutil
 import signal
 import sys
 import threading
@@ -434,10 +434,15 @@ class _Task:
     base: str
     values: dict[str, Any]
     folder: str
+    since: float | None = None
+    """Keep a completed run only if it started at or after this time (seconds since the
+    epoch): with ``--overwrite``, what an earlier sweep left is run again, what this
+    sweep finished before a lost worker's task came back is kept. None: any completed run."""
 
 
-def _finished(folder: Path, scene_dict: Mapping[str, Any] | None = None) -> dict | None:
-    """The run.json of a completed run in ``folder`` (of the same scene, if given), else None."""
+def _finished(folder: Path, scene_dict: Mapping[str, Any] | None = None, since: float | None = None) -> dict | None:
+    """The run.json of a completed run in ``folder`` (of the same scene, if given; started at
+    or after ``since``, if given), else None."""
     try:
         info = json.loads((folder / "run.json").read_text())
     except (OSError, ValueError):
@@ -448,6 +453,15 @@ def _finished(folder: Path, scene_dict: Mapping[str, Any] | None = None) -> dict
         from .output import _jsonable
 
         if info.get("scene") != _jsonable(scene_dict):
+            return None
+    if since is not None:
+        import datetime
+
+        try:
+            started = datetime.datetime.strptime(info.get("started") or "", "%Y-%m-%dT%H:%M:%S%z").timestamp()
+        except ValueError:
+            return None
+        if started < math.floor(since):
             return None
     return info
 
@@ -471,7 +485,7 @@ def _worker_name() -> str | None:
         return None
 
 
-def _record(task: _Task, status: str, message: str, info: Mapping | None, wall: float, skipped: bool = False) -> dict:
+def _record(task: _Task, status: str, message: str, info: Mapping | None, wall: float) -> dict:
     return {
         "member": task.name,
         "status": status,
@@ -481,22 +495,17 @@ def _record(task: _Task, status: str, message: str, info: Mapping | None, wall: 
         "device_name": ((info or {}).get("device") or {}).get("name"),
         "worker": _worker_name(),
         "wall_time": (info or {}).get("wall_time", wall),
-        "skipped": skipped,
     }
 
 
-def _run_member(task: _Task, device: str | None) -> dict:
-    """Run one member into its folder (or keep it where it is already completed); its record."""
+def _run_member(task: _Task, scene, device: str | None) -> dict:
+    """Run one member's scene into its folder alone; its record."""
     from .runner import run
 
     started = _time.perf_counter()
     folder = Path(task.folder)
+    _event({"member": task.name, "state": "running"})
     try:
-        scene = Member(task.name, Path(task.base), task.values).scene()
-        done = _finished(folder, scene.to_dict())
-        if done is not None:
-            return _record(task, "done", "", done, 0.0, skipped=True)
-        _event({"member": task.name, "state": "running"})
         run(scene, out=folder, device=device, quiet=True, overwrite=True)  # the member's own folder: a rerun replaces it
         status, message = "done", ""
     except CortexwarpError as e:
@@ -514,15 +523,83 @@ def _run_member(task: _Task, device: str | None) -> dict:
 
 
 def _run_batch(tasks: Sequence[_Task], device: str | None) -> list[dict]:
-    """One Dask task: run ``tasks`` on this worker's device, one after another; their records.
+    """One Dask task: run ``tasks`` on this worker's device; their records.
 
-    The one place that turns members into runs: every member gets the same run folder
-    a single run of its scene writes.
+    The one place that turns members into runs. Members that a :class:`~cortexwarp.Batch`
+    can step together (:func:`cortexwarp.batch.check_scenes`) run as one batch of worlds in
+    the same launches; the others one after another through :func:`cortexwarp.run`. Either
+    way each member gets the run folder a single run of its scene writes, bit for bit.
     """
-    records = []
+    records, pending, scenes = [], [], []
     for task in tasks:
-        record = _run_member(task, device)
-        _event({"member": task.name, "state": record["status"]})
+        try:
+            scene = Member(task.name, Path(task.base), task.values).scene()
+        except CortexwarpError as e:
+            records.append(_record(task, "failed", str(e).splitlines()[0], None, 0.0))
+            continue
+        done = _finished(Path(task.folder), scene.to_dict(), task.since)
+        if done is not None:  # a task run again after its worker was lost keeps what it finished
+            records.append(_record(task, "done", "", done, 0.0))
+        else:
+            pending.append(task)
+            scenes.append(scene)
+    # A batch writes fresh folders only; a member run again (resumed, or its worker lost)
+    # replaces its own folder through a run of its own.
+    fresh = [i for i, task in enumerate(pending) if not _has_files(Path(task.folder))]
+    if len(fresh) > 1 and _batchable([scenes[i] for i in fresh]):
+        records += _run_as_batch([pending[i] for i in fresh], [scenes[i] for i in fresh], device)
+    else:
+        fresh = []
+    for i, (task, scene) in enumerate(zip(pending, scenes)):
+        if i not in fresh:
+            records.append(_run_member(task, scene, device))
+    order = {task.name: i for i, task in enumerate(tasks)}
+    records.sort(key=lambda r: order[r["member"]])
+    return records
+
+
+def _has_files(folder: Path) -> bool:
+    try:
+        return any(folder.iterdir())
+    except OSError:
+        return False
+
+
+def _batchable(scenes) -> bool:
+    from .batch import check_scenes
+
+    try:
+        check_scenes(scenes)
+    except SceneError:
+        return False
+    return True
+
+
+def _run_as_batch(tasks: Sequence[_Task], scenes, device: str | None) -> list[dict]:
+    """Run members as one batch of worlds; each member's record from its run.json."""
+    from .batch_command import run_batch
+
+    started = _time.perf_counter()
+    for task in tasks:
+        _event({"member": task.name, "state": "running"})
+    try:
+        statuses = run_batch(scenes, folders=[t.folder for t in tasks], device=device, quiet=True)
+        problem = None
+    except CortexwarpError as e:
+        statuses, problem = ["failed"] * len(tasks), str(e).splitlines()[0]
+    except Exception as e:  # a bug must not end the other tasks
+        statuses, problem = ["failed"] * len(tasks), f"{type(e).__name__}: {e}"
+    records = []
+    for task, status in zip(tasks, statuses):
+        try:
+            info = json.loads((Path(task.folder) / "run.json").read_text())
+        except (OSError, ValueError):
+            info = None
+        ok = status == _DONE
+        message = "" if ok else (problem or status.removeprefix("failed: ").splitlines()[0])
+        record = _record(task, "done" if ok else "failed", message, info, _time.perf_counter() - started)
+        if not ok:
+            record["final_measures"] = {}
         records.append(record)
     return records
 
@@ -873,8 +950,8 @@ def sweep(
             cluster, one worker per CPU core, or one per GPU when the device is CUDA.
         workers: workers of the embedded cluster (default: every core, or every GPU).
         batch: members per Dask task (default :data:`DEFAULT_BATCH` of the device kind).
-        device: "cpu", "cuda" or "cuda:N" (None: CUDA if available, else the CPU; with
-            ``scheduler``, each worker's own choice).
+        device: "cpu", "cuda" or "cuda:N": one device (None: every GPU, one worker each, else
+            the CPU; with ``scheduler``, each worker's own default).
         devices: GPUs of the embedded cluster, one worker each (``["cuda:0", "cuda:2"]``).
         resume: keep members whose ``run.json`` says completed for the same scene; run the rest.
         overwrite: run every member again in a folder that holds a sweep.
@@ -903,16 +980,14 @@ def sweep(
         members_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise CortexwarpError(f"{out}: cannot write the sweep folder: {e.strerror or e}") from None
-    tasks = {m.name: _Task(m.name, str(m.base), dict(m.values), str(members_dir / m.name)) for m in sweep.members}
+    since = _time.time() if overwrite and not resume else None
+    tasks = {m.name: _Task(m.name, str(m.base), dict(m.values), str(members_dir / m.name), since) for m in sweep.members}
     records: dict[str, dict] = {}
-    if overwrite and not resume:
-        for task in tasks.values():
-            shutil.rmtree(task.folder, ignore_errors=True)
-    elif resume:
+    if resume:
         for member in sweep.members:
             info = _finished(Path(tasks[member.name].folder), member.scene().to_dict())
             if info is not None:
-                records[member.name] = _record(tasks[member.name], "done", "", info, 0.0, skipped=True)
+                records[member.name] = _record(tasks[member.name], "done", "", info, 0.0)
     todo = [tasks[m.name] for m in sweep.members if m.name not in records]
     bar = None
     if progress is None and not quiet:
@@ -1034,7 +1109,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://host:8786 (default: a local cluster)")
     parser.add_argument("--workers", type=int, metavar="N", help="workers of the local cluster (default: one per CPU core, or per GPU)")
     parser.add_argument("--batch", type=int, metavar="B", help=f"members per task (default {DEFAULT_BATCH['cpu']} on the CPU, {DEFAULT_BATCH['cuda']} on a GPU)")
-    parser.add_argument("--device", metavar="DEVICE", help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
+    parser.add_argument("--device", metavar="DEVICE", help="cpu, cuda or cuda:N: one device (default: every GPU, one worker each, else every CPU core)")
     parser.add_argument("--devices", metavar="LIST", help="GPUs of the local cluster, one worker each, e.g. cuda:0,cuda:2")
     parser.add_argument("--resume", action="store_true", help="keep members already completed in DIR; run the rest")
     parser.add_argument("--overwrite", action="store_true", help="run every member again in a folder that holds a sweep")

@@ -36,7 +36,9 @@ def problem(tmp_path_factory):
     )
     truth = np.where(labels == 1, TRUTH[1], TRUTH[0])
     sim = cw.Simulation(cw.load_scene(root / "scene.toml").with_overrides({"model.growth_rate": truth}), device="cpu")
-    sim.step(STEPS)
+    sim.step(STEPS // 2)
+    _write_mesh(root / "target_mid.ply", sim.positions(), sim.faces)
+    sim.step(STEPS - STEPS // 2)
     x, faces = sim.positions(), sim.faces
     _write_mesh(root / "target.ply", x, faces)
     # The same surface with every triangle split in four: another connectivity.
@@ -114,6 +116,16 @@ def test_fit_to_a_target_of_another_connectivity_converges(device, problem, tmp_
         assert value == pytest.approx(truth, rel=0.05)
 
 
+def test_fit_to_targets_at_two_times(device, problem, tmp_path):
+    root, labels = problem
+    out = tmp_path / "out"
+    fit_file = _fit_file(root, "times.toml", target=["target_mid.ply", "target.ply"], time=[STEPS * 0.025, STEPS * 0.05])
+    assert main(["fit", str(fit_file), "--out", str(out), "--device", device, "-q"]) == 0
+    assert json.loads((out / "fit.json").read_text())["time"] == [STEPS * 0.025, STEPS * 0.05]
+    for value, truth in zip(_regions(out, labels), TRUTH):
+        assert value == pytest.approx(truth, rel=0.05)
+
+
 def test_adam_lowers_the_loss(problem, tmp_path):
     root, _ = problem
     out = tmp_path / "out"
@@ -135,6 +147,7 @@ BAD = {
     "labels without regions": ({"field": "triangles"}, 'fit.labels: only valid with field = "regions"'),
     "wrong label count": ({"labels": "short.npy"}, "fit.labels"),
     "time off the steps": ({"time": 0.123}, "fit.time"),
+    "a time per target": ({"target": ["target.ply", "target_mid.ply"], "time": 5.0}, "fit.time: 1 times for 2 targets"),
 }
 
 
@@ -190,3 +203,27 @@ def test_parametrisations_map_gradients_back_exactly(problem, kind):
     assert float(gradient @ d) == pytest.approx((objective(z + h * d) - objective(z - h * d)) / (2 * h), rel=1e-6)
     if kind == "triangles":
         assert field.penalty(z)[0] > 0.0 and field.penalty(np.full_like(z, 0.3))[0] == 0.0
+
+
+def test_a_gifti_mesh_gets_a_gifti_overlay_of_the_fitted_field(device, problem, tmp_path):
+    import nibabel as nib
+
+    root, labels = problem
+    mesh = cw.TriangleMesh.from_file(root / "start.ply")
+    image = nib.gifti.GiftiImage(darrays=[
+        nib.gifti.GiftiDataArray(mesh.vertices.astype(np.float32), intent="NIFTI_INTENT_POINTSET", datatype="NIFTI_TYPE_FLOAT32"),
+        nib.gifti.GiftiDataArray(mesh.faces.astype(np.int32), intent="NIFTI_INTENT_TRIANGLE", datatype="NIFTI_TYPE_INT32"),
+    ])
+    nib.save(image, str(tmp_path / "start.surf.gii"))
+    scene = (root / "scene.toml").read_text().replace('source = "start.ply"', f'source = "{tmp_path / "start.surf.gii"}"')
+    (tmp_path / "scene.toml").write_text(scene)
+    fit_file = _fit_file(root, "gifti.toml", scene=str(tmp_path / "scene.toml"), max_iterations=1)
+    out = tmp_path / "out"
+    assert main(["fit", str(fit_file), "--out", str(out), "--device", device, "-q"]) == 0
+    overlay = nib.load(str(out / "fitted_growth_rate.func.gii")).darrays[0].data
+    fitted = np.load(out / "fitted_growth_rate.npy")
+    assert overlay.shape == (mesh.num_vertices,)
+    # Per vertex: the area-weighted mean of its triangles, so within their range.
+    for i in range(mesh.num_vertices):
+        around = fitted[np.any(mesh.faces == i, axis=1)]
+        assert around.min() - 1e-6 <= overlay[i] <= around.max() + 1e-6
