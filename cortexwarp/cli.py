@@ -124,13 +124,14 @@ def _main(argv: list[str] | None) -> int:
 
             device = resolve_device(args.device) if args.device is not None else None
             out = resolve_out(scene, args.out)
+            before = run_json_stamp(out)
             try:
                 run(
                     scene, out=out, device=device, quiet=args.quiet, resume=args.resume,
                     allow_device_change=args.allow_device_change, overwrite=args.overwrite,
                 )
             finally:
-                draw_measures(out)
+                draw_measures(out, before)
         except CortexwarpError as e:  # NumericalError included: exit status 3
             _error(str(e))
             return e.exit_code
@@ -142,12 +143,26 @@ def _main(argv: list[str] | None) -> int:
     return 0
 
 
-def draw_measures(folder) -> None:
+def run_json_stamp(folder):
+    """What identifies ``folder``'s ``run.json`` as it is now (None where there is none): give it
+    to :func:`draw_measures` to draw only where the run in between wrote the folder."""
+    try:
+        st = (folder / "run.json").stat()
+    except OSError:
+        return None
+    return (st.st_ino, st.st_mtime_ns, st.st_size)
+
+
+def draw_measures(folder, before=False) -> None:
     """Draw ``measures.png`` of the run in ``folder`` after the run, however it ended (a run
-    writes data only): only where this process wrote a frame there, a note where it cannot.
+    writes data only): only where this process wrote a frame there, and ``run.json`` is not
+    what it was ``before`` (:func:`run_json_stamp` taken before the run; a run refused before
+    it wrote must not touch the earlier run's folder); a note where it cannot.
     Every command that runs scenes calls it after each run."""
     import json
 
+    if before is not False and run_json_stamp(folder) == before:
+        return
     try:
         info = json.loads((folder / "run.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):

@@ -89,7 +89,7 @@ def read_overlay(path: str | os.PathLike) -> np.ndarray:
     except FieldError:
         raise
     except Exception as exc:
-        raise FieldError(not_valid(str(path), f"overlay ({OVERLAY_KINDS})", exc)) from None
+        raise FieldError(f"{not_valid(str(path), 'overlay', exc)}; overlays are {OVERLAY_KINDS}") from None
     return _checked_overlay(np.asarray(data), path)
 
 
@@ -171,7 +171,7 @@ def read_labels(path: str | os.PathLike) -> LabelFile:
     except FieldError:
         raise
     except Exception as exc:
-        raise FieldError(not_valid(str(path), f"label ({_LABEL_KINDS})", exc)) from None
+        raise FieldError(f"{not_valid(str(path), 'label', exc)}; label files are {_LABEL_KINDS}") from None
 
 
 def _quiet():

@@ -345,6 +345,7 @@ class RunWriter:
                 earlier = _run_files(self.target)
                 for leftover in self.target.glob(f"{_STAGING}*"):  # of runs killed while replacing (we hold the lock)
                     shutil.rmtree(leftover, ignore_errors=True)
+                (self.target / _RESERVE).unlink(missing_ok=True)  # of a run killed outright
                 if earlier:
                     self.out = self.target / f"{_STAGING}{os.getpid()}"
             self.out.mkdir(exist_ok=True)

@@ -125,7 +125,7 @@ def reproduce(
     that holds a run is an input error.
     """
     from . import figures
-    from .cli import draw_measures
+    from .cli import draw_measures, run_json_stamp
     from .device import resolve_device
     from .runner import run
     from .scene import load_scene
@@ -149,10 +149,11 @@ def reproduce(
         if not (reuse and _reusable(out / name, scene)):
             if not quiet:
                 print(f"cortexwarp reproduce: {name}", file=sys.stderr)
+            before = run_json_stamp(out / name)
             try:
                 run(scene, out=out / name, device=device, quiet=quiet, overwrite=overwrite or reuse)
             finally:
-                draw_measures(out / name)
+                draw_measures(out / name, before)
         record = json.loads((out / name / "run.json").read_text())
         summary["device"] = record.get("device")
         summary["runs"][name] = {
