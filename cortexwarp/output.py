@@ -81,6 +81,18 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
+def _write_whole(path: Path, mesh, **options) -> None:
+    """``meshio.write`` through a temporary file renamed over ``path``, so that a run killed
+    while it writes a snapshot leaves no cut-off file under a snapshot's name."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        meshio.write(tmp, mesh, **options)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def _replace_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file, so that ``path`` is always whole."""
     tmp = path.with_name(path.name + ".tmp")
@@ -397,12 +409,12 @@ class RunWriter:
             rel = f"vtu/frame_{frame:05d}.vtu"
             (self.out / "vtu").mkdir(exist_ok=True)
             point_data = {**fields, **field_files.point_data(positions)}
-            meshio.write(self.out / rel, meshio.Mesh(mesh.points, mesh.cells, point_data=point_data), file_format="vtu")
+            _write_whole(self.out / rel, meshio.Mesh(mesh.points, mesh.cells, point_data=point_data), file_format="vtu")
             self._snapshots.append((time, rel))
             self._write_pvd()
         if "ply" in self.formats:
             (self.out / "ply").mkdir(exist_ok=True)
-            meshio.write(self.out / f"ply/frame_{frame:05d}.ply", mesh, file_format="ply", binary=True)
+            _write_whole(self.out / f"ply/frame_{frame:05d}.ply", mesh, file_format="ply", binary=True)
 
     def _write_pvd(self) -> None:
         lines = [
@@ -449,7 +461,7 @@ class RunWriter:
                 self._csv_file.truncate(self._csv_end)
             if status == "completed" and self._last is not None:
                 positions, fields = self._last
-                meshio.write(
+                _write_whole(
                     self.out / "final.ply",
                     meshio.Mesh(positions, [("triangle", self.faces)], point_data=fields),
                     file_format="ply",
