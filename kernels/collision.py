@@ -292,39 +292,58 @@ MEET = wp.constant(2)
 
 
 @wp.func
+def pair_corners(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
+    """The corners of triangles f and g of ``x``."""
+    return x[f[0]], x[f[1]], x[f[2]], x[g[0]], x[g[1]], x[g[2]]
+
+
+@wp.func
+def box_corner(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """The lower corner of the pair's boxes, the origin of its exact tests."""
+    return wp.min(wp.min(wp.min(a, b), wp.min(c, p)), wp.min(q, r))
+
+
+@wp.func
+def corners_meet(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """:func:`triangles_meet` on the float64 coordinates relative to :func:`box_corner`."""
+    o = box_corner(a, b, c, p, q, r)
+    return triangles_meet(
+        relative_double(a, o), relative_double(b, o), relative_double(c, o),
+        relative_double(p, o), relative_double(q, o), relative_double(r, o),
+    )
+
+
+@wp.func
 def contact(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i, clearance: float):
     """How close triangles f and g of ``x`` are: MEET, NEAR (closer than ``clearance`` [mm]) or
     APART. The float32 box rejection (grown by the clearance), the exact test
     :func:`triangles_meet` on float64 coordinates relative to the boxes' corner, then (clearance
     > 0) :func:`triangle_distance` in float32 on those relative coordinates (a millimetre-sized
     pair's distance to within about 1e-7 mm, whatever the absolute coordinates)."""
-    a = x[f[0]]
-    b = x[f[1]]
-    c = x[f[2]]
-    p = x[g[0]]
-    q = x[g[1]]
-    r = x[g[2]]
+    a, b, c, p, q, r = pair_corners(x, f, g)
     if boxes_apart(a, b, c, p, q, r, clearance):
         return APART
-    o = wp.min(wp.min(wp.min(a, b), wp.min(c, p)), wp.min(q, r))
-    ra = relative_double(a, o)
-    rb = relative_double(b, o)
-    rc = relative_double(c, o)
-    rp = relative_double(p, o)
-    rq = relative_double(q, o)
-    rr = relative_double(r, o)
-    if triangles_meet(ra, rb, rc, rp, rq, rr):
+    if corners_meet(a, b, c, p, q, r):
         return MEET
     if clearance > 0.0:
-        if triangle_distance(wp.vec3(ra), wp.vec3(rb), wp.vec3(rc), wp.vec3(rp), wp.vec3(rq), wp.vec3(rr)) < clearance:
+        o = box_corner(a, b, c, p, q, r)
+        d = triangle_distance(
+            wp.vec3(relative_double(a, o)), wp.vec3(relative_double(b, o)), wp.vec3(relative_double(c, o)),
+            wp.vec3(relative_double(p, o)), wp.vec3(relative_double(q, o)), wp.vec3(relative_double(r, o)),
+        )
+        if d < clearance:
             return NEAR
     return APART
 
 
 @wp.func
 def triangles_intersect(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
-    """Whether triangles f and g of ``x`` share a point (:func:`contact` without a clearance)."""
-    return contact(x, f, g, 0.0) == MEET
+    """Whether triangles f and g of ``x`` share a point: :func:`contact` without a clearance (the
+    same verdict, without the distance's code)."""
+    a, b, c, p, q, r = pair_corners(x, f, g)
+    if boxes_apart(a, b, c, p, q, r, 0.0):
+        return False
+    return corners_meet(a, b, c, p, q, r)
 
 
 @wp.func
