@@ -171,6 +171,18 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
+def _write_whole(path: Path, mesh, **options) -> None:
+    """``meshio.write`` through a temporary file renamed over ``path``, so that a run killed
+    while it writes a snapshot leaves no cut-off file under a snapshot's name."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        meshio.write(tmp, mesh, **options)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def _replace_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file, so that ``path`` is always whole."""
     tmp = path.with_name(path.name + ".tmp")
@@ -623,17 +635,13 @@ class RunWriter:
             if fmt not in self.formats:
                 continue
             rel = f"{fmt}/frame_{frame:05d}.{fmt}"
-            try:
-                with self._writing(rel):
-                    (self.out / fmt).mkdir(exist_ok=True)
-                    if fmt == "vtu":
-                        point_data = {**fields, **self._field_files.point_data(positions)}
-                        meshio.write(self.out / rel, meshio.Mesh(mesh.points, mesh.cells, point_data=point_data), file_format="vtu")
-                    else:
-                        meshio.write(self.out / rel, mesh, file_format="ply", binary=True)
-            except WriteError:
-                (self.out / rel).unlink(missing_ok=True)  # ours, and not whole
-                raise
+            with self._writing(rel):
+                (self.out / fmt).mkdir(exist_ok=True)
+                if fmt == "vtu":
+                    point_data = {**fields, **self._field_files.point_data(positions)}
+                    _write_whole(self.out / rel, meshio.Mesh(mesh.points, mesh.cells, point_data=point_data), file_format="vtu")
+                else:
+                    _write_whole(self.out / rel, mesh, file_format="ply", binary=True)
             if fmt == "vtu":
                 self._snapshots.append((time, rel))
                 with self._writing("series.pvd"):
@@ -696,17 +704,13 @@ class RunWriter:
                     self._csv_file.truncate(self._csv_end)
             if status == "completed" and self._last is not None and self._write_error is None:
                 positions, fields = self._last
-                try:
-                    with self._writing("final.ply"):
-                        meshio.write(
-                            self.out / "final.ply",
-                            meshio.Mesh(positions, [("triangle", self.faces)], point_data=fields),
-                            file_format="ply",
-                            binary=True,
-                        )
-                except WriteError:
-                    (self.out / "final.ply").unlink(missing_ok=True)
-                    raise
+                with self._writing("final.ply"):
+                    _write_whole(
+                        self.out / "final.ply",
+                        meshio.Mesh(positions, [("triangle", self.faces)], point_data=fields),
+                        file_format="ply",
+                        binary=True,
+                    )
                 with self._writing("final.surf.gii"):
                     self._field_files.final(positions, fields)
         except WriteError:
