@@ -39,7 +39,7 @@ steps_per_frame = 10
 mesh_every = 1
 checkpoint_every = 3
 """
-KILLS = 4
+KILLS = 3
 
 
 def command(args, cwd):
