@@ -655,24 +655,25 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     """Run ``cortexwarp fit`` with ``argv`` (the arguments after ``fit``); return the exit status."""
-    import signal
-
     try:
         args = _parser().parse_args(argv)
     except SystemExit as e:
         return int(e.code or 0)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        spec = load_fit(args.fit_file)
-        from .device import resolve_device
+    from . import signals
 
-        device = resolve_device(args.device) if args.device is not None else None
-        fit(spec, args.out, device=device, resume=args.resume, quiet=args.quiet)
-    except CortexwarpError as e:
-        for line in str(e).splitlines() or [""]:
-            print(f"cortexwarp: error: {line}", file=sys.stderr)
-        return e.exit_code
-    except KeyboardInterrupt:
-        print(f"cortexwarp: interrupted; the last iterate is in {args.out}/fit_state.json (--resume goes on)", file=sys.stderr)
-        return 130
+    with signals.handled():  # SIGINT, SIGTERM and SIGHUP alike
+        try:
+            spec = load_fit(args.fit_file)
+            from .device import resolve_device
+
+            device = resolve_device(args.device) if args.device is not None else None
+            fit(spec, args.out, device=device, resume=args.resume, quiet=args.quiet)
+        except CortexwarpError as e:
+            for line in str(e).splitlines() or [""]:
+                print(f"cortexwarp: error: {line}", file=sys.stderr)
+            return e.exit_code
+        except KeyboardInterrupt as e:
+            stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
+            print(f"cortexwarp: {stop}; the last iterate is in {args.out}/fit_state.json (--resume goes on)", file=sys.stderr)
+            return stop.exit_code
     return 0

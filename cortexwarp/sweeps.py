@@ -44,7 +44,6 @@ import json
 import math
 import os
 import re
-import signal
 import sys
 import threading
 import time as _time
@@ -1120,7 +1119,13 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     """Run ``cortexwarp sweep`` with ``argv`` (the arguments after ``sweep``); return the exit status."""
     args = _parser().parse_args(argv)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    from . import signals
+
+    with signals.handled():  # SIGINT, SIGTERM and SIGHUP alike
+        return _main(args, signals)
+
+
+def _main(args, signals) -> int:
     out = args.out
     try:
         import warp as wp
@@ -1136,10 +1141,11 @@ def main(argv: list[str]) -> int:
         for line in str(e).splitlines() or [""]:
             print(f"cortexwarp: error: {line}", file=sys.stderr)
         return e.exit_code
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
+        stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
         where = f"; every finished member is in {Path(out) / 'members'}, --resume runs the rest" if out else ""
-        print(f"cortexwarp: interrupted{where}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        print(f"cortexwarp: {stop}{where}", file=sys.stderr)
+        return stop.exit_code
     if result.failed:
         failed = [r for r in result.rows if r["status"] != "done"]
         for row in failed[:10]:

@@ -189,3 +189,24 @@ def test_sigterm_from_a_scheduler(tmp_path, device):
     lines = [line for line in stderr.splitlines() if not line.startswith("Warp CUDA warning")]
     assert proc.returncode == 143 and lines == [f"cortexwarp: interrupted by SIGTERM; every finished frame is in {out}"]
     _check_interrupted(out, "SIGTERM")
+
+
+@pytest.mark.parametrize("command", ["fit", "sweep"])
+def test_fit_and_sweep_end_on_sigterm_like_a_run(tmp_path, monkeypatch, capsys, command):
+    # The scheduler's SIGTERM while the work runs: one line, exit status 143, as for a run.
+    from cortexwarp import fit, sweeps
+
+    def stopped(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise AssertionError("SIGTERM did not stop the command")
+
+    if command == "fit":
+        monkeypatch.setattr(fit, "load_fit", lambda path: None)
+        monkeypatch.setattr(fit, "fit", stopped)
+        argv = ["fit", str(tmp_path / "fit.toml"), "--out", str(tmp_path / "F"), "--device", "cpu", "-q"]
+    else:
+        monkeypatch.setattr(sweeps, "sweep", stopped)
+        argv = ["sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "S"), "-q"]
+    code, err = main(argv, capsys)
+    assert code == 143 and len(err) == 1 and err[0].startswith("cortexwarp: interrupted by SIGTERM")
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
