@@ -405,7 +405,11 @@ class RunWriter:
         for key in ("started", "source", "resumed", "initial_repair"):
             if earlier.get(key) is not None:
                 self._info[key] = earlier[key]
-        self._info["resumed"] = [*self._info["resumed"], {"frame": frame, "at": _time.strftime("%Y-%m-%dT%H:%M:%S%z")}]
+        previous = run_status(self.out, earlier) if earlier else "unknown"  # "killed" where its process died
+        self._info["resumed"] = [
+            *self._info["resumed"], {"frame": frame, "at": _time.strftime("%Y-%m-%dT%H:%M:%S%z"), "after": previous}
+        ]
+        self._log_line(f"the run before was {previous}")
         keep = frame + 1
         csv_path = self.out / "measures.csv"
         lines = csv_path.read_bytes().splitlines(keepends=True)

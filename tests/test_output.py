@@ -210,6 +210,13 @@ def test_readable_while_writing_and_after_a_crash(tmp_path):
     assert strict_json(tmp_path / "run.json")["status"] == "running"
     assert run_status(tmp_path) == "killed"  # run.json says running, its process is gone
     assert not (tmp_path / "final.ply").exists()
+    resumed = RunWriter(
+        tmp_path, faces=FACES, scene_toml=SCENE_TOML, scene=SCENE, frames=4, mesh_every=2, formats=("vtu",),
+        device="cpu", device_name="test cpu", resume_frame=1,
+    )
+    resumed.close("interrupted")
+    assert strict_json(tmp_path / "run.json")["resumed"][-1]["after"] == "killed"  # --resume says how the run before ended
+    assert "the run before was killed" in (tmp_path / "run.log").read_text()
 
 
 @pytest.mark.parametrize(
