@@ -58,12 +58,12 @@ def frames_on_disk(out: Path) -> int:
         return 0
 
 
-def read_back(out: Path, reference) -> int:
+def read_back(out: Path, reference, status: str) -> int:
     """Read every file of a killed run; each holds a prefix of the reference run's frames.
     Returns the frames in frames.h5."""
     with cw.open_run(out) as run:
         n = len(run)
-        assert run.status in ("running", "killed", "interrupted")
+        assert run.status == status
         np.testing.assert_array_equal(np.asarray(run.positions), reference["positions"][:n])
         for name, values in run.measures.items():
             np.testing.assert_array_equal(values, reference["measures"][name][:n])
@@ -102,11 +102,12 @@ def test_killed_at_random_moments_and_resumed(tmp_path):
         while process.poll() is None and frames_on_disk(out) < target:
             time.sleep(0.002)
         time.sleep(rng.uniform(0.0, 0.02))  # somewhere inside the next frame
-        if process.poll() is None:
+        killed = process.poll() is None
+        if killed:
             process.send_signal(signal.SIGKILL)
             kills += 1
         process.wait()
-        n = read_back(out, reference)
+        n = read_back(out, reference, "killed" if killed else "completed")
         assert n >= start  # nothing already on disk was lost
     assert kills >= KILLS - 1
     final = command(args + ["--resume"], tmp_path)
