@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .device import resolve_device
 from .errors import MeshError
 
 __all__ = ["RepairError", "RepairResult", "intersecting_pairs", "repair_self_intersections"]
@@ -87,6 +88,7 @@ def intersecting_pairs(vertices: np.ndarray, faces: np.ndarray, *, clearance: fl
     """
     from .kernels import collision as C
 
+    device = resolve_device(device)
     vertices = np.asarray(vertices, dtype=np.float64)
     x = wp.array((vertices - vertices.mean(axis=0)).astype(np.float32), dtype=wp.vec3, device=device)
     tris = wp.array(np.asarray(faces, dtype=np.int32), dtype=wp.vec3i, device=device)

@@ -26,6 +26,19 @@ def test_a_cpu_run_prints_no_gpu_driver_notice():
     assert result.stderr == ""
 
 
+def test_cortexwarp_check_prints_no_gpu_driver_notice(tmp_path):
+    # `cortexwarp check` starts Warp through the exact test, not through a run.
+    import trimesh
+
+    mesh = tmp_path / "sphere.ply"
+    trimesh.creation.icosphere(subdivisions=1, radius=10.0).export(mesh)
+    code = f"from cortexwarp import cli; raise SystemExit(cli.main(['check', {str(mesh)!r}]))"
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "self-intersecting   0 pairs" in result.stdout
+    assert result.stderr == ""
+
+
 def test_a_run_folder_named_in_another_script_draws_without_warnings(tmp_path, device, capsys, recwarn):
     out = tmp_path / "运行-रन"
     assert cli.main(["--device", device, "-q", "--out", str(out), *TINY]) == 0
