@@ -18,7 +18,7 @@ import sys
 import time as _time
 from pathlib import Path
 
-from .errors import CortexwarpError, NumericalError
+from .errors import CortexwarpError, NumericalError, print_error
 
 __all__ = ["main", "run_batch"]
 
@@ -171,8 +171,7 @@ def _main(argv: list[str]) -> int:
         device = resolve_device(args.device) if args.device is not None else None
         status = run_batch(scenes, out=args.out, device=device, quiet=args.quiet)
     except CortexwarpError as e:
-        for line in str(e).splitlines() or [""]:
-            print(f"cortexwarp: error: {line}", file=sys.stderr)
+        print_error(e)
         return e.exit_code
     except KeyboardInterrupt as e:
         stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()

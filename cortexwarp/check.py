@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import CortexwarpError
+from .errors import CortexwarpError, print_error
 
 __all__ = ["MeshReport", "inspect_mesh", "main"]
 
@@ -250,6 +249,5 @@ def main(argv: list[str] | None = None) -> int:
         print(f"repair: {result.summary()}; written to {written}" + (" (in the file's units)" if args.scale != 1 else ""))
         return 0
     except CortexwarpError as e:
-        for line in str(e).splitlines():
-            print(f"cortexwarp: error: {line}", file=sys.stderr)
+        print_error(e)
         return e.exit_code

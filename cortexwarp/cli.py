@@ -17,6 +17,7 @@ import warnings
 
 from . import signals
 from .errors import CortexwarpError
+from .errors import print_error as _error
 
 __all__ = ["main"]
 
@@ -60,11 +61,6 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     parser.add_argument("--version", action="version", version=f"cortexwarp {__version__}")
     return parser
-
-
-def _error(message: str) -> None:
-    for line in str(message).splitlines() or [""]:
-        print(f"cortexwarp: error: {line}", file=sys.stderr)
 
 
 #: Subcommands: the first argument picks one; anything else is a scene file.

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-__all__ = ["CortexwarpError", "MeshError", "SceneError", "NumericalError", "WriteError", "not_valid"]
+import sys
+
+__all__ = ["CortexwarpError", "MeshError", "SceneError", "NumericalError", "WriteError", "not_valid", "print_error"]
 
 
 class CortexwarpError(Exception):
@@ -73,3 +75,9 @@ class WriteError(CortexwarpError):
     """
 
     exit_code = 1
+
+
+def print_error(message) -> None:
+    """Write ``message`` to stderr as the commands report errors: ``cortexwarp: error: <line>``, one per line."""
+    for line in str(message).splitlines() or [""]:
+        print(f"cortexwarp: error: {line}", file=sys.stderr)

@@ -31,12 +31,11 @@ import math
 import os
 import sys
 import time as _time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from .errors import CortexwarpError, SceneError
+from .errors import CortexwarpError, SceneError, print_error
 
 __all__ = ["FitSpec", "fit", "load_fit", "main"]
 
@@ -111,18 +110,9 @@ def load_fit(path) -> FitSpec:
     one line each (``FIT.toml: fit.key: what is wrong; valid: ...``)."""
     path = Path(path)
     label = str(path)
-    try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise SceneError([f"{label}: fit file not found"]) from None
-    except IsADirectoryError:
-        raise SceneError([f"{label}: is a folder, not a fit file"]) from None
-    except OSError as e:
-        raise SceneError([f"{label}: cannot read: {e.strerror}"]) from None
-    except UnicodeDecodeError as e:
-        raise SceneError([f"{label}: not UTF-8 text (byte {e.start})"]) from None
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError([f"{label}: invalid TOML: {e}"]) from None
+    from .scene import read_toml
+
+    data = read_toml(path, "fit")
     problems = []
 
     def problem(key: str, what: str) -> None:
@@ -669,8 +659,7 @@ def main(argv: list[str]) -> int:
             device = resolve_device(args.device) if args.device is not None else None
             fit(spec, args.out, device=device, resume=args.resume, quiet=args.quiet)
         except CortexwarpError as e:
-            for line in str(e).splitlines() or [""]:
-                print(f"cortexwarp: error: {line}", file=sys.stderr)
+            print_error(e)
             return e.exit_code
         except KeyboardInterrupt as e:
             stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()

@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .errors import CortexwarpError
+from .errors import CortexwarpError, print_error
 from .paper import FAR_FROM_PATCH, RUNS, correlation, scene_dir
 
 __all__ = ["RUNS", "hypotheses", "main", "reproduce", "scene_dir"]
@@ -221,8 +220,7 @@ def main(argv: list[str]) -> int:
                     reuse=args.reuse, overwrite=args.overwrite, quiet=args.quiet,
                 )
         except CortexwarpError as e:
-            for line in str(e).splitlines() or [""]:
-                print(f"cortexwarp: error: {line}", file=sys.stderr)
+            print_error(e)
             return e.exit_code
         except KeyboardInterrupt as e:
             stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()

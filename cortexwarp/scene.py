@@ -1304,6 +1304,30 @@ def _emit(table: Mapping[str, Any], prefix: str, lines: list[str]) -> None:
 # ---------------------------------------------------------------------------
 
 
+
+def read_toml(path: Path, kind: str) -> dict:
+    """The TOML table of the file at ``path`` (a ``kind`` file: "scene", "fit", "sweep").
+
+    Raises :class:`SceneError` with one line naming the file where it is missing, a folder,
+    unreadable, not UTF-8 or not TOML. A byte-order mark (some Windows editors write one) is
+    not TOML, but it is not an error of the file either.
+    """
+    label = str(path)
+    try:
+        return tomllib.loads(Path(path).read_bytes().removeprefix(b"\xef\xbb\xbf").decode("utf-8"))
+    except FileNotFoundError:
+        problem = f"{kind} file not found"
+    except IsADirectoryError:
+        problem = f"is a folder, not a {kind} file"
+    except OSError as e:
+        problem = f"cannot read: {e.strerror}"
+    except UnicodeDecodeError as e:
+        problem = f"not UTF-8 text (byte {e.start}); a TOML file is UTF-8"
+    except tomllib.TOMLDecodeError as e:
+        problem = f"invalid TOML: {e}"
+    raise SceneError([f"{label}: {problem}"])
+
+
 def load_scene(path: str | os.PathLike, *, overrides: Any = None) -> Scene:
     """Read, validate and resolve a TOML scene file.
 
@@ -1336,18 +1360,9 @@ def load_scene(path: str | os.PathLike, *, overrides: Any = None) -> Scene:
     path = Path(path)
     label = str(path)
     try:
-        # A byte-order mark (some Windows editors write one) is not TOML, but it is not an error of the scene either.
-        data = tomllib.loads(path.read_bytes().removeprefix(b"\xef\xbb\xbf").decode("utf-8"))
-    except FileNotFoundError:
-        resolver.problems.append(f"{label}: scene file not found")
-    except IsADirectoryError:
-        resolver.problems.append(f"{label}: is a folder, not a scene file")
-    except OSError as e:
-        resolver.problems.append(f"{label}: cannot read: {e.strerror}")
-    except UnicodeDecodeError as e:
-        resolver.problems.append(f"{label}: not UTF-8 text (byte {e.start}); a TOML file is UTF-8")
-    except tomllib.TOMLDecodeError as e:
-        resolver.problems.append(f"{label}: invalid TOML: {e}")
+        data = read_toml(path, "scene")
+    except SceneError as e:
+        resolver.problems.extend(e.problems)
     else:
         resolver.add(data, _Origin(label, Path(os.path.abspath(path)).parent, "the folder of the scene file", False, 0))
     if overrides is not None:

@@ -47,12 +47,11 @@ import re
 import sys
 import threading
 import time as _time
-import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence, TextIO
 
-from .errors import CortexwarpError, SceneError
+from .errors import CortexwarpError, SceneError, print_error
 
 __all__ = ["Member", "Sweep", "SweepResult", "load_sweep", "main", "sweep"]
 
@@ -272,18 +271,9 @@ def load_sweep(path: str | os.PathLike) -> Sweep:
     """
     path = Path(path)
     label = str(path)
-    try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise SceneError([f"{label}: sweep file not found"]) from None
-    except IsADirectoryError:
-        raise SceneError([f"{label}: is a folder, not a sweep file"]) from None
-    except OSError as e:
-        raise SceneError([f"{label}: cannot read: {e.strerror}"]) from None
-    except UnicodeDecodeError as e:
-        raise SceneError([f"{label}: not UTF-8 text (byte {e.start}); a TOML file is UTF-8"]) from None
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError([f"{label}: invalid TOML: {e}"]) from None
+    from .scene import read_toml
+
+    data = read_toml(path, "sweep")
     problems = [f"{label}: {name}: unknown section; valid: [sweep], [axes]" for name in data if name not in ("sweep", "axes")]
     head = data.get("sweep", {})
     if not isinstance(head, Mapping):
@@ -1138,8 +1128,7 @@ def _main(args, signals) -> int:
         )
         out = result.out
     except CortexwarpError as e:
-        for line in str(e).splitlines() or [""]:
-            print(f"cortexwarp: error: {line}", file=sys.stderr)
+        print_error(e)
         return e.exit_code
     except KeyboardInterrupt as e:
         stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
