@@ -129,22 +129,74 @@ def _graph_seconds(device: str, body, repeats: int = 50) -> float:
 
 
 def self_intersection_split(sim: cw.Simulation) -> dict:
-    """Microseconds of one build of the pair list and of one test of the listed pairs, at the current state."""
+    """Microseconds of one build of the pair list, of one test of the listed pairs, of a correction
+    pass with nothing to do (a launch of the loop's last passes) and of a conditional graph node
+    whose body does not run (the rebuild's and the loop's cost in a step that needs neither), at
+    the current state."""
     si = sim.constraints.self_intersection
-    x, d = sim.device_state.x, sim.device
+    state, d = sim.device_state, sim.device
+    off = wp.zeros(1, dtype=wp.int32, device=d)
 
     def build():
-        si._build_list(x, x)
+        si._build_list(state.x, state.x)
 
-    def test():
-        si._test(x)
+    def test():  # a step's first test (every listed pair), at the start of a step: nothing in contact
+        si._pass(state.x, state.x, state.v, sim.constraints.constrained, si.FIRST_TEST)
+
+    def idle_pass():  # the ring's slot 1 is empty after a first test
+        si._pass(state.x, state.x, state.v, sim.constraints.constrained, si.LOOP_PASSES[1])
+
+    def conditional_node():
+        wp.capture_if(off, build)
 
     build()
-    si.passes.fill_(1)  # a step's first test: every listed pair
     split = {"build_us": _graph_seconds(d, build) * 1e6, "test_us": _graph_seconds(d, test) * 1e6}
-    si.hit_total.zero_()
+    split["idle_pass_us"] = _graph_seconds(d, idle_pass) * 1e6
+    split["conditional_node_us"] = _graph_seconds(d, conditional_node) * 1e6
     si.again.zero_()
     return split
+
+
+PROFILED_STEPS = 20
+"""Steps that :func:`work_profile` counts (and, on a GPU, times kernel by kernel)."""
+
+
+def work_profile(sim: cw.Simulation, steps: int = PROFILED_STEPS) -> dict:
+    """Where a constrained step's time goes, per step over ``steps`` more steps from the current
+    state (run after the timing: it advances the state).
+
+    ``work_per_step``: the correction passes' work (``SelfIntersection.count_work``: tests,
+    pairs scanned and tested, exact tests, distances, hits, by pass), and
+    ``loop_iterations_per_step``, iterations of the correction loop's conditional node (three
+    passes each). On a GPU, ``kernel_launches_per_step`` and ``kernel_us_per_step``, by kernel:
+    the launches and their GPU time, from plain launches timed by Warp (a graph's kernels are
+    not seen one by one; the BVH refit, launched by Warp's native code, is not listed), so the
+    difference between their sum and ``us_per_step`` is what the graph's launches and
+    conditional nodes cost."""
+    si = sim.constraints.self_intersection
+    use_graph = sim._use_graph
+    sim._use_graph = False  # plain launches: each kernel seen and timed on its own
+    try:
+        si.count_work(True)
+        sim.step(steps)
+        work = si.work_counts()
+        si.count_work(False)
+        out = {"work_per_step": {k: (v / steps if isinstance(v, int) else [c / steps for c in v]) for k, v in work.items()}}
+        out["loop_iterations_per_step"] = (work["passes"] + work["idle_passes"] + work["fallback_passes"] - steps) / 3 / steps
+        if wp.get_device(sim.device).is_cuda:
+            wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+            sim.step(steps)
+            results = wp.timing_end()
+            launches, us = {}, {}
+            for r in results:
+                name = r.name.split("(")[0]
+                launches[name] = launches.get(name, 0) + 1 / steps
+                us[name] = us.get(name, 0.0) + r.elapsed * 1e3 / steps
+            out["kernel_launches_per_step"] = launches
+            out["kernel_us_per_step"] = us
+    finally:
+        sim._use_graph = use_graph
+    return out
 
 
 def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, variant: str = "none", folder: Path = Path(".")) -> dict:
@@ -187,12 +239,14 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
     per_step = float(np.median(times)) / steps_per_frame
     nbytes = compulsory_bytes(sim)
     split = self_intersection_split(sim) if si else {}
+    profile = work_profile(sim) if si else {}
     return {
         "benchmark": "step",
         "variant": variant,
         **per_step_counts,
         "listed_per_triangle": listed,
         **split,
+        **profile,
         "device": device,
         "device_name": sim.device_name,
         "triangles": mesh.num_triangles,

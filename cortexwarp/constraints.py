@@ -172,8 +172,8 @@ class SelfIntersection:
     CPU_THREADS = 64
     """... and this many on the CPU (one core runs them one after another)."""
     kernels = (
-        C.triangle_bounds, C.find_intersections, C.put_back_hits, C.list_motion,
-        C.step_motion, C.set_list_distance, C.find_candidates, C.keep_near_pairs, C.test_pairs, C.count_build,
+        C.triangle_bounds, C.find_intersections, C.correction_pass, C.list_motion,
+        C.step_motion, C.set_list_distance, C.find_candidates, C.keep_near_pairs, C.count_build,
     )
 
     def __init__(self, params, *, mesh, x: wp.array, clearance: float):
@@ -209,25 +209,28 @@ class SelfIntersection:
         """Threads of the flat kernels' grid-stride loops."""
         self.hits = wp.zeros(max(1, self.HITS_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
         """(H,) vec2i the intersecting pairs (t, u) found by the tests of the current step, in no fixed order."""
-        self.hit_total = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 hits of the step, stored or not (above H: the step puts every moved vertex back)."""
-        self.pass_start = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 hits of the step before its last test (the rest are that test's)."""
-        self._hits_begin = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 ``pass_start`` as the last test read it (the put-back's first hit; the put-back rewrites ``pass_start``)."""
+        self.pass_hits = wp.zeros(3, dtype=wp.int32, device=d)
+        """(3,) int32 per slot of the passes' ring: the pairs in contact that its pass found
+        (:class:`~cortexwarp.kernels.collision.Correction`)."""
+        self.pass_first = wp.zeros(3, dtype=wp.int32, device=d)
+        self.pass_stamp = wp.zeros(3, dtype=wp.int32, device=d)
+        self.pass_number = wp.zeros(3, dtype=wp.int32, device=d)
+        """(3,) int32 each, per ring slot: where its pass's hits begin, its stamp, its test number in the step."""
         self.touched = wp.zeros(T, dtype=wp.int32, device=d)
-        """(T,) int32 the ``pass_start`` of the correction pass that last moved a vertex of each triangle."""
+        """(T,) int32 the stamp of the correction pass that last moved a vertex of each triangle."""
         self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 intersecting pairs found by the last direct search (:meth:`pairs`)."""
         self.passes = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 tests run by the last step (1 when nothing intersected)."""
-        self.again = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 the correction loop's flag: 1 while a test has found pairs."""
+        self.again = self.pass_hits[0:1]
+        """(1,) int32 the correction loop's condition: the pairs the last pass of the loop's body
+        (or the step's first test) found, slot 0 of the ring."""
         self.fallback = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32, 1 once a test of the step found pairs with the pass budget spent."""
         self.put_back = wp.zeros(V, dtype=wp.int32, device=d)
-        """(V,) int32 vertices the rule put back in the last step, around which the step's rest state
-        is refreshed (``kernels/growth.py``, :func:`rest_refresh_kernel`); the next step's rule clears them."""
+        """(V,) int32 vertices the rule put back in the last step (non-zero: the stamp of the pass
+        that did), around which the step's rest state is refreshed (``kernels/growth.py``,
+        :func:`rest_refresh_kernel`); the next step's rule clears them."""
         self.found = wp.zeros(self.REPORTED_PAIRS, dtype=wp.vec2i, device=d)
         edges = mesh.topology.edges
         self.reach = 0.5 * float(np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).mean())
@@ -266,6 +269,41 @@ class SelfIntersection:
         :func:`~cortexwarp.kernels.collision.start_correction` (its fields are named after them)."""
         for name in C.StepStart.vars:
             setattr(self.step_start, name, getattr(self, name))
+        self.counts = wp.zeros(0, dtype=wp.int64, device=d)
+        """(0,), or (COUNTS,) int64 once :meth:`count_work` is on: the passes' work
+        (``kernels/collision.py``, :data:`~cortexwarp.kernels.collision.COUNT_NAMES`)."""
+        self.pair_list = C.PairList()
+        """The :class:`~cortexwarp.kernels.collision.PairList` of the arrays above."""
+        self.pair_list.bvh = self.bvh.id
+        self.pair_list.pairs = self.near_pairs
+        for name in ("pair_total", "overflow", "delta"):
+            setattr(self.pair_list, name, getattr(self, name))
+        self.correction = self._correction()
+
+    def _correction(self) -> C.Correction:
+        """The :class:`~cortexwarp.kernels.collision.Correction` of the arrays above (its fields are named after them)."""
+        n = C.Correction()
+        for name in C.Correction.vars:
+            setattr(n, name, getattr(self, name))
+        return n
+
+    def count_work(self, on: bool = True) -> None:
+        """Count the correction passes' work in :attr:`counts` (zeroed), or stop; for benchmarks
+        (it adds atomics to every test). Graphs captured before keep counting or not as they were."""
+        self.counts = wp.zeros(C.COUNTS if on else 0, dtype=wp.int64, device=self.device)
+        self.correction = self._correction()
+
+    def work_counts(self) -> dict:
+        """:attr:`counts` by name (a host synchronisation): the totals of
+        :data:`~cortexwarp.kernels.collision.COUNT_NAMES`, and ``hits_by_pass`` and
+        ``tested_by_pass``, lists over the step's tests 1 to 8 (the last: 8 and later)."""
+        c = self.counts.numpy()
+        if not len(c):
+            return {}
+        out = {name: int(c[k]) for k, name in enumerate(C.COUNT_NAMES)}
+        out["hits_by_pass"] = [int(v) for v in c[C.COUNT_HITS_BY_PASS : C.COUNT_HITS_BY_PASS + 8]]
+        out["tested_by_pass"] = [int(v) for v in c[C.COUNT_TESTED_BY_PASS : C.COUNT_TESTED_BY_PASS + 8]]
+        return out
 
     def _search(self, x: wp.array, clearance: float) -> None:
         """A direct BVH search at ``x`` of the pairs that intersect or lie closer than ``clearance``
@@ -322,16 +360,23 @@ class SelfIntersection:
         wp.copy(self.anchor, x)
         wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
 
-    def _test(self, x_prev: wp.array, x: wp.array) -> None:
-        """One test of the listed pairs at ``x`` (after a correction pass, of those with a triangle it
-        moved): record those in contact as the step's hits (``kernels/collision.py``, :func:`test_pairs`)."""
+    FIRST_TEST = wp.vec4i(1, 0, 0, 1)
+    """The ring of the step's first test (:func:`~cortexwarp.kernels.collision.correction_pass`):
+    (first, slot in, slot out, slot cleared)."""
+    LOOP_PASSES = (wp.vec4i(0, 0, 1, 2), wp.vec4i(0, 1, 2, 0), wp.vec4i(0, 2, 0, 1))
+    """The rings of the three passes of one iteration of the correction loop: the last writes
+    slot 0, the loop's condition, as the first test does."""
+
+    def _pass(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, ring: wp.vec4i) -> None:
+        """One correction pass: put back the last test's hits and test the pairs they moved (the
+        step's first test: every listed pair) at ``x`` (``kernels/collision.py``, :func:`correction_pass`)."""
         wp.launch(
-            C.test_pairs, dim=self.threads,
+            C.correction_pass, dim=self.threads,
             inputs=[
-                self.threads, self.max_passes, self.bvh.id, self.faces, self.clearance, x_prev, x, self.near_pairs,
-                self.pair_total, self.overflow, self.delta, self.passes, self.touched, self.pass_start,
+                self.threads, self.max_passes, self.clearance, ring, self.faces, self._vertex_triangle_start,
+                self._vertex_triangles, x_prev, self.pair_list,
             ],
-            outputs=[self.hits, self._hits_begin, self.hit_total, self.again, self.fallback], device=self.device,
+            outputs=[x, v, constrained, self.correction], device=self.device,
         )
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, *, started: bool = False) -> None:
@@ -341,6 +386,11 @@ class SelfIntersection:
         from where it was at the last build; the vertices put back are flagged in :attr:`put_back`.
         ``started``: the step's last kernel has run :func:`~cortexwarp.kernels.collision.start_correction`
         on every vertex at ``x`` (the explicit step's vertex kernel does).
+
+        The first test is a launch of its own; the loop that follows runs while the last pass
+        found pairs, three passes an iteration (each a put-back fused into the next test), so
+        that a step in contact, which takes two or three correction passes, pays one iteration
+        of the conditional node.
         """
         d = self.device
         if not started:
@@ -349,23 +399,12 @@ class SelfIntersection:
             self.rebuild.fill_(1)
         wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
 
-        def correction_pass():
-            wp.launch(
-                C.put_back_hits, dim=self.threads,
-                inputs=[
-                    self.threads, self.faces, self._vertex_triangle_start, self._vertex_triangles, x_prev, self.hits,
-                    self._hits_begin, self.hit_total, self.fallback,
-                ],
-                outputs=[
-                    x, v, self.passes, self.tests, self.fallbacks, self.frame_counts, constrained, self.put_back, self.touched,
-                    self.pass_start, self.again,
-                ],
-                device=d,
-            )
-            self._test(x_prev, x)
+        def loop_body():
+            for ring in self.LOOP_PASSES:
+                self._pass(x_prev, x, v, constrained, ring)
 
-        self._test(x_prev, x)
-        wp.capture_while(self.again, correction_pass)
+        self._pass(x_prev, x, v, constrained, self.FIRST_TEST)
+        wp.capture_while(self.again, loop_body)
 
     def pairs(self, x: wp.array, *, clearance: float = 0.0) -> tuple[int, np.ndarray]:
         """The number of pairs at ``x`` that intersect (or lie closer than ``clearance`` [mm]) and up

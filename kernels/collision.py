@@ -289,6 +289,16 @@ NEAR = wp.constant(1)
 """... they do not touch but lie closer than the clearance."""
 MEET = wp.constant(2)
 """... they share a point."""
+BOXES_APART = wp.constant(0)
+"""A :func:`contact_stage`: apart, by the float32 box test alone."""
+APART_EXACT = wp.constant(1)
+"""... apart by the exact test (no clearance to check)."""
+APART_DISTANCE = wp.constant(2)
+"""... apart by the exact test and the float32 distance."""
+NEAR_DISTANCE = wp.constant(3)
+"""... closer than the clearance by the distance (NEAR)."""
+MEETS = wp.constant(4)
+"""... touching by the exact test (MEET)."""
 
 
 @wp.func
@@ -314,17 +324,14 @@ def corners_meet(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: 
 
 
 @wp.func
-def contact(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i, clearance: float):
-    """How close triangles f and g of ``x`` are: MEET, NEAR (closer than ``clearance`` [mm]) or
-    APART. The float32 box rejection (grown by the clearance), the exact test
-    :func:`triangles_meet` on float64 coordinates relative to the boxes' corner, then (clearance
-    > 0) :func:`triangle_distance` in float32 on those relative coordinates (a millimetre-sized
-    pair's distance to within about 1e-7 mm, whatever the absolute coordinates)."""
-    a, b, c, p, q, r = pair_corners(x, f, g)
+def contact_stage(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3, clearance: float):
+    """:func:`contact` of the triangles (a, b, c) and (p, q, r), and how far its tests went:
+    BOXES_APART, APART_EXACT (apart by the exact test, no clearance to check), APART_DISTANCE
+    (apart by the distance too), NEAR_DISTANCE or MEETS (the exact test found them touching)."""
     if boxes_apart(a, b, c, p, q, r, clearance):
-        return APART
+        return BOXES_APART
     if corners_meet(a, b, c, p, q, r):
-        return MEET
+        return MEETS
     if clearance > 0.0:
         o = box_corner(a, b, c, p, q, r)
         d = triangle_distance(
@@ -332,7 +339,24 @@ def contact(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i, clearance: flo
             wp.vec3(relative_double(p, o)), wp.vec3(relative_double(q, o)), wp.vec3(relative_double(r, o)),
         )
         if d < clearance:
-            return NEAR
+            return NEAR_DISTANCE
+        return APART_DISTANCE
+    return APART_EXACT
+
+
+@wp.func
+def contact(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i, clearance: float):
+    """How close triangles f and g of ``x`` are: MEET, NEAR (closer than ``clearance`` [mm]) or
+    APART. The float32 box rejection (grown by the clearance), the exact test
+    :func:`triangles_meet` on float64 coordinates relative to the boxes' corner, then (clearance
+    > 0) :func:`triangle_distance` in float32 on those relative coordinates (a millimetre-sized
+    pair's distance to within about 1e-7 mm, whatever the absolute coordinates)."""
+    a, b, c, p, q, r = pair_corners(x, f, g)
+    stage = contact_stage(a, b, c, p, q, r, clearance)
+    if stage == MEETS:
+        return MEET
+    if stage == NEAR_DISTANCE:
+        return NEAR
     return APART
 
 
@@ -344,15 +368,6 @@ def triangles_intersect(x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
     if boxes_apart(a, b, c, p, q, r, 0.0):
         return False
     return corners_meet(a, b, c, p, q, r)
-
-
-@wp.func
-def pair_moved(x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3), f: wp.vec3i, g: wp.vec3i):
-    """Whether a vertex of triangle f or g is away from its position at the start of the step."""
-    for r in range(3):
-        if has_moved(f[r], x_prev, x) or has_moved(g[r], x_prev, x):
-            return True
-    return False
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -387,135 +402,6 @@ def find_intersections(
             slot = wp.atomic_add(pair_count, 0, 1)
             if slot < pairs.shape[0]:
                 pairs[slot] = wp.vec2i(t, u)
-
-
-@wp.func
-def put_vertex_back(
-    i: int,
-    x_prev: wp.array(dtype=wp.vec3),
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    constrained: wp.array(dtype=wp.int32),
-    put_back_flags: wp.array(dtype=wp.int32),
-):
-    """Vertex i back to its position at the start of the step, at rest, flagged."""
-    x[i] = x_prev[i]
-    v[i] = wp.vec3(0.0)
-    constrained[i] = 1
-    put_back_flags[i] = 1
-
-
-@wp.func
-def has_moved(i: int, x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3)):
-    """Whether vertex i is anywhere but at its position at the start of the step (bit for bit)."""
-    p = x[i]
-    q = x_prev[i]
-    return p[0] != q[0] or p[1] != q[1] or p[2] != q[2]
-
-
-@wp.func
-def put_hit_vertex_back(
-    i: int,
-    stamp: int,
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
-    x_prev: wp.array(dtype=wp.vec3),
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    constrained: wp.array(dtype=wp.int32),
-    put_back_flags: wp.array(dtype=wp.int32),
-    touched: wp.array(dtype=wp.int32),
-):
-    """Vertex i of a hit back (:func:`put_vertex_back`); if that moves it, its triangles are
-    stamped ``touched`` for the next test, which tests only the pairs of stamped triangles."""
-    if has_moved(i, x_prev, x):
-        for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
-            touched[vertex_triangles[k] // 3] = stamp
-    put_vertex_back(i, x_prev, x, v, constrained, put_back_flags)
-
-
-@wp.func
-def put_back_every_moved_vertex(
-    k: int,
-    threads: int,
-    x_prev: wp.array(dtype=wp.vec3),
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    constrained: wp.array(dtype=wp.int32),
-    put_back_flags: wp.array(dtype=wp.int32),
-):
-    """The fallback, thread k of ``threads`` in a grid-stride loop over the vertices: every vertex
-    that moved in the step goes back (the valid state of the start of the step)."""
-    for i in range(k, x.shape[0], threads):
-        if has_moved(i, x_prev, x):
-            put_vertex_back(i, x_prev, x, v, constrained, put_back_flags)
-
-
-@wp.kernel(enable_backward=False, module="unique")
-def put_back_hits(
-    threads: int,
-    # Model:
-    faces: wp.array(dtype=wp.vec3i),
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
-    # State in:
-    x_prev: wp.array(dtype=wp.vec3),
-    hits: wp.array(dtype=wp.vec2i),
-    hits_begin: wp.array(dtype=wp.int32),
-    hit_total: wp.array(dtype=wp.int32),
-    fallback: wp.array(dtype=wp.int32),
-    # State in and out:
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    passes: wp.array(dtype=wp.int32),
-    tests: wp.array(dtype=wp.int32),
-    fallbacks: wp.array(dtype=wp.int32),
-    frame_counts: wp.array(dtype=wp.int32),
-    # Out:
-    constrained: wp.array(dtype=wp.int32),
-    put_back_flags: wp.array(dtype=wp.int32),
-    touched: wp.array(dtype=wp.int32),
-    pass_start: wp.array(dtype=wp.int32),
-    again: wp.array(dtype=wp.int32),
-):
-    """Put the six vertices of each hit of the last test (slots ``hits_begin`` to ``hit_total``)
-    back, one (hit, corner) per thread of a grid-stride loop over ``threads`` threads (a vertex
-    put back twice gets the same values), stamping the triangles of those that move with the
-    step's hit count so far (:func:`put_hit_vertex_back`). The hits of earlier tests of the step
-    are back already. Thread 0 starts the next pass: one test more (also counted in the
-    statistic ``tests``, and the pass in ``frame_counts[0]``), ``pass_start`` = the hit count so
-    far (the stamp, and where the next test's hits begin), the loop flag cleared.
-
-    The fallback, if the last test flagged it (``fallback[0]``: it found pairs with the pass
-    budget spent) or the hits overflowed ``hits``: every vertex that moved goes back instead,
-    the valid state of the start of the step. Thread 0 counts the step in the statistic
-    ``fallbacks`` and in ``frame_counts[1]`` and sets ``pass_start`` to -1, which tells the test
-    that follows that there is nothing to test."""
-    k = wp.tid()
-    n = hit_total[0]
-    falls_back = n > hits.shape[0] or fallback[0] != 0
-    if k == 0:
-        again[0] = 0
-        if falls_back:
-            fallbacks[0] = fallbacks[0] + 1
-            frame_counts[1] = frame_counts[1] + 1
-            pass_start[0] = -1
-        else:
-            passes[0] = passes[0] + 1
-            tests[0] = tests[0] + 1
-            frame_counts[0] = frame_counts[0] + 1
-            pass_start[0] = n
-    if falls_back:
-        put_back_every_moved_vertex(k, threads, x_prev, x, v, constrained, put_back_flags)
-        return
-    begin = hits_begin[0]
-    for j in range(k, 6 * (n - begin), threads):
-        tu = hits[begin + j // 6]
-        corner = j % 6
-        i = faces[tu[0]][corner]
-        if corner >= 3:
-            i = faces[tu[1]][corner - 3]
-        put_hit_vertex_back(i, n, vertex_triangle_start, vertex_triangles, x_prev, x, v, constrained, put_back_flags, touched)
 
 
 # --------------------------------------------------------------------------- thickness repulsion
@@ -699,12 +585,11 @@ class StepStart:
     """(1,) int32 out, set to 1 if the list must be rebuilt."""
     tests: wp.array(dtype=wp.int32)
     """(1,) int32 the statistic of tests run, one more."""
-    hit_total: wp.array(dtype=wp.int32)
-    pass_start: wp.array(dtype=wp.int32)
     passes: wp.array(dtype=wp.int32)
     again: wp.array(dtype=wp.int32)
     fallback: wp.array(dtype=wp.int32)
-    """(1,) int32 each, the step's counters and flags, reset."""
+    """(1,) int32 each, the step's counters and flags, reset (``again``: the first test's hits,
+    slot 0 of :attr:`Correction.pass_hits`)."""
     put_back: wp.array(dtype=wp.int32)
     """(V,) int32 the flags of the last step's put-backs, cleared."""
 
@@ -720,8 +605,6 @@ def start_correction(s: StepStart, i: int, x_prev_i: wp.vec3, x_i: wp.vec3):
     counters, hits and flags (one test to come, counted in the statistic ``tests``)."""
     if i == 0:
         s.tests[0] = s.tests[0] + 1
-        s.hit_total[0] = 0
-        s.pass_start[0] = 0
         s.passes[0] = 1
         s.again[0] = 0
         s.fallback[0] = 0
@@ -883,111 +766,341 @@ def keep_near_pairs(
 
 
 @wp.func
-def record_hit(
+def put_vertex_back(
+    i: int,
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    constrained: wp.array(dtype=wp.int32),
+    put_back_flags: wp.array(dtype=wp.int32),
+):
+    """Vertex i back to its position at the start of the step, at rest, flagged."""
+    x[i] = x_prev[i]
+    v[i] = wp.vec3(0.0)
+    constrained[i] = 1
+    put_back_flags[i] = 1
+
+
+@wp.func
+def differs(p: wp.vec3, q: wp.vec3):
+    """Whether p and q differ (bit for bit)."""
+    return p[0] != q[0] or p[1] != q[1] or p[2] != q[2]
+
+
+@wp.func
+def has_moved(i: int, x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3)):
+    """Whether vertex i is anywhere but at its position at the start of the step (bit for bit)."""
+    return differs(x[i], x_prev[i])
+
+
+# --------------------------------------------------------------------------- the correction passes
+
+COUNTS = 32
+"""Length of :attr:`Correction.counts` when the passes count their work (:data:`COUNT_NAMES`)."""
+COUNT_NAMES = (
+    "passes", "pairs_scanned", "pairs_tested", "exact_tests", "distances", "hits", "vertices_written_back",
+    "idle_passes", "fallback_passes",
+)
+"""What ``counts[k]`` counts, k = 0, 1, ...: the passes that tested; listed pairs read (or BVH
+partners in the direct search); those past the stamp filter; those whose boxes lie within the
+clearance (the exact test ran); those that needed the float32 distance; pairs in contact; vertex
+write-backs (a hit's corners); pass launches with nothing to do (the loop's last ones); passes
+that ran the fallback. ``counts[COUNT_HITS_BY_PASS + p - 1]`` and ``counts[COUNT_TESTED_BY_PASS
++ p - 1]``: the hits and the pairs tested by the step's p-th test (p > 8 in the last slot)."""
+COUNT_HITS_BY_PASS = wp.constant(16)
+COUNT_TESTED_BY_PASS = wp.constant(24)
+
+
+@wp.struct
+class PairList:
+    """The pair list as a correction pass reads it."""
+
+    bvh: wp.uint64
+    """The BVH over the triangles' boxes at the list's build."""
+    pairs: wp.array(dtype=wp.vec2i)
+    """(P,) vec2i the listed pairs (t, u), t < u."""
+    pair_total: wp.array(dtype=wp.int32)
+    """(1,) int32 pairs found by the last build (the first min(total, P) are listed)."""
+    overflow: wp.array(dtype=wp.int32)
+    """(1,) int32, 1 if the last build did not fit (the passes search the BVH instead)."""
+    delta: wp.array(dtype=wp.float32)
+    """(1,) float32 the list's distance [mm]."""
+
+
+@wp.struct
+class Correction:
+    """What a step's correction passes (:func:`correction_pass`) read and write.
+
+    The passes hand their results on through a ring of three slots: a pass reads the slot of the
+    pass before it, writes its own and clears the third (the next pass's), so that no thread
+    reads what another thread of its launch writes."""
+
+    hits: wp.array(dtype=wp.vec2i)
+    """(H,) vec2i the pairs (t, u) in contact found by the step's tests, pass after pass."""
+    pass_hits: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: the pairs in contact its pass found (stored in ``hits`` or not);
+    slot 0 is the correction loop's condition (``StepStart.again``)."""
+    pass_first: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: where its pass's hits begin in ``hits``."""
+    pass_stamp: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: its pass's stamp, the statistic ``tests`` at that test (it only
+    grows, so a stamp left from an earlier step is below every stamp of this one)."""
+    pass_number: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: its pass's test number within the step (1: the first test)."""
+    fallback: wp.array(dtype=wp.int32)
+    """(1,) int32, 1 once a test found pairs with the pass budget spent."""
+    touched: wp.array(dtype=wp.int32)
+    """(T,) int32 per triangle: the stamp of the last pass that put back one of its vertices."""
+    put_back: wp.array(dtype=wp.int32)
+    """(V,) int32 per vertex: 0, or the stamp of the pass that put it back (cleared by
+    :func:`start_correction`)."""
+    passes: wp.array(dtype=wp.int32)
+    """(1,) int32 tests run by the step."""
+    tests: wp.array(dtype=wp.int32)
+    fallbacks: wp.array(dtype=wp.int32)
+    """(1,) int32 each, the statistics of tests run and steps fallen back."""
+    frame_counts: wp.array(dtype=wp.int32)
+    """(2,) int32 correction passes and fallback steps since the frame's reset."""
+    counts: wp.array(dtype=wp.int64)
+    """(COUNTS,) int64 the passes' work (:data:`COUNT_NAMES`), or (0,): not counted."""
+
+
+@wp.func
+def count(n: Correction, what: int, amount: int):
+    """Add ``amount`` to ``n.counts[what]`` if the passes count their work."""
+    if n.counts.shape[0] > 0:
+        wp.atomic_add(n.counts, what, wp.int64(amount))
+
+
+@wp.func
+def seen(i: int, before: int, x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3), put_back: wp.array(dtype=wp.int32)):
+    """Vertex i's position for a test after the pass of stamp ``before``: its start-of-step
+    position if a pass up to that one put it back, else ``x[i]`` (which a pass rewrites only for
+    the vertices of the hits before it, so the value does not depend on the order of threads)."""
+    flag = put_back[i]
+    if flag != 0 and flag <= before:
+        return x_prev[i]
+    return x[i]
+
+
+@wp.func
+def flag_put_back(
+    i: int,
+    stamp: int,
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    n: Correction,
+):
+    """Vertex i of a hit of the pass of ``stamp``: put back from the next test on (its
+    ``put_back`` flag, unless an earlier pass flagged it); if that moves it, its triangles are
+    stamped for the next test, which tests only the pairs of stamped triangles. Threads that flag
+    the same vertex write the same values."""
+    flag = n.put_back[i]
+    if flag != 0 and flag != stamp:
+        return
+    n.put_back[i] = stamp
+    if has_moved(i, x_prev, x):  # x[i] is untouched: no pass has put vertex i back
+        for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
+            n.touched[vertex_triangles[k] // 3] = stamp
+
+
+@wp.func
+def test_pair(
     t: int,
     u: int,
+    f: wp.vec3i,
+    g: wp.vec3i,
+    before: int,
+    stamp: int,
+    number: int,
+    slot_out: int,
+    first_hit: int,
     max_passes: int,
-    passes: wp.array(dtype=wp.int32),
-    hits: wp.array(dtype=wp.vec2i),
-    hit_total: wp.array(dtype=wp.int32),
-    again: wp.array(dtype=wp.int32),
-    fallback: wp.array(dtype=wp.int32),
+    clearance: float,
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    n: Correction,
 ):
-    """Append an intersecting pair to the step's hits (``hit_total`` counts them all, stored or
-    not) and ask for another pass: a correction while fewer than ``max_passes`` tests have run,
-    else the fallback."""
-    slot = wp.atomic_add(hit_total, 0, 1)
-    if slot < hits.shape[0]:
-        hits[slot] = wp.vec2i(t, u)
-    again[0] = 1
-    if passes[0] >= max_passes:
-        fallback[0] = 1
+    """Test the pair (t, u) at the positions after the pass of stamp ``before``: in contact if it
+    intersects, or lies closer than ``clearance`` [mm] with a vertex away from its start-of-step
+    position (a pair the step has not moved keeps the distance it started with, accepted then).
+    A pair in contact is appended to the hits after ``first_hit``, asks for another pass (a
+    correction while fewer than ``max_passes`` tests have run, else the fallback), and its six
+    vertices are flagged (:func:`flag_put_back`)."""
+    a = seen(f[0], before, x_prev, x, n.put_back)
+    b = seen(f[1], before, x_prev, x, n.put_back)
+    c = seen(f[2], before, x_prev, x, n.put_back)
+    p = seen(g[0], before, x_prev, x, n.put_back)
+    q = seen(g[1], before, x_prev, x, n.put_back)
+    r = seen(g[2], before, x_prev, x, n.put_back)
+    stage = contact_stage(a, b, c, p, q, r, clearance)
+    if n.counts.shape[0] > 0:
+        count(n, 2, 1)
+        count(n, COUNT_TESTED_BY_PASS + wp.min(number, 8) - 1, 1)
+        if stage != BOXES_APART:
+            count(n, 3, 1)
+        if stage == APART_DISTANCE or stage == NEAR_DISTANCE:
+            count(n, 4, 1)
+    hit = stage == MEETS
+    if stage == NEAR_DISTANCE:
+        hit = (
+            differs(a, x_prev[f[0]]) or differs(b, x_prev[f[1]]) or differs(c, x_prev[f[2]])
+            or differs(p, x_prev[g[0]]) or differs(q, x_prev[g[1]]) or differs(r, x_prev[g[2]])
+        )
+    if not hit:
+        return
+    count(n, 5, 1)
+    count(n, COUNT_HITS_BY_PASS + wp.min(number, 8) - 1, 1)
+    slot = first_hit + wp.atomic_add(n.pass_hits, slot_out, 1)
+    if slot < n.hits.shape[0]:
+        n.hits[slot] = wp.vec2i(t, u)
+    if number >= max_passes:
+        n.fallback[0] = 1
+    for corner in range(3):
+        flag_put_back(f[corner], stamp, vertex_triangle_start, vertex_triangles, x_prev, x, n)
+        flag_put_back(g[corner], stamp, vertex_triangle_start, vertex_triangles, x_prev, x, n)
 
 
 @wp.kernel(enable_backward=False, module="unique")
-def test_pairs(
+def correction_pass(
     threads: int,
     max_passes: int,
-    # Model:
-    bvh: wp.uint64,
-    faces: wp.array(dtype=wp.vec3i),
     clearance: float,
+    ring: wp.vec4i,
+    # Model:
+    faces: wp.array(dtype=wp.vec3i),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
     # State in:
     x_prev: wp.array(dtype=wp.vec3),
+    pair_list: PairList,
+    # State in and out:
     x: wp.array(dtype=wp.vec3),
-    pairs: wp.array(dtype=wp.vec2i),
-    pair_total: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-    delta: wp.array(dtype=wp.float32),
-    passes: wp.array(dtype=wp.int32),
-    touched: wp.array(dtype=wp.int32),
-    pass_start: wp.array(dtype=wp.int32),
-    # Out:
-    hits: wp.array(dtype=wp.vec2i),
-    hits_begin: wp.array(dtype=wp.int32),
-    hit_total: wp.array(dtype=wp.int32),
-    again: wp.array(dtype=wp.int32),
-    fallback: wp.array(dtype=wp.int32),
+    v: wp.array(dtype=wp.vec3),
+    constrained: wp.array(dtype=wp.int32),
+    n: Correction,
 ):
-    """Test for pairs in contact at ``x`` (a grid-stride loop over ``threads`` threads): pairs that
-    intersect, and pairs closer than ``clearance`` [mm] with a vertex away from ``x_prev`` (a
-    pair the step has not moved keeps the distance it started with, accepted then); record them
-    (:func:`record_hit`) after the hits of the step's earlier tests, whose count thread 0 copies
-    to ``hits_begin`` for the put-back.
+    """One pass of the step's correction, a grid-stride loop over ``threads`` threads: put back
+    the vertices of the last test's hits, then test (the put-back fused into the next test).
 
-    The first test of a step tests every pair. A test after a correction pass tests only the
-    pairs with a triangle stamped ``touched`` by that pass (stamp ``pass_start[0]``): no other
-    pair has a vertex that moved since the last test, which found it apart (a pair it found
-    intersecting had a vertex away from the start of the step, which the pass moved). A stamp
-    left from an earlier step can only add a test. After the fallback (``pass_start`` -1) every
-    vertex is at the start of the step, and nothing is tested.
+    ``ring`` = (first, slot_in, slot_out, slot_free). The first test (first = 1) tests every
+    listed pair at ``x``. A later pass reads the last test's hits from ring slot ``slot_in``: if
+    there are none, the loop is over and it does nothing; else it writes their six vertices back
+    to the start of the step at rest (``x``, ``v``, ``constrained``; they are flagged already)
+    and tests the listed pairs with a triangle that the last test's hits moved (stamped
+    ``touched`` at least that test's stamp): every other pair has the positions at which the
+    last test found it apart. Its hits go to slot ``slot_out``; thread 0 clears ``slot_free``,
+    the next pass's. The test reads each vertex through :func:`seen`, the positions after the
+    last pass whatever order the threads run in: a pass changes ``x`` only for vertices that
+    every test of it reads at their start-of-step position, and the flags and stamps it writes
+    are above everything it reads. So the passes find exactly the pairs that a put-back kernel
+    followed by a test would, pass by pass.
 
-    Normally thread k tests the listed pairs k, k + threads, ... If the last build overflowed,
-    thread k searches for the partners of triangles k, k + threads, ... in the BVH instead,
-    which still holds the boxes of the build: since then no vertex has moved LIST_SLACK *
-    delta or more (else the list would have been rebuilt), so the triangle's box grown by
-    that much, plus the clearance, meets the build-time box of every triangle whose box lies
-    within the clearance of its own now.
+    A pass that finds the hits over their room, or the fallback flagged (the last test found
+    pairs with the pass budget spent), runs the fallback instead: every vertex that moved in
+    the step goes back (the valid state of the start of the step), the last test's flags of
+    vertices it did not move are cleared, and nothing is tested, so the loop ends.
+
+    If the last build overflowed, a test searches the BVH, which still holds the boxes of the
+    build, for the partners of each triangle instead: since then no vertex has moved
+    LIST_SLACK * delta or more (else the list would have been rebuilt), so the triangle's box
+    grown by that much, plus the clearance, meets the build-time box of every triangle whose box
+    lies within the clearance of its own now.
     """
     k = wp.tid()
-    every = passes[0] == 1
-    stamp = pass_start[0]
-    if stamp < 0:
-        return
     if k == 0:
-        hits_begin[0] = stamp
-    if overflow[0] == 0:
-        for slot in range(k, pair_total[0], threads):
-            tu = pairs[slot]
+        n.pass_hits[ring[3]] = 0
+    slot_out = ring[2]
+    before = int(0)
+    number = int(1)
+    first_hit = int(0)
+    if ring[0] != 0:
+        before = n.tests[0] - 1
+        if k == 0:
+            n.pass_first[slot_out] = 0
+            n.pass_stamp[slot_out] = before + 1
+            n.pass_number[slot_out] = 1
+            count(n, 0, 1)
+    else:
+        slot_in = ring[1]
+        found = n.pass_hits[slot_in]
+        if found == 0:
+            if k == 0:
+                count(n, 7, 1)
+            return
+        begin = n.pass_first[slot_in]
+        first_hit = begin + found
+        before = n.pass_stamp[slot_in]
+        if first_hit > n.hits.shape[0] or n.fallback[0] != 0:
+            if k == 0:
+                n.fallbacks[0] = n.fallbacks[0] + 1
+                n.frame_counts[1] = n.frame_counts[1] + 1
+                count(n, 8, 1)
+            for i in range(k, x.shape[0], threads):
+                if has_moved(i, x_prev, x):  # the vertices of earlier passes are back already
+                    put_vertex_back(i, x_prev, x, v, constrained, n.put_back)
+                elif n.put_back[i] == before:  # flagged by the last test, whose hits stay
+                    n.put_back[i] = 0
+            return
+        number = n.pass_number[slot_in] + 1
+        if k == 0:
+            n.passes[0] = number
+            n.tests[0] = n.tests[0] + 1
+            n.frame_counts[0] = n.frame_counts[0] + 1
+            n.pass_first[slot_out] = first_hit
+            n.pass_stamp[slot_out] = before + 1
+            n.pass_number[slot_out] = number
+            count(n, 0, 1)
+        for j in range(k, 6 * (wp.min(first_hit, n.hits.shape[0]) - begin), threads):
+            tu = n.hits[begin + j // 6]
+            corner = j % 6
+            i = faces[tu[0]][corner % 3]
+            if corner >= 3:
+                i = faces[tu[1]][corner - 3]
+            x[i] = x_prev[i]
+            v[i] = wp.vec3(0.0)
+            constrained[i] = 1
+            count(n, 6, 1)
+    stamp = before + 1
+    every = ring[0] != 0
+    if pair_list.overflow[0] == 0:
+        for slot in range(k, pair_list.pair_total[0], threads):
+            tu = pair_list.pairs[slot]
+            count(n, 1, 1)
             if not every:
-                if touched[tu[0]] != stamp and touched[tu[1]] != stamp:
+                if n.touched[tu[0]] < before and n.touched[tu[1]] < before:
                     continue
-            f = faces[tu[0]]
-            g = faces[tu[1]]
-            verdict = contact(x, f, g, clearance)
-            if verdict == MEET or (verdict == NEAR and pair_moved(x_prev, x, f, g)):
-                record_hit(tu[0], tu[1], max_passes, passes, hits, hit_total, again, fallback)
+            test_pair(
+                tu[0], tu[1], faces[tu[0]], faces[tu[1]], before, stamp, number, slot_out, first_hit, max_passes,
+                clearance, vertex_triangle_start, vertex_triangles, x_prev, x, n,
+            )
         return
-    h = wp.vec3(LIST_SLACK * delta[0] + clearance)
+    h = wp.vec3(LIST_SLACK * pair_list.delta[0] + clearance)
     for t in range(k, faces.shape[0], threads):
         f = faces[t]
-        a = x[f[0]]
-        b = x[f[1]]
-        c = x[f[2]]
-        query = wp.bvh_query_aabb(bvh, wp.min(wp.min(a, b), c) - h, wp.max(wp.max(a, b), c) + h)
+        a = seen(f[0], before, x_prev, x, n.put_back)
+        b = seen(f[1], before, x_prev, x, n.put_back)
+        c = seen(f[2], before, x_prev, x, n.put_back)
+        query = wp.bvh_query_aabb(pair_list.bvh, wp.min(wp.min(a, b), c) - h, wp.max(wp.max(a, b), c) + h)
         u = int(0)
         while wp.bvh_query_next(query, u):
             if u <= t:
                 continue
+            count(n, 1, 1)
             if not every:
-                if touched[t] != stamp and touched[u] != stamp:
+                if n.touched[t] < before and n.touched[u] < before:
                     continue
             g = faces[u]
             if share_vertex(f, g):
                 continue
-            verdict = contact(x, f, g, clearance)
-            if verdict == MEET or (verdict == NEAR and pair_moved(x_prev, x, f, g)):
-                record_hit(t, u, max_passes, passes, hits, hit_total, again, fallback)
+            test_pair(
+                t, u, f, g, before, stamp, number, slot_out, first_hit, max_passes,
+                clearance, vertex_triangle_start, vertex_triangles, x_prev, x, n,
+            )
 
 
 @wp.kernel(enable_backward=False, module="unique")

@@ -314,12 +314,22 @@ def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
         sim = cw.Simulation(scene, device=device, graph=False)
         approach(sim)
         si = sim.constraints.self_intersection
-        return (si, *step_until(sim, lambda: int(si.hit_total.numpy()[0]) > 1))
+        si.count_work()
+        hits = [0]
+
+        def first_test_found_two():  # the step's first test found two pairs or more
+            found = si.work_counts()["hits_by_pass"][0]
+            step_hits, hits[0] = found - hits[0], found
+            return step_hits > 1
+
+        return (si, *step_until(sim, first_test_found_two))
 
     si, state_in, state_out = first_step_with_hits(0)
     assert len(si.hits) == 1
     # counted as the fallback, not as a correction pass: one test, and the step ended with nothing left to test
-    assert int(si.passes.numpy()[0]) == 1 and int(si.fallbacks.numpy()[0]) == 1 and int(si.pass_start.numpy()[0]) == -1
+    counts = si.work_counts()
+    assert int(si.passes.numpy()[0]) == 1 and int(si.fallbacks.numpy()[0]) == 1 and int(si.again.numpy()[0]) == 0
+    assert counts["fallback_passes"] == 1 and counts["tested_by_pass"][1] == 0
     np.testing.assert_array_equal(state_out.x.numpy(), state_in.x.numpy())
     assert not state_out.v.numpy().any()  # every vertex moved in the step, so every one is at rest
     si, state_in, state_out = first_step_with_hits(room)
@@ -360,18 +370,21 @@ def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
     noise = np.random.default_rng(0).standard_normal((mesh.num_vertices, 3))
     sim.device_state.v.assign(sim.device_state.v.numpy() + (1.5 * SPEED * noise).astype(np.float32))
     si = sim.constraints.self_intersection
-    full_test, found_pairs = si._test, []
+    full_pass, found_pairs = si._pass, []
 
-    def checked_test(x_prev, x):
-        full_test(x_prev, x)
-        if int(si.passes.numpy()[0]) > 1:
-            start, total = int(si.pass_start.numpy()[0]), int(si.hit_total.numpy()[0])
-            found = sorted(map(tuple, si.hits.numpy()[start:total].tolist()))
+    def checked_pass(x_prev, x, v, constrained, ring):
+        tests = int(si.tests.numpy()[0])
+        full_pass(x_prev, x, v, constrained, ring)
+        if int(si.tests.numpy()[0]) == tests + 1:  # a test after a correction (not the first, idle or the fallback)
+            # it tested the positions it leaves in x: the last test's hits are back, its own are not yet
+            slot = ring[2]
+            start = int(si.pass_first.numpy()[slot])
+            found = sorted(map(tuple, si.hits.numpy()[start : start + int(si.pass_hits.numpy()[slot])].tolist()))
             expected = sorted(map(tuple, intersecting_pairs(x.numpy(), sim.faces).tolist()))
             assert found == expected, (found, expected)
             found_pairs.append(len(found))
 
-    si._test = checked_test  # the step's passes call it through the instance
+    si._pass = checked_pass  # the step's passes call it through the instance
     step_until(sim, lambda: sum(n > 0 for n in found_pairs) >= 10)  # ten later tests that found pairs
 
 
