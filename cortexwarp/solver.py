@@ -6,8 +6,6 @@ no kernel reads what another thread of the same launch writes.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import warp as wp
 
@@ -16,9 +14,10 @@ from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
+from .kernels import bending, damping, elastic, growth, plasticity
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
-from .kernels.growth import rest_refresh_kernel, rest_update_kernel
+from .kernels.rest_state import rest_refresh_kernel, rest_update_kernel
 from .model import Model, State
 
 __all__ = ["ExplicitNewmarkSolver", "ImplicitNewmarkSolver", "make_solver"]
@@ -122,7 +121,7 @@ class _NewmarkSolver:
 
     @staticmethod
     def _decay(dt: float, tau: float) -> float:
-        return math.exp(-dt / tau) if math.isfinite(tau) else 1.0
+        return plasticity.decay(dt, tau)
 
     def _world_params(self, w: int, dt: float) -> WorldParams:
         m = self.model.worlds.models[w] if self.batched else self.model
@@ -478,7 +477,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         m, d = self.model, self.model.device
         h = self.beta * dt * dt
         gamma_dt = self.gamma * dt
-        mass_scale = 1.0 + m.damping * gamma_dt if self.terms.damping else 1.0
+        mass_scale = damping.host_mass_scale(m.damping, gamma_dt) if self.terms.damping else 1.0
         a = state_out.a
         wp.launch(
             K.implicit_predict,
@@ -635,12 +634,12 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
 def _terms_of(model: Model) -> StepTerms:
     """The terms one world's model runs: those whose constants do not make them vanish."""
     return StepTerms(
-        elastic=model.elastic_stiffness != 0.0,
-        bending=model.bending_stiffness != 0.0,
-        growth=model.has_growth,
-        elastic_plasticity=model.elastic_stiffness != 0.0 and model.has_elastic_plasticity,
-        bending_plasticity=model.bending_stiffness != 0.0 and model.has_bending_plasticity,
-        damping=model.damping != 0.0,
+        elastic=elastic.runs(model),
+        bending=bending.runs(model),
+        growth=growth.runs(model),
+        elastic_plasticity=plasticity.runs_elastic(model),
+        bending_plasticity=plasticity.runs_bending(model),
+        damping=damping.runs(model),
     )
 
 

@@ -21,6 +21,8 @@ import numpy as np
 import warp as wp
 
 from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
+from .kernels.explicit import TERMS
+from .kernels.masses import host_masses
 from .model import Model, State
 
 __all__ = [
@@ -116,16 +118,6 @@ def energy_floor(model: Model, state: State) -> float:
     return _FLOOR_FRACTION * springs
 
 
-def _spring_rates(x, pairs, rest, stiffness, num_vertices) -> np.ndarray:
-    # (V,) sum over the vertex's springs of the spring's largest PSD-projected Hessian eigenvalue.
-    d = x[pairs[:, 0]] - x[pairs[:, 1]]
-    length = np.sqrt(np.einsum("ij,ij->i", d, d))
-    k = stiffness * np.maximum(rest, length - rest) / (length * length)
-    return np.bincount(pairs[:, 0], weights=k, minlength=num_vertices) + np.bincount(
-        pairs[:, 1], weights=k, minlength=num_vertices
-    )
-
-
 def estimate_stable_dt(model: Model, state: State, *, gamma: float = 0.5) -> float:
     """A lower bound of the explicit Newmark stability limit at ``state`` [time].
 
@@ -151,7 +143,9 @@ def estimate_stable_dt(model: Model, state: State, *, gamma: float = 0.5) -> flo
     m_i = density * A_i from the rest areas): the diagonal block of vertex i has
     largest eigenvalue at most sum_e k_e / m_i and its off-diagonal blocks norms
     k_e / m_i, so omega_max^2 <= max_i 2 sum_{e at i} k_e / m_i. The springs are the
-    elastic edges (K_c, L_e) and the bending flaps (K_b, B_e). Returned:
+    elastic edges (K_c, L_e) and the bending flaps (K_b, B_e): each term of the explicit
+    step (``kernels/explicit.py``, ``TERMS``) with a ``stable_rate`` adds its per-vertex sum
+    (``kernels/springs.py``, ``stable_rates``; masses from ``kernels/masses.py``). Returned:
     sqrt(2 / gamma) / sqrt(that bound). For an equilateral triangle at rest the
     bound is 4 K / (L m) against the exact 3 K / (L m), and it stays within a small
     factor of omega_max on regular meshes.
@@ -166,22 +160,16 @@ def estimate_stable_dt(model: Model, state: State, *, gamma: float = 0.5) -> flo
     """
     if not 0.5 <= gamma <= 1.0:
         raise ValueError(f"gamma {gamma!r}: valid: 0.5 <= gamma <= 1")
-    t = model.topology
     V = model.num_vertices
     x = state.x.numpy().astype(np.float64)
-    area = np.bincount(
-        t.faces.reshape(-1), weights=np.repeat(state.rest_area.numpy().astype(np.float64) / 3.0, 3), minlength=V
-    )
+    mass = host_masses(model.topology.faces, state.rest_area.numpy(), model.density, V)
     rate = np.zeros(V)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        if model.elastic_stiffness != 0.0:
-            rest = state.rest_length.numpy().astype(np.float64)
-            rate += _spring_rates(x, t.edges, rest, model.elastic_stiffness, V)
-        if model.bending_stiffness != 0.0:
-            interior = t.flaps[:, 0] >= 0
-            bend = state.bending_rest_length.numpy().astype(np.float64)[interior]
-            rate += _spring_rates(x, t.flaps[interior], bend, model.bending_stiffness, V)
-        ratio = 2.0 * rate / (model.density * area)
+        for term in TERMS:
+            term_rate = term.stable_rate(model, state, x) if hasattr(term, "stable_rate") else None
+            if term_rate is not None:
+                rate += term_rate
+        ratio = 2.0 * rate / mass
         if not np.all(np.isfinite(x)) or np.any(np.isnan(ratio)):
             return math.nan
         omega2 = float(np.max(ratio)) if V else 0.0

@@ -25,9 +25,11 @@ import functools
 
 import warp as wp
 
+from .damping import damped_acceleration
 from .growth import grow_edge_triangles
-from .newmark import damped_acceleration, predict_position, predict_velocity
-from .springs import relax, spring_force
+from .newmark import predict_position, predict_velocity
+from .plasticity import relax
+from .springs import spring_force
 
 
 @wp.kernel

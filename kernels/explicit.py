@@ -42,13 +42,24 @@ from typing import NamedTuple
 
 import warp as wp
 
+from . import bending, damping, elastic, growth, masses, newmark, plasticity
 from .collision import StepStart, start_correction
+from .damping import damped_acceleration
 from .growth import grow_edge_triangles, grown_length_scale
+from .newmark import corrected_velocity, predict_position, predict_velocity
+from .plasticity import relax
 from .skull import SkullQuery, SkullRule
-from .newmark import damped_acceleration, predict_position, predict_velocity
-from .springs import relax, spring_force
+from .springs import gather, pair_force
 from . import worlds as W
 from .worlds import ModelArrays, WorldParams, world_has
+
+
+TERMS = (newmark, masses, elastic, bending, growth, plasticity, damping)
+"""The explicit step's term modules, in the order its kernels apply them: the predictor, the
+masses, the two springs' forces, then (per edge, at the lengths after the step) growth and
+plasticity, and damping in the corrector. Each module holds everything about its term
+(docs/model.md, *How the code computes it*); the stable-dt bound sums the ``stable_rate`` of
+those that have one (``cortexwarp/stability.py``)."""
 
 
 class StepTerms(NamedTuple):
@@ -99,25 +110,6 @@ class StepTerms(NamedTuple):
     @property
     def bending_rest_length_changes(self) -> bool:
         return self.bending and (self.growth or self.bending_plasticity)
-
-
-@wp.func
-def gather(
-    start: wp.array(dtype=wp.int32),
-    codes: wp.array(dtype=wp.int32),
-    pair_force: wp.array(dtype=wp.vec3),
-    i: int,
-):
-    """Sum of the forces on vertex i of its pairs, in list order: +f where it is the first end, -f the second."""
-    force = wp.vec3(0.0)
-    for k in range(start[i], start[i + 1]):
-        code = codes[k]
-        f = pair_force[code >> 1]
-        if (code & 1) != 0:
-            force -= f
-        else:
-            force += f
-    return force
 
 
 @wp.func
@@ -218,12 +210,11 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
         if wp.static(ELASTIC):
             if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
                 ij = model.edges[e]
-                d = predict_position(x[ij[0]], v[ij[0]], a[ij[0]], dt, 0.0) - predict_position(
-                    x[ij[1]], v[ij[1]], a[ij[1]], dt, 0.0
-                )
-                length = wp.length(d)
+                xi = predict_position(x[ij[0]], v[ij[0]], a[ij[0]], dt, 0.0)
+                xj = predict_position(x[ij[1]], v[ij[1]], a[ij[1]], dt, 0.0)
                 rest = rest_length[e]
-                elastic_force[e] = spring_force(d, length, rest, p.elastic_stiffness)
+                force, length = pair_force(xi, xj, rest, p.elastic_stiffness)
+                elastic_force[e] = force
                 if wp.static(L_CHANGES):
                     if world_has(p, wp.static(W.REST_LENGTH_CHANGES), wp.static(MIXED)):
                         rest = scale * rest
@@ -236,12 +227,11 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
             if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
                 pq = model.flaps[e]
                 if pq[0] >= 0:
-                    d = predict_position(x[pq[0]], v[pq[0]], a[pq[0]], dt, 0.0) - predict_position(
-                        x[pq[1]], v[pq[1]], a[pq[1]], dt, 0.0
-                    )
-                    length = wp.length(d)
+                    xp = predict_position(x[pq[0]], v[pq[0]], a[pq[0]], dt, 0.0)
+                    xq = predict_position(x[pq[1]], v[pq[1]], a[pq[1]], dt, 0.0)
                     rest = bending_rest_length[e]
-                    bending_force[e] = spring_force(d, length, rest, p.bending_stiffness)
+                    force, length = pair_force(xp, xq, rest, p.bending_stiffness)
+                    bending_force[e] = force
                     if wp.static(B_CHANGES):
                         if world_has(p, wp.static(W.BENDING_REST_LENGTH_CHANGES), wp.static(MIXED)):
                             rest = scale * rest
@@ -380,10 +370,7 @@ def vertex_kernel(
         if wp.static(BENDING):
             if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
                 force += gather(model.vertex_flap_start, model.vertex_flaps, bending_force, i)
-        area = float(0.0)
-        for k in range(model.vertex_triangle_start[i], model.vertex_triangle_start[i + 1]):
-            area += rest_area[model.vertex_triangles[k] // 3]
-        mass = p.density * area / 3.0
+        mass = masses.mass(p.density, masses.vertex_area(model.vertex_triangle_start, model.vertex_triangles, rest_area, i))
 
         v_pred = predict_velocity(vi, ai, dt, gamma)
         a_new = force / mass
@@ -391,7 +378,7 @@ def vertex_kernel(
             if world_has(p, wp.static(W.DAMPING), wp.static(MIXED)):
                 a_new = damped_acceleration(force, mass, v_pred, p.damping, dt, gamma)
         x_new = predict_position(xi, vi, ai, dt, 0.0)
-        v_new = v_pred + (gamma * dt) * a_new
+        v_new = corrected_velocity(v_pred, a_new, dt, gamma)
         if wp.length(x_new - xi) > p.displacement_limit:
             moved_too_far[w] = 1
         if wp.static(SKULL):

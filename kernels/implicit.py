@@ -25,8 +25,11 @@ import functools
 
 import warp as wp
 
-from .explicit import StepTerms, gather
-from .springs import spring_force
+from . import damping as damping_term
+from . import masses
+from .explicit import StepTerms
+from .newmark import predict_position, predict_velocity
+from .springs import gather, gather_psd_block, pair_force, psd_spring_apply
 
 # Indices into the float scalars array of the solver.
 RZ = wp.constant(0)  # r . z of the current CG iterate
@@ -45,28 +48,6 @@ MAX_NEWTON = wp.constant(3)  # most Newton iterations of any step since the last
 CG_TOTAL = wp.constant(4)  # CG iterations since the last reset
 STEPS = wp.constant(5)  # steps since the last reset
 NUM_COUNTERS = wp.constant(6)
-
-
-@wp.func
-def psd_spring_apply(d: wp.vec3, rest: float, stiffness: float, p: wp.vec3):
-    """H p for the PSD-projected stiffness block of a spring with end difference d."""
-    l2 = wp.dot(d, d)
-    length = wp.sqrt(l2)
-    u = d / length
-    along = wp.dot(u, p)
-    transverse = wp.max(length - rest, 0.0) / l2
-    return stiffness * (transverse * (p - along * u) + (rest / l2) * along * u)
-
-
-@wp.func
-def psd_spring_block(d: wp.vec3, rest: float, stiffness: float):
-    """The PSD-projected 3x3 stiffness block of a spring with end difference d."""
-    l2 = wp.dot(d, d)
-    length = wp.sqrt(l2)
-    u = d / length
-    uu = wp.outer(u, u)
-    transverse = wp.max(length - rest, 0.0) / l2
-    return stiffness * (transverse * (wp.identity(n=3, dtype=float) - uu) + (rest / l2) * uu)
 
 
 @wp.kernel(enable_backward=False)
@@ -92,12 +73,9 @@ def implicit_predict(
     """Newmark predictor, the vertex masses of this step, and the first Newton guess a = a_n."""
     i = wp.tid()
     ai = a[i]
-    x_pred[i] = x[i] + dt * v[i] + (dt * dt * (0.5 - beta)) * ai
-    v_pred[i] = v[i] + (dt * (1.0 - gamma)) * ai
-    area = float(0.0)
-    for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
-        area += rest_area[vertex_triangles[k] // 3]
-    mass[i] = density * area / 3.0
+    x_pred[i] = predict_position(x[i], v[i], ai, dt, beta)
+    v_pred[i] = predict_velocity(v[i], ai, dt, gamma)
+    mass[i] = masses.mass(density, masses.vertex_area(vertex_triangle_start, vertex_triangles, rest_area, i))
     a_out[i] = ai
 
 
@@ -129,13 +107,15 @@ def newton_kernels(terms: StepTerms):
         e = wp.tid()
         if wp.static(ELASTIC):
             ij = edges[e]
-            d = (x_pred[ij[0]] + h * a[ij[0]]) - (x_pred[ij[1]] + h * a[ij[1]])
-            elastic_force[e] = spring_force(d, wp.length(d), rest_length[e], elastic_stiffness)
+            force, length = pair_force(x_pred[ij[0]] + h * a[ij[0]], x_pred[ij[1]] + h * a[ij[1]], rest_length[e], elastic_stiffness)
+            elastic_force[e] = force
         if wp.static(BENDING):
             pq = flaps[e]
             if pq[0] >= 0:
-                d = (x_pred[pq[0]] + h * a[pq[0]]) - (x_pred[pq[1]] + h * a[pq[1]])
-                bending_force[e] = spring_force(d, wp.length(d), bending_rest_length[e], bending_stiffness)
+                force, length = pair_force(
+                    x_pred[pq[0]] + h * a[pq[0]], x_pred[pq[1]] + h * a[pq[1]], bending_rest_length[e], bending_stiffness
+                )
+                bending_force[e] = force
 
     @wp.kernel(enable_backward=False, module="unique")
     def implicit_residual(
@@ -179,24 +159,20 @@ def newton_kernels(terms: StepTerms):
         block = wp.mat33(0.0)
         if wp.static(ELASTIC):
             f += gather(vertex_edge_start, vertex_edges, elastic_force, i)
-            for k in range(vertex_edge_start[i], vertex_edge_start[i + 1]):
-                code = vertex_edges[k]
-                e = code >> 1
-                j = edges[e][1 - (code & 1)]
-                block += psd_spring_block(xi - (x_pred[j] + h * a[j]), rest_length[e], elastic_stiffness)
+            block = gather_psd_block(
+                block, vertex_edge_start, vertex_edges, edges, rest_length, elastic_stiffness, x_pred, a, h, xi, i
+            )
         if wp.static(BENDING):
             f += gather(vertex_flap_start, vertex_flaps, bending_force, i)
-            for k in range(vertex_flap_start[i], vertex_flap_start[i + 1]):
-                code = vertex_flaps[k]
-                e = code >> 1
-                j = flaps[e][1 - (code & 1)]
-                block += psd_spring_block(xi - (x_pred[j] + h * a[j]), bending_rest_length[e], bending_stiffness)
+            block = gather_psd_block(
+                block, vertex_flap_start, vertex_flaps, flaps, bending_rest_length, bending_stiffness, x_pred, a, h, xi, i
+            )
         ma = m * ai
         res = ma - f
         mass_scale = float(1.0)
         if wp.static(DAMPING):
-            res += (damping * m) * (v_pred[i] + gamma_dt * ai)
-            mass_scale = 1.0 + damping * gamma_dt
+            res += damping_term.residual(damping, m, v_pred[i], gamma_dt, ai)
+            mass_scale = damping_term.tangent_mass_scale(damping, gamma_dt)
         residual[i] = res
         force[i] = f
         inertia[i] = ma

@@ -1,7 +1,10 @@
-"""Newmark time integration (docs/model.md, *The step*).
+"""The Newmark predictor and corrector (docs/model.md, *The step*).
 
-The predictor and the explicit corrector as Warp functions; the fused step
-kernels in :mod:`cortexwarp.kernels.explicit` call them.
+A step from n to n+1 predicts x~ = x_n + dt v_n + dt^2 (1/2 - beta) a_n and
+v~ = v_n + dt (1 - gamma) a_n, finds a_{n+1} (explicitly with beta = 0, where x_{n+1} = x~;
+by Newton's method otherwise), and corrects x_{n+1} = x~ + beta dt^2 a_{n+1},
+v_{n+1} = v~ + gamma dt a_{n+1}. The integrators (``explicit.py``, ``implicit.py``,
+``adjoint.py``) call these functions.
 """
 
 import warp as wp
@@ -20,6 +23,6 @@ def predict_velocity(v: wp.vec3, a: wp.vec3, dt: float, gamma: float):
 
 
 @wp.func
-def damped_acceleration(force: wp.vec3, mass: float, v_pred: wp.vec3, damping: float, dt: float, gamma: float):
-    """Explicit Newmark with mass-proportional damping: a = (F / m - c v~) / (1 + gamma dt c)."""
-    return (force / mass - damping * v_pred) / (1.0 + gamma * dt * damping)
+def corrected_velocity(v_pred: wp.vec3, a: wp.vec3, dt: float, gamma: float):
+    """v_{n+1} = v~ + gamma dt a_{n+1}  [mm / time]."""
+    return v_pred + (gamma * dt) * a

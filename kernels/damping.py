@@ -1,0 +1,39 @@
+"""The damping term (docs/model.md, *Forces*): mass-proportional damping, force -c m_i v_i.
+
+c [1 / time] is ``damping``; 0 leaves the term out of the kernels. In the explicit step
+(beta = 0) the damping force is taken at v_{n+1} = v~ + gamma dt a, which gives
+a = (F / m - c v~) / (1 + gamma dt c) in closed form. In the implicit step it adds
+c m (v~ + gamma dt a) to the Newton residual and (1 + c gamma dt) M to its tangent.
+Mass-proportional damping does not lower the explicit step's stability limit, so the term has
+no stable-rate bound.
+"""
+
+import warp as wp
+
+
+def runs(model) -> bool:
+    """Whether a model has the term: c != 0."""
+    return model.damping != 0.0
+
+
+@wp.func
+def damped_acceleration(force: wp.vec3, mass: float, v_pred: wp.vec3, damping: float, dt: float, gamma: float):
+    """Explicit Newmark with mass-proportional damping: a = (F / m - c v~) / (1 + gamma dt c)."""
+    return (force / mass - damping * v_pred) / (1.0 + gamma * dt * damping)
+
+
+@wp.func
+def residual(damping: float, mass: float, v_pred: wp.vec3, gamma_dt: float, a: wp.vec3):
+    """The term's part of the implicit residual, c m (v~ + gamma dt a) [force units]."""
+    return (damping * mass) * (v_pred + gamma_dt * a)
+
+
+@wp.func
+def tangent_mass_scale(damping: float, gamma_dt: float):
+    """The factor 1 + c gamma dt of the mass in the implicit tangent's diagonal block."""
+    return 1.0 + damping * gamma_dt
+
+
+def host_mass_scale(damping: float, gamma_dt: float) -> float:
+    """1 + c gamma dt in float64 on the host: the implicit tangent's mass factor in J p."""
+    return 1.0 + damping * gamma_dt
