@@ -181,7 +181,7 @@ class _NewmarkSolver:
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The plastic rest lengths of the springs and flaps with a vertex the self-intersection rule put
-        back (or the fused skull moved), at the final positions (``kernels/growth.py``, :func:`rest_refresh_kernel`)."""
+        back (or the fused skull moved), at the final positions (``kernels/rest_state.py``, :func:`rest_refresh_kernel`)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
@@ -214,7 +214,7 @@ class _NewmarkSolver:
         return self.constraints.self_intersection.step_start if self._starts_correction else 0
 
     def _update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The rest-state update at ``state_out.x`` (``kernels/growth.py``)."""
+        """The rest-state update at ``state_out.x`` (``kernels/rest_state.py``)."""
         m = self.model
         if not self._updates_rest_state:
             return

@@ -153,7 +153,7 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
     positions, one thread per edge.
 
     A step whose constraints act after its vertex kernel (all but the skull) updates the rest
-    state after them (``kernels/growth.py``, :func:`rest_update_kernel`), so it compiles this
+    state after them (``kernels/rest_state.py``, :func:`rest_update_kernel`), so it compiles this
     without it. ``batched``: ``params`` is one :class:`WorldParams` per world, found through
     ``edge_world``; alone it is the scene's, and ``edge_world`` is not read.
     """
@@ -258,7 +258,7 @@ def vertex_kernel(
     lengths (after the edge kernel has written the step's rest state).
 
     ``refreshed``: a later kernel of the step redoes those rest lengths (the self-intersection
-    rule's refresh, ``kernels/growth.py``), so this one only flags the vertices the skull moved
+    rule's refresh, ``kernels/rest_state.py``), so this one only flags the vertices the skull moved
     or held in ``skull_moved`` (1, else 0: every entry is written), and a warp of threads does
     not wait on the few of them that would redo their springs and flaps.
 
