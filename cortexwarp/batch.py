@@ -44,7 +44,8 @@ def _scene_label(scene, w: int) -> str:
 
 def _unsupported(scene) -> list[str]:
     """What a scene has that a batch cannot step yet, as ``"key: why"`` lines."""
-    from .scene import MeshParams, _is_run_frames
+    from .scene import MeshParams
+    from .scene_mesh import _is_run_frames
 
     found = []
     if scene.solver.integrator != "newmark-explicit":

@@ -310,7 +310,8 @@ def restart_of(scene, mesh, *, exact: bool) -> Restart | None:
     import h5py
 
     from .mesh import frames_readable
-    from .scene import MeshParams, _is_run_frames
+    from .scene import MeshParams
+    from .scene_mesh import _is_run_frames
 
     params = scene.mesh
     if not isinstance(params, MeshParams) or not _is_run_frames(params.source):

@@ -32,7 +32,7 @@ def member_name(run: str, seed: int) -> str:
 
 def _overrides(overrides: Sequence[str] | Mapping[str, Any] | None) -> dict[str, Any]:
     """``-o`` strings (``KEY=VALUE``, VALUE read as TOML) as a mapping; problems raise SceneError."""
-    from .scene import _parse_overrides
+    from .overrides import _parse_overrides
 
     if not overrides:
         return {}

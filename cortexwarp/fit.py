@@ -110,7 +110,7 @@ def load_fit(path) -> FitSpec:
     one line each (``FIT.toml: fit.key: what is wrong; valid: ...``)."""
     path = Path(path)
     label = str(path)
-    from .scene import read_toml
+    from .toml_io import read_toml
 
     data = read_toml(path, "fit")
     problems = []

@@ -144,7 +144,7 @@ class Sweep:
 
 def _scene_key(dotted: str):
     """The check of scene key ``dotted`` (e.g. ``model.growth_rate``), or None if there is no such key."""
-    from . import scene as S
+    from . import scene_schema as S
 
     section, _, key = dotted.rpartition(".")
     cls = S._SECTIONS.get(section)
@@ -157,13 +157,13 @@ def _scene_key(dotted: str):
 
 
 def _scene_keys() -> list[str]:
-    from . import scene as S
+    from . import scene_schema as S
 
     return [f"{section}.{f.name}" for section, cls in S._SECTIONS.items() for f in dataclasses.fields(cls) if f"{section}.{f.name}" not in S._SECTIONS]
 
 
 def _is_path_key(check) -> bool:
-    from . import scene as S
+    from . import scene_validate as S
 
     while isinstance(check, S._OrUnset):
         check = check.item
@@ -271,7 +271,7 @@ def load_sweep(path: str | os.PathLike) -> Sweep:
     """
     path = Path(path)
     label = str(path)
-    from .scene import read_toml
+    from .toml_io import read_toml
 
     data = read_toml(path, "sweep")
     problems = [f"{label}: {name}: unknown section; valid: [sweep], [axes]" for name in data if name not in ("sweep", "axes")]
