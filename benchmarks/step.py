@@ -25,8 +25,15 @@ says how crowded the list is), and ``+thick`` adds a thickness of 0.2 mm.
 correction pass) and ``fallbacks_per_step`` the steps that ended with every
 moved vertex put back.
 For self-intersection the split is measured too: the list's build (triangle
-boxes, BVH refit, the BVH queries and distance tests) and a step's first
-test (every listed pair), each timed alone as a captured graph of repeats.
+boxes, BVH refit, the BVH queries and distance tests), a step's first
+test (every listed pair), a correction pass with nothing to do
+(``idle_pass_us``) and a conditional graph node whose body does not run
+(``conditional_node_us``), each timed alone as a captured graph of repeats;
+and, over 20 more steps, where the time goes (:func:`work_profile`): the
+correction passes' work per step (``work_per_step``: tests, pairs scanned
+and tested, exact tests, distances, hits, each also by pass),
+``loop_iterations_per_step`` and, on a GPU, each kernel's launches and GPU
+time per step (``kernel_launches_per_step``, ``kernel_us_per_step``).
 
 The bytes a step must move are counted from the arrays it reads and writes
 (each read once, each written once); ``GB/s`` is that count over the measured
