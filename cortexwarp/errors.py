@@ -32,6 +32,11 @@ def not_valid(name: str, kind: str, exc: BaseException) -> str:
     return f"{name}: not a valid {kind} file ({reason})"
 
 
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (its type's name where it has none)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
 class MeshError(CortexwarpError):
     """A surface that cannot be simulated: the message names the file and the defect."""
 

@@ -21,7 +21,8 @@ The image may be boolean, integer or floating-point (finite). Without
 the voxels whose value is one of them. A skull surface
 (:func:`load_skull_surface`) is any closed surface that
 :meth:`cortexwarp.TriangleMesh.from_file` reads. Every problem raises one
-line that names the file and the field.
+line that names the file and the field. :func:`save_mask` writes a label image
+as ``.npz`` or NIfTI, for :func:`load_mask` to read.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import numpy as np
 
 from .errors import CortexwarpError, MeshError, not_valid
 
-__all__ = ["MASK_SUFFIXES", "MaskError", "VoxelMask", "load_mask", "load_skull_surface"]
+__all__ = ["MASK_SUFFIXES", "MaskError", "VoxelMask", "load_mask", "load_skull_surface", "save_mask"]
 
 #: The file name endings of the mask formats, matched case-insensitively.
 MASK_SUFFIXES: tuple[str, ...] = (".npy", ".npz", ".h5", ".hdf5", ".nii", ".nii.gz", ".mgz", ".mgh")
@@ -223,7 +224,7 @@ def _read_hdf5(path: Path, name: str):
 
 
 def _nibabel(name: str):
-    from .mesh import _nibabel as import_nibabel
+    from .surfaces import _nibabel_reading as import_nibabel
 
     try:
         return import_nibabel(name)
@@ -295,6 +296,30 @@ def load_mask(path: str | os.PathLike, *, affine: Any = None, labels: Any = None
     checked_affine = _checked_affine(affine if suffix == ".npy" else file_affine, name, affine_field)
     image = _checked_image(np.asarray(image), name, image_field)
     return VoxelMask(_forbidden(image, labels, name, image_field), checked_affine, name)
+
+
+def save_mask(path: str | os.PathLike, labels: np.ndarray, affine: np.ndarray) -> None:
+    """Write a label image ``labels`` (I, J, K) with its (4, 4) voxel index -> world [mm] ``affine``
+    as a file that :func:`load_mask` reads, by its name: ``.npz`` (arrays ``mask`` and ``affine``)
+    or ``.nii`` / ``.nii.gz`` (a NIfTI-1 label image in mm; needs the ``nifti`` extra). Raises
+    CortexwarpError naming the file for another ending or without nibabel."""
+    name = os.fspath(path)
+    lower = name.lower()
+    if lower.endswith(".npz"):
+        np.savez_compressed(name, mask=labels, affine=affine)
+    elif lower.endswith((".nii", ".nii.gz")):
+        try:
+            import nibabel
+        except ImportError:
+            raise CortexwarpError(f"{name}: writing NIfTI needs nibabel: pip install 'cortexwarp[nifti]'") from None
+        image = nibabel.Nifti1Image(np.asarray(labels), np.asarray(affine))
+        image.header.set_xyzt_units("mm")
+        image.header.set_intent("label")
+        image.set_qform(np.asarray(affine), code=1)
+        image.set_sform(np.asarray(affine), code=1)
+        nibabel.save(image, name)
+    else:
+        raise CortexwarpError(f"{name}: unknown mask file type; valid: .npz, .nii, .nii.gz")
 
 
 def load_skull_surface(path: str | os.PathLike):

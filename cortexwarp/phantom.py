@@ -28,6 +28,7 @@ from types import MappingProxyType
 import numpy as np
 
 from .errors import CortexwarpError
+from .masks import save_mask
 
 __all__ = ["MASK_LABELS", "PHANTOM_SHAPES", "SHAPE_DEFAULTS", "PhantomMasks", "make_phantom", "make_phantom_masks"]
 
@@ -344,27 +345,9 @@ class PhantomMasks:
     skull_gap: float
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the masks as a file that ``[skull] mask`` reads, by its name: ``.npz``
-        (arrays ``mask``, the labels, and ``affine``) or ``.nii`` / ``.nii.gz`` (a NIfTI-1
-        label image in mm; needs the ``nifti`` extra). Raises CortexwarpError naming the
-        file for another ending or without nibabel."""
-        name = os.fspath(path)
-        lower = name.lower()
-        if lower.endswith(".npz"):
-            np.savez_compressed(name, mask=self.labels, affine=self.affine)
-        elif lower.endswith((".nii", ".nii.gz")):
-            try:
-                import nibabel
-            except ImportError:
-                raise CortexwarpError(f"{name}: writing NIfTI needs nibabel: pip install 'cortexwarp[nifti]'") from None
-            image = nibabel.Nifti1Image(np.asarray(self.labels), np.asarray(self.affine))
-            image.header.set_xyzt_units("mm")
-            image.header.set_intent("label")
-            image.set_qform(np.asarray(self.affine), code=1)
-            image.set_sform(np.asarray(self.affine), code=1)
-            nibabel.save(image, name)
-        else:
-            raise CortexwarpError(f"{name}: unknown mask file type; valid: .npz, .nii, .nii.gz")
+        """Write the masks as a file that ``[skull] mask`` reads, by its name: ``.npz`` or
+        ``.nii`` / ``.nii.gz`` (:func:`cortexwarp.masks.save_mask`)."""
+        save_mask(path, self.labels, self.affine)
 
 
 def make_phantom_masks(

@@ -11,8 +11,9 @@
   tetrahedron only, oriented outward), so a brain volume mesh loads as its
   outer surface.
 
-:func:`write_surface` writes any format :meth:`cortexwarp.TriangleMesh.from_file`
-reads, chosen by the file name.
+:func:`read_surface` reads every format :meth:`cortexwarp.TriangleMesh.from_file`
+takes (these and PLY, OBJ, OFF, STL, VTK, VTU) as the file holds it, and
+:func:`write_surface` writes each of them; both choose the format by the file name.
 """
 
 from __future__ import annotations
@@ -23,11 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import MeshError, not_valid, one_line
+
 __all__ = [
     "FieldFiles",
     "anatomical_structure",
     "read_gifti_surface",
     "read_medit",
+    "read_surface",
     "tetrahedra_boundary",
     "vertex_means",
     "write_gifti_overlay",
@@ -138,8 +142,6 @@ def read_medit(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     """(V, 3) vertices and (T, 3) faces of a MEDIT ``.mesh`` file (see the module docstring)."""
     from meshio import medit
 
-    from .errors import MeshError
-
     mesh = medit.read(path)
     kinds = {block.type for block in mesh.cells}
     triangles = [block.data for block in mesh.cells if block.type == "triangle"]
@@ -187,6 +189,306 @@ def write_surface(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarr
             f"{path}: unknown surface format; valid: .gii, .gii.gz, .mesh, FreeSurfer (lh.*, *.pial, ...), .ply, .obj, .off, .stl, .vtk, .vtu"
         )
     return path
+
+
+_SUPPORTED = (
+    ".ply, .obj, .off, .stl, .vtk, .vtu, .gii and .gii.gz (GIfTI), .mesh (MEDIT) and FreeSurfer surfaces "
+    "(lh.pial, rh.white, *.pial, *.white, *.smoothwm, *.orig, *.sphere, *.inflated)"
+)
+_ONLY_TRIANGLES = "only triangle meshes are supported (triangulate the surface first)"
+_NIBABEL_MISSING = "reading GIfTI/FreeSurfer surfaces needs nibabel: pip install 'cortexwarp[nifti]'"
+
+
+def read_surface(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) vertices and (T, 3) faces of the surface file ``path``, as found in it, in the format
+    its name says (those of :meth:`cortexwarp.TriangleMesh.from_file`). Raises MeshError naming
+    ``name`` for an unknown format or a file its reader fails on."""
+    reader, label = _reader_for(path, name)
+    try:
+        return reader(path, name)
+    except MeshError:
+        raise
+    except Exception as exc:  # any failure of a reader means the file is unreadable
+        raise MeshError(not_valid(name, label, exc)) from exc
+
+
+# --- readers: each returns (vertices (V, 3), faces (T, 3)) as found in the file ---
+
+
+def _reader_for(path: Path, name: str):
+    suffix = path.suffix.lower()
+    readers = {
+        ".ply": (_read_ply, "PLY"),
+        ".obj": (_read_obj, "OBJ"),
+        ".off": (_read_off, "OFF"),
+        ".stl": (_read_stl, "STL"),
+        ".vtk": (_read_vtk, "VTK"),
+        ".vtu": (_read_vtk, "VTU"),
+        ".gii": (_read_gifti, "GIfTI"),
+        ".mesh": (read_medit, "MEDIT"),
+    }
+    if path.name.lower().endswith(".gii.gz"):
+        return _read_gifti, "gzipped GIfTI"
+    if suffix in readers:
+        return readers[suffix]
+    if suffix in _FREESURFER or path.name.startswith(("lh.", "rh.")):
+        return _read_freesurfer, "FreeSurfer surface"
+    found = path.suffix or "(no extension)"
+    raise MeshError(f"{name}: unknown surface format {found!r}; supported: {_SUPPORTED}")
+
+
+def _polygon_error(name: str, where: str, count: int) -> MeshError:
+    return MeshError(f"{name}: {where} has {count} vertices; {_ONLY_TRIANGLES}")
+
+
+def _read_ply(path: Path, name: str):
+    from trimesh.exchange.ply import load_ply
+
+    declared = 0
+    with open(path, "rb") as stream:
+        for raw in stream:
+            words = raw.split()
+            if words[:2] == [b"element", b"face"] and len(words) == 3:
+                declared = int(words[2])
+            if words[:1] == [b"end_header"]:
+                break
+        stream.seek(0)
+        loaded = load_ply(stream, fix_texture=False, skip_materials=True)
+    vertices = loaded.get("vertices")
+    faces = loaded.get("faces")
+    vertices = np.zeros((0, 3)) if vertices is None else vertices
+    faces = np.zeros((0, 3), dtype=np.int64) if faces is None else np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) != declared:
+        raise MeshError(f"{name}: quads or polygons among its {declared} faces; {_ONLY_TRIANGLES}")
+    return vertices, faces
+
+
+def _read_stl(path: Path, name: str):
+    import trimesh
+
+    data = path.read_bytes()
+    if not data.lstrip()[:5].lower() == b"solid":  # binary: an 80-byte header, a count, 50 bytes a triangle
+        declared = int.from_bytes(data[80:84], "little") if len(data) >= 84 else None
+        if declared is None or len(data) != 84 + 50 * declared:
+            what = f"{len(data)} bytes" if declared is None else f"{len(data)} bytes declaring {declared} triangles"
+            raise MeshError(f"{name}: not a valid STL file (not ASCII STL, and as binary STL {what}: a binary STL "
+                            "has 84 + 50 bytes per triangle)")
+    loaded = trimesh.load_mesh(path, file_type="stl", process=False)
+    corners = np.asarray(loaded.vertices, dtype=np.float64)[np.asarray(loaded.faces)].reshape(-1, 3)
+    # STL stores every triangle with its own vertex copies: merge bit-identical
+    # positions (+ 0.0 makes -0.0 and 0.0 one value), numbered by first appearance.
+    corners = corners + 0.0
+    order = np.lexsort((corners[:, 2], corners[:, 1], corners[:, 0]))
+    sorted_corners = corners[order]
+    starts = np.ones(len(corners), dtype=bool)
+    starts[1:] = np.any(sorted_corners[1:] != sorted_corners[:-1], axis=1)
+    group = np.empty(len(corners), dtype=np.int64)
+    group[order] = np.cumsum(starts) - 1
+    first = order[starts]  # the stable sort puts each group's first appearance first
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return corners[np.sort(first)], rank[group].reshape(-1, 3)
+
+
+def _text_lines(path: Path):
+    """Yield (line number, tokens) of the non-empty lines, '#' comments removed."""
+    text = path.read_text(encoding="utf-8", errors="replace").replace("\\\n", " ")
+    for number, line in enumerate(text.splitlines(), start=1):
+        tokens = line.split("#", 1)[0].split()
+        if tokens:
+            yield number, tokens
+
+
+def _read_obj(path: Path, name: str):
+    vertices: list[tuple[float, float, float]] = []
+    faces: list[list[int]] = []
+    number = 0
+    try:
+        for number, tokens in _text_lines(path):
+            key = tokens[0]
+            if key == "v":
+                vertices.append((float(tokens[1]), float(tokens[2]), float(tokens[3])))
+            elif key == "f":
+                if len(tokens) != 4:
+                    raise _polygon_error(name, f"line {number}: face", len(tokens) - 1)
+                face = []
+                for token in tokens[1:]:
+                    # "v", "v/vt", "v//vn" or "v/vt/vn"; 1-based, negative counts back from the last vertex
+                    index = int(token.split("/", 1)[0])
+                    if index == 0:
+                        raise ValueError("vertex index 0 (OBJ indices start at 1)")
+                    face.append(index - 1 if index > 0 else len(vertices) + index)
+                faces.append(face)
+    except (ValueError, IndexError) as exc:
+        raise MeshError(f"{name}: not a valid OBJ file (line {number}: {exc})") from None
+    return np.array(vertices, dtype=np.float64).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3)
+
+
+def _read_off(path: Path, name: str):
+    lines = _text_lines(path)
+    number = 0
+    try:
+        number, tokens = next(lines)
+        header = tokens[0]
+        if not header.endswith("OFF"):
+            raise ValueError(f"the first line must start with OFF, found {header!r}")
+        prefix = header[:-3]
+        if "4" in prefix or "n" in prefix:
+            raise ValueError(f"only 3-D OFF is supported, found {header!r}")
+        counts = tokens[1:]
+        if counts[:1] == ["BINARY"]:
+            raise ValueError("binary OFF is not supported; save it as ASCII OFF")
+        if not counts:
+            number, counts = next(lines)
+        num_vertices, num_faces = int(counts[0]), int(counts[1])
+        vertices = np.empty((num_vertices, 3), dtype=np.float64)
+        for i in range(num_vertices):
+            number, tokens = next(lines)
+            vertices[i] = (float(tokens[0]), float(tokens[1]), float(tokens[2]))
+        faces = np.empty((num_faces, 3), dtype=np.int64)
+        for t in range(num_faces):
+            number, tokens = next(lines)
+            if int(tokens[0]) != 3:
+                raise _polygon_error(name, f"line {number}: face", int(tokens[0]))
+            faces[t] = (int(tokens[1]), int(tokens[2]), int(tokens[3]))
+    except StopIteration:
+        raise MeshError(f"{name}: not a valid OFF file (it ends early, after line {number})") from None
+    except (ValueError, IndexError) as exc:
+        raise MeshError(f"{name}: not a valid OFF file (line {number}: {exc})") from None
+    return vertices, faces
+
+
+def _read_vtk(path: Path, name: str):
+    if path.suffix.lower() == ".vtu":
+        from meshio.vtu import read
+    else:
+        header = _LegacyVtk(path.read_bytes())
+        if header.dataset == "POLYDATA":
+            return header.polydata(name)
+        from meshio.vtk import read
+    # The format's own reader: meshio.read reports a failure by exiting the process.
+    mesh = read(path)
+    others = sorted({block.type for block in mesh.cells if block.type != "triangle"})
+    if others:
+        raise MeshError(f"{name}: has {', '.join(others)} cells; {_ONLY_TRIANGLES}")
+    blocks = [block.data for block in mesh.cells]
+    return mesh.points, np.concatenate(blocks) if blocks else np.zeros((0, 3), dtype=np.int64)
+
+
+_VTK_TYPES = {
+    "unsigned_char": "u1", "char": "i1", "unsigned_short": "u2", "short": "i2",
+    "unsigned_int": "u4", "int": "i4", "unsigned_long": "u8", "long": "i8",
+    "float": "f4", "double": "f8", "vtktypeint32": "i4", "vtktypeuint32": "u4",
+    "vtktypeint64": "i8", "vtktypeuint64": "u8",
+}  # fmt: skip
+_VTK_CELL_KINDS = {
+    "VERTICES": "vertex", "LINES": "line", "POLYGONS": "polygon", "TRIANGLE_STRIPS": "triangle strip",
+}  # fmt: skip
+
+
+class _LegacyVtk:
+    """Sections of a legacy VTK file (ASCII or big-endian binary, versions up to 5.1), read in order.
+
+    meshio reads every legacy dataset but POLYDATA, the usual one for surfaces;
+    this reads that one.
+    """
+
+    def __init__(self, data: bytes):
+        self.data, self.pos = data, 0
+        version, _title, encoding = (self._raw_line() for _ in range(3))
+        if not version.startswith("# vtk DataFile"):
+            raise ValueError("the first line must be '# vtk DataFile Version ...'")
+        self.binary = encoding.strip().upper() == "BINARY"
+        words = self._line()
+        self.dataset = words[1].upper() if words[:1] == ["DATASET"] and len(words) > 1 else ""
+
+    def _raw_line(self) -> str:
+        end = self.data.find(b"\n", self.pos)
+        end = len(self.data) if end < 0 else end
+        line = self.data[self.pos : end].decode("ascii", "replace")
+        self.pos = end + 1
+        return line
+
+    def _line(self) -> list[str]:
+        while self.pos < len(self.data):
+            words = self._raw_line().split()
+            if words:
+                return words
+        return []
+
+    def _values(self, count: int, type_name: str) -> np.ndarray:
+        dtype = np.dtype(_VTK_TYPES[type_name.lower()])
+        if self.binary:
+            values = np.frombuffer(self.data, dtype=dtype.newbyteorder(">"), count=count, offset=self.pos)
+            self.pos += count * dtype.itemsize
+            return values.astype(dtype)
+        tokens = self.data[self.pos :].split(maxsplit=count)
+        if len(tokens) < count:
+            raise ValueError(f"expected {count} values, the file ends after {len(tokens)}")
+        self.pos = len(self.data) - (len(tokens[count]) if len(tokens) > count else 0)
+        return np.array(tokens[:count], dtype=dtype)
+
+    def polydata(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        points = np.zeros((0, 3))
+        faces = np.zeros((0, 3), dtype=np.int64)
+        while words := self._line():
+            key = words[0].upper()
+            if key == "POINTS":
+                count = int(words[1])
+                points = self._values(3 * count, words[2]).reshape(count, 3)
+            elif key in _VTK_CELL_KINDS:
+                if key != "POLYGONS":
+                    raise MeshError(f"{name}: has {_VTK_CELL_KINDS[key]} cells; {_ONLY_TRIANGLES}")
+                faces = self._triangles(int(words[1]), int(words[2]), name)
+            elif key == "METADATA":
+                while self.pos < len(self.data) and self._raw_line().strip():
+                    pass
+            elif key in ("POINT_DATA", "CELL_DATA"):
+                break
+            else:
+                raise ValueError(f"unsupported POLYDATA section {words[0]!r}")
+        return points, faces
+
+    def _triangles(self, count: int, size: int, name: str) -> np.ndarray:
+        start = self.pos
+        words = self._line()
+        if words[:1] == ["OFFSETS"]:  # version 5.1: offsets then connectivity
+            sizes = np.diff(self._values(count, words[1]))
+            words = self._line()
+            if words[:1] != ["CONNECTIVITY"]:
+                raise ValueError("POLYGONS: OFFSETS must be followed by CONNECTIVITY")
+            connectivity = self._values(size, words[1])
+            triangles = bool(np.all(sizes == 3))
+        else:  # up to 4.2: each cell as its vertex count then its vertices
+            self.pos = start
+            cells = self._values(size, "int")
+            triangles = size == 4 * count and bool(np.all(cells[0::4] == 3))
+            connectivity = cells.reshape(-1, 4)[:, 1:] if triangles else cells
+        if not triangles:
+            raise MeshError(f"{name}: polygons with other than 3 vertices; {_ONLY_TRIANGLES}")
+        return connectivity.reshape(-1, 3).astype(np.int64)
+
+
+def _nibabel_reading(name: str):
+    try:
+        import nibabel
+    except ImportError:
+        raise MeshError(f"{name}: {_NIBABEL_MISSING}") from None
+    return nibabel
+
+
+def _read_gifti(path: Path, name: str):
+    _nibabel_reading(name)
+    try:
+        return read_gifti_surface(path)
+    except ValueError as exc:
+        raise MeshError(f"{name}: {one_line(exc)}") from None
+
+
+def _read_freesurfer(path: Path, name: str):
+    nibabel = _nibabel_reading(name)
+    vertices, faces = nibabel.freesurfer.read_geometry(path)
+    return vertices, faces
 
 
 def vertex_means(values: np.ndarray, faces: np.ndarray, num_vertices: int) -> np.ndarray:
