@@ -27,6 +27,7 @@ from pathlib import Path
 import warp as wp
 
 import cortexwarp as cw
+from cortexwarp.device import available_devices
 from cortexwarp.checkpoint import read_checkpoint, write_checkpoint
 from cortexwarp.output import RunWriter
 from step import emit  # benchmarks/step.py, beside this script
@@ -94,8 +95,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=None, help="append JSON lines to this file instead of stdout")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
-    wp.init()
-    devices = args.devices.split(",") if args.devices else ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+    devices = args.devices.split(",") if args.devices else available_devices()
     with tempfile.TemporaryDirectory(prefix="cortexwarp-checkpoint-") as tmp:
         for device in devices:
             frames = args.frames or (20 if device.startswith("cuda") else 3)

@@ -40,6 +40,7 @@ from pathlib import Path
 import warp as wp
 
 import cortexwarp as cw
+from cortexwarp.device import available_devices
 from cortexwarp import constraints, figures, measure, output, simulation
 from step import emit  # benchmarks/step.py, beside this script
 
@@ -121,8 +122,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=None, help="append JSON lines to this file instead of stdout")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
-    wp.init()
-    devices = args.devices.split(",") if args.devices else ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+    devices = args.devices.split(",") if args.devices else available_devices()
     rows = []
     for device in devices:
         for scene in args.scenes:

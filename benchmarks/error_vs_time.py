@@ -70,6 +70,7 @@ import numpy as np
 import warp as wp
 
 import cortexwarp as cw
+from cortexwarp.device import available_devices
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 import reference as float64_reference  # noqa: E402  (the tests' independent float64 model)
@@ -311,8 +312,7 @@ def main(argv=None) -> int:
     args.set = overrides
 
     wp.config.log_level = wp.LOG_WARNING
-    wp.init()
-    devices = args.devices.split(",") if args.devices else ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+    devices = args.devices.split(",") if args.devices else available_devices()
     integrators = args.integrators.split(",")
     for name in integrators:
         if name not in INTEGRATORS:

@@ -36,6 +36,7 @@ import numpy as np
 import warp as wp
 
 import cortexwarp as cw
+from cortexwarp.device import available_devices
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from extreme_cases import energy_ratio, exact_stable_dt, max_strain, strip_mesh  # noqa: E402
@@ -192,8 +193,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=None, help="append one JSON object per run to this file")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
-    wp.init()
-    devices = args.devices.split(",") if args.devices else ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+    devices = args.devices.split(",") if args.devices else available_devices()
     wanted = args.cases.split(",") if args.cases else None
     integrators = args.integrators.split(",")
     def chosen(name: str) -> bool:

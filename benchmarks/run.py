@@ -39,6 +39,7 @@ import numpy as np
 import warp as wp
 
 import cortexwarp as cw
+from cortexwarp.device import available_devices
 from step import COUNTERS, STABLE_MARGIN, emit  # benchmarks/step.py, beside this script
 
 DEFAULT_SCENE = Path(__file__).resolve().parent.parent / "scenes" / "phantom-skull.toml"
@@ -140,8 +141,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=None, help="append JSON lines to this file instead of stdout")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
-    wp.init()
-    devices = args.devices.split(",") if args.devices else ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+    devices = args.devices.split(",") if args.devices else available_devices()
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else [None]
     rows = []
     for device in devices:

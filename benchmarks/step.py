@@ -47,6 +47,7 @@ import numpy as np
 import warp as wp
 
 import cortexwarp as cw
+from cortexwarp.device import available_devices
 
 
 def compulsory_bytes(sim: cw.Simulation) -> int:
@@ -241,8 +242,7 @@ def main(argv=None) -> int:
         parser.error(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}")
     folder = Path(tempfile.mkdtemp(prefix="cortexwarp-bench-"))
     wp.config.log_level = wp.LOG_WARNING
-    wp.init()
-    devices = args.devices.split(",") if args.devices else ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+    devices = args.devices.split(",") if args.devices else available_devices()
     rows = []
     for device in devices:
         gpu = device.startswith("cuda")

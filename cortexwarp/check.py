@@ -158,7 +158,7 @@ def _components(mesh) -> list[dict]:
 def _stable_dt(mesh) -> float:
     from .model import Model
     from .scene import ModelParams
-    from .simulation import resolve_device
+    from .device import resolve_device
     from .stability import estimate_stable_dt
 
     model = Model.from_mesh(mesh, ModelParams(), resolve_device("cpu"))

@@ -16,7 +16,7 @@ import warp as wp
 
 from .errors import CortexwarpError
 
-__all__ = ["resolve_device"]
+__all__ = ["available_devices", "resolve_device"]
 
 _warp_ready = False
 
@@ -60,14 +60,19 @@ def _init_warp() -> None:
         _warp_ready = True
 
 
+def available_devices() -> list[str]:
+    """The Warp devices of this machine: ``"cpu"``, then ``"cuda:0"``, ``"cuda:1"``, ... (Warp started quietly)."""
+    _init_warp()
+    return ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+
+
 def resolve_device(device: str | None) -> str:
     """A Warp device alias for ``device``: None means CUDA if available, else the CPU.
 
     Accepts "cpu", "cuda" (the first GPU) and "cuda:N"; anything else, or a GPU that is
     not there, raises :class:`CortexwarpError` naming the valid choices.
     """
-    _init_warp()
-    available = ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+    available = available_devices()
     if device is None:
         return available[1] if len(available) > 1 else "cpu"
     name = str(device)

@@ -705,12 +705,9 @@ def _start_cluster(scheduler, workers, device, devices) -> _Plan:
         count = len(client.scheduler_info().get("workers", {}))
         kind = "cuda" if device and device.startswith("cuda") else "cpu"
         return _Plan(client, None, device, max(count, 1), kind, f"the cluster at {scheduler} ({count} workers)")
-    import warp as wp
+    from .device import available_devices
 
-    from .device import resolve_device
-
-    resolve_device(None)  # initialises Warp quietly
-    available = ["cpu"] + [d.alias for d in wp.get_cuda_devices()]
+    available = available_devices()
     layout = _layout(available, device, devices, workers, _has_dask_cuda(), _cpu_count())
     if layout.note:
         print(f"cortexwarp: note: {layout.note}", file=sys.stderr)
