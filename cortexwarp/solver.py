@@ -17,7 +17,7 @@ from .constraints import Constraints
 from .kernels import bending, damping, elastic, growth, plasticity
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
-from .kernels.rest_state import rest_refresh_kernel, rest_update_kernel
+from .kernels.rest_state import refresh_kernel
 from .model import Model, State
 
 __all__ = ["ExplicitNewmarkSolver", "ImplicitNewmarkSolver", "make_solver"]
@@ -91,7 +91,7 @@ class _NewmarkSolver:
         }
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
-        self._rest_update = rest_update_kernel(self.terms)
+        self._rest_update = refresh_kernel(self.terms, batched=self.batched)
         self._refreshes_rest_state = self.terms.elastic_plasticity or self.terms.bending_plasticity
         self._skull_refreshed = (
             self._skull_rule is not None and constraints.self_intersection is not None and self._refreshes_rest_state
@@ -101,7 +101,7 @@ class _NewmarkSolver:
         hold up a whole warp of threads)."""
         self._skull_moved = wp.zeros(model.num_vertices, dtype=wp.int32, device=model.device) if self._skull_refreshed else None
         """(V,) int32 with :attr:`_skull_refreshed`: 1 for each vertex the skull moved or held in the step, else 0."""
-        self._rest_refresh = rest_refresh_kernel(self.terms, skull=self._skull_refreshed)
+        self._rest_refresh = refresh_kernel(self.terms, moved=True, skull=self._skull_refreshed) if not self.batched else None
         self._edge_kernel = edge_kernel(
             self.terms, rest_update=constraints is None or self.fuses_constraints, batched=self.batched
         )
@@ -187,20 +187,16 @@ class _NewmarkSolver:
             self._rest_refresh,
             dim=m.num_edges,
             inputs=[
-                m.edges,
-                m.flaps,
-                m.edge_triangles,
-                self._decay(dt, m.elastic_relaxation_time),
-                self._decay(dt, m.bending_relaxation_time),
+                m.arrays,
+                self.params(dt),
                 state_out.x,
                 state_in.rest_length,
                 state_in.bending_rest_length,
                 state_in.rest_area,
-                state_out.rest_area,
                 self.constraints.self_intersection.put_back,
                 self._skull_moved,
             ],
-            outputs=[state_out.rest_length, state_out.bending_rest_length],
+            outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,
         )
 
@@ -222,19 +218,14 @@ class _NewmarkSolver:
             self._rest_update,
             dim=m.num_edges,
             inputs=[
-                m.edges,
-                m.flaps,
-                m.edge_triangles,
-                m.edge_owns,
-                m.growth_rate,
-                m.carrying_capacity,
-                self._decay(dt, m.elastic_relaxation_time),
-                self._decay(dt, m.bending_relaxation_time),
-                dt,
+                m.arrays,
+                self.params(dt),
                 state_out.x,
                 state_in.rest_length,
                 state_in.bending_rest_length,
                 state_in.rest_area,
+                None,
+                None,
             ],
             outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,

@@ -16,20 +16,22 @@ never overwrite their inputs, so here one step from state n to n+1 is
 4. :func:`finish_kernel`, per edge: logistic growth of its triangles, rest-length growth and both
    plasticities at the final positions x_{n+1}; per vertex: the next prediction.
 
-Every function the values come from is the production one (``springs.py``, ``newmark.py``,
-``growth.py``), called in the same order on the same float32 values, so a run of these kernels
-is the production run bit for bit. Terms are compile-time switches as in production.
+Every value comes from the term functions the production step calls (``springs.py``,
+``masses.py``, ``newmark.py``, ``damping.py``, and the rest-state update of ``rest_state.py``),
+in the same order on the same float32 values, so a run of these kernels is the production run
+bit for bit. Terms are compile-time switches as in production.
 """
 
 import functools
 
 import warp as wp
 
+from . import masses
 from .damping import damped_acceleration
-from .growth import grow_edge_triangles
-from .newmark import predict_position, predict_velocity
-from .plasticity import relax
-from .springs import spring_force
+from .newmark import corrected_velocity, predict_position, predict_velocity
+from .rest_state import update_func
+from .springs import pair_force
+from .worlds import WorldParams
 
 
 @wp.kernel
@@ -65,8 +67,7 @@ def gather_springs(
         code = codes[k]
         e = code >> 1
         ij = pairs[e]
-        d = x_pred[ij[0]] - x_pred[ij[1]]
-        f = spring_force(d, wp.length(d), rest[e], stiffness)
+        f, length = pair_force(x_pred[ij[0]], x_pred[ij[1]], rest[e], stiffness)
         sign = 1.0 - 2.0 * float(code & 1)
         force = force + sign * f
     return force
@@ -111,11 +112,8 @@ def force_kernel(terms) -> wp.Kernel:
             force += gather_springs(vertex_edge_start, vertex_edges, edges, rest_length, elastic_stiffness, x_pred, i)
         if wp.static(BENDING):
             force += gather_springs(vertex_flap_start, vertex_flaps, flaps, bending_rest_length, bending_stiffness, x_pred, i)
-        area = float(0.0)
-        for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
-            area += rest_area[vertex_triangles[k] // 3]
         force_out[i] = force
-        area_out[i] = area
+        area_out[i] = masses.vertex_area(vertex_triangle_start, vertex_triangles, rest_area, i)
 
     return grad_forces
 
@@ -126,10 +124,10 @@ def newmark_update(v: wp.vec3, a: wp.vec3, force: wp.vec3, area: float, density:
 
     With damping 0 the damped formula (F / m - 0 v~) / 1 is F / m bit for bit, the undamped step's value.
     """
-    mass = density * area / 3.0
+    mass = masses.mass(density, area)
     v_pred = predict_velocity(v, a, dt, gamma)
     a_new = damped_acceleration(force, mass, v_pred, damping, dt, gamma)
-    return v_pred + (gamma * dt) * a_new, a_new
+    return corrected_velocity(v_pred, a_new, dt, gamma), a_new
 
 
 @wp.kernel
@@ -167,12 +165,10 @@ def finish_kernel(terms, *, newmark: bool) -> wp.Kernel:
     constraints, where x_{n+1} = x~_n), first the Newmark update of v and a from the forces and
     areas of :func:`force_kernel`. So a step without constraints is two launches, as in production.
     """
-    GROWTH = terms.growth
-    EL_PLASTIC = terms.elastic_plasticity
-    BEND_PLASTIC = terms.bending_plasticity
-    L_CHANGES = terms.rest_length_changes
-    B_CHANGES = terms.bending_rest_length_changes
+    EL_PLASTIC = terms.rest_length_changes and terms.elastic_plasticity
+    BEND_PLASTIC = terms.bending_rest_length_changes and terms.bending_plasticity
     NEWMARK = newmark
+    update = update_func(terms, whole=True)
 
     @wp.kernel(module="unique")
     def grad_finish(
@@ -219,33 +215,24 @@ def finish_kernel(terms, *, newmark: bool) -> wp.Kernel:
             x_pred_next[t] = predict_position(x[t], vi, ai, dt, 0.0)
         if t < num_edges:
             e = t
-            scale = float(1.0)
-            if wp.static(GROWTH):
-                scale = grow_edge_triangles(
-                    e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
-                )
-            else:
-                tri = edge_triangles[e]
-                owns = edge_owns[e]
-                if (owns & 1) != 0:
-                    rest_area_out[tri[0]] = rest_area[tri[0]]
-                if (owns & 2) != 0:
-                    rest_area_out[tri[1]] = rest_area[tri[1]]
+            p = WorldParams()
+            p.dt = dt
+            p.elastic_decay = elastic_decay
+            p.bending_decay = bending_decay
             ij = edges[e]
-            rest = rest_length[e]
-            if wp.static(L_CHANGES):
-                rest = scale * rest
-                if wp.static(EL_PLASTIC):
-                    rest = relax(rest, wp.length(x[ij[0]] - x[ij[1]]), elastic_decay)
-            rest_length_out[e] = rest
             pq = flaps[e]
-            bend = bending_rest_length[e]
-            if wp.static(B_CHANGES):
+            length = float(0.0)
+            bending_length = float(0.0)
+            if wp.static(EL_PLASTIC):
+                length = wp.length(x[ij[0]] - x[ij[1]])
+            if wp.static(BEND_PLASTIC):
                 if pq[0] >= 0:
-                    bend = scale * bend
-                    if wp.static(BEND_PLASTIC):
-                        bend = relax(bend, wp.length(x[pq[0]] - x[pq[1]]), bending_decay)
-            bending_rest_length_out[e] = bend
+                    bending_length = wp.length(x[pq[0]] - x[pq[1]])
+            wp.static(update)(
+                e, edge_triangles, edge_owns, growth_rate, carrying_capacity, p,
+                True, length, rest_length[e], pq[0] >= 0, bending_length, bending_rest_length[e],
+                rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
+            )
 
     return grad_finish
 

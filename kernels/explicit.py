@@ -45,13 +45,12 @@ import warp as wp
 from . import bending, damping, elastic, growth, masses, newmark, plasticity
 from .collision import StepStart, start_correction
 from .damping import damped_acceleration
-from .growth import grow_edge_triangles, grown_length_scale
 from .newmark import corrected_velocity, predict_position, predict_velocity
-from .plasticity import relax
+from .rest_state import copy_rest_state, update_func
 from .skull import SkullQuery, SkullRule
 from .springs import gather, pair_force
 from . import worlds as W
-from .worlds import ModelArrays, WorldParams, world_has
+from .worlds import ModelArrays, params_arg, world_has
 
 
 TERMS = (newmark, masses, elastic, bending, growth, plasticity, damping)
@@ -112,61 +111,27 @@ class StepTerms(NamedTuple):
         return self.bending and (self.growth or self.bending_plasticity)
 
 
-@wp.func
-def copy_rest_state(
-    e: int,
-    edge_triangles: wp.array(dtype=wp.vec2i),
-    edge_owns: wp.array(dtype=wp.int32),
-    areas: bool,
-    lengths: bool,
-    bending_lengths: bool,
-    rest_length: wp.array(dtype=wp.float32),
-    bending_rest_length: wp.array(dtype=wp.float32),
-    rest_area: wp.array(dtype=wp.float32),
-    rest_length_out: wp.array(dtype=wp.float32),
-    bending_rest_length_out: wp.array(dtype=wp.float32),
-    rest_area_out: wp.array(dtype=wp.float32),
-):
-    """Edge e's part of a stopped world's rest state, copied unchanged to the output state
-    (the fields the step writes: ``areas``, ``lengths``, ``bending_lengths``)."""
-    if areas:
-        tri = edge_triangles[e]
-        owns = edge_owns[e]
-        if (owns & 1) != 0:
-            rest_area_out[tri[0]] = rest_area[tri[0]]
-        if (owns & 2) != 0:
-            rest_area_out[tri[1]] = rest_area[tri[1]]
-    if lengths:
-        rest_length_out[e] = rest_length[e]
-    if bending_lengths:
-        bending_rest_length_out[e] = bending_rest_length[e]
-
-
-def params_arg(batched: bool):
-    """A kernel's parameter type: a :class:`WorldParams` array in a batch, one by value alone."""
-    return wp.array(dtype=WorldParams) if batched else WorldParams
-
-
 @functools.cache
 def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = False) -> wp.Kernel:
     """Spring forces at x_{n+1} and, with ``rest_update``, the rest-state update at those
-    positions, one thread per edge.
+    positions (``kernels/rest_state.py``, :func:`~cortexwarp.kernels.rest_state.update_func`,
+    with the lengths the springs were evaluated at), one thread per edge.
 
     A step whose constraints act after its vertex kernel (all but the skull) updates the rest
-    state after them (``kernels/rest_state.py``, :func:`rest_update_kernel`), so it compiles this
+    state after them (:func:`~cortexwarp.kernels.rest_state.refresh_kernel`), so it compiles this
     without it. ``batched``: ``params`` is one :class:`WorldParams` per world, found through
     ``edge_world``; alone it is the scene's, and ``edge_world`` is not read.
     """
     ELASTIC = terms.elastic
     BENDING = terms.bending
+    REST_UPDATE = rest_update
     GROWTH = terms.growth and rest_update
-    EL_PLASTIC = terms.elastic_plasticity
-    BEND_PLASTIC = terms.bending_plasticity
     L_CHANGES = terms.rest_length_changes and rest_update
     B_CHANGES = terms.bending_rest_length_changes and rest_update
     MIXED = terms.mixed
     BATCHED = batched
     ParamsArg = params_arg(batched)
+    update = update_func(terms)
 
     @wp.kernel(enable_backward=False, module="unique")
     def explicit_edges(
@@ -200,12 +165,12 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
         else:
             p = params
         dt = p.dt
-        scale = float(1.0)
-        if wp.static(GROWTH):
-            if world_has(p, wp.static(W.GROWTH), wp.static(MIXED)):
-                scale = grow_edge_triangles(
-                    e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, rest_area, rest_area_out, dt
-                )
+        spring = False
+        length = float(0.0)
+        rest = float(0.0)
+        flap = False
+        bending_length = float(0.0)
+        bending_rest = float(0.0)
 
         if wp.static(ELASTIC):
             if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
@@ -215,13 +180,7 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
                 rest = rest_length[e]
                 force, length = pair_force(xi, xj, rest, p.elastic_stiffness)
                 elastic_force[e] = force
-                if wp.static(L_CHANGES):
-                    if world_has(p, wp.static(W.REST_LENGTH_CHANGES), wp.static(MIXED)):
-                        rest = scale * rest
-                        if wp.static(EL_PLASTIC):
-                            if world_has(p, wp.static(W.ELASTIC_PLASTICITY), wp.static(MIXED)):
-                                rest = relax(rest, length, p.elastic_decay)
-                        rest_length_out[e] = rest
+                spring = True
 
         if wp.static(BENDING):
             if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
@@ -229,16 +188,17 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
                 if pq[0] >= 0:
                     xp = predict_position(x[pq[0]], v[pq[0]], a[pq[0]], dt, 0.0)
                     xq = predict_position(x[pq[1]], v[pq[1]], a[pq[1]], dt, 0.0)
-                    rest = bending_rest_length[e]
-                    force, length = pair_force(xp, xq, rest, p.bending_stiffness)
+                    bending_rest = bending_rest_length[e]
+                    force, bending_length = pair_force(xp, xq, bending_rest, p.bending_stiffness)
                     bending_force[e] = force
-                    if wp.static(B_CHANGES):
-                        if world_has(p, wp.static(W.BENDING_REST_LENGTH_CHANGES), wp.static(MIXED)):
-                            rest = scale * rest
-                            if wp.static(BEND_PLASTIC):
-                                if world_has(p, wp.static(W.BENDING_PLASTICITY), wp.static(MIXED)):
-                                    rest = relax(rest, length, p.bending_decay)
-                            bending_rest_length_out[e] = rest
+                    flap = True
+
+        if wp.static(REST_UPDATE):
+            wp.static(update)(
+                e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, p,
+                spring, length, rest, flap, bending_length, bending_rest,
+                rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
+            )
 
     return explicit_edges
 
@@ -286,10 +246,10 @@ def vertex_kernel(
     ELASTIC = terms.elastic
     BENDING = terms.bending
     DAMPING = terms.damping
-    GROWTH = terms.growth
     FLAGS = SKULL and refreshed
     EL_PLASTIC = SKULL and not refreshed and terms.rest_length_changes and terms.elastic_plasticity
     BEND_PLASTIC = SKULL and not refreshed and terms.bending_rest_length_changes and terms.bending_plasticity
+    refresh = update_func(terms, refresh=True)
 
     @wp.func
     def final_position(
@@ -298,20 +258,6 @@ def vertex_kernel(
         """Vertex j's position after this step and the skull's rule, as its own thread computes it."""
         p, unused_v, unused_flag = wp.static(constrain)(skull, x[j], predict_position(x[j], v[j], a[j], dt, 0.0), v[j])
         return p
-
-    @wp.func
-    def edge_scale(
-        e: int,
-        edge_triangles: wp.array(dtype=wp.vec2i),
-        rest_area: wp.array(dtype=wp.float32),
-        rest_area_out: wp.array(dtype=wp.float32),
-        grows: bool,
-    ):
-        scale = float(1.0)
-        if wp.static(GROWTH):
-            if grows:
-                scale = grown_length_scale(e, edge_triangles, rest_area, rest_area_out)
-        return scale
 
     @wp.kernel(enable_backward=False, module="unique")
     def explicit_vertices(
@@ -361,8 +307,6 @@ def vertex_kernel(
             p = params
         dt = p.dt
         gamma = p.gamma
-        elastic_decay = p.elastic_decay
-        bending_decay = p.bending_decay
         force = wp.vec3(0.0)
         if wp.static(ELASTIC):
             if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
@@ -394,7 +338,6 @@ def vertex_kernel(
                 # The edge kernel relaxed these rest lengths to the unconstrained lengths: redo
                 # them at the final ones (a neighbour moved too writes the same value).
                 # In a batch, only where the world has the term (world_has).
-                grows = world_has(p, wp.static(W.GROWTH), wp.static(MIXED))
                 relaxes = world_has(p, wp.static(W.REST_LENGTH_CHANGES), wp.static(MIXED)) and world_has(
                     p, wp.static(W.ELASTIC_PLASTICITY), wp.static(MIXED)
                 )
@@ -407,17 +350,21 @@ def vertex_kernel(
                             e = model.vertex_edges[k] >> 1
                             ij = model.edges[e]
                             other = final_position(sq, x, v, a, ij[0] + ij[1] - i, dt)
-                            scale = edge_scale(e, model.edge_triangles, rest_area, rest_area_out, grows)
-                            rest_length_out[e] = relax(scale * rest_length[e], wp.length(x_new - other), elastic_decay)
+                            wp.static(refresh)(
+                                e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, p,
+                                True, wp.length(x_new - other), rest_length[e], False, 0.0, 0.0,
+                                rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
+                            )
                 if wp.static(BEND_PLASTIC):
                     if bends:
                         for k in range(model.vertex_flap_start[i], model.vertex_flap_start[i + 1]):
                             e = model.vertex_flaps[k] >> 1
                             pq = model.flaps[e]
                             other = final_position(sq, x, v, a, pq[0] + pq[1] - i, dt)
-                            scale = edge_scale(e, model.edge_triangles, rest_area, rest_area_out, grows)
-                            bending_rest_length_out[e] = relax(
-                                scale * bending_rest_length[e], wp.length(x_new - other), bending_decay
+                            wp.static(refresh)(
+                                e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, p,
+                                False, 0.0, 0.0, True, wp.length(x_new - other), bending_rest_length[e],
+                                rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
                             )
         if wp.static(START):
             start_correction(step_start, i, xi, x_new)
