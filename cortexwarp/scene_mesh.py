@@ -1,9 +1,9 @@
 """The initial surface of a scene: the phantom, a mesh file, a frame of another run, or a
 mesh given in Python, with ``[mesh.perturb]`` applied.
 
-:meth:`cortexwarp.Scene.build_mesh` calls :func:`build_mesh`; the mesh readers
-are :mod:`cortexwarp.mesh` and :mod:`cortexwarp.surfaces`, the phantom
-:mod:`cortexwarp.phantom`.
+:meth:`cortexwarp.Scene.build_mesh` calls :func:`build_mesh`. The surface files are
+read by :mod:`cortexwarp.surfaces` and validated by :class:`cortexwarp.TriangleMesh`;
+the phantom is :mod:`cortexwarp.phantom`.
 """
 
 from __future__ import annotations
