@@ -224,12 +224,12 @@ def _read_hdf5(path: Path, name: str):
 
 
 def _nibabel(name: str):
-    from .surfaces import _nibabel_reading as import_nibabel
+    from .optional import require
 
     try:
-        return import_nibabel(name)
-    except MeshError:
-        raise MaskError(f"{name}: reading NIfTI masks needs nibabel: pip install 'cortexwarp[nifti]'") from None
+        return require("nibabel", f"{name}: reading NIfTI masks")
+    except CortexwarpError as e:
+        raise MaskError(str(e)) from None
 
 
 def _read_nifti(path: Path, name: str):
@@ -308,10 +308,9 @@ def save_mask(path: str | os.PathLike, labels: np.ndarray, affine: np.ndarray) -
     if lower.endswith(".npz"):
         np.savez_compressed(name, mask=labels, affine=affine)
     elif lower.endswith((".nii", ".nii.gz")):
-        try:
-            import nibabel
-        except ImportError:
-            raise CortexwarpError(f"{name}: writing NIfTI needs nibabel: pip install 'cortexwarp[nifti]'") from None
+        from .optional import require
+
+        nibabel = require("nibabel", f"{name}: writing NIfTI")
         image = nibabel.Nifti1Image(np.asarray(labels), np.asarray(affine))
         image.header.set_xyzt_units("mm")
         image.header.set_intent("label")

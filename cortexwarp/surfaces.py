@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import MeshError, not_valid, one_line
+from .errors import CortexwarpError, MeshError, not_valid, one_line
 
 __all__ = [
     "FieldFiles",
@@ -196,7 +196,6 @@ _SUPPORTED = (
     "(lh.pial, rh.white, *.pial, *.white, *.smoothwm, *.orig, *.sphere, *.inflated)"
 )
 _ONLY_TRIANGLES = "only triangle meshes are supported (triangulate the surface first)"
-_NIBABEL_MISSING = "reading GIfTI/FreeSurfer surfaces needs nibabel: pip install 'cortexwarp[nifti]'"
 
 
 def read_surface(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -470,11 +469,11 @@ class _LegacyVtk:
 
 
 def _nibabel_reading(name: str):
+    """nibabel, or MeshError naming the surface file ``name`` and the ``pip install`` that adds it."""
     try:
-        import nibabel
-    except ImportError:
-        raise MeshError(f"{name}: {_NIBABEL_MISSING}") from None
-    return nibabel
+        return _nibabel(f"{name}: reading GIfTI/FreeSurfer surfaces")
+    except CortexwarpError as e:
+        raise MeshError(str(e)) from None
 
 
 def _read_gifti(path: Path, name: str):
