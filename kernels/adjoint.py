@@ -30,7 +30,7 @@ from . import masses
 from .damping import damped_acceleration
 from .newmark import corrected_velocity, predict_position, predict_velocity
 from .rest_state import update_func
-from .springs import pair_force
+from .springs import gather_pair_forces
 from .worlds import WorldParams
 
 
@@ -48,29 +48,6 @@ def predict_kernel(
     """x~ = x + dt v + dt^2 / 2 a [mm], one thread per vertex."""
     i = wp.tid()
     x_pred[i] = predict_position(x[i], v[i], a[i], dt, 0.0)
-
-
-@wp.func
-def gather_springs(
-    start: wp.array(dtype=wp.int32),
-    codes: wp.array(dtype=wp.int32),
-    pairs: wp.array(dtype=wp.vec2i),
-    rest: wp.array(dtype=wp.float32),
-    stiffness: float,
-    x_pred: wp.array(dtype=wp.vec3),
-    i: int,
-):
-    """Spring force on vertex i from its pairs (edges or flaps) at x~, in list order: +f where it is
-    the first end, -f the second (the production step's gather, with each force computed in place)."""
-    force = wp.vec3(0.0)
-    for k in range(start[i], start[i + 1]):
-        code = codes[k]
-        e = code >> 1
-        ij = pairs[e]
-        f, length = pair_force(x_pred[ij[0]], x_pred[ij[1]], rest[e], stiffness)
-        sign = 1.0 - 2.0 * float(code & 1)
-        force = force + sign * f
-    return force
 
 
 @functools.cache
@@ -109,9 +86,9 @@ def force_kernel(terms) -> wp.Kernel:
         i = wp.tid()
         force = wp.vec3(0.0)
         if wp.static(ELASTIC):
-            force += gather_springs(vertex_edge_start, vertex_edges, edges, rest_length, elastic_stiffness, x_pred, i)
+            force += gather_pair_forces(vertex_edge_start, vertex_edges, edges, rest_length, elastic_stiffness, x_pred, i)
         if wp.static(BENDING):
-            force += gather_springs(vertex_flap_start, vertex_flaps, flaps, bending_rest_length, bending_stiffness, x_pred, i)
+            force += gather_pair_forces(vertex_flap_start, vertex_flaps, flaps, bending_rest_length, bending_stiffness, x_pred, i)
         force_out[i] = force
         area_out[i] = masses.vertex_area(vertex_triangle_start, vertex_triangles, rest_area, i)
 

@@ -51,6 +51,30 @@ def gather(
 
 
 @wp.func
+def gather_pair_forces(
+    start: wp.array(dtype=wp.int32),
+    codes: wp.array(dtype=wp.int32),
+    pairs: wp.array(dtype=wp.vec2i),
+    rest: wp.array(dtype=wp.float32),
+    stiffness: float,
+    x: wp.array(dtype=wp.vec3),
+    i: int,
+):
+    """Spring force on vertex i from its pairs at positions ``x``, each force computed in place:
+    :func:`gather`'s sum, in its order and to its bits (force + (-1) f is force - f exactly), for the
+    differentiable step (``adjoint.py``), which evaluates the forces per vertex in one kernel."""
+    force = wp.vec3(0.0)
+    for k in range(start[i], start[i + 1]):
+        code = codes[k]
+        e = code >> 1
+        ij = pairs[e]
+        f, length = pair_force(x[ij[0]], x[ij[1]], rest[e], stiffness)
+        sign = 1.0 - 2.0 * float(code & 1)
+        force = force + sign * f
+    return force
+
+
+@wp.func
 def strain_energy(s: wp.float64):
     """s - ln(1 + s) [dimensionless] for s > -1, to a relative error below 1e-12.
 
