@@ -19,6 +19,7 @@ import h5py
 import numpy as np
 
 from .errors import CortexwarpError
+from .mesh import frames_readable
 from .render import CAMERAS, Camera, colorbar, render
 
 __all__ = ["FramePositions", "Run", "figure3", "figure4", "figure5", "figure6", "load_run", "measures_figure", "sweep_figures", "seeds_figure", "difference_figure"]
@@ -133,7 +134,7 @@ class Run:
 
 
 def load_run(folder) -> Run:
-    """Read a run folder's ``frames.h5`` (every frame written so far) into a :class:`Run`."""
+    """Read a run folder's ``frames.h5`` (every frame committed so far) into a :class:`Run`."""
     if isinstance(folder, Run):
         return folder
     folder = Path(folder)
@@ -145,8 +146,8 @@ def load_run(folder) -> Run:
             missing = [k for k in ("mesh/faces", "frames/step", "frames/positions", "frames/mean_curvature") if k not in f]
             if missing:
                 raise CortexwarpError(f"{path}: lacks the datasets {', '.join('/' + k for k in missing)}")
-            steps = np.asarray(f["frames/step"][()], dtype=np.int64)
-            count = len(steps)
+            count = frames_readable(f)
+            steps = np.asarray(f["frames/step"][:count], dtype=np.int64)
             if count == 0:
                 raise CortexwarpError(f"{path}: holds no frames yet")
             faces = np.asarray(f["mesh/faces"][()], dtype=np.int32)

@@ -642,11 +642,20 @@ def perturb_patch(mesh: TriangleMesh, *, center, radius: float, depth: float) ->
     return out
 
 
+FRAMES_COMMITTED = "frames_committed"
+"""Root attribute of a run's ``frames.h5``: the frames committed, each one's datasets whole
+and forced to the disk before the writer raised it (``docs/outputs.md``)."""
+
+
 def frames_readable(h5) -> int:
-    """Frames that every dataset of a run's ``frames.h5`` (an open h5py File) holds whole:
-    where a run was stopped while it wrote a frame, that frame is not counted."""
+    """Frames of a run's ``frames.h5`` (an open h5py File) a reader may use: those committed
+    (:data:`FRAMES_COMMITTED`) that every dataset holds. A frame being written when the run
+    was stopped, its datasets extended but not committed, is not counted. A file without the
+    marker counts the frames every dataset holds."""
     lengths = [ds.shape[0] for group in ("frames", "measures") if group in h5 for ds in h5[group].values()]
-    return min(lengths) if lengths else 0
+    whole = min(lengths) if lengths else 0
+    committed = h5.attrs.get(FRAMES_COMMITTED)
+    return whole if committed is None else max(0, min(whole, int(committed)))
 
 
 def run_frame(path: str | os.PathLike, frame: int | None = None, *, scale: float = 1.0) -> tuple[TriangleMesh, int]:

@@ -30,7 +30,7 @@ import numpy as np
 
 from . import __version__
 from .errors import CortexwarpError, WriteError
-from .mesh import frames_readable
+from .mesh import FRAMES_COMMITTED, frames_readable
 
 _LOCK = ".lock"
 """The file a run holds locked in its folder while it writes there (removed when it ends)."""
@@ -195,6 +195,18 @@ def _replace_text(path: Path, text: str) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _commit(h5: h5py.File, frames: int) -> None:
+    """Commit the first ``frames`` frames of ``frames.h5``: flush their datasets and force them
+    to the disk (fsync), then set the marker :data:`~cortexwarp.mesh.FRAMES_COMMITTED` and force
+    it in turn. Readers count only committed frames, so none sees a frame that is not whole on
+    the disk, after a ``kill -9`` or a power cut alike."""
+    h5.flush()
+    os.fsync(h5.id.get_vfd_handle())
+    h5.attrs.modify(FRAMES_COMMITTED, np.int64(frames))  # in place: the same type and shape
+    h5.flush()
+    os.fsync(h5.id.get_vfd_handle())
 
 
 def _reserve(folder: Path) -> Path | None:
@@ -378,6 +390,7 @@ class RunWriter:
             self._log_line(f"started on {device} ({device_name}), pid {os.getpid()} on {socket.gethostname()}")
             self._h5 = h5py.File(self.out / "frames.h5", "w")
             self._h5.attrs["scene"] = scene_toml
+            self._h5.attrs[FRAMES_COMMITTED] = np.int64(0)
             faces_ds = self._h5.create_dataset("mesh/faces", data=self.faces)
             faces_ds.attrs["description"] = "vertex indices of each triangle, (T, 3)"
             units = {"growth_rate": "m, 1/time", "carrying_capacity": "k, length^2"}
@@ -418,6 +431,7 @@ class RunWriter:
         self._h5 = h5py.File(self.out / "frames.h5", "a")
         h5 = self._h5
         self._field_names = tuple(k for k in h5["frames"] if k not in ("positions", "step", "time"))
+        _commit(h5, keep)  # readers see the frames kept before the later ones go
         for group in ("frames", "measures"):
             for ds in h5[group].values():
                 ds.resize(keep, axis=0)
@@ -472,7 +486,8 @@ class RunWriter:
         positions: np.ndarray,
         measures: Mapping[str, Any],
     ) -> None:
-        """Append the next frame and flush it to disk.
+        """Append the next frame, force it to the disk and commit it: readers see the frame
+        only once every dataset of it is on the disk (``frames_committed``, ``docs/outputs.md``).
 
         Args:
             step: steps done at this frame.
@@ -528,7 +543,7 @@ class RunWriter:
                 ds = h5[name]
                 ds.resize(frame + 1, axis=0)
                 ds[frame] = value
-            h5.flush()
+            _commit(h5, frame + 1)
         with self._writing("measures.csv"):
             self._csv.writerow([frame, int(step), repr(float(time))] + [repr(scalars[k]) for k in self._measure_names])
             self._csv_file.flush()

@@ -327,6 +327,12 @@ def resume_point(folder: Path, scene):
             "run without --resume to start again"
         )
     checkpoint = read_checkpoint(path)
+    committed = _committed_frames(folder / "frames.h5")
+    if checkpoint.frame >= committed:
+        raise CortexwarpError(
+            f"{folder / 'frames.h5'}: holds {committed} committed frames, fewer than the last checkpoint ({path.name}) "
+            "needs; delete the checkpoints of later frames to resume from an earlier one"
+        )
     differ = trajectory_differences(checkpoint.scene, scene.to_dict())
     if differ:
         raise CortexwarpError(
@@ -339,6 +345,19 @@ def resume_point(folder: Path, scene):
             f"{scene.solver.frames}; raise solver.frames (-o solver.frames=N) to extend the run"
         )
     return checkpoint
+
+
+def _committed_frames(path: Path) -> int:
+    """The frames of the run file ``frames.h5`` at ``path`` a reader may use (committed and whole)."""
+    import h5py
+
+    from .mesh import frames_readable
+
+    try:
+        with h5py.File(path, "r", locking=False) as h5:
+            return frames_readable(h5)
+    except OSError as e:
+        raise CortexwarpError(f"{path}: not a readable HDF5 file ({e}); it cannot be resumed") from None
 
 
 def _check_device(checkpoint, device: str, allowed: bool) -> None:

@@ -67,6 +67,8 @@ def read_back(out: Path, reference, status: str) -> int:
         np.testing.assert_array_equal(np.asarray(run.positions), reference["positions"][:n])
         for name, values in run.measures.items():
             np.testing.assert_array_equal(values, reference["measures"][name][:n])
+    with h5py.File(out / "frames.h5", "r", locking=False) as f:
+        assert f.attrs["frames_committed"] == n  # never a frame committed before its data were whole
     with open(out / "measures.csv", newline="") as f:
         rows = list(csv.reader(f))
     assert rows[0][:3] == ["frame", "step", "time"]
