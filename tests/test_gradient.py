@@ -9,7 +9,12 @@ with a relative step of 1e-2 are good to about 2e-3 (rounding of the loss over 2
 term); out of contact we allow 1e-2. In contact the adjoint is the projection onto the wall's
 tangent plane and leaves out the wall's curvature, whose effect is of the order of the
 penetration depth over the radius; the measured errors are 0.3 % (growth rate) and 1.5 %
-(initial positions) with every vertex on the wall, and we allow 2 % and 5 %.
+(initial positions) with every vertex on the wall, and we allow 2 % and 5 %. In self-contact the
+adjoint is exact for the run with the rule's corrections held fixed (central differences of that
+run agree to 0.3 %; we allow 1e-2); against the run itself it is approximate, with errors
+measured on four targets of at most 8 % (growth rate) and 4 % (initial positions) along its own
+gradient on the contact patch and 3.4 % and 0.2 % over the whole surface; we allow 12 %, 6 %,
+5 % and 1 %.
 """
 
 from __future__ import annotations
@@ -204,3 +209,92 @@ def test_self_intersection_without_contact_leaves_the_gradient_as_it_is(device):
     assert ruled.loss == pytest.approx(free.loss, rel=0 if device == "cpu" else 1e-6)
     for name in wrt:
         np.testing.assert_allclose(ruled[name], free[name], rtol=1e-6, atol=1e-12)
+
+
+class _Corrections:
+    """Stands in for a RunGradient's self-intersection rule: records what the rule does to x and v
+    in each step of a run of ``steps`` steps (in one segment, so its calls go step by step in
+    order in every pass), or, once ``frozen``, adds those recorded displacements instead."""
+
+    def __init__(self, rule, steps: int):
+        self.rule, self.steps, self.calls, self.frozen = rule, steps, 0, False
+        self.recorded: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def apply(self, x_prev, x, v, constrained):
+        step = self.calls % self.steps
+        self.calls += 1
+        if self.frozen:
+            dx, dv = self.recorded[step]
+            x.assign(x.numpy() + dx)
+            v.assign(v.numpy() + dv)
+            return
+        before_x, before_v = x.numpy().copy(), v.numpy().copy()
+        self.rule.apply(x_prev, x, v, constrained)
+        self.recorded.append((x.numpy() - before_x, v.numpy() - before_v))
+
+    def moved(self) -> np.ndarray:
+        """(steps, V) bool: the vertices the rule moved in each step of the first pass."""
+        return np.array([np.any(dx != 0.0, axis=1) for dx, _ in self.recorded[: self.steps]])
+
+
+def test_gradient_in_self_contact(device):
+    """Two spheres 0.3 mm apart grow into each other: from step 57 on the rule puts the vertices of
+    the crossing triangles back (14 of 84). The adjoint is that of the corrected run with each
+    step's correction held as a fixed displacement (central differences of exactly that run agree
+    to their own error); against the run itself, where the rule holds those vertices, it is a good
+    approximation only: the measured errors (docs/inverse.md) are asserted as bounds."""
+    x1, f1 = ref.icosphere(1, 10.0)
+    shift = np.array([10.15, 0.0, 0.0])
+    x, faces = np.vstack([x1 - shift, x1 + shift]), np.vstack([f1, f1 + len(x1)])
+    steps = 80
+    scene = _scene(x, faces, dict(TERMS["all"], **GROWTH), self_intersection={})
+    rng = np.random.default_rng(1)
+    target = 1.2 * x + rng.normal(0.0, 0.3, x.shape)
+    losses = {steps: VertexDistance(target), steps - 10: VertexDistance(target)}
+    engine = RunGradient(scene, steps=steps, wrt=("growth_rate", "initial_positions"), device=device,
+                         checkpoint_every=steps, graph=False)
+    rule = engine.self_intersection
+    corrections = engine.self_intersection = _Corrections(rule, steps)
+    g = engine(losses)
+    moved = corrections.moved()
+    contact = moved.any(axis=0)  # the vertices put back in some step
+    assert moved.any(axis=1).sum() >= 10 and contact.sum() >= 10  # the rule at work in the loss's window
+    assert not moved[:40].any()
+    # The recomputation in the backward pass puts back the same vertices by the same amounts.
+    assert corrections.calls == 2 * steps
+    for (dx, dv), (dx2, dv2) in zip(corrections.recorded[:steps], corrections.recorded[steps:]):
+        np.testing.assert_array_equal(dx2, dx)
+        np.testing.assert_array_equal(dv2, dv)
+    # The forward is the production run, put-backs and all.
+    sim = cw.Simulation(scene, device=device)
+    sim.step(steps)
+    if device == "cpu":
+        np.testing.assert_array_equal(g.positions[steps * DT], sim.positions())
+    else:
+        np.testing.assert_allclose(g.positions[steps * DT], sim.positions(), rtol=0, atol=1e-4 * np.abs(x).max())
+
+    h = 1e-2
+    gm, gx = g["growth_rate"], g["initial_positions"]
+    on_patch = contact[faces].any(axis=1)  # the triangles of the put-back vertices
+
+    def errors(where_m, where_x):
+        """Relative error of the adjoint's derivative along its own gradient restricted to
+        ``where_m`` (triangles) and ``where_x`` (vertices), against central differences."""
+        dm = gm * where_m / np.abs(gm * where_m).max()
+        dx = gx * where_x[:, None] / np.abs(gx * where_x[:, None]).max()
+        fd_m = (engine.value(losses, growth_rate=GROWTH["growth_rate"] * (1 + h * dm))
+                - engine.value(losses, growth_rate=GROWTH["growth_rate"] * (1 - h * dm))) / (2 * h * GROWTH["growth_rate"])
+        fd_x = (engine.value(losses, initial_positions=x + h * dx) - engine.value(losses, initial_positions=x - h * dx)) / (2 * h)
+        return abs(gm @ dm - fd_m) / abs(gm @ dm), abs(np.sum(gx * dx) - fd_x) / abs(np.sum(gx * dx))
+
+    # With the corrections held fixed the adjoint is exact (to float32 differences, as out of contact).
+    corrections.frozen = True
+    assert engine.value(losses) == pytest.approx(g.loss, rel=1e-6)
+    assert max(errors(on_patch, contact)) < 1e-2
+    # Against the run itself: the adjoint lets a put-back vertex follow its prediction, which the rule
+    # holds at its start; the error is largest on the contact patch (measured 7.6 % and 3.9 %).
+    engine.self_intersection = rule
+    error_m, error_x = errors(on_patch, contact)
+    assert error_m < 0.12 and error_x < 0.06
+    error_m, error_x = errors(np.ones(len(faces), bool), np.ones(len(x), bool))
+    assert error_m < 0.05 and error_x < 0.01
