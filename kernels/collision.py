@@ -283,6 +283,60 @@ def triangles_meet(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, p: wp.vec3d, q: wp.vec
     )
 
 
+@wp.func
+def axis_gap(m: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """The gap between the projections of the triangles (a, b, c) and (p, q, r) on the axis m
+    (unit, or 0) [mm]; negative where they overlap."""
+    s0 = wp.dot(m, a)
+    s1 = wp.dot(m, b)
+    s2 = wp.dot(m, c)
+    t0 = wp.dot(m, p)
+    t1 = wp.dot(m, q)
+    t2 = wp.dot(m, r)
+    low = wp.min(wp.min(s0, s1), s2)
+    high = wp.max(wp.max(s0, s1), s2)
+    low2 = wp.min(wp.min(t0, t1), t2)
+    high2 = wp.max(wp.max(t0, t1), t2)
+    return wp.max(low2 - high, low - high2)
+
+
+@wp.func
+def face_axes_gap(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """The largest gap of the two triangles' projections on the normal of (a, b, c) and on the
+    three normals of its edges in its plane [mm]."""
+    n = wp.normalize(wp.cross(b - a, c - a))
+    gap = axis_gap(n, a, b, c, p, q, r)
+    gap = wp.max(gap, axis_gap(wp.normalize(wp.cross(b - a, n)), a, b, c, p, q, r))
+    gap = wp.max(gap, axis_gap(wp.normalize(wp.cross(c - b, n)), a, b, c, p, q, r))
+    return wp.max(gap, axis_gap(wp.normalize(wp.cross(a - c, n)), a, b, c, p, q, r))
+
+
+@wp.func
+def separation(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """A lower bound of the distance between the triangles (a, b, c) and (p, q, r) [mm], up to
+    float32 rounding: the largest gap of their projections on eight axes (each triangle's
+    normal and the normals of its edges in its plane; a gap along a unit axis is a distance).
+    It separates pairs that lie face to face (the normals) and neighbours of one sheet (the
+    edges' normals), for a fraction of :func:`triangle_distance`'s cost; 0 or less where none
+    of the axes separates them."""
+    return wp.max(face_axes_gap(a, b, c, p, q, r), face_axes_gap(p, q, r, a, b, c))
+
+
+SEPARATED_MARGIN = 1.0 / 2048.0
+"""A pair whose :func:`separation` is at least the clearance plus this fraction of its box's
+extent is apart without the exact test and the distance (:func:`contact_stage`): the
+separation's float32 error and :func:`triangle_distance`'s lie far below it (a few hundred
+rounding units of the extent at most, for triangles of :func:`well_shaped`)."""
+
+
+@wp.func
+def well_shaped(a: wp.vec3, b: wp.vec3, c: wp.vec3, extent: float):
+    """Twice the triangle's area is at least extent² / 16: its barycentric coordinates (in
+    :func:`closest_point_on_triangle`) are then computed to a few hundred rounding units."""
+    n = wp.cross(b - a, c - a)
+    return 256.0 * wp.dot(n, n) >= extent * extent * extent * extent
+
+
 APART = wp.constant(0)
 """A :func:`contact` verdict: the triangles are at least the clearance apart."""
 NEAR = wp.constant(1)
@@ -299,6 +353,9 @@ NEAR_DISTANCE = wp.constant(3)
 """... closer than the clearance by the distance (NEAR)."""
 MEETS = wp.constant(4)
 """... touching by the exact test (MEET)."""
+APART_SEPARATED = wp.constant(5)
+"""... apart by :func:`separation`, by more than the clearance (neither the exact test nor the
+distance ran)."""
 
 
 @wp.func
@@ -326,21 +383,37 @@ def corners_meet(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: 
 @wp.func
 def contact_stage(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3, clearance: float):
     """:func:`contact` of the triangles (a, b, c) and (p, q, r), and how far its tests went:
-    BOXES_APART, APART_EXACT (apart by the exact test, no clearance to check), APART_DISTANCE
-    (apart by the distance too), NEAR_DISTANCE or MEETS (the exact test found them touching)."""
+    BOXES_APART, APART_SEPARATED, APART_EXACT (apart by the exact test, no clearance to check),
+    APART_DISTANCE (apart by the distance too), NEAR_DISTANCE or MEETS (the exact test found
+    them touching).
+
+    With a clearance, a pair of well-shaped triangles whose :func:`separation` (on the
+    coordinates relative to the boxes' corner) is at least the clearance plus SEPARATED_MARGIN
+    of the pair's extent is apart without the exact test and the distance: it is further apart
+    than the clearance by more than either's rounding, so the exact test would find it apart and
+    the float32 distance at least the clearance. The verdict is the same; only its cost changes."""
     if boxes_apart(a, b, c, p, q, r, clearance):
         return BOXES_APART
-    if corners_meet(a, b, c, p, q, r):
-        return MEETS
     if clearance > 0.0:
         o = box_corner(a, b, c, p, q, r)
-        d = triangle_distance(
-            wp.vec3(relative_double(a, o)), wp.vec3(relative_double(b, o)), wp.vec3(relative_double(c, o)),
-            wp.vec3(relative_double(p, o)), wp.vec3(relative_double(q, o)), wp.vec3(relative_double(r, o)),
-        )
-        if d < clearance:
+        ra = wp.vec3(relative_double(a, o))
+        rb = wp.vec3(relative_double(b, o))
+        rc = wp.vec3(relative_double(c, o))
+        rp = wp.vec3(relative_double(p, o))
+        rq = wp.vec3(relative_double(q, o))
+        rr = wp.vec3(relative_double(r, o))
+        top = wp.max(wp.max(wp.max(ra, rb), wp.max(rc, rp)), wp.max(rq, rr))
+        extent = wp.max(wp.max(top[0], top[1]), top[2])
+        if well_shaped(ra, rb, rc, extent) and well_shaped(rp, rq, rr, extent):
+            if separation(ra, rb, rc, rp, rq, rr) >= clearance + SEPARATED_MARGIN * extent:
+                return APART_SEPARATED
+        if corners_meet(a, b, c, p, q, r):
+            return MEETS
+        if triangle_distance(ra, rb, rc, rp, rq, rr) < clearance:
             return NEAR_DISTANCE
         return APART_DISTANCE
+    if corners_meet(a, b, c, p, q, r):
+        return MEETS
     return APART_EXACT
 
 
@@ -745,7 +818,9 @@ def keep_near_pairs(
     overflow: wp.array(dtype=wp.int32),
 ):
     """The second half, a grid-stride loop over the candidates: keep those that intersect or lie
-    closer than delta (the least vertex-triangle and edge-edge distance) in ``pairs``;
+    closer than delta (the least vertex-triangle and edge-edge distance) in ``pairs``, after
+    dropping those that :func:`separation` puts further apart than delta (most candidates, at a
+    fraction of the distance's cost; up to its float32 rounding, far within the list's slack);
     ``overflow[0] = 1`` if they do not all fit. Boxes further apart than delta hold triangles
     further apart than delta, so no pair closer than delta is missed."""
     k = wp.tid()
@@ -754,9 +829,12 @@ def keep_near_pairs(
         tu = candidates[slot]
         f = faces[tu[0]]
         g = faces[tu[1]]
+        a, b, c, p, q, r = pair_corners(x, f, g)
+        if separation(a, b, c, p, q, r) > reach:  # apart by more than delta: a cheap bound first
+            continue
         near = triangles_intersect(x, f, g)
         if not near:
-            near = triangle_distance(x[f[0]], x[f[1]], x[f[2]], x[g[0]], x[g[1]], x[g[2]]) < reach
+            near = triangle_distance(a, b, c, p, q, r) < reach
         if near:
             kept = wp.atomic_add(pair_total, 0, 1)
             if kept < pairs.shape[0]:
@@ -799,13 +877,13 @@ COUNTS = 32
 """Length of :attr:`Correction.counts` when the passes count their work (:data:`COUNT_NAMES`)."""
 COUNT_NAMES = (
     "passes", "pairs_scanned", "pairs_tested", "exact_tests", "distances", "hits", "vertices_written_back",
-    "idle_passes", "fallback_passes",
+    "idle_passes", "fallback_passes", "separated",
 )
 """What ``counts[k]`` counts, k = 0, 1, ...: the passes that tested; listed pairs read (or BVH
 partners in the direct search); those past the stamp filter; those whose boxes lie within the
 clearance (the exact test ran); those that needed the float32 distance; pairs in contact; vertex
 write-backs (a hit's corners); pass launches with nothing to do (the loop's last ones); passes
-that ran the fallback. ``counts[COUNT_HITS_BY_PASS + p - 1]`` and ``counts[COUNT_TESTED_BY_PASS
+that ran the fallback; pairs found apart by :func:`separation` alone (no exact test, no distance). ``counts[COUNT_HITS_BY_PASS + p - 1]`` and ``counts[COUNT_TESTED_BY_PASS
 + p - 1]``: the hits and the pairs tested by the step's p-th test (p > 8 in the last slot)."""
 COUNT_HITS_BY_PASS = wp.constant(16)
 COUNT_TESTED_BY_PASS = wp.constant(24)
@@ -941,8 +1019,10 @@ def test_pair(
     if n.counts.shape[0] > 0:
         count(n, 2, 1)
         count(n, COUNT_TESTED_BY_PASS + wp.min(number, 8) - 1, 1)
-        if stage != BOXES_APART:
+        if stage != BOXES_APART and stage != APART_SEPARATED:
             count(n, 3, 1)
+        if stage == APART_SEPARATED:
+            count(n, 9, 1)
         if stage == APART_DISTANCE or stage == NEAR_DISTANCE:
             count(n, 4, 1)
     hit = stage == MEETS
