@@ -163,6 +163,9 @@ class SelfIntersection:
     """Default capacity of the pair list, per triangle (a surface pressed against its skull and itself lists about 3.5)."""
     CANDIDATES_PER_TRIANGLE = 32
     """Capacity of a build's candidate pairs (boxes within delta), per triangle (about 16 in such contact)."""
+    ROW_LENGTH = 24
+    """Partners a triangle's row holds (:func:`~cortexwarp.kernels.collision.index_pairs`; beyond it the
+    later passes of the list's steps scan the whole list)."""
     CANDIDATE_ROW = 16
     """Partners a build's thread gathers before it appends them all with one reservation."""
     HITS_PER_TRIANGLE = 1
@@ -173,7 +176,7 @@ class SelfIntersection:
     """... and this many on the CPU (one core runs them one after another)."""
     kernels = (
         C.triangle_bounds, C.find_intersections, C.correction_pass, C.list_motion,
-        C.step_motion, C.set_list_distance, C.find_candidates, C.keep_near_pairs, C.count_build,
+        C.step_motion, C.set_list_distance, C.find_candidates, C.keep_near_pairs, C.index_pairs, C.count_build,
     )
 
     def __init__(self, params, *, mesh, x: wp.array, clearance: float):
@@ -272,11 +275,17 @@ class SelfIntersection:
         self.counts = wp.zeros(0, dtype=wp.int64, device=d)
         """(0,), or (COUNTS,) int64 once :meth:`count_work` is on: the passes' work
         (``kernels/collision.py``, :data:`~cortexwarp.kernels.collision.COUNT_NAMES`)."""
+        self.rows = wp.zeros((T, self.ROW_LENGTH), dtype=wp.int32, device=d)
+        """(T, R) int32 row t: the partners of triangle t in the listed pairs, either side."""
+        self.row_count = wp.zeros(T, dtype=wp.int32, device=d)
+        """(T,) int32 partners of each triangle in the list."""
+        self.row_overflow = wp.ones(1, dtype=wp.int32, device=d)
+        """(1,) int32, 1 if a row of the last build did not hold its partners."""
         self.pair_list = C.PairList()
         """The :class:`~cortexwarp.kernels.collision.PairList` of the arrays above."""
         self.pair_list.bvh = self.bvh.id
         self.pair_list.pairs = self.near_pairs
-        for name in ("pair_total", "overflow", "delta"):
+        for name in ("pair_total", "overflow", "delta", "rows", "row_count", "row_overflow"):
             setattr(self.pair_list, name, getattr(self, name))
         self.correction = self._correction()
 
@@ -356,6 +365,12 @@ class SelfIntersection:
         wp.launch(
             C.keep_near_pairs, dim=self.threads, inputs=[self.threads, self.faces, x, self.delta, self.candidates, self.candidate_total],
             outputs=[self.near_pairs, self.pair_total, self.overflow], device=d,
+        )
+        self.row_count.zero_()
+        self.row_overflow.zero_()
+        wp.launch(
+            C.index_pairs, dim=self.threads, inputs=[self.threads, self.near_pairs, self.pair_total],
+            outputs=[self.rows, self.row_count, self.row_overflow], device=d,
         )
         wp.copy(self.anchor, x)
         wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)

@@ -903,6 +903,12 @@ class PairList:
     """(1,) int32, 1 if the last build did not fit (the passes search the BVH instead)."""
     delta: wp.array(dtype=wp.float32)
     """(1,) float32 the list's distance [mm]."""
+    rows: wp.array2d(dtype=wp.int32)
+    """(T, R) int32 row t: the partners u of triangle t in the listed pairs, either side (:func:`index_pairs`)."""
+    row_count: wp.array(dtype=wp.int32)
+    """(T,) int32 partners of each triangle (those beyond R are not in its row)."""
+    row_overflow: wp.array(dtype=wp.int32)
+    """(1,) int32, 1 if a row did not hold its partners (the later passes scan the list instead)."""
 
 
 @wp.struct
@@ -1085,8 +1091,12 @@ def correction_pass(
     the step goes back (the valid state of the start of the step), the last test's flags of
     vertices it did not move are cleared, and nothing is tested, so the loop ends.
 
-    If the last build overflowed, a test searches the BVH, which still holds the boxes of the
-    build, for the partners of each triangle instead: since then no vertex has moved
+    The first test reads the list of pairs in a grid-stride loop; a later one reads the
+    stamps of the triangles in a grid-stride loop and the rows of the stamped ones
+    (:func:`index_pairs`), so that it reads the stamp of every triangle once, in order, and only
+    the pairs it tests (the list instead, if a row overflowed). If the last build overflowed, a
+    test searches the BVH, which still holds the boxes of the build, for the partners of each
+    triangle instead: since then no vertex has moved
     LIST_SLACK * delta or more (else the list would have been rebuilt), so the triangle's box
     grown by that much, plus the clearance, meets the build-time box of every triangle whose box
     lies within the clearance of its own now.
@@ -1147,6 +1157,24 @@ def correction_pass(
             count(n, 6, 1)
     stamp = before + 1
     every = ring[0] != 0
+    if pair_list.overflow[0] == 0 and not every and pair_list.row_overflow[0] == 0:
+        # the pairs of the stamped triangles, from the triangles' rows: each pair once, from the
+        # row of its smaller triangle unless only the larger is stamped (t < u kept in each test)
+        for t in range(k, faces.shape[0], threads):
+            if n.touched[t] < before:
+                continue
+            for j in range(wp.min(pair_list.row_count[t], pair_list.rows.shape[1])):
+                u = pair_list.rows[t, j]
+                count(n, 1, 1)
+                if u < t and n.touched[u] >= before:
+                    continue
+                low = wp.min(t, u)
+                high = wp.max(t, u)
+                test_pair(
+                    low, high, faces[low], faces[high], before, stamp, number, slot_out, first_hit, max_passes,
+                    clearance, vertex_triangle_start, vertex_triangles, x_prev, x, n,
+                )
+        return
     if pair_list.overflow[0] == 0:
         for slot in range(k, pair_list.pair_total[0], threads):
             tu = pair_list.pairs[slot]
@@ -1181,6 +1209,37 @@ def correction_pass(
                 t, u, f, g, before, stamp, number, slot_out, first_hit, max_passes,
                 clearance, vertex_triangle_start, vertex_triangles, x_prev, x, n,
             )
+
+
+@wp.func
+def add_to_row(t: int, u: int, rows: wp.array2d(dtype=wp.int32), row_count: wp.array(dtype=wp.int32), row_overflow: wp.array(dtype=wp.int32)):
+    """Append partner u to triangle t's row, or flag the overflow."""
+    slot = wp.atomic_add(row_count, t, 1)
+    if slot < rows.shape[1]:
+        rows[t, slot] = u
+    else:
+        row_overflow[0] = 1
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def index_pairs(
+    threads: int,
+    # In:
+    pairs: wp.array(dtype=wp.vec2i),
+    pair_total: wp.array(dtype=wp.int32),
+    # Out (row_count and row_overflow zeroed before):
+    rows: wp.array2d(dtype=wp.int32),
+    row_count: wp.array(dtype=wp.int32),
+    row_overflow: wp.array(dtype=wp.int32),
+):
+    """The last part of a build, a grid-stride loop over the listed pairs: each pair (t, u) into
+    the rows of both its triangles, so that a correction pass finds the pairs of the triangles
+    it stamped without reading the whole list; ``row_overflow[0] = 1`` if a row is full."""
+    k = wp.tid()
+    for slot in range(k, wp.min(pair_total[0], pairs.shape[0]), threads):
+        tu = pairs[slot]
+        add_to_row(tu[0], tu[1], rows, row_count, row_overflow)
+        add_to_row(tu[1], tu[0], rows, row_count, row_overflow)
 
 
 @wp.kernel(enable_backward=False, module="unique")
