@@ -219,8 +219,9 @@ class SelfIntersection:
         self.pass_stamp = wp.zeros(3, dtype=wp.int32, device=d)
         self.pass_number = wp.zeros(3, dtype=wp.int32, device=d)
         """(3,) int32 each, per ring slot: where its pass's hits begin, its stamp, its test number in the step."""
-        self.touched = wp.zeros(T, dtype=wp.int32, device=d)
-        """(T,) int32 the stamp of the correction pass that last moved a vertex of each triangle."""
+        self.touched = wp.zeros((3, T), dtype=wp.int32, device=d)
+        """(3, T) int32 per ring slot and triangle: the stamp of the last correction pass of that
+        slot that moved one of its vertices."""
         self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 intersecting pairs found by the last direct search (:meth:`pairs`)."""
         self.passes = wp.zeros(1, dtype=wp.int32, device=d)

@@ -933,8 +933,10 @@ class Correction:
     """(3,) int32 per ring slot: its pass's test number within the step (1: the first test)."""
     fallback: wp.array(dtype=wp.int32)
     """(1,) int32, 1 once a test found pairs with the pass budget spent."""
-    touched: wp.array(dtype=wp.int32)
-    """(T,) int32 per triangle: the stamp of the last pass that put back one of its vertices."""
+    touched: wp.array2d(dtype=wp.int32)
+    """(3, T) int32 per ring slot and triangle: the stamp of the last pass of that slot that put
+    back one of its vertices (a pass stamps in its own slot's row and reads the row of the pass
+    before it, which no thread of its launch writes)."""
     put_back: wp.array(dtype=wp.int32)
     """(V,) int32 per vertex: 0, or the stamp of the pass that put it back (cleared by
     :func:`start_correction`)."""
@@ -971,13 +973,14 @@ def seen(i: int, before: int, x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype
 def flag_put_back(
     i: int,
     stamp: int,
+    slot_out: int,
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
     x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     n: Correction,
 ):
-    """Vertex i of a hit of the pass of ``stamp``: put back from the next test on (its
+    """Vertex i of a hit of the pass of ``stamp`` (ring slot ``slot_out``): put back from the next test on (its
     ``put_back`` flag, unless an earlier pass flagged it); if that moves it, its triangles are
     stamped for the next test, which tests only the pairs of stamped triangles. Threads that flag
     the same vertex write the same values."""
@@ -987,7 +990,7 @@ def flag_put_back(
     n.put_back[i] = stamp
     if has_moved(i, x_prev, x):  # x[i] is untouched: no pass has put vertex i back
         for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
-            n.touched[vertex_triangles[k] // 3] = stamp
+            n.touched[slot_out, vertex_triangles[k] // 3] = stamp
 
 
 @wp.func
@@ -1047,8 +1050,8 @@ def test_pair(
     if number >= max_passes:
         n.fallback[0] = 1
     for corner in range(3):
-        flag_put_back(f[corner], stamp, vertex_triangle_start, vertex_triangles, x_prev, x, n)
-        flag_put_back(g[corner], stamp, vertex_triangle_start, vertex_triangles, x_prev, x, n)
+        flag_put_back(f[corner], stamp, slot_out, vertex_triangle_start, vertex_triangles, x_prev, x, n)
+        flag_put_back(g[corner], stamp, slot_out, vertex_triangle_start, vertex_triangles, x_prev, x, n)
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -1077,13 +1080,13 @@ def correction_pass(
     listed pair at ``x``. A later pass reads the last test's hits from ring slot ``slot_in``: if
     there are none, the loop is over and it does nothing; else it writes their six vertices back
     to the start of the step at rest (``x``, ``v``, ``constrained``; they are flagged already)
-    and tests the listed pairs with a triangle that the last test's hits moved (stamped
-    ``touched`` at least that test's stamp): every other pair has the positions at which the
-    last test found it apart. Its hits go to slot ``slot_out``; thread 0 clears ``slot_free``,
+    and tests the listed pairs with a triangle that the last test's hits moved (stamped with
+    that test's stamp in its ring slot's row of ``touched``): every other pair has the
+    positions at which the last test found it apart. Its hits go to slot ``slot_out``; thread 0 clears ``slot_free``,
     the next pass's. The test reads each vertex through :func:`seen`, the positions after the
     last pass whatever order the threads run in: a pass changes ``x`` only for vertices that
-    every test of it reads at their start-of-step position, and the flags and stamps it writes
-    are above everything it reads. So the passes find exactly the pairs that a put-back kernel
+    every test of it reads at their start-of-step position, its flags lie above everything it
+    reads, and its stamps go to a row of ``touched`` that it does not read. So the passes find exactly the pairs that a put-back kernel
     followed by a test would, pass by pass.
 
     A pass that finds the hits over their room, or the fallback flagged (the last test found
@@ -1104,6 +1107,7 @@ def correction_pass(
     k = wp.tid()
     if k == 0:
         n.pass_hits[ring[3]] = 0
+    slot_in = ring[1]
     slot_out = ring[2]
     before = int(0)
     number = int(1)
@@ -1116,7 +1120,6 @@ def correction_pass(
             n.pass_number[slot_out] = 1
             count(n, 0, 1)
     else:
-        slot_in = ring[1]
         found = n.pass_hits[slot_in]
         if found == 0:
             if k == 0:
@@ -1161,12 +1164,12 @@ def correction_pass(
         # the pairs of the stamped triangles, from the triangles' rows: each pair once, from the
         # row of its smaller triangle unless only the larger is stamped (t < u kept in each test)
         for t in range(k, faces.shape[0], threads):
-            if n.touched[t] < before:
+            if n.touched[slot_in, t] != before:
                 continue
             for j in range(wp.min(pair_list.row_count[t], pair_list.rows.shape[1])):
                 u = pair_list.rows[t, j]
                 count(n, 1, 1)
-                if u < t and n.touched[u] >= before:
+                if u < t and n.touched[slot_in, u] == before:
                     continue
                 low = wp.min(t, u)
                 high = wp.max(t, u)
@@ -1180,7 +1183,7 @@ def correction_pass(
             tu = pair_list.pairs[slot]
             count(n, 1, 1)
             if not every:
-                if n.touched[tu[0]] < before and n.touched[tu[1]] < before:
+                if n.touched[slot_in, tu[0]] != before and n.touched[slot_in, tu[1]] != before:
                     continue
             test_pair(
                 tu[0], tu[1], faces[tu[0]], faces[tu[1]], before, stamp, number, slot_out, first_hit, max_passes,
@@ -1200,7 +1203,7 @@ def correction_pass(
                 continue
             count(n, 1, 1)
             if not every:
-                if n.touched[t] < before and n.touched[u] < before:
+                if n.touched[slot_in, t] != before and n.touched[slot_in, u] != before:
                     continue
             g = faces[u]
             if share_vertex(f, g):
