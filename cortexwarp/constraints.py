@@ -228,7 +228,8 @@ class SelfIntersection:
         """(1,) int32 tests run by the last step (1 when nothing intersected)."""
         self.again = self.pass_hits[0:1]
         """(1,) int32 the correction loop's condition: the pairs the last pass of the loop's body
-        (or the step's first test) found, slot 0 of the ring."""
+        (or the step's first test) found, slot 0 of the ring; or 1, set by a first test that
+        found the list stale."""
         self.fallback = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32, 1 once a test of the step found pairs with the pass budget spent."""
         self.put_back = wp.zeros(V, dtype=wp.int32, device=d)
@@ -286,7 +287,7 @@ class SelfIntersection:
         """The :class:`~cortexwarp.kernels.collision.PairList` of the arrays above."""
         self.pair_list.bvh = self.bvh.id
         self.pair_list.pairs = self.near_pairs
-        for name in ("pair_total", "overflow", "delta", "rows", "row_count", "row_overflow"):
+        for name in ("pair_total", "overflow", "delta", "rows", "row_count", "row_overflow", "rebuild"):
             setattr(self.pair_list, name, getattr(self, name))
         self.correction = self._correction()
 
@@ -355,7 +356,8 @@ class SelfIntersection:
         wp.launch(C.step_motion, dim=V, inputs=[x_prev, x], outputs=[self._motion], device=d)
         wp.launch(
             C.set_list_distance, dim=1, inputs=[self.reach],
-            outputs=[self._motion, self.delta, self.candidate_total, self.pair_total, self.overflow, self.rebuild], device=d,
+            outputs=[self._motion, self.delta, self.candidate_total, self.pair_total, self.overflow, self.rebuild, self.again],
+            device=d,
         )
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
@@ -403,19 +405,25 @@ class SelfIntersection:
         ``started``: the step's last kernel has run :func:`~cortexwarp.kernels.collision.start_correction`
         on every vertex at ``x`` (the explicit step's vertex kernel does).
 
-        The first test is a launch of its own; the loop that follows runs while the last pass
-        found pairs, three passes an iteration (each a put-back fused into the next test), so
-        that a step in contact, which takes two or three correction passes, pays one iteration
-        of the conditional node.
+        One conditional node a step: the first test is a launch of its own, which only asks the
+        loop to run if the list must be rebuilt; the loop runs while the last pass found pairs
+        (or the list is stale), each iteration a build if the list is stale (a conditional node
+        that only steps in contact or with a build meet), the first test after it, and three
+        passes, each a put-back fused into the next test: a step in contact, two or three
+        correction passes, pays for one iteration.
         """
         d = self.device
         if not started:
             wp.launch(C.list_motion, dim=len(x), inputs=[self.step_start, x_prev, x], device=d)
         if self.rebuild_every_step:
             self.rebuild.fill_(1)
-        wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
+
+        def build_and_test():
+            self._build_list(x_prev, x)
+            self._pass(x_prev, x, v, constrained, self.FIRST_TEST)
 
         def loop_body():
+            wp.capture_if(self.rebuild, build_and_test)
             for ring in self.LOOP_PASSES:
                 self._pass(x_prev, x, v, constrained, ring)
 

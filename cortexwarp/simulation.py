@@ -429,6 +429,7 @@ class Simulation(FrameStepper):
                         if name == "near_pairs":
                             array = array[: len(state.pair_list[name])]
                         _assign(array, state.pair_list[name], f"pair_list.{name}")
+                    si.row_overflow.fill_(1)  # the triangles' rows are not kept: the list's later tests read it whole
                 else:
                     si.rebuild.fill_(1)
         if positions is not None:

@@ -16,29 +16,34 @@ other (a Verlet list):
    :func:`find_candidates`, one thread per triangle, lists the pairs whose
    boxes are within delta (its BVH query with the box grown by delta), and
    :func:`keep_near_pairs`, a flat loop over those, keeps the pairs that lie
-   within delta or intersect. :func:`set_list_distance` picks delta: the
+   within delta or intersect, and :func:`index_pairs` enters each in the rows
+   of both its triangles. :func:`set_list_distance` picks delta: the
    larger of the reach (half the mean edge length) and four times the step's
    largest motion, so that the list also holds for the positions a
    correction puts vertices back to.
-3. :func:`test_pairs` tests the listed pairs (the first test of a step every
-   pair, a later one those with a triangle the last correction moved): a
+3. :func:`correction_pass`, the step's first test, tests the listed pairs: a
    float32 test rejects pairs whose boxes are further apart than the
-   clearance, the exact test :func:`triangles_meet` (orientation predicates
-   in float64, no tolerance) finds those that intersect, and a float32
-   distance those closer than the clearance (:func:`contact`). Each pair that
-   intersects, or lies closer than the clearance with a vertex the step
-   moved, is appended to the step's hits.
-4. :func:`put_back_hits`: the six vertices of every hit of the last test go
-   back to their position at the start of the step (valid: the previous step
-   ended without an intersection) with zero velocity, flagged for the
-   rest-state refresh; the triangles of those that move are stamped for the
-   next test.
+   clearance, a separating-axis bound (:func:`separation`) those clearly
+   further apart than it, the exact test :func:`triangles_meet`
+   (orientation predicates in float64, no tolerance) finds those that
+   intersect, and a float32 distance those closer than the clearance
+   (:func:`contact_stage`). Each pair that intersects, or lies closer than
+   the clearance with a vertex the step moved, is appended to the step's
+   hits and its six vertices flagged to go back to their position at the
+   start of the step (valid: the previous step ended without an
+   intersection); the triangles of those that move are stamped.
+4. The next :func:`correction_pass` writes the flagged vertices back (at
+   rest, flagged for the rest-state refresh) and, in the same launch, tests
+   the pairs of the stamped triangles (from the triangles' rows,
+   :func:`index_pairs`), reading every vertex through the flags
+   (:func:`seen`), so that the result does not depend on the order of its
+   threads.
 
-3 and 4 repeat until no pair is left. A test that finds pairs when the pass
-budget is spent flags the fallback, and the put-back that follows puts every
-moved vertex back instead, which is the valid state of the start of the step
-(as it does at once if the hits overflow their buffer); the test after it
-has nothing to test.
+4 repeats until no pair is left (three passes an iteration of the correction
+loop). A test that finds pairs when the pass budget is spent flags the
+fallback, and the pass that follows puts every moved vertex back instead,
+which is the valid state of the start of the step (as it does at once if the
+hits overflow their buffer), and tests nothing.
 
 Each pass that finds a pair puts back at least one vertex that had moved (a
 pair whose six vertices are all back intersected at the start of the step,
@@ -50,14 +55,14 @@ was accepted, would be found again at the start-of-step positions once the
 list holds it, and every later step would fall back (Moller's test, with
 its tolerance, is not such a predicate: see docs/constraints.md).
 
-The flat kernels (tests, put-backs) are grid-stride loops over a fixed
-number of threads, about one full GPU, so that their cost follows the work
-(pairs listed, pairs hit) and not the size of the mesh.
+The flat kernels (the passes, the build's second half) are grid-stride loops
+over a fixed number of threads, about one full GPU, so that their cost
+follows the work (pairs listed, pairs hit) and not the size of the mesh.
 
 :func:`find_intersections` searches the BVH directly at the current
 positions, for the measures and the check of an initial mesh. A step whose
 build overflowed its buffers searches the BVH as it was at the build
-(:func:`test_pairs`), and the next step builds again.
+(:func:`correction_pass`), and the next step builds again.
 """
 
 import warp as wp
@@ -714,9 +719,11 @@ def set_list_distance(
     pair_total: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
     rebuild: wp.array(dtype=wp.int32),
+    again: wp.array(dtype=wp.int32),
 ):
     """Start a build: delta = max(reach, 4 x the step's largest motion) [mm]; reset the motion,
-    the lists, the overflow and the rebuild flag.
+    the lists, the overflow, the rebuild flag and the correction loop's condition (set by the
+    first test that found the list stale; the test after the build counts its hits there).
 
     A correction may put a vertex back to its start-of-step position, up to the step's motion
     from where the list is built; four times the motion keeps that under LIST_SLACK * delta.
@@ -727,6 +734,7 @@ def set_list_distance(
     pair_total[0] = 0
     overflow[0] = 0
     rebuild[0] = 0
+    again[0] = 0
 
 
 @wp.func
@@ -909,6 +917,8 @@ class PairList:
     """(T,) int32 partners of each triangle (those beyond R are not in its row)."""
     row_overflow: wp.array(dtype=wp.int32)
     """(1,) int32, 1 if a row did not hold its partners (the later passes scan the list instead)."""
+    rebuild: wp.array(dtype=wp.int32)
+    """(1,) int32, 1 if the list must be rebuilt before the step's first test."""
 
 
 @wp.struct
@@ -1077,7 +1087,8 @@ def correction_pass(
     the vertices of the last test's hits, then test (the put-back fused into the next test).
 
     ``ring`` = (first, slot_in, slot_out, slot_free). The first test (first = 1) tests every
-    listed pair at ``x``. A later pass reads the last test's hits from ring slot ``slot_in``: if
+    listed pair at ``x``, unless the list must be rebuilt: then it only sets its slot, the
+    loop's condition, for the loop to build the list and test (one conditional node a step). A later pass reads the last test's hits from ring slot ``slot_in``: if
     there are none, the loop is over and it does nothing; else it writes their six vertices back
     to the start of the step at rest (``x``, ``v``, ``constrained``; they are flagged already)
     and tests the listed pairs with a triangle that the last test's hits moved (stamped with
@@ -1113,6 +1124,10 @@ def correction_pass(
     number = int(1)
     first_hit = int(0)
     if ring[0] != 0:
+        if pair_list.rebuild[0] != 0:  # the list is stale: the loop builds it, then tests
+            if k == 0:
+                n.pass_hits[slot_out] = 1
+            return
         before = n.tests[0] - 1
         if k == 0:
             n.pass_first[slot_out] = 0
