@@ -1028,12 +1028,14 @@ def test_pair(
     A pair in contact is appended to the hits after ``first_hit``, asks for another pass (a
     correction while fewer than ``max_passes`` tests have run, else the fallback), and its six
     vertices are flagged (:func:`flag_put_back`)."""
-    a = seen(f[0], before, x_prev, x, n.put_back)
-    b = seen(f[1], before, x_prev, x, n.put_back)
-    c = seen(f[2], before, x_prev, x, n.put_back)
-    p = seen(g[0], before, x_prev, x, n.put_back)
-    q = seen(g[1], before, x_prev, x, n.put_back)
-    r = seen(g[2], before, x_prev, x, n.put_back)
+    a, b, c, p, q, r = pair_corners(x, f, g)
+    if number > 1:  # the step's first test runs before any put-back: x is what it sees
+        a = seen(f[0], before, x_prev, x, n.put_back)
+        b = seen(f[1], before, x_prev, x, n.put_back)
+        c = seen(f[2], before, x_prev, x, n.put_back)
+        p = seen(g[0], before, x_prev, x, n.put_back)
+        q = seen(g[1], before, x_prev, x, n.put_back)
+        r = seen(g[2], before, x_prev, x, n.put_back)
     stage = contact_stage(a, b, c, p, q, r, clearance)
     if n.counts.shape[0] > 0:
         count(n, 2, 1)
