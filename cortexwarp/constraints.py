@@ -227,7 +227,7 @@ class SelfIntersection:
         """(1,) int32, 1 once a test of the step found pairs with the pass budget spent."""
         self.put_back = wp.zeros(V, dtype=wp.int32, device=d)
         """(V,) int32 vertices the rule put back in the last step, around which the step's rest state
-        is refreshed (``kernels/rest_state.py``, :func:`rest_refresh_kernel`); the next step's rule clears them."""
+        is refreshed (``kernels/rest_state.py``, :func:`refresh_kernel`); the next step's rule clears them."""
         self.found = wp.zeros(self.REPORTED_PAIRS, dtype=wp.vec2i, device=d)
         edges = mesh.topology.edges
         self.reach = 0.5 * float(np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).mean())

@@ -14,7 +14,7 @@ from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
-from .kernels import bending, damping, elastic, growth, plasticity
+from .kernels import damping, plasticity
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
 from .kernels.rest_state import refresh_kernel
@@ -55,7 +55,7 @@ class _NewmarkSolver:
         worlds = model.worlds.models if self.batched else (model,)
         if self.batched and constraints is not None and constraints.self_intersection is not None:
             raise ValueError("a batch of worlds has no self-intersection")
-        self._world_terms = tuple(_terms_of(m) for m in worlds)
+        self._world_terms = tuple(StepTerms.of(m) for m in worlds)
         self._world_gamma = _per_world(gamma, len(worlds))
         self.displacement_limits = _per_world(displacement_limit, len(worlds))
         """Each world's bound on one step's motion of a vertex [mm]."""
@@ -181,7 +181,7 @@ class _NewmarkSolver:
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The plastic rest lengths of the springs and flaps with a vertex the self-intersection rule put
-        back (or the fused skull moved), at the final positions (``kernels/rest_state.py``, :func:`rest_refresh_kernel`)."""
+        back (or the fused skull moved), at the final positions (``kernels/rest_state.py``, :func:`refresh_kernel` with ``moved``)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
@@ -620,18 +620,6 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             device=d,
         )
         self._constrain_and_update_rest_state(state_in, state_out, dt)
-
-
-def _terms_of(model: Model) -> StepTerms:
-    """The terms one world's model runs: those whose constants do not make them vanish."""
-    return StepTerms(
-        elastic=elastic.runs(model),
-        bending=bending.runs(model),
-        growth=growth.runs(model),
-        elastic_plasticity=plasticity.runs_elastic(model),
-        bending_plasticity=plasticity.runs_bending(model),
-        damping=damping.runs(model),
-    )
 
 
 def _per_world(value, count: int) -> tuple[float, ...]:

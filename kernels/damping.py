@@ -11,9 +11,9 @@ no stable-rate bound.
 import warp as wp
 
 
-def runs(model) -> bool:
-    """Whether a model has the term: c != 0."""
-    return model.damping != 0.0
+def switches(model) -> dict[str, bool]:
+    """The term's compile-time switch for a model (a ``StepTerms`` field): on where c != 0."""
+    return {"damping": model.damping != 0.0}
 
 
 @wp.func

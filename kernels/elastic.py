@@ -14,9 +14,9 @@ import warp as wp
 from . import springs
 
 
-def runs(model) -> bool:
-    """Whether a model has the term: K_c != 0."""
-    return model.elastic_stiffness != 0.0
+def switches(model) -> dict[str, bool]:
+    """The term's compile-time switch for a model (a ``StepTerms`` field): on where K_c != 0."""
+    return {"elastic": model.elastic_stiffness != 0.0}
 
 
 @wp.func

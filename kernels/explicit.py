@@ -54,11 +54,12 @@ from .worlds import ModelArrays, params_arg, world_has
 
 
 TERMS = (newmark, masses, elastic, bending, growth, plasticity, damping)
-"""The explicit step's term modules, in the order its kernels apply them: the predictor, the
+"""The step's term modules, in the order the explicit kernels apply them: the predictor, the
 masses, the two springs' forces, then (per edge, at the lengths after the step) growth and
 plasticity, and damping in the corrector. Each module holds everything about its term
-(docs/model.md, *How the code computes it*); the stable-dt bound sums the ``stable_rate`` of
-those that have one (``cortexwarp/stability.py``)."""
+(docs/architecture.md): its ``switches`` make the step's :class:`StepTerms`
+(:meth:`StepTerms.of`), and the stable-dt bound sums the ``stable_rate`` of those that have
+one (``cortexwarp/stability.py``)."""
 
 
 class StepTerms(NamedTuple):
@@ -93,6 +94,15 @@ class StepTerms(NamedTuple):
             (W.BENDING_REST_LENGTH_CHANGES, self.bending_rest_length_changes),
         )
         return sum(bit for bit, flag in on if flag)
+
+    @staticmethod
+    def of(model) -> "StepTerms":
+        """The terms one world's model runs: those whose constants do not make them vanish, as
+        each module of :data:`TERMS` says (its ``switches``)."""
+        on = {}
+        for term in TERMS:
+            on.update(term.switches(model))
+        return StepTerms(**on)
 
     @staticmethod
     def union(worlds: "list[StepTerms]") -> "StepTerms":

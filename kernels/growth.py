@@ -10,9 +10,10 @@ whose every triangle has m = 0 leaves the term out of the kernels.
 import warp as wp
 
 
-def runs(model) -> bool:
-    """Whether a model has the term: some triangle with m != 0."""
-    return model.has_growth
+def switches(model) -> dict[str, bool]:
+    """The term's compile-time switch for a model (a ``StepTerms`` field): on where some
+    triangle has m != 0."""
+    return {"growth": model.has_growth}
 
 
 @wp.func

@@ -10,6 +10,11 @@ import numpy as np
 import warp as wp
 
 
+def switches(model) -> dict[str, bool]:
+    """The term's compile-time switches for a model: none, every step has masses."""
+    return {}
+
+
 @wp.func
 def vertex_area(
     vertex_triangle_start: wp.array(dtype=wp.int32),

@@ -10,6 +10,11 @@ v_{n+1} = v~ + gamma dt a_{n+1}. The integrators (``explicit.py``, ``implicit.py
 import warp as wp
 
 
+def switches(model) -> dict[str, bool]:
+    """The term's compile-time switches for a model: none, every step predicts and corrects."""
+    return {}
+
+
 @wp.func
 def predict_position(x: wp.vec3, v: wp.vec3, a: wp.vec3, dt: float, beta: float):
     """x~ = x_n + dt v_n + dt^2 (1/2 - beta) a_n  [mm]."""

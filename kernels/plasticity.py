@@ -12,14 +12,14 @@ import math
 import warp as wp
 
 
-def runs_elastic(model) -> bool:
-    """Whether a model relaxes its elastic rest lengths: K_c != 0 and tau_ce finite."""
-    return model.elastic_stiffness != 0.0 and model.has_elastic_plasticity
-
-
-def runs_bending(model) -> bool:
-    """Whether a model relaxes its bending rest lengths: K_b != 0 and tau_cb finite."""
-    return model.bending_stiffness != 0.0 and model.has_bending_plasticity
+def switches(model) -> dict[str, bool]:
+    """The term's compile-time switches for a model (``StepTerms`` fields): the elastic rest
+    lengths relax where K_c != 0 and tau_ce is finite, the bending ones where K_b != 0 and
+    tau_cb is finite."""
+    return {
+        "elastic_plasticity": model.elastic_stiffness != 0.0 and model.has_elastic_plasticity,
+        "bending_plasticity": model.bending_stiffness != 0.0 and model.has_bending_plasticity,
+    }
 
 
 def decay(dt: float, tau: float) -> float:
