@@ -6,7 +6,8 @@ One step from state n to n+1 is
    two vertices and of its flap (x_{n+1} = x~ when beta = 0), evaluates the
    elastic and bending springs there, and, with the lengths it has just
    measured, updates the rest state (logistic growth of the edge's
-   triangles, rest-length growth, plasticity) into the output state.
+   triangles, rest-length growth, plasticity: ``kernels/rest_state.py``)
+   into the output state.
 2. :func:`vertex_kernel`, one thread per vertex: gathers the spring forces of
    its edges and flaps in a fixed order (no atomics, so a run repeats bit for
    bit), takes its mass from the rest areas of its triangles, finishes the

@@ -5,7 +5,8 @@ method from a = a_n. The tangent is
 
     J = (1 + c gamma dt) M + beta dt^2 K,
 
-with K the spring stiffness, each spring's 3x3 block made positive semi-definite:
+with K the spring stiffness, each spring's 3x3 block made positive semi-definite
+(``kernels/springs.py``):
 for a spring with u = d / l, H = K_s [max(l - L, 0) / l^2 (I - u u^T) + L / l^2 u u^T]
 (the transverse eigenvalue (l - L) / l^2 is negative for a compressed spring and is
 clamped to 0; the axial one, L / l^2, is always positive). J p is applied without a
