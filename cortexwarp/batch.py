@@ -119,10 +119,11 @@ class Batch(FrameStepper):
         of :class:`~cortexwarp.constraints.WorldSkulls`), or None when no world has one."""
         if any(c is not None for c in self._constraints):
             skulls = WorldSkulls([c.skull if c is not None else None for c in self._constraints], device=self.device)
-            self.constraints = Constraints(skull=skulls, self_intersection=None, num_vertices=self.model.num_vertices, device=self.device)
+            self.constraints = Constraints([skulls], num_vertices=self.model.num_vertices, device=self.device)
             for w, c in enumerate(self._constraints):
                 if c is not None:
                     c.constrained = self.constraints.constrained[self.model.worlds.vertices(w)]
+                    c.moved = self.constraints.moved[self.model.worlds.vertices(w)]
         initial = self.model.state()
         self.steps_per_frame = int(self.scenes[0].solver.steps_per_frame)
         self.dt = tuple(float(s.solver.dt) for s in self.scenes)

@@ -1,11 +1,20 @@
 """The constraints of a scene (docs/model.md, *Constraints*), built once on the device.
 
-A :class:`Constraints` holds what a scene asks for, in the model's order:
-the :class:`Skull` (``[skull]``) and the :class:`SelfIntersection`
-(``[self_intersection]``). The solver calls :meth:`Constraints.apply` after
-the integrator's update and before the rest-state update (the explicit step
-applies the skull's rule inside its own kernels); a scene without a section
-builds nothing for it, so its step holds no constraint code.
+Every constraint implements one small protocol, :class:`Constraint`: an
+optional per-vertex rule the explicit step's vertex kernel may fuse
+(:attr:`Constraint.rule`, ``kernels/stage.py``), an :meth:`~Constraint.apply`
+that enforces it on the step's new positions and marks the vertices it moved
+in the shared per-vertex array ``moved``, its per-frame
+:meth:`~Constraint.measures` and :meth:`~Constraint.counts`, a
+:meth:`~Constraint.reset` and the :meth:`~Constraint.kernels` it launches.
+
+A :class:`Constraints` is the stage the solver runs after the integrator's
+update: the scene's constraints in step order, which it applies one after
+another, and the marks they share. The solver knows none of them by name:
+it fuses the rules the stage offers and refreshes the rest state where the
+constraints moved vertices. The constraints of :data:`CONSTRAINTS` are
+built from their scene sections (:func:`build_constraints`); a scene without
+a section builds nothing for it, so its step holds no constraint code.
 
 Each constraint also answers, for the per-frame measures and the initial
 check, which vertices break its rule (:meth:`Skull.forbidden`) or which
@@ -22,8 +31,20 @@ from .errors import CortexwarpError, MeshError
 from .kernels import collision as C
 from .kernels import measures as M
 from .kernels import skull as S
+from .kernels.stage import FusedStage, VertexRule, fused_stage
 
-__all__ = ["Constraints", "SelfIntersection", "Skull", "WorldSkulls", "build_constraints", "clearance_for", "fit_note"]
+__all__ = [
+    "CONSTRAINTS",
+    "Constraint",
+    "Constraints",
+    "Repulsion",
+    "SelfIntersection",
+    "Skull",
+    "WorldSkulls",
+    "build_constraints",
+    "clearance_for",
+    "fit_note",
+]
 
 SHRINK_FACTOR = 0.99
 """``skull.fit = "shrink"`` scales the mesh about its centroid by this factor until it fits."""
@@ -48,7 +69,63 @@ def _mat33(matrix: np.ndarray) -> wp.mat33:
     return wp.mat33(*[float(v) for v in np.asarray(matrix, dtype=np.float64).reshape(-1)])
 
 
-class Skull:
+class Constraint:
+    """The protocol every constraint implements (the defaults: a constraint with nothing to report).
+
+    Class attributes:
+        name: the constraint's name in :attr:`Simulation.terms <cortexwarp.Simulation.terms>`.
+        section: the scene section it is built from (:meth:`build`).
+        soft: a soft correction (it pushes vertices toward a preferred state and enforces no
+            rule) runs before the hard rules, so that they have the last word.
+
+    Attributes:
+        rule: the :class:`~cortexwarp.kernels.stage.VertexRule` the explicit step's vertex
+            kernel may fuse, or None (the constraint only runs in :meth:`apply`).
+        rule_arg: the value of the rule's argument (of type ``rule.data``).
+    """
+
+    name = ""
+    section = ""
+    soft = False
+    rule: VertexRule | None = None
+    rule_arg = None
+
+    @classmethod
+    def build(cls, scene, mesh, *, origin: np.ndarray, device: str, where: str):
+        """``(constraint or None, mesh)``: the constraint the scene's section asks for (None
+        without it), on ``device`` in device coordinates (relative to ``origin`` [mm]), and the
+        mesh the later constraints and the run see (a skull may scale it to fit). An initial
+        mesh that breaks the rule raises :class:`~cortexwarp.errors.CortexwarpError`."""
+        raise NotImplementedError
+
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
+        """Enforce the constraint on the step's new positions ``x`` and velocities ``v`` ((V,)
+        vec3 [mm], [mm / time]); ``x_prev``, the positions at the start of the step, satisfy it.
+        Set ``constrained[i] = 1`` and ``moved[i] = 1`` for each vertex i it moves or holds
+        (``moved`` is the step's: the solver refreshes the rest state around those vertices).
+        ``fused``: the step's vertex kernel has run :attr:`rule` on every vertex. No host
+        synchronisation (the step may be a captured graph)."""
+        raise NotImplementedError
+
+    def measures(self, written: wp.array, back: wp.array) -> dict:
+        """The rule's verdict on the positions a run writes (``written``: absolute float32
+        coordinates; ``back``: those moved back to device coordinates), e.g. how many vertices
+        or pairs break it (0 after every step); a host synchronisation."""
+        return {}
+
+    def counts(self) -> dict:
+        """What the constraint did since :meth:`reset` (statistics kept on the device)."""
+        return {}
+
+    def reset(self) -> None:
+        """Clear what :meth:`counts` reports (once per frame)."""
+
+    def kernels(self, fused: bool) -> tuple[wp.Kernel, ...]:
+        """The kernels the constraint launches itself, with its rule fused or not (to compile ahead of a run)."""
+        return ()
+
+
+class Skull(Constraint):
     """The ``[skull]`` constraint on one device, in device coordinates (relative to ``origin``).
 
     Args:
@@ -58,8 +135,12 @@ class Skull:
 
     Attributes:
         query: the :class:`~cortexwarp.kernels.skull.SkullQuery` its kernels read.
-        rule: the :class:`~cortexwarp.kernels.skull.SkullRule` of its sources (only their code is compiled).
+        skull_rule: the :class:`~cortexwarp.kernels.skull.SkullRule` of its sources (only their code is compiled).
+        fit_factor: the scale ``skull.fit = "shrink"`` applied to the mesh about its centroid
+            (None: the mesh fits as it is).
     """
+
+    name = section = "skull"
 
     def __init__(self, params, *, origin: np.ndarray, device: str):
         from .masks import load_mask, load_skull_surface
@@ -80,15 +161,48 @@ class Skull:
         ellipsoids = params.inner_ellipsoid is not None or params.ellipsoid is not None
         if ellipsoids:
             self._build_ellipsoids(params.ellipsoid, params.inner_ellipsoid, origin)
-        self.rule = S.skull_rule(self.kind if self.kind != "ellipsoid" else "none", ellipsoids)
+        self.skull_rule = S.skull_rule(self.kind if self.kind != "ellipsoid" else "none", ellipsoids)
         self.query.sources = (
             (S.MASK if self.kind == "mask" else S.SURFACE if self.kind == "surface" else 0) | (S.ELLIPSOIDS if ellipsoids else 0)
         )
+        self.rule = self.skull_rule.vertex
+        self.rule_arg = self.query
+        self.fit_factor = None
 
-    @property
-    def kernels(self) -> tuple[wp.Kernel, ...]:
-        """The kernels this skull launches on its own (the explicit step fuses its rule instead)."""
-        return (self.rule.project, self.rule.flag_violations)
+    @classmethod
+    def build(cls, scene, mesh, *, origin: np.ndarray, device: str, where: str):
+        """The skull of ``[skull]``; with ``skull.fit = "shrink"`` the mesh is scaled about
+        ``origin`` until it fits (:attr:`fit_factor`), else a mesh with forbidden vertices raises."""
+        params = getattr(scene, "skull", None)
+        if params is None:
+            return None, mesh
+        skull = cls(params, origin=origin, device=device)
+        x = wp.array((mesh.vertices - origin).astype(np.float32), dtype=wp.vec3, device=device)
+        bad = np.flatnonzero(skull.forbidden(x))
+        if len(bad) and params.fit == "shrink":
+            vertices, factor = _shrink_to_fit(skull, mesh.vertices, origin, device)
+            if factor == 0.0:
+                raise CortexwarpError(
+                    f"{where}: skull.fit: the initial mesh does not fit the free region even scaled by "
+                    f"{SHRINK_LIMIT:g} about its centroid ({len(bad)} vertices forbidden at scale 1)"
+                )
+            from .mesh import TriangleMesh
+
+            shrunk = TriangleMesh(vertices, mesh.faces, name=mesh.name)
+            shrunk.notes = [*mesh.notes, fit_note(factor)]
+            mesh = shrunk
+            skull.fit_factor = factor
+        elif len(bad):
+            first = ", ".join(f"vertex {i} at ({', '.join(f'{c:.4g}' for c in mesh.vertices[i])})" for i in bad[:3])
+            raise CortexwarpError(
+                f"{where}: skull: {len(bad)} of {mesh.num_vertices} vertices of the initial mesh lie in the forbidden "
+                f"region (first: {first} mm); move or scale the mesh, or set skull.fit = \"shrink\""
+            )
+        return skull, mesh
+
+    def kernels(self, fused: bool) -> tuple[wp.Kernel, ...]:
+        """The rule's check, and its projection unless the explicit step fuses the rule."""
+        return (self.skull_rule.flag_violations,) if fused else (self.skull_rule.project, self.skull_rule.flag_violations)
 
     # -- building -----------------------------------------------------------------
 
@@ -136,18 +250,31 @@ class Skull:
 
     # -- stepping and checking ----------------------------------------------------
 
-    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array) -> None:
-        """Move the vertices of ``x`` that break the rule back to the free side (see ``kernels/skull.py``)."""
-        wp.launch(self.rule.project, dim=len(x), inputs=[self.query, x_prev], outputs=[x, v, constrained], device=self.device)
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
+        """Move the vertices of ``x`` that break the rule back to the free side (see ``kernels/skull.py``);
+        nothing if the vertex kernel fused the rule."""
+        if not fused:
+            wp.launch(
+                self.skull_rule.project, dim=len(x), inputs=[self.query, x_prev], outputs=[x, v, constrained, moved],
+                device=self.device,
+            )
+
+    def measures(self, written: wp.array, back: wp.array) -> dict:
+        """``skull_violations``: vertices of ``back`` that break the rule (as a run resumed from the file would see them)."""
+        return {"skull_violations": int(self.forbidden(back).sum())}
 
     def forbidden(self, x: wp.array) -> np.ndarray:
         """(V,) bool: which positions of ``x`` break the rule (a host synchronisation)."""
         out = wp.zeros(len(x), dtype=wp.int32, device=self.device)
-        wp.launch(self.rule.flag_violations, dim=len(x), inputs=[self.query, x], outputs=[out], device=self.device)
+        wp.launch(self.skull_rule.flag_violations, dim=len(x), inputs=[self.query, x], outputs=[out], device=self.device)
         return out.numpy().astype(bool)
 
 
-class SelfIntersection:
+_START_CORRECTION = VertexRule(C.StepStart, start=C.start_correction, complete=False)
+"""The self-intersection rule's part of the explicit vertex kernel: the start of its correction."""
+
+
+class SelfIntersection(Constraint):
     """The ``[self_intersection]`` constraint on one device: a list of the near pairs of triangles,
     rebuilt through a BVH when the surface has moved too far, and tested every step.
 
@@ -171,18 +298,14 @@ class SelfIntersection:
     """The flat kernels (tests, put-backs) run this many threads per multiprocessor of a GPU, in grid-stride loops."""
     CPU_THREADS = 64
     """... and this many on the CPU (one core runs them one after another)."""
-    kernels = (
-        C.triangle_bounds, C.find_intersections, C.put_back_hits, C.list_motion,
-        C.step_motion, C.set_list_distance, C.find_candidates, C.keep_near_pairs, C.test_pairs, C.count_build,
-    )
+    name = section = "self_intersection"
+    rule = _START_CORRECTION
 
     def __init__(self, params, *, mesh, x: wp.array, clearance: float):
         self.params = params
         self.clearance = float(clearance)
         """Least distance between triangles that share no vertex [mm] (:func:`clearance_for`)."""
         self.max_passes = int(params.max_passes)
-        self.thickness = float(params.thickness)
-        """Repulsion range [mm]; 0: no repulsion."""
         d = self.device = x.device
         self.faces = wp.array(mesh.faces.astype(np.int32), dtype=wp.vec3i, device=d)
         T, V = len(self.faces), len(x)
@@ -198,13 +321,6 @@ class SelfIntersection:
         topology = mesh.topology
         self._vertex_triangle_start = wp.array(topology.vertex_triangle_start, dtype=wp.int32, device=d)
         self._vertex_triangles = wp.array(topology.vertex_triangles, dtype=wp.int32, device=d)
-        if self.thickness > 0.0:
-            self._normals = wp.zeros(V, dtype=wp.vec3, device=d)
-            self._x_copy = wp.zeros(V, dtype=wp.vec3, device=d)
-            self._repel_lowers, self._repel_uppers = wp.clone(self.lowers), wp.clone(self.uppers)
-            self._repel_bvh = wp.Bvh(self._repel_lowers, self._repel_uppers, constructor="median")
-            """The repulsion's own BVH, refitted every step (the list's BVH keeps the boxes of its build)."""
-            self.kernels = self.kernels + (C.vertex_normals, C.repel)
         self.threads = d.sm_count * self.GPU_THREADS_PER_SM if d.is_cuda else self.CPU_THREADS
         """Threads of the flat kernels' grid-stride loops."""
         self.hits = wp.zeros(max(1, self.HITS_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
@@ -225,9 +341,6 @@ class SelfIntersection:
         """(1,) int32 the correction loop's flag: 1 while a test has found pairs."""
         self.fallback = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32, 1 once a test of the step found pairs with the pass budget spent."""
-        self.put_back = wp.zeros(V, dtype=wp.int32, device=d)
-        """(V,) int32 vertices the rule put back in the last step, around which the step's rest state
-        is refreshed (``kernels/growth.py``, :func:`rest_refresh_kernel`); the next step's rule clears them."""
         self.found = wp.zeros(self.REPORTED_PAIRS, dtype=wp.vec2i, device=d)
         edges = mesh.topology.edges
         self.reach = 0.5 * float(np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).mean())
@@ -266,6 +379,58 @@ class SelfIntersection:
         :func:`~cortexwarp.kernels.collision.start_correction` (its fields are named after them)."""
         for name in C.StepStart.vars:
             setattr(self.step_start, name, getattr(self, name))
+        self.rule_arg = self.step_start
+
+    @classmethod
+    def build(cls, scene, mesh, *, origin: np.ndarray, device: str, where: str):
+        """The rule of an enabled ``[self_intersection]``, with its clearance for ``mesh``; an
+        initial mesh that intersects itself, or has pairs closer than the clearance, raises
+        :class:`~cortexwarp.errors.MeshError`."""
+        params = getattr(scene, "self_intersection", None)
+        if params is None or not params.enabled:
+            return None, mesh
+        x = wp.array((mesh.vertices - origin).astype(np.float32), dtype=wp.vec3, device=device)
+        clearance = clearance_for(params, mesh, where)
+        rule = cls(params, mesh=mesh, x=x, clearance=clearance)
+        count, pairs = rule.pairs(x)
+        if count:
+            listed = ", ".join(f"({t}, {u})" for t, u in pairs[:5])
+            raise MeshError(
+                f"{mesh.name}: the initial mesh intersects itself: {count} pairs of triangles that share no vertex "
+                f"intersect (first: {listed}); valid: a surface without self-intersections, or set "
+                '[self_intersection] initial = "repair" to untangle it locally (cortexwarp check MESH shows them)'
+            )
+        count, pairs = rule.pairs(x, clearance=clearance)
+        if count:
+            listed = ", ".join(f"({t}, {u})" for t, u in pairs[:5])
+            raise MeshError(
+                f"{mesh.name}: {count} pairs of triangles of the initial mesh that share no vertex lie closer than "
+                f"self_intersection.clearance = {clearance:.4g} mm (first: {listed}); valid: a surface whose "
+                "triangles that share no vertex are at least the clearance apart (or set a smaller clearance)"
+            )
+        return rule, mesh
+
+    def kernels(self, fused: bool) -> tuple[wp.Kernel, ...]:
+        """The list's build, tests and put-backs (and the start of a step, unless the vertex kernel fuses it)."""
+        own = (
+            C.triangle_bounds, C.find_intersections, C.put_back_hits, C.step_motion, C.set_list_distance,
+            C.find_candidates, C.keep_near_pairs, C.test_pairs, C.count_build,
+        )
+        return own if fused else own + (C.list_motion,)
+
+    def measures(self, written: wp.array, back: wp.array) -> dict:
+        """``self_intersections``: pairs of ``written`` that intersect, by the exact test."""
+        return {"self_intersections": self.pairs(written)[0]}
+
+    def counts(self) -> dict:
+        """``correction_passes`` and ``fallback_steps`` since :meth:`reset`."""
+        passes, fallbacks = (int(c) for c in self.frame_counts.numpy())
+        return {"correction_passes": passes, "fallback_steps": fallbacks}
+
+    def reset(self) -> None:
+        """Clear the counts of correction passes and fallbacks (the pair list needs no reset: each
+        step checks it against the positions it starts from)."""
+        self.frame_counts.zero_()
 
     def _search(self, x: wp.array, clearance: float) -> None:
         """A direct BVH search at ``x`` of the pairs that intersect or lie closer than ``clearance``
@@ -278,26 +443,6 @@ class SelfIntersection:
         wp.launch(
             C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, clearance, x, self.lowers, self.uppers],
             outputs=[self.pair_count, self.found], device=d,
-        )
-
-    def repel(self, x: wp.array, v: wp.array, constrained: wp.array) -> None:
-        """With a thickness: push vertices off facing surface parts nearer than it (``kernels/collision.py``, :func:`repel`)."""
-        if self.thickness <= 0.0:
-            return
-        d = self.device
-        wp.copy(self._x_copy, x)
-        T, V = len(self.faces), len(x)
-        wp.launch(
-            C.triangle_bounds, dim=T, inputs=[self.faces, self._x_copy], outputs=[self._repel_lowers, self._repel_uppers], device=d
-        )
-        self._repel_bvh.refit()
-        wp.launch(
-            C.vertex_normals, dim=V, inputs=[self.faces, self._vertex_triangle_start, self._vertex_triangles, self._x_copy],
-            outputs=[self._normals], device=d,
-        )
-        wp.launch(
-            C.repel, dim=V, inputs=[self._repel_bvh.id, self.faces, self.thickness, self._x_copy, self._normals],
-            outputs=[x, v, constrained], device=d,
         )
 
     def _build_list(self, x_prev: wp.array, x: wp.array) -> None:
@@ -334,16 +479,16 @@ class SelfIntersection:
             outputs=[self.hits, self._hits_begin, self.hit_total, self.again, self.fallback], device=self.device,
         )
 
-    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, *, started: bool = False) -> None:
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
         """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation.
 
         The pair list is rebuilt when a vertex, at the start of the step or at its end, is too far
-        from where it was at the last build; the vertices put back are flagged in :attr:`put_back`.
-        ``started``: the step's last kernel has run :func:`~cortexwarp.kernels.collision.start_correction`
-        on every vertex at ``x`` (the explicit step's vertex kernel does).
+        from where it was at the last build; the vertices put back are flagged in ``constrained``
+        and ``moved``. ``fused``: the step's vertex kernel has run
+        :func:`~cortexwarp.kernels.collision.start_correction` on every vertex at ``x``.
         """
         d = self.device
-        if not started:
+        if not fused:
             wp.launch(C.list_motion, dim=len(x), inputs=[self.step_start, x_prev, x], device=d)
         if self.rebuild_every_step:
             self.rebuild.fill_(1)
@@ -357,7 +502,7 @@ class SelfIntersection:
                     self._hits_begin, self.hit_total, self.fallback,
                 ],
                 outputs=[
-                    x, v, self.passes, self.tests, self.fallbacks, self.frame_counts, constrained, self.put_back, self.touched,
+                    x, v, self.passes, self.tests, self.fallbacks, self.frame_counts, constrained, moved, self.touched,
                     self.pass_start, self.again,
                 ],
                 device=d,
@@ -378,66 +523,187 @@ class SelfIntersection:
         return count, found[np.lexsort((found[:, 1], found[:, 0]))] if len(found) else found.reshape(0, 2)
 
 
-class WorldSkulls:
+class Repulsion(Constraint):
+    """The thickness repulsion of ``[self_intersection]`` (``thickness`` > 0) on one device: a soft
+    correction that pushes each vertex off facing surface parts nearer than the thickness
+    (``kernels/collision.py``, :func:`~cortexwarp.kernels.collision.repel`).
+
+    Args:
+        params: the scene's :class:`~cortexwarp.scene.SelfIntersectionParams`.
+        mesh: the initial :class:`~cortexwarp.TriangleMesh`.
+        x: (V,) vec3 device positions to build its BVH at.
+    """
+
+    name = "repulsion"
+    section = "self_intersection"
+    soft = True
+
+    def __init__(self, params, *, mesh, x: wp.array):
+        self.thickness = float(params.thickness)
+        """Repulsion range [mm]."""
+        d = self.device = x.device
+        self.faces = wp.array(mesh.faces.astype(np.int32), dtype=wp.vec3i, device=d)
+        T, V = len(self.faces), len(x)
+        topology = mesh.topology
+        self._vertex_triangle_start = wp.array(topology.vertex_triangle_start, dtype=wp.int32, device=d)
+        self._vertex_triangles = wp.array(topology.vertex_triangles, dtype=wp.int32, device=d)
+        self._normals = wp.zeros(V, dtype=wp.vec3, device=d)
+        self._x_copy = wp.zeros(V, dtype=wp.vec3, device=d)
+        self._lowers = wp.empty(T, dtype=wp.vec3, device=d)
+        self._uppers = wp.empty(T, dtype=wp.vec3, device=d)
+        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self._lowers, self._uppers], device=d)
+        self._bvh = wp.Bvh(self._lowers, self._uppers, constructor="median")
+        """The repulsion's own BVH over the triangles' boxes, refitted every step."""
+
+    @classmethod
+    def build(cls, scene, mesh, *, origin: np.ndarray, device: str, where: str):
+        """The repulsion of an enabled ``[self_intersection]`` with ``thickness`` > 0."""
+        params = getattr(scene, "self_intersection", None)
+        if params is None or not params.enabled or float(params.thickness) <= 0.0:
+            return None, mesh
+        x = wp.array((mesh.vertices - origin).astype(np.float32), dtype=wp.vec3, device=device)
+        return cls(params, mesh=mesh, x=x), mesh
+
+    def kernels(self, fused: bool) -> tuple[wp.Kernel, ...]:
+        return (C.triangle_bounds, C.vertex_normals, C.repel)
+
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
+        """Push vertices off facing surface parts nearer than the thickness (it reads a copy of ``x``)."""
+        d = self.device
+        wp.copy(self._x_copy, x)
+        T, V = len(self.faces), len(x)
+        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, self._x_copy], outputs=[self._lowers, self._uppers], device=d)
+        self._bvh.refit()
+        wp.launch(
+            C.vertex_normals, dim=V, inputs=[self.faces, self._vertex_triangle_start, self._vertex_triangles, self._x_copy],
+            outputs=[self._normals], device=d,
+        )
+        wp.launch(
+            C.repel, dim=V, inputs=[self._bvh.id, self.faces, self.thickness, self._x_copy, self._normals],
+            outputs=[x, v, constrained, moved], device=d,
+        )
+
+
+class WorldSkulls(Constraint):
     """The skulls of a batch's worlds, as the fused explicit step reads them: one
     :class:`~cortexwarp.kernels.skull.SkullQuery` per world (an empty one, no sources, for a
     world without a skull) and one rule compiled for the sources they have between them.
+    Only fused: a batch steps the explicit integrator. Each world's measures come from its own
+    :class:`Skull`.
 
     Args:
         skulls: each world's :class:`Skull`, or None.
         device: Warp device alias.
     """
 
-    kernels = ()
-    """The kernels it launches on its own: none (the explicit step fuses its rule)."""
+    name = section = "skull"
 
     def __init__(self, skulls, *, device: str):
         self.skulls = list(skulls)
         sources = 0
         for skull in self.skulls:
             sources |= skull.query.sources if skull is not None else 0
-        self.rule = S.worlds_skull_rule(bool(sources & S.MASK), bool(sources & S.SURFACE), bool(sources & S.ELLIPSOIDS))
+        self.skull_rule = S.worlds_skull_rule(bool(sources & S.MASK), bool(sources & S.SURFACE), bool(sources & S.ELLIPSOIDS))
         """The batch's :class:`~cortexwarp.kernels.skull.SkullRule` (its ``constrain`` only)."""
         self.query = wp.array([s.query if s is not None else S.SkullQuery() for s in self.skulls], dtype=S.SkullQuery, device=device)
         """(B,) the worlds' :class:`~cortexwarp.kernels.skull.SkullQuery` structs."""
+        self.rule = self.skull_rule.vertex
+        self.rule_arg = self.query
+
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
+        if not fused:
+            raise ValueError("a batch's skulls run inside the explicit step's vertex kernel only")
+
+
+CONSTRAINTS = (Skull, SelfIntersection, Repulsion)
+"""The constraint types a scene may have, in the order :func:`build_constraints` builds them (a
+skull may scale the mesh to fit, which the others then see). The step runs the soft ones first,
+then the hard rules in this order (docs/model.md, *The step*)."""
 
 
 class Constraints:
-    """A scene's constraints in the model's order (skull, then self-intersection; docs/model.md, *The step*).
+    """The constraint stage of a step: a scene's constraints in step order, and the marks they share.
 
-    The optional thickness repulsion, a soft correction, runs first, so that the skull and
-    the intersection rule have the last word.
+    The soft constraints (the thickness repulsion) run first, so that the hard rules (skull,
+    then self-intersection) have the last word.
+
+    Args:
+        items: the :class:`Constraint` objects, in any order of :data:`CONSTRAINTS`.
+        num_vertices: V, the vertices they constrain.
+        device: Warp device alias.
 
     Attributes:
-        skull: the :class:`Skull`, or None.
-        self_intersection: the :class:`SelfIntersection`, or None.
+        items: the constraints in step order.
         constrained: (V,) int32 device flags, 1 for each vertex a constraint moved or held since
             :meth:`reset` (the ``constrained_vertices`` measure counts them).
+        moved: (V,) int32 device flags of the last step: 1 for each vertex a constraint moved or
+            held in it, else 0; the solver refreshes the rest state around them.
     """
 
-    def __init__(self, *, skull: Skull | None, self_intersection: SelfIntersection | None, num_vertices: int, device: str):
-        self.skull = skull
-        self.self_intersection = self_intersection
+    def __init__(self, items, *, num_vertices: int, device: str):
+        items = list(items)
+        self.items = tuple([c for c in items if c.soft] + [c for c in items if not c.soft])
         self.constrained = wp.zeros(num_vertices, dtype=wp.int32, device=device)
+        self.moved = wp.zeros(num_vertices, dtype=wp.int32, device=device)
         self._written_arrays = None
 
+    def find(self, name: str) -> Constraint | None:
+        """The constraint named ``name`` (:attr:`Constraint.name`), or None."""
+        return next((c for c in self.items if c.name == name), None)
+
     @property
-    def kernels(self) -> tuple[wp.Kernel, ...]:
-        """Every kernel the constraints launch."""
-        own = (M.written_positions,)
-        return own + (self.skull.kernels if self.skull else ()) + (self.self_intersection.kernels if self.self_intersection else ())
+    def skull(self) -> Constraint | None:
+        """The skull, or None."""
+        return self.find("skull")
+
+    @property
+    def self_intersection(self) -> SelfIntersection | None:
+        """The self-intersection rule, or None."""
+        return self.find("self_intersection")
 
     def names(self) -> tuple[str, ...]:
         """The constraint terms the step runs, in step order."""
-        return tuple(n for n, c in (("skull", self.skull), ("self_intersection", self.self_intersection)) if c)
+        return tuple(c.name for c in self.items)
+
+    def fusable(self) -> int:
+        """How many leading constraints the explicit vertex kernel can fuse: those with a rule, up
+        to the first whose rule is not :attr:`~cortexwarp.kernels.stage.VertexRule.complete` (its
+        ``apply`` must run before any later constraint)."""
+        n = 0
+        for c in self.items:
+            if c.rule is None:
+                break
+            n += 1
+            if not c.rule.complete:
+                break
+        return n
+
+    def stage(self, fused: int) -> FusedStage:
+        """The vertex kernel's :class:`~cortexwarp.kernels.stage.FusedStage` with the rules of
+        the first ``fused`` constraints: it marks every vertex, and redoes the plastic rest
+        lengths itself where no constraint moves vertices after it."""
+        rules = tuple(c.rule for c in self.items[:fused])
+        return fused_stage(rules, marks=True, redo_rest=not self.moves_after(fused))
+
+    def stage_arg(self, stage: FusedStage):
+        """The value of the vertex kernel's argument for ``stage``."""
+        return stage.arg(self.constrained, self.moved, tuple(c.rule_arg for c in self.items[: len(stage.rules)]))
+
+    def moves_after(self, fused: int) -> bool:
+        """Whether a constraint moves vertices after a vertex kernel that fused the first ``fused``:
+        one not fused, or a fused one whose rule is not complete."""
+        return fused < len(self.items) or any(not c.rule.complete for c in self.items[:fused])
+
+    def kernels(self, fused: int = 0) -> tuple[wp.Kernel, ...]:
+        """Every kernel the constraints launch themselves, the first ``fused`` fused in the vertex kernel."""
+        own = (M.written_positions,)
+        return own + tuple(k for j, c in enumerate(self.items) for k in c.kernels(j < fused))
 
     def reset(self) -> None:
-        """Clear the ``constrained`` flags and the self-intersection rule's counts of correction
-        passes and fallbacks (the pair list needs no reset: each step checks it against the
-        positions it starts from)."""
+        """Clear the ``constrained`` flags and each constraint's counts (once per frame)."""
         self.constrained.zero_()
-        if self.self_intersection is not None:
-            self.self_intersection.frame_counts.zero_()
+        for c in self.items:
+            c.reset()
 
     def _written(self, x: wp.array, origin: np.ndarray) -> tuple[wp.array, wp.array]:
         """(V,) vec3 the absolute float32 coordinates a run writes for ``x``, and those moved back
@@ -449,32 +715,26 @@ class Constraints:
         wp.launch(M.written_positions, dim=len(x), inputs=[x, o], outputs=[written, back], device=x.device)
         return written, back
 
-    @property
-    def repels(self) -> bool:
-        """Whether the thickness repulsion is on."""
-        return self.self_intersection is not None and self.self_intersection.thickness > 0.0
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, *, fused: int | None = None) -> None:
+        """Enforce every constraint, in step order, on the step's new positions ``x`` and
+        velocities ``v``; ``x_prev``, the positions at the start of the step, satisfy them all.
 
-    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, *, fused: bool = False) -> None:
-        """Enforce every constraint on the step's new positions ``x`` and velocities ``v``;
-        ``x_prev``, the positions at the start of the step, satisfy them all.
-
-        ``fused``: the step's vertex kernel has applied the skull's rule and started the
-        self-intersection correction itself (the explicit step fuses both, which it does only
-        without the repulsion, which must come first).
+        ``fused``: the step's vertex kernel has run the rules of the first ``fused`` constraints
+        and written :attr:`moved` for every vertex; None: no kernel of the step has (the marks
+        are cleared first).
         """
-        si = self.self_intersection
-        if si is not None:
-            si.repel(x, v, self.constrained)  # soft, so before the hard rules
-        if self.skull is not None and not fused:
-            self.skull.apply(x_prev, x, v, self.constrained)
-        if si is not None:
-            si.apply(x_prev, x, v, self.constrained, started=fused)
+        if fused is None:
+            self.moved.zero_()
+        n = fused or 0
+        for j, c in enumerate(self.items):
+            c.apply(x_prev, x, v, self.constrained, self.moved, fused=j < n)
 
     def measures(self, x: wp.array, origin: np.ndarray) -> dict:
-        """``skull_violations`` and ``self_intersections`` of the positions ``x`` (device positions,
-        relative to ``origin`` [mm]) as a run writes them (both 0 after every step),
-        ``constrained_vertices``, and with self-intersection ``correction_passes`` and
-        ``fallback_steps`` since :meth:`reset`, for the constraints the scene has.
+        """Each constraint's :meth:`~Constraint.measures` of the positions ``x`` (device positions,
+        relative to ``origin`` [mm]) as a run writes them (``skull_violations`` and
+        ``self_intersections``, both 0 after every step), ``constrained_vertices``, then each
+        constraint's :meth:`~Constraint.counts` since :meth:`reset` (``correction_passes`` and
+        ``fallback_steps`` of the self-intersection rule).
 
         The written coordinates are float32(float64(x) + origin), computed on the device with the
         rounding NumPy applies when the writer stores them, so the two are the same bits. The
@@ -483,15 +743,11 @@ class Constraints:
         resumed from the file would."""
         written, back = self._written(x, origin)
         out = {}
-        if self.skull is not None:
-            out["skull_violations"] = int(self.skull.forbidden(back).sum())
-        if self.self_intersection is not None:
-            out["self_intersections"] = self.self_intersection.pairs(written)[0]
+        for c in self.items:
+            out.update(c.measures(written, back))
         out["constrained_vertices"] = int(self.constrained.numpy().sum())
-        if self.self_intersection is not None:
-            passes, fallbacks = (int(c) for c in self.self_intersection.frame_counts.numpy())
-            out["correction_passes"] = passes
-            out["fallback_steps"] = fallbacks
+        for c in self.items:
+            out.update(c.counts())
         return out
 
 
@@ -543,63 +799,21 @@ def _where(scene) -> str:
 def build_constraints(scene, mesh, *, origin: np.ndarray, device: str):
     """The scene's constraints for ``mesh``, and the mesh to simulate (shrunk with ``skull.fit = "shrink"``).
 
-    Returns ``(constraints or None, mesh, fit factor or None)``; the factor is the scale
-    ``skull.fit = "shrink"`` applied about the centroid (None: the mesh is unchanged). An initial mesh that breaks a rule raises
-    :class:`~cortexwarp.errors.CortexwarpError` (skull) or :class:`~cortexwarp.errors.MeshError`
-    (self-intersection) naming how many vertices or pairs, and the first ones.
+    Returns ``(constraints or None, mesh, fit factor or None)``: a :class:`Constraints` of each
+    type of :data:`CONSTRAINTS` whose section the scene has (None without any); the factor is
+    the scale ``skull.fit = "shrink"`` applied about the centroid (None: the mesh is unchanged).
+    An initial mesh that breaks a rule raises :class:`~cortexwarp.errors.CortexwarpError`
+    (skull) or :class:`~cortexwarp.errors.MeshError` (self-intersection) naming how many
+    vertices or pairs, and the first ones.
     """
-    skull_params = getattr(scene, "skull", None)
-    si_params = getattr(scene, "self_intersection", None)
-    if si_params is not None and not si_params.enabled:
-        si_params = None
-    if skull_params is None and si_params is None:
-        return None, mesh, None
     where = _where(scene)
-    skull = None
-    fit_factor = None
-    if skull_params is not None:
-        skull = Skull(skull_params, origin=origin, device=device)
-        x = wp.array((mesh.vertices - origin).astype(np.float32), dtype=wp.vec3, device=device)
-        bad = np.flatnonzero(skull.forbidden(x))
-        if len(bad) and skull_params.fit == "shrink":
-            vertices, factor = _shrink_to_fit(skull, mesh.vertices, origin, device)
-            if factor == 0.0:
-                raise CortexwarpError(
-                    f"{where}: skull.fit: the initial mesh does not fit the free region even scaled by "
-                    f"{SHRINK_LIMIT:g} about its centroid ({len(bad)} vertices forbidden at scale 1)"
-                )
-            from .mesh import TriangleMesh
-
-            shrunk = TriangleMesh(vertices, mesh.faces, name=mesh.name)
-            shrunk.notes = [*mesh.notes, fit_note(factor)]
-            mesh = shrunk
-            fit_factor = factor
-        elif len(bad):
-            first = ", ".join(f"vertex {i} at ({', '.join(f'{c:.4g}' for c in mesh.vertices[i])})" for i in bad[:3])
-            raise CortexwarpError(
-                f"{where}: skull: {len(bad)} of {mesh.num_vertices} vertices of the initial mesh lie in the forbidden "
-                f"region (first: {first} mm); move or scale the mesh, or set skull.fit = \"shrink\""
-            )
-    self_intersection = None
-    if si_params is not None:
-        x = wp.array((mesh.vertices - origin).astype(np.float32), dtype=wp.vec3, device=device)
-        clearance = clearance_for(si_params, mesh, where)
-        self_intersection = SelfIntersection(si_params, mesh=mesh, x=x, clearance=clearance)
-        count, pairs = self_intersection.pairs(x)
-        if count:
-            listed = ", ".join(f"({t}, {u})" for t, u in pairs[:5])
-            raise MeshError(
-                f"{mesh.name}: the initial mesh intersects itself: {count} pairs of triangles that share no vertex "
-                f"intersect (first: {listed}); valid: a surface without self-intersections, or set "
-                '[self_intersection] initial = "repair" to untangle it locally (cortexwarp check MESH shows them)'
-            )
-        count, pairs = self_intersection.pairs(x, clearance=clearance)
-        if count:
-            listed = ", ".join(f"({t}, {u})" for t, u in pairs[:5])
-            raise MeshError(
-                f"{mesh.name}: {count} pairs of triangles of the initial mesh that share no vertex lie closer than "
-                f"self_intersection.clearance = {clearance:.4g} mm (first: {listed}); valid: a surface whose "
-                "triangles that share no vertex are at least the clearance apart (or set a smaller clearance)"
-            )
-    constraints = Constraints(skull=skull, self_intersection=self_intersection, num_vertices=mesh.num_vertices, device=device)
-    return constraints, mesh, fit_factor
+    items = []
+    for kind in CONSTRAINTS:
+        constraint, mesh = kind.build(scene, mesh, origin=origin, device=device, where=where)
+        if constraint is not None:
+            items.append(constraint)
+    if not items:
+        return None, mesh, None
+    constraints = Constraints(items, num_vertices=mesh.num_vertices, device=device)
+    skull = constraints.skull
+    return constraints, mesh, skull.fit_factor if skull is not None else None

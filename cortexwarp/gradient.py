@@ -248,9 +248,10 @@ class RunGradient:
         self.skull = c.skull if c is not None else None
         self.self_intersection = c.self_intersection if c is not None else None
         self._constrained = c.constrained if c is not None else None
+        self._moved = c.moved if c is not None else None
         self._forces = A.force_kernel(terms)
         self._finish = A.finish_kernel(terms, newmark=c is None)
-        self._skull_kernels = A.skull_kernels(self.skull.rule) if self.skull is not None else None
+        self._skull_kernels = A.skull_kernels(self.skull.skull_rule) if self.skull is not None else None
         self._elastic_decay = self.sim.solver._decay(self.dt, m.elastic_relaxation_time)
         self._bending_decay = self.sim.solver._decay(self.dt, m.bending_relaxation_time)
         K = self.checkpoint_every
@@ -339,7 +340,7 @@ class RunGradient:
                 if tape is not None:
                     tape.record_func(lambda: (_add(dst.x.grad, x_pred.grad), _add(dst.v.grad, v_pred.grad)), arrays=[])
             if self.self_intersection is not None:
-                self.self_intersection.apply(src.x, dst.x, dst.v, self._constrained)
+                self.self_intersection.apply(src.x, dst.x, dst.v, self._constrained, self._moved, fused=False)
             v_in, a_in, v_out, a_out = dst.v, dst.a, self._unused, self._unused
         self._launch(
             tape, self._finish, max(V, m.num_edges),

@@ -11,12 +11,11 @@ import math
 import numpy as np
 import warp as wp
 
-from .kernels import collision as C
 from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
-from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
+from .kernels.explicit import EMPTY_STAGE, StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
 from .kernels.growth import rest_refresh_kernel, rest_update_kernel
 from .model import Model, State
@@ -54,8 +53,6 @@ class _NewmarkSolver:
         self.batched = model.worlds is not None
         """Whether the model is a batch of worlds (kernels indexed by world, one monitor flag per world)."""
         worlds = model.worlds.models if self.batched else (model,)
-        if self.batched and constraints is not None and constraints.self_intersection is not None:
-            raise ValueError("a batch of worlds has no self-intersection")
         self._world_terms = tuple(_terms_of(m) for m in worlds)
         self._world_gamma = _per_world(gamma, len(worlds))
         self.displacement_limits = _per_world(displacement_limit, len(worlds))
@@ -63,17 +60,20 @@ class _NewmarkSolver:
         self._active = [1] * len(worlds)
         self._params_cache: dict = {}
         self.constraints = constraints
-        """The scene's :class:`~cortexwarp.constraints.Constraints`, applied after the update and
-        before the rest-state update; None: an unconstrained step."""
-        self.fuses_constraints = constraints is not None and fuse
-        """Whether the step's own two kernels apply the skull's rule, start the self-intersection
-        correction and update the rest state at the final positions (the explicit step without
-        the repulsion); a constraint that moves vertices after them (self-intersection) makes the
-        step update the rest state again."""
-        self._skull_rule = constraints.skull.rule if self.fuses_constraints and constraints.skull is not None else None
-        self._starts_correction = self.fuses_constraints and constraints.self_intersection is not None
-        """Whether the vertex kernel starts the self-intersection correction (``kernels/collision.py``,
-        :func:`~cortexwarp.kernels.collision.start_correction`): one launch less a step."""
+        """The scene's constraint stage (:class:`~cortexwarp.constraints.Constraints`), run after
+        the update and before the rest-state update; None: an unconstrained step."""
+        self._runs_stage = bool(fuse)
+        """Whether the step's vertex kernel runs the constraint stage: the rules it fuses, and the
+        marks (``constraints.moved``) of every vertex."""
+        self._fused = constraints.fusable() if constraints is not None and fuse else 0
+        """How many leading constraints' rules the explicit vertex kernel applies itself."""
+        self.fused = constraints.names()[: self._fused] if constraints is not None else ()
+        """The names of the constraints whose rules the step's vertex kernel fuses, in step order."""
+        self._stage = constraints.stage(self._fused) if constraints is not None else EMPTY_STAGE
+        """The vertex kernel's :class:`~cortexwarp.kernels.stage.FusedStage`."""
+        self._rest_in_step = fuse and (constraints is None or self._fused > 0)
+        """Whether the step's edge kernel updates the rest state (at the unconstrained positions);
+        otherwise the step updates it once the constraints are done."""
         self.gamma = self._world_gamma[0]
         """Newmark gamma (the first world's in a batch)."""
         self.displacement_limit = self.displacement_limits[0]
@@ -93,18 +93,18 @@ class _NewmarkSolver:
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
         self._rest_update = rest_update_kernel(self.terms)
-        self._refreshes_rest_state = self.terms.elastic_plasticity or self.terms.bending_plasticity
-        self._skull_refreshed = (
-            self._skull_rule is not None and constraints.self_intersection is not None and self._refreshes_rest_state
+        self.refreshes_rest_state = (
+            self._rest_in_step
+            and constraints is not None
+            and constraints.moves_after(self._fused)
+            and (self.terms.elastic_plasticity or self.terms.bending_plasticity)
         )
-        """Whether the self-intersection rule's refresh also redoes the rest lengths around the
-        vertices the fused skull moved (instead of the vertex kernel, where a few such vertices
-        hold up a whole warp of threads)."""
-        self._skull_moved = wp.zeros(model.num_vertices, dtype=wp.int32, device=model.device) if self._skull_refreshed else None
-        """(V,) int32 with :attr:`_skull_refreshed`: 1 for each vertex the skull moved or held in the step, else 0."""
-        self._rest_refresh = rest_refresh_kernel(self.terms, skull=self._skull_refreshed)
+        """Whether the step, having updated the rest state in its edge kernel, redoes the plastic
+        rest lengths around the vertices the constraints marked in ``constraints.moved`` once they
+        are done (a constraint moves vertices after the vertex kernel)."""
+        self._rest_refresh = rest_refresh_kernel(self.terms)
         self._edge_kernel = edge_kernel(
-            self.terms, rest_update=constraints is None or self.fuses_constraints, batched=self.batched
+            self.terms, rest_update=constraints is None or self._fused > 0, batched=self.batched
         )
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
@@ -164,25 +164,20 @@ class _NewmarkSolver:
             wp.copy(array, fresh)
 
     def _constrain_and_update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The step's end after the update: constraints (if any), then the rest-state update at the final positions.
-
-        A step that fuses the skull has already updated the rest state in its kernels; with
-        self-intersection it then redoes the plastic rest lengths around the vertices the rule put
-        back or the skull moved, at the final positions.
-        """
+        """The step's end after the update: the constraint stage (if any), then the rest state at
+        the final positions: updated, or, where the edge kernel updated it, refreshed around the
+        vertices the constraints moved."""
         c = self.constraints
-        if c is None:
-            self._update_rest_state(state_in, state_out, dt)
-            return
-        c.apply(state_in.x, state_out.x, state_out.v, fused=self.fuses_constraints)
-        if not self.fuses_constraints:
-            self._update_rest_state(state_in, state_out, dt)
-        elif c.self_intersection is not None and self._refreshes_rest_state:
+        if c is not None:
+            c.apply(state_in.x, state_out.x, state_out.v, fused=self._fused if self._runs_stage else None)
+        if self.refreshes_rest_state:
             self._refresh_rest_state(state_in, state_out, dt)
+        elif not self._rest_in_step:
+            self._update_rest_state(state_in, state_out, dt)
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The plastic rest lengths of the springs and flaps with a vertex the self-intersection rule put
-        back (or the fused skull moved), at the final positions (``kernels/growth.py``, :func:`rest_refresh_kernel`)."""
+        """The plastic rest lengths of the springs and flaps with a vertex the constraints moved
+        (``constraints.moved``), at the final positions (``kernels/growth.py``, :func:`rest_refresh_kernel`)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
@@ -198,21 +193,11 @@ class _NewmarkSolver:
                 state_in.bending_rest_length,
                 state_in.rest_area,
                 state_out.rest_area,
-                self.constraints.self_intersection.put_back,
-                self._skull_moved,
+                self.constraints.moved,
             ],
             outputs=[state_out.rest_length, state_out.bending_rest_length],
             device=m.device,
         )
-
-    def _skull_query(self):
-        """The skull's query struct for a fused kernel, or the int 0 its place holds without one."""
-        return self.constraints.skull.query if self._skull_rule is not None else 0
-
-    def _step_start(self):
-        """The self-intersection rule's :class:`~cortexwarp.kernels.collision.StepStart` for the
-        vertex kernel that starts its correction, or the int 0 its place holds otherwise."""
-        return self.constraints.self_intersection.step_start if self._starts_correction else 0
 
     def _update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The rest-state update at ``state_out.x`` (``kernels/growth.py``)."""
@@ -241,13 +226,10 @@ class _NewmarkSolver:
             device=m.device,
         )
 
-    def _constraint_kernels(self) -> tuple[wp.Kernel, ...]:
-        if self.constraints is None:
-            return ()
-        fused = (self._skull_rule.project,) if self._skull_rule is not None else ()
-        if self._starts_correction:
-            fused += (C.list_motion,)
-        return tuple(k for k in self.constraints.kernels if k not in fused)
+    def _end_kernels(self) -> tuple[wp.Kernel, ...]:
+        """The kernels of the step's end (:meth:`_constrain_and_update_rest_state`)."""
+        rest = (self._rest_refresh,) if self.refreshes_rest_state else () if self._rest_in_step else (self._rest_update,)
+        return rest + (self.constraints.kernels(self._fused) if self.constraints is not None else ())
 
     def _launch_edges(self, state_in: State, rest_out: State, dt: float) -> None:
         m = self.model
@@ -311,33 +293,19 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
     name = "newmark-explicit"
 
     def __init__(self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None = None):
-        super().__init__(
-            model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints,
-            fuse=constraints is not None and not constraints.repels,
-        )
-        self._vertex_kernel = vertex_kernel(
-            self.terms,
-            skull=self._skull_rule,
-            refreshed=self._skull_refreshed,
-            starts_correction=self._starts_correction,
-            batched=self.batched,
-        )
+        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints, fuse=True)
+        self._vertex_kernel = vertex_kernel(self.terms, stage=self._stage, batched=self.batched)
+        self._stage_arg = constraints.stage_arg(self._stage) if constraints is not None else self._stage.arg(None, None)
+        """The vertex kernel's constraint argument (the fused rules' arguments and the marks)."""
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        c = self.constraints
-        if c is None:
-            return (self._edge_kernel, self._vertex_kernel)
-        if not self.fuses_constraints:
-            rest = (self._rest_update,)
-        else:
-            rest = (self._rest_refresh,) if c.self_intersection is not None and self._refreshes_rest_state else ()
-        return (self._edge_kernel, self._vertex_kernel, *rest, *self._constraint_kernels())
+        return (self._edge_kernel, self._vertex_kernel, *self._end_kernels())
 
     def step(self, state_in: State, state_out: State, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` (one per world in a batch) into ``state_out`` (two
-        launches, and those of the self-intersection rule and its rest-state refresh or of the
-        repulsion if the scene has them; no host synchronisation)."""
+        launches, and those of the constraints that run after the vertex kernel and of the
+        rest-state refresh or update after them; no host synchronisation)."""
         m = self.model
         self._launch_edges(state_in, state_out, dt)
         wp.launch(
@@ -346,7 +314,6 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
             inputs=[
                 m.arrays,
                 self.params(dt),
-                self._skull_query(),
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -364,9 +331,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 state_out.rest_length,
                 state_out.bending_rest_length,
                 self.moved_too_far,
-                self.constraints.constrained if self._skull_rule is not None else None,
-                self._skull_moved,
-                self._step_start(),
+                self._stage_arg,
             ],
             device=m.device,
         )
@@ -451,8 +416,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             K.newton_start,
             K.newton_apply,
             K.implicit_finish,
-            self._rest_update,
-            *self._constraint_kernels(),
+            *self._end_kernels(),
             R.dot_partials,
             R.sum_groups,
             R.sum_final,

@@ -587,8 +587,10 @@ def repel(
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     constrained: wp.array(dtype=wp.int32),
+    moved: wp.array(dtype=wp.int32),
 ):
-    """Push each vertex off facing surface parts nearer than ``thickness``.
+    """Push each vertex off facing surface parts nearer than ``thickness``; flag it in
+    ``constrained`` and ``moved``.
 
     For vertex i, every triangle u not containing i whose box overlaps i's box of half-width
     ``thickness`` and that faces i (the vertex normal and the triangle normal opposed), at a
@@ -630,6 +632,7 @@ def repel(
     if vn < 0.0:
         v[i] = vi - direction * vn
     constrained[i] = 1
+    moved[i] = 1
 
 
 # --------------------------------------------------------------------------- the pair list
@@ -705,19 +708,18 @@ class StepStart:
     again: wp.array(dtype=wp.int32)
     fallback: wp.array(dtype=wp.int32)
     """(1,) int32 each, the step's counters and flags, reset."""
-    put_back: wp.array(dtype=wp.int32)
-    """(V,) int32 the flags of the last step's put-backs, cleared."""
 
 
 @wp.func
-def start_correction(s: StepStart, i: int, x_prev_i: wp.vec3, x_i: wp.vec3):
-    """Start a step's correction, for vertex i at ``x_prev_i`` before the step and ``x_i`` after
-    it: ``rebuild[0] = 1`` if either is LIST_SLACK * delta or further from its anchor (its
-    position at the list's build; ``x_prev_i`` counts, as a correction may put the vertex back
-    there), or the last build overflowed (others leave it as it is); clear the vertex's flag of
-    the last step's put-backs. The list so holds at whatever positions the step starts from,
-    however they were reached (a user's own state included). Vertex 0 resets the step's
-    counters, hits and flags (one test to come, counted in the statistic ``tests``)."""
+def start_correction(s: StepStart, i: int, w: int, x_prev_i: wp.vec3, x_i: wp.vec3):
+    """Start a step's correction, for vertex i (of world w) at ``x_prev_i`` before the step and
+    ``x_i`` after it: ``rebuild[0] = 1`` if either is LIST_SLACK * delta or further from its
+    anchor (its position at the list's build; ``x_prev_i`` counts, as a correction may put the
+    vertex back there), or the last build overflowed (others leave it as it is). The list so
+    holds at whatever positions the step starts from, however they were reached (a user's own
+    state included). Vertex 0 resets the step's counters, hits and flags (one test to come,
+    counted in the statistic ``tests``). The explicit step's vertex kernel calls it as the
+    rule's :attr:`~cortexwarp.kernels.stage.VertexRule.start`."""
     if i == 0:
         s.tests[0] = s.tests[0] + 1
         s.hit_total[0] = 0
@@ -727,7 +729,6 @@ def start_correction(s: StepStart, i: int, x_prev_i: wp.vec3, x_i: wp.vec3):
         s.fallback[0] = 0
         if s.overflow[0] != 0:
             s.rebuild[0] = 1
-    s.put_back[i] = 0
     slack = LIST_SLACK * s.delta[0]
     anchor = s.anchor[i]
     if wp.length(x_i - anchor) >= slack or wp.length(x_prev_i - anchor) >= slack:
@@ -745,7 +746,7 @@ def list_motion(
     """:func:`start_correction` for every vertex (a step whose last kernel before the
     correction does not call it)."""
     i = wp.tid()
-    start_correction(start, i, x_prev[i], x[i])
+    start_correction(start, i, 0, x_prev[i], x[i])
 
 
 @wp.kernel(enable_backward=False, module="unique")

@@ -14,23 +14,23 @@ One step from state n to n+1 is
    moved further than the displacement limit in this step.
 
 Rest-state updates are fused into the edge kernel because the lengths
-after the step are the lengths the springs were evaluated at. With a skull
-(``kernels/skull.py``) the vertex kernel also applies the skull's rule to the
-new position, and a vertex the rule moved or held redoes the plastic
-rest-length update of its edges and flaps at the final positions: with
-beta = 0 a vertex's new position depends only on its own state, and the
-skull's correction only on the vertex's start and new positions, so the
+after the step are the lengths the springs were evaluated at. The vertex
+kernel then runs the rules the scene's constraints hand it
+(``kernels/stage.py``; the skull's, ``kernels/skull.py``, and the start of
+the self-intersection correction, ``kernels/collision.py``), and where
+nothing moves vertices after it, a vertex a rule moved or held redoes the
+plastic rest-length update of its edges and flaps at the final positions:
+with beta = 0 a vertex's new position depends only on its own state, and a
+rule's correction only on the vertex's start and new positions, so the
 thread computes the final position of each neighbour with the same
 functions the neighbour's own thread uses. A skull thus costs no extra pass,
-and extra work only around the vertices it moves. A step whose constraints
-move vertices after this (self-intersection, the thickness repulsion)
-updates the rest state again once they are done; the vertex kernel also
-starts the self-intersection rule's correction (``kernels/collision.py``).
+and extra work only around the vertices it moves. Where a constraint moves
+vertices after the kernel, the kernel marks the vertices its rules moved in
+the stage's ``moved`` array, as the later constraints do, and the solver
+refreshes the rest state around them once they are done.
 
-Every term is a compile-time switch: a term switched off, or a skull a scene
-does not have, is not in the generated code at all; without a skull the
-``skull`` parameter is an unused int, ``constrained`` may be None and the
-rest-state arrays are not read.
+Every term is a compile-time switch: a term switched off, or a constraint a
+scene does not have, is not in the generated code at all.
 
 Both kernels also step a batch of worlds (``batched``, ``kernels/worlds.py``):
 each thread reads its world's :class:`~cortexwarp.kernels.worlds.WorldParams`,
@@ -42,13 +42,15 @@ from typing import NamedTuple
 
 import warp as wp
 
-from .collision import StepStart, start_correction
 from .growth import grow_edge_triangles, grown_length_scale
-from .skull import SkullQuery, SkullRule
+from .stage import FusedStage, fused_stage
 from .newmark import damped_acceleration, predict_position, predict_velocity
 from .springs import relax, spring_force
 from . import worlds as W
 from .worlds import ModelArrays, WorldParams, world_has
+
+EMPTY_STAGE = fused_stage()
+"""The constraint stage of a step without constraints: nothing fused, no marks."""
 
 
 class StepTerms(NamedTuple):
@@ -254,59 +256,44 @@ def edge_kernel(terms: StepTerms, *, rest_update: bool = True, batched: bool = F
 
 
 @functools.cache
-def vertex_kernel(
-    terms: StepTerms,
-    *,
-    skull: SkullRule | None = None,
-    refreshed: bool = False,
-    starts_correction: bool = False,
-    batched: bool = False,
-) -> wp.Kernel:
-    """Fixed-order force gather and the Newmark update, one thread per vertex; with ``skull``,
-    its rule applied to the new position and velocity (moved or held vertices flagged in
-    ``constrained``), and the plastic rest lengths around a moved vertex relaxed to the final
-    lengths (after the edge kernel has written the step's rest state).
+def vertex_kernel(terms: StepTerms, *, stage: FusedStage = EMPTY_STAGE, batched: bool = False) -> wp.Kernel:
+    """Fixed-order force gather and the Newmark update, one thread per vertex, then the
+    constraints' fused rules (``stage``, :mod:`~cortexwarp.kernels.stage`) at the new position.
 
-    ``refreshed``: a later kernel of the step redoes those rest lengths (the self-intersection
-    rule's refresh, ``kernels/growth.py``), so this one only flags the vertices the skull moved
-    or held in ``skull_moved`` (1, else 0: every entry is written), and a warp of threads does
-    not wait on the few of them that would redo their springs and flaps.
-
-    ``starts_correction``: the self-intersection rule follows, and each thread starts its
-    correction at the vertex's final position (``kernels/collision.py``,
-    :func:`~cortexwarp.kernels.collision.start_correction`), which saves the rule a launch over
-    the vertices that would read the positions again.
+    With rules that correct positions (``stage.constrain``), a vertex they moved or held is
+    flagged in ``constraints.constrained``, and with ``stage.redo_rest`` the plastic rest
+    lengths of its springs and flaps, which the edge kernel relaxed to the unconstrained
+    lengths, are relaxed to the final ones (the rest state is written by the edge kernel before
+    this kernel reads it). With ``stage.marks`` every vertex writes its flag (0 or 1) to
+    ``constraints.moved``, for the constraints that follow and the rest-state refresh after
+    them. ``stage.start`` runs last, at the final position.
 
     ``batched``: ``params`` is one :class:`WorldParams` per world, found through
-    ``vertex_world``, ``moved_too_far`` has one flag per world and ``skull`` (with a skull
-    rule, :func:`~cortexwarp.kernels.skull.worlds_skull_rule`) one
-    :class:`~cortexwarp.kernels.skull.SkullQuery` per world; alone ``vertex_world`` is not
-    read. A batch has no self-intersection."""
-    if batched and (refreshed or starts_correction):
-        raise ValueError("a batched vertex kernel has no self-intersection")
+    ``vertex_world``, and ``moved_too_far`` has one flag per world; alone ``vertex_world`` is
+    not read."""
     BATCHED = batched
     ParamsArg = params_arg(batched)
     MIXED = terms.mixed
-    SKULL = skull is not None
-    QueryArg = SkullQuery if SKULL else wp.int32
-    SkullArg = wp.array(dtype=SkullQuery) if SKULL and BATCHED else QueryArg
-    START = starts_correction
-    StartArg = StepStart if START else wp.int32
-    constrain = skull.constrain if SKULL else None
+    StageArg = stage.type
+    CONSTRAIN = stage.constrain is not None
+    constrain = stage.constrain
+    START = stage.start is not None
+    start = stage.start
+    MARKS = stage.marks
     ELASTIC = terms.elastic
     BENDING = terms.bending
     DAMPING = terms.damping
     GROWTH = terms.growth
-    FLAGS = SKULL and refreshed
-    EL_PLASTIC = SKULL and not refreshed and terms.rest_length_changes and terms.elastic_plasticity
-    BEND_PLASTIC = SKULL and not refreshed and terms.bending_rest_length_changes and terms.bending_plasticity
+    EL_PLASTIC = stage.redo_rest and terms.rest_length_changes and terms.elastic_plasticity
+    BEND_PLASTIC = stage.redo_rest and terms.bending_rest_length_changes and terms.bending_plasticity
+    RulesArg = stage.type.vars["rules"].type if stage.rules else wp.int32
 
     @wp.func
     def final_position(
-        skull: QueryArg, x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), j: int, dt: float
+        rules: RulesArg, x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), w: int, j: int, dt: float
     ):
-        """Vertex j's position after this step and the skull's rule, as its own thread computes it."""
-        p, unused_v, unused_flag = wp.static(constrain)(skull, x[j], predict_position(x[j], v[j], a[j], dt, 0.0), v[j])
+        """Vertex j's position after this step and the fused corrections, as its own thread computes it."""
+        p, unused_v, unused_flag = wp.static(constrain)(rules, w, x[j], predict_position(x[j], v[j], a[j], dt, 0.0), v[j])
         return p
 
     @wp.func
@@ -328,8 +315,6 @@ def vertex_kernel(
         # Model:
         model: ModelArrays,
         params: ParamsArg,
-        # Constraint, read only with a skull:
-        skull: SkullArg,
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -340,19 +325,17 @@ def vertex_kernel(
         # Scratch in:
         elastic_force: wp.array(dtype=wp.vec3),
         bending_force: wp.array(dtype=wp.vec3),
-        # State out (the rest state, written by the edge kernel, read and rewritten only with a skull):
+        # State out (the rest state, written by the edge kernel, read and rewritten only with stage.redo_rest):
         x_out: wp.array(dtype=wp.vec3),
         v_out: wp.array(dtype=wp.vec3),
         a_out: wp.array(dtype=wp.vec3),
         rest_area_out: wp.array(dtype=wp.float32),
         rest_length_out: wp.array(dtype=wp.float32),
         bending_rest_length_out: wp.array(dtype=wp.float32),
-        # Monitor and constraint out:
+        # Monitor out:
         moved_too_far: wp.array(dtype=wp.int32),
-        constrained: wp.array(dtype=wp.int32),
-        skull_moved: wp.array(dtype=wp.int32),
-        # Self-intersection in and out, read only with starts_correction:
-        step_start: StartArg,
+        # Constraints (the fused rules' arguments in, the marks out):
+        constraints: StageArg,
     ):
         i = wp.tid()
         xi = x[i]
@@ -394,16 +377,12 @@ def vertex_kernel(
         v_new = v_pred + (gamma * dt) * a_new
         if wp.length(x_new - xi) > p.displacement_limit:
             moved_too_far[w] = 1
-        if wp.static(SKULL):
-            if wp.static(BATCHED):
-                sq = skull[w]
-            else:
-                sq = skull
-            x_new, v_new, flag = wp.static(constrain)(sq, xi, x_new, v_new)
-            if wp.static(FLAGS):
-                skull_moved[i] = flag
+        if wp.static(CONSTRAIN):
+            x_new, v_new, flag = wp.static(constrain)(constraints.rules, w, xi, x_new, v_new)
+            if wp.static(MARKS):
+                constraints.moved[i] = flag
             if flag != 0:
-                constrained[i] = 1
+                constraints.constrained[i] = 1
                 # The edge kernel relaxed these rest lengths to the unconstrained lengths: redo
                 # them at the final ones (a neighbour moved too writes the same value).
                 # In a batch, only where the world has the term (world_has).
@@ -419,7 +398,7 @@ def vertex_kernel(
                         for k in range(model.vertex_edge_start[i], model.vertex_edge_start[i + 1]):
                             e = model.vertex_edges[k] >> 1
                             ij = model.edges[e]
-                            other = final_position(sq, x, v, a, ij[0] + ij[1] - i, dt)
+                            other = final_position(constraints.rules, x, v, a, w, ij[0] + ij[1] - i, dt)
                             scale = edge_scale(e, model.edge_triangles, rest_area, rest_area_out, grows)
                             rest_length_out[e] = relax(scale * rest_length[e], wp.length(x_new - other), elastic_decay)
                 if wp.static(BEND_PLASTIC):
@@ -427,13 +406,15 @@ def vertex_kernel(
                         for k in range(model.vertex_flap_start[i], model.vertex_flap_start[i + 1]):
                             e = model.vertex_flaps[k] >> 1
                             pq = model.flaps[e]
-                            other = final_position(sq, x, v, a, pq[0] + pq[1] - i, dt)
+                            other = final_position(constraints.rules, x, v, a, w, pq[0] + pq[1] - i, dt)
                             scale = edge_scale(e, model.edge_triangles, rest_area, rest_area_out, grows)
                             bending_rest_length_out[e] = relax(
                                 scale * bending_rest_length[e], wp.length(x_new - other), bending_decay
                             )
+        if wp.static(MARKS and not CONSTRAIN):
+            constraints.moved[i] = 0
         if wp.static(START):
-            start_correction(step_start, i, xi, x_new)
+            wp.static(start)(constraints.rules, i, w, xi, x_new)
         x_out[i] = x_new
         v_out[i] = v_new
         a_out[i] = a_new

@@ -132,18 +132,16 @@ def rest_update_kernel(terms) -> wp.Kernel:
 
 
 @functools.cache
-def rest_refresh_kernel(terms, *, skull: bool = False) -> wp.Kernel:
+def rest_refresh_kernel(terms) -> wp.Kernel:
     """Redo the plastic rest-length update of the edges and flaps with a vertex flagged in
-    ``put_back`` (or, with ``skull``, in ``skull_moved``), at the final positions ``x``; one
-    thread per edge (its spring and its flap).
+    ``moved``, at the final positions ``x``; one thread per edge (its spring and its flap).
 
-    For a step whose rest state was updated before a constraint moved vertices (the
-    self-intersection rule after the explicit step, and the skull's rule inside it): only the
-    lengths of those vertices' edges and flaps have changed. Growth and the rest areas do not
-    depend on positions and are left as they are. ``terms``: the step's
+    For a step whose rest state was updated before its constraints moved vertices (the explicit
+    step, whose edge kernel updates it, followed by a constraint that moves vertices after the
+    vertex kernel): only the lengths of those vertices' edges and flaps have changed. Growth and
+    the rest areas do not depend on positions and are left as they are. ``terms``: the step's
     :class:`~cortexwarp.kernels.explicit.StepTerms`.
     """
-    SKULL = skull
     GROWTH = terms.growth
     EL_PLASTIC = terms.rest_length_changes and terms.elastic_plasticity
     BEND_PLASTIC = terms.bending_rest_length_changes and terms.bending_plasticity
@@ -162,8 +160,7 @@ def rest_refresh_kernel(terms, *, skull: bool = False) -> wp.Kernel:
         bending_rest_length: wp.array(dtype=wp.float32),
         rest_area: wp.array(dtype=wp.float32),
         rest_area_out: wp.array(dtype=wp.float32),
-        put_back: wp.array(dtype=wp.int32),
-        skull_moved: wp.array(dtype=wp.int32),
+        moved: wp.array(dtype=wp.int32),
         # State out:
         rest_length_out: wp.array(dtype=wp.float32),
         bending_rest_length_out: wp.array(dtype=wp.float32),
@@ -174,14 +171,10 @@ def rest_refresh_kernel(terms, *, skull: bool = False) -> wp.Kernel:
         spring = False
         flap = False
         if wp.static(EL_PLASTIC):
-            spring = put_back[ij[0]] != 0 or put_back[ij[1]] != 0
-            if wp.static(SKULL):
-                spring = spring or skull_moved[ij[0]] != 0 or skull_moved[ij[1]] != 0
+            spring = moved[ij[0]] != 0 or moved[ij[1]] != 0
         if wp.static(BEND_PLASTIC):
             if pq[0] >= 0:
-                flap = put_back[pq[0]] != 0 or put_back[pq[1]] != 0
-                if wp.static(SKULL):
-                    flap = flap or skull_moved[pq[0]] != 0 or skull_moved[pq[1]] != 0
+                flap = moved[pq[0]] != 0 or moved[pq[1]] != 0
         if not spring and not flap:
             return
         scale = float(1.0)

@@ -42,6 +42,8 @@ from typing import NamedTuple
 
 import warp as wp
 
+from .stage import VertexRule
+
 MASK = 1
 """Source bit of :attr:`SkullQuery.sources`: a voxel mask."""
 SURFACE = 2
@@ -380,14 +382,40 @@ def _constrain(mask: bool, surface: bool, ellipsoids: bool, *, per_world: bool) 
 class SkullRule(NamedTuple):
     """The functions and kernels of one skull's sources (from :func:`skull_rule`).
 
-    ``constrain(s, start, p, v) -> (p, v, flag)`` corrects one vertex (flag 1: moved or held),
-    for the step kernels that apply the rule themselves; ``project`` applies it to every vertex,
-    and ``flag_violations`` flags the vertices that break the rule (without the margin).
+    ``constrain(s, start, p, v) -> (p, v, flag)`` corrects one vertex (flag 1: moved or held);
+    ``vertex`` is the same as the :class:`~cortexwarp.kernels.stage.VertexRule` the explicit
+    step's vertex kernel fuses; ``project`` applies it to every vertex, and ``flag_violations``
+    flags the vertices that break the rule (without the margin).
     """
 
     constrain: wp.Function
+    vertex: VertexRule
     project: wp.Kernel
     flag_violations: wp.Kernel
+
+
+QUERIES = wp.array(dtype=SkullQuery)
+"""The argument type of a batch's rule: one :class:`SkullQuery` per world."""
+
+
+@functools.cache
+def _vertex_rule(constrain: wp.Function, per_world: bool) -> VertexRule:
+    """``constrain`` as a :class:`~cortexwarp.kernels.stage.VertexRule`: of one skull's query, or
+    (``per_world``) of the vertex's world's query in a batch."""
+    CONSTRAIN = constrain
+    if per_world:
+
+        @wp.func
+        def constrain_world(s: QUERIES, w: int, start: wp.vec3, end: wp.vec3, v: wp.vec3):
+            return wp.static(CONSTRAIN)(s[w], start, end, v)
+
+        return VertexRule(QUERIES, constrain_world)
+
+    @wp.func
+    def constrain_vertex(s: SkullQuery, w: int, start: wp.vec3, end: wp.vec3, v: wp.vec3):
+        return wp.static(CONSTRAIN)(s, start, end, v)
+
+    return VertexRule(SkullQuery, constrain_vertex)
 
 
 @functools.cache
@@ -422,14 +450,17 @@ def skull_rule(source: str, ellipsoids: bool) -> SkullRule:
         v: wp.array(dtype=wp.vec3),
         # Out:
         constrained: wp.array(dtype=wp.int32),
+        moved: wp.array(dtype=wp.int32),
     ):
-        """Correct every vertex of ``x`` that breaks the rule (and its velocity); flag it in ``constrained``."""
+        """Correct every vertex of ``x`` that breaks the rule (and its velocity); flag it in
+        ``constrained`` and ``moved``."""
         i = wp.tid()
         p, vel, flag = constrain(skull, x_prev[i], x[i], v[i])
         if flag != 0:
             x[i] = p
             v[i] = vel
             constrained[i] = 1
+            moved[i] = 1
 
     @wp.kernel(enable_backward=False, module="unique")
     def flag_skull_violations(
@@ -445,7 +476,7 @@ def skull_rule(source: str, ellipsoids: bool) -> SkullRule:
         if forbidden(skull, x[i]):
             forbidden_out[i] = 1
 
-    return SkullRule(constrain, project_skull, flag_skull_violations)
+    return SkullRule(constrain, _vertex_rule(constrain, False), project_skull, flag_skull_violations)
 
 
 @functools.cache
@@ -455,4 +486,5 @@ def worlds_skull_rule(mask: bool, surface: bool, ellipsoids: bool) -> SkullRule:
     in the order and with the arithmetic of :func:`skull_rule`, and a world without a skull none.
     ``project`` and ``flag_violations`` are None: each world checks its forbidden vertices with
     its own skull's rule."""
-    return SkullRule(_constrain(mask, surface, ellipsoids, per_world=True), None, None)
+    constrain = _constrain(mask, surface, ellipsoids, per_world=True)
+    return SkullRule(constrain, _vertex_rule(constrain, True), None, None)

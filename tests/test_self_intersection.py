@@ -297,7 +297,7 @@ def test_the_rest_state_follows_the_vertices_put_back(device):
     sim.solver._update_rest_state(state_in, expected, sim.dt)
     for field in ("rest_length", "bending_rest_length"):
         np.testing.assert_allclose(getattr(state_out, field).numpy(), getattr(expected, field).numpy(), rtol=1e-6, err_msg=field)
-    put_back = si.put_back.numpy().astype(bool)  # flagged: the vertices the rule put back, at x_n
+    put_back = sim.constraints.moved.numpy().astype(bool)  # marked: the vertices the rule put back, at x_n
     assert put_back.any()
     np.testing.assert_array_equal(state_out.x.numpy()[put_back], state_in.x.numpy()[put_back])
 

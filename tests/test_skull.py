@@ -229,8 +229,9 @@ def test_the_fused_step_relaxes_the_rest_state_to_the_constrained_lengths(device
     scene = cw.Scene(mesh=mesh, model=fast_growth(mesh), skull=skull, self_intersection=self_intersection)
     sim = cw.Simulation(scene, device=device, graph=False)
     free = cw.Simulation(cw.Scene(mesh=mesh, model=fast_growth(mesh)), device=device, graph=False)
-    assert sim.solver.fuses_constraints and sim.solver.terms.elastic_plasticity and sim.solver.terms.bending_plasticity
-    assert sim.solver._skull_refreshed == (self_intersection is not None)
+    assert sim.solver.terms.elastic_plasticity and sim.solver.terms.bending_plasticity
+    assert sim.solver.fused == (("skull",) if self_intersection is None else ("skull", "self_intersection"))
+    assert sim.solver.refreshes_rest_state == (self_intersection is not None)
     sim.step(800)
     # The checked step relaxes in a few steps' time, so the rest lengths show which lengths they relaxed to
     # (set behind the model's read-only guard: plain launches read the relaxation times at every step).
@@ -272,7 +273,7 @@ def test_a_scene_runs_only_the_constraint_code_it_needs(device):
     skull = {"ellipsoid": {"center": list(c), "radii": list(1.2 * r)}}
     sim = cw.Simulation(cw.Scene(mesh=mesh, skull=skull), device=device)
     step = sim.solver._edge_kernel, sim.solver._vertex_kernel
-    assert sim.solver.fuses_constraints and len(step) == 2
+    assert sim.solver.fused == ("skull",) and sim.solver.kernels[:2] == step
     functions = compiled_functions(step)
     assert "ellipsoids_constrain" in functions
     assert not functions & {"mask_constrain", "surface_constrain", "triangles_intersect"}
