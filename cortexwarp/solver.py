@@ -16,7 +16,7 @@ from .constraints import Constraints
 from .kernels import bending, damping, elastic, growth, plasticity
 from .kernels.explicit import EMPTY_STAGE, StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
-from .kernels.rest_state import rest_refresh_kernel, rest_update_kernel
+from .kernels.rest_state import refresh_kernel
 from .model import Model, State
 
 __all__ = ["ExplicitNewmarkSolver", "ImplicitNewmarkSolver", "make_solver"]
@@ -91,7 +91,7 @@ class _NewmarkSolver:
         }
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
-        self._rest_update = rest_update_kernel(self.terms)
+        self._rest_update = refresh_kernel(self.terms, batched=self.batched)
         self.refreshes_rest_state = (
             self._rest_in_step
             and constraints is not None
@@ -101,7 +101,7 @@ class _NewmarkSolver:
         """Whether the step, having updated the rest state in its edge kernel, redoes the plastic
         rest lengths around the vertices the constraints marked in ``constraints.moved`` once they
         are done (a constraint moves vertices after the vertex kernel)."""
-        self._rest_refresh = rest_refresh_kernel(self.terms)
+        self._rest_refresh = refresh_kernel(self.terms, moved=True, batched=self.batched) if self.refreshes_rest_state else None
         self._edge_kernel = edge_kernel(
             self.terms, rest_update=constraints is None or self._fused > 0, batched=self.batched
         )
@@ -176,25 +176,21 @@ class _NewmarkSolver:
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The plastic rest lengths of the springs and flaps with a vertex the constraints moved
-        (``constraints.moved``), at the final positions (``kernels/rest_state.py``, :func:`rest_refresh_kernel`)."""
+        (``constraints.moved``), at the final positions (``kernels/rest_state.py``, :func:`refresh_kernel`)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
             dim=m.num_edges,
             inputs=[
-                m.edges,
-                m.flaps,
-                m.edge_triangles,
-                self._decay(dt, m.elastic_relaxation_time),
-                self._decay(dt, m.bending_relaxation_time),
+                m.arrays,
+                self.params(dt),
                 state_out.x,
                 state_in.rest_length,
                 state_in.bending_rest_length,
                 state_in.rest_area,
-                state_out.rest_area,
                 self.constraints.moved,
             ],
-            outputs=[state_out.rest_length, state_out.bending_rest_length],
+            outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,
         )
 
@@ -207,19 +203,13 @@ class _NewmarkSolver:
             self._rest_update,
             dim=m.num_edges,
             inputs=[
-                m.edges,
-                m.flaps,
-                m.edge_triangles,
-                m.edge_owns,
-                m.growth_rate,
-                m.carrying_capacity,
-                self._decay(dt, m.elastic_relaxation_time),
-                self._decay(dt, m.bending_relaxation_time),
-                dt,
+                m.arrays,
+                self.params(dt),
                 state_out.x,
                 state_in.rest_length,
                 state_in.bending_rest_length,
                 state_in.rest_area,
+                None,
             ],
             outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,
