@@ -220,7 +220,7 @@ class _Corrections:
         self.rule, self.steps, self.calls, self.frozen = rule, steps, 0, False
         self.recorded: list[tuple[np.ndarray, np.ndarray]] = []
 
-    def apply(self, x_prev, x, v, constrained):
+    def apply(self, x_prev, x, v, constrained, moved, *, fused):
         step = self.calls % self.steps
         self.calls += 1
         if self.frozen:
@@ -229,7 +229,7 @@ class _Corrections:
             v.assign(v.numpy() + dv)
             return
         before_x, before_v = x.numpy().copy(), v.numpy().copy()
-        self.rule.apply(x_prev, x, v, constrained)
+        self.rule.apply(x_prev, x, v, constrained, moved, fused=fused)
         self.recorded.append((x.numpy() - before_x, v.numpy() - before_v))
 
     def moved(self) -> np.ndarray:
