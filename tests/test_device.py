@@ -3,7 +3,7 @@
 import pytest
 import warp as wp
 
-from cortexwarp.device import resolve_device
+from cortexwarp.device import available_devices, resolve_device
 from cortexwarp.errors import CortexwarpError
 
 
@@ -13,6 +13,15 @@ def test_names_resolve_to_warp_aliases():
     assert default == ("cuda:0" if wp.is_cuda_available() else "cpu")
     if wp.is_cuda_available():
         assert resolve_device("cuda") == "cuda:0"
+
+
+def test_every_available_device_resolves_to_itself():
+    # The list the sweep planner and the benchmarks use is the one the resolver checks against.
+    devices = available_devices()
+    assert devices[0] == "cpu" and len(devices) == 1 + len(wp.get_cuda_devices())
+    assert devices[1:] == [f"cuda:{i}" for i in range(len(devices) - 1)]
+    assert [resolve_device(d) for d in devices] == devices
+    assert resolve_device(None) == (devices[1] if len(devices) > 1 else "cpu")
 
 
 @pytest.mark.parametrize("name", ["gpu", "cuda:99", "CPU"])
