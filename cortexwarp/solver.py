@@ -13,7 +13,7 @@ from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
-from .kernels import bending, damping, elastic, growth, plasticity
+from .kernels import damping, plasticity
 from .kernels.explicit import EMPTY_STAGE, StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
 from .kernels.rest_state import refresh_kernel
@@ -52,7 +52,7 @@ class _NewmarkSolver:
         self.batched = model.worlds is not None
         """Whether the model is a batch of worlds (kernels indexed by world, one monitor flag per world)."""
         worlds = model.worlds.models if self.batched else (model,)
-        self._world_terms = tuple(_terms_of(m) for m in worlds)
+        self._world_terms = tuple(StepTerms.of(m) for m in worlds)
         self._world_gamma = _per_world(gamma, len(worlds))
         self.displacement_limits = _per_world(displacement_limit, len(worlds))
         """Each world's bound on one step's motion of a vertex [mm]."""
@@ -583,18 +583,6 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             device=d,
         )
         self._constrain_and_update_rest_state(state_in, state_out, dt)
-
-
-def _terms_of(model: Model) -> StepTerms:
-    """The terms one world's model runs: those whose constants do not make them vanish."""
-    return StepTerms(
-        elastic=elastic.runs(model),
-        bending=bending.runs(model),
-        growth=growth.runs(model),
-        elastic_plasticity=plasticity.runs_elastic(model),
-        bending_plasticity=plasticity.runs_bending(model),
-        damping=damping.runs(model),
-    )
 
 
 def _per_world(value, count: int) -> tuple[float, ...]:
