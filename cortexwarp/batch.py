@@ -4,8 +4,10 @@ The worlds are concatenated into one model (:meth:`Model.concatenate`): world w
 owns a contiguous range of the batch's vertices, edges and triangles, found
 through the prefix sums ``world_start``; one kernel thread serves one vertex
 or edge of the whole batch, and one captured graph replays a frame of every
-world. Each world keeps its own parameters, skull, measures and stability monitor:
-a world that fails stops alone, at its last good state, and the others go on.
+world. Each world keeps its own parameters, skull, measures and stability monitor
+(with the implicit integrator its own Newton and CG iterations, with ``solver.adaptive``
+its own sub-step): a world that fails stops alone, at its last good state, and the
+others go on.
 A world in a batch gives bit for bit the frames its scene gives alone on the
 same device.
 """
@@ -26,8 +28,8 @@ from .kernels.measures import vertex_curvature
 from .kernels.monitor import flag_non_finite_worlds
 from .measure import MeasureEvaluator
 from .model import Model, State
-from .simulation import FrameStepper, surface_measures
-from .solver import ExplicitNewmarkSolver
+from .simulation import MAX_SUBSTEP_LEVEL, FrameStepper, surface_measures
+from .solver import make_solver
 
 __all__ = ["Batch", "RUNNING", "SHARED_KEYS"]
 
@@ -47,14 +49,12 @@ def _unsupported(scene) -> list[str]:
     from .scene import MeshParams, _is_run_frames
 
     found = []
-    if scene.solver.integrator != "newmark-explicit":
-        found.append('solver.integrator: a batch steps "newmark-explicit" only; run implicit scenes alone')
+    if scene.solver.integrator == "newmark-implicit" and scene.skull is not None:
+        found.append('[skull]: a batch has no skull with solver.integrator = "newmark-implicit" yet; run such scenes alone')
     if scene.self_intersection is not None:
         found.append("[self_intersection]: a batch has no self-intersection yet; run such scenes alone")
     if isinstance(scene.mesh, MeshParams) and _is_run_frames(scene.mesh.source):
         found.append("mesh.source: a batch does not restart from a run's frames.h5 yet; run such scenes alone")
-    if scene.solver.adaptive:
-        found.append("solver.adaptive: a batch has no adaptive sub-stepping; set it false or run the scene alone")
     return found
 
 
@@ -83,8 +83,8 @@ class Batch(FrameStepper):
         scenes: :class:`~cortexwarp.Scene` objects. They may differ in ``[mesh]`` (topology
             and size included), ``[model]`` and every ``[solver]`` key but
             :data:`SHARED_KEYS`, and ``[skull]`` (each world its own mask, surface or
-            ellipsoids, or none). Not yet in a batch: ``[self_intersection]``, the implicit
-            integrator, ``solver.adaptive`` and a restart from a run's ``frames.h5`` (a
+            ellipsoids, or none). Not yet in a batch: ``[self_intersection]``, ``[skull]`` with
+            the implicit integrator and a restart from a run's ``frames.h5`` (a
             :class:`SceneError` names them).
         device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
         graph: replay whole frames as one captured graph, as :class:`~cortexwarp.Simulation` does.
@@ -133,11 +133,8 @@ class Batch(FrameStepper):
             rest = self._views[0][w].rest_length
             shortest = float(np.min(rest.numpy())) if rest.shape[0] else 0.0
             limits.append(float(scene.solver.max_step_displacement) * shortest)
-        self.solver = ExplicitNewmarkSolver(
-            self.model,
-            gamma=tuple(s.solver.gamma for s in self.scenes),
-            displacement_limit=tuple(limits),
-            constraints=self.constraints,
+        self.solver = make_solver(
+            self.model, [s.solver for s in self.scenes], displacement_limit=tuple(limits), constraints=self.constraints
         )
         self._states = [initial, initial.clone(share=self.solver.constant_fields)]
         self._views.append([self.model.world_state(self._states[1], w) for w in range(self.num_worlds)])
@@ -148,6 +145,9 @@ class Batch(FrameStepper):
         self._graphs: dict[tuple[int, int, int], object] = {}
         self.step_counts = [0] * self.num_worlds
         """Steps each world has done (a world that failed: up to its last good state)."""
+        self._level = [0] * self.num_worlds  # each world's sub-steps: dt / 2**level (solver.adaptive)
+        self._last_dt: list[float | None] = [None] * self.num_worlds  # the sub-step of each world's last checked call
+        self._solver_stats = [{k: 0 for k in stats} for stats in self.solver.world_stats()]
         self._status = [RUNNING] * self.num_worlds
         self._errors: list[NumericalError | None] = [None] * self.num_worlds
         compile_started = time.perf_counter()
@@ -191,8 +191,23 @@ class Batch(FrameStepper):
     def _running(self) -> list[int]:
         return [w for w in range(self.num_worlds) if self._status[w] == RUNNING]
 
-    def _sub_dt(self, level: int) -> tuple[float, ...]:
-        return tuple(dt / 2**level for dt in self.dt)
+    def _schedule(self, levels: tuple) -> list[tuple]:
+        """The solver's dt argument (one per world) of each sub-step of one step where world w
+        takes 2**levels[w] sub-steps of dt_w / 2**levels[w] (None: it is not stepped): with L the
+        largest level, a step is 2**L sub-steps, and world w steps in every 2**(L - levels[w])-th
+        of them and is copied unchanged in the others."""
+        top = max((level for level in levels if level is not None), default=0)
+        return [
+            tuple(
+                None if level is None or k % 2 ** (top - level) else dt / 2**level
+                for dt, level in zip(self.dt, levels)
+            )
+            for k in range(2**top)
+        ]
+
+    def _levels(self, levels: dict[int, int]) -> tuple:
+        """The :meth:`_schedule` key that steps the worlds of ``levels`` (world: level) and no other."""
+        return tuple(levels.get(w) for w in range(self.num_worlds))
 
     def _motion_problems(self, worlds) -> dict[int, tuple[str, str]]:
         """The worlds among ``worlds`` whose state is non-finite or moved too far, with (check, detail)."""
@@ -235,6 +250,9 @@ class Batch(FrameStepper):
         :meth:`Simulation.step(check=True) <cortexwarp.Simulation.step>` does alone: a world
         that fails stops at its last good state with its own message (:meth:`status`,
         :meth:`error`); the others go on. A stopped world stays as it is in later calls.
+        With ``solver.adaptive``, a world whose check fails (or whose Newton solve stopped
+        above its tolerance) redoes the ``n`` steps from its start as sub-steps of half the
+        size, as it does alone, while the worlds that passed are left as they are.
         """
         n = int(n)
         if n < 0:
@@ -244,27 +262,46 @@ class Batch(FrameStepper):
             return
         if self.constraints is not None:
             self.constraints.reset()
+        levels = {w: self._level[w] for w in running}
         if not check:
-            self._advance(n)
+            self._advance(n, self._levels(levels))
             for w in running:
                 self.step_counts[w] += n
             return
-        start, parity = self._states[self._current].clone(), self._current
-        self.solver.moved_too_far.zero_()
-        self._advance(n)
-        problems = self._motion_problems(running)
-        for w in running:
-            if w not in problems:
-                problem = self._energy_problem(w)
-                if problem is not None:
-                    problems[w] = problem
-        located = self._locate(start, parity, n, [w for w, p in problems.items() if p[0] != "energy"])
-        for w in running:
-            if w not in problems:
-                self.step_counts[w] += n
-                self._energy[w] = self._checked_energy[w]
-                continue
-            check_name, detail = problems[w]
+        start = self._states[self._current].clone()
+        todo, failed = running, {}
+        while todo:
+            self.solver.moved_too_far.zero_()
+            self._advance(n, self._levels({w: levels[w] for w in todo}))
+            problems = self._motion_problems(todo)
+            for w in todo:
+                if w not in problems:
+                    problem = self._energy_problem(w)
+                    if problem is not None:
+                        problems[w] = problem
+            stats = self.solver.world_stats()
+            redo = []
+            for w in todo:
+                finer = self.scenes[w].solver.adaptive and levels[w] < MAX_SUBSTEP_LEVEL
+                if w in problems:
+                    if finer:
+                        redo.append(w)
+                    else:
+                        failed[w] = problems[w]
+                elif finer and stats[w].get("newton_failed_steps"):
+                    redo.append(w)
+                else:
+                    self.step_counts[w] += n
+                    self._energy[w] = self._checked_energy[w]
+                    self._solver_stats[w] = stats[w]
+                    self._last_dt[w] = self.dt[w] / 2 ** levels[w]
+                    self._level[w] = max(levels[w] - 1, 0)
+            for w in redo:
+                self._restore(w, start)
+                levels[w] += 1
+            todo = redo
+        located = self._locate(start, n, {w: levels[w] for w, p in failed.items() if p[0] != "energy"})
+        for w, (check_name, detail) in sorted(failed.items()):
             if check_name == "energy":
                 good = State(**{k: wp.clone(v) for k, v in vars(self.model.world_state(start, w)).items()})
                 bad_step = self.step_counts[w] + n
@@ -275,28 +312,32 @@ class Batch(FrameStepper):
                 self.step_counts[w] += done
             self._stop(w, check_name, detail, bad_step, good)
 
-    def _locate(self, start: State, parity: int, n: int, worlds: list[int]) -> dict[int, tuple[int, State]]:
-        """Replay the ``n`` steps from ``start`` one at a time; for each of ``worlds`` (non-finite or
-        moved too far), the number of its good steps and a copy of its last good state. Each such
-        world is stopped at that state; the others end where the first pass left them."""
-        if not worlds:
-            return {}
-        self._current = parity
-        self._states[parity].assign(start)
-        pending, found = set(worlds), {}
+    def _restore(self, w: int, start: State) -> None:
+        """Put world w back to its part of ``start`` (and clear its constraint flags), as a redone call starts alone."""
+        self._view(w).assign(self.model.world_state(start, w))
+        if self.constraints is not None:
+            self.constraints.constrained[self.model.worlds.vertices(w)].zero_()
+
+    def _locate(self, start: State, n: int, levels: dict[int, int]) -> dict[int, tuple[int, State]]:
+        """Replay the ``n`` steps of the worlds of ``levels`` (non-finite or moved too far; world:
+        its sub-step level) from ``start``, one step at a time, the other worlds left as they are;
+        for each, the number of its good steps and a copy of its last good state. Each is stopped
+        at that state."""
+        for w in levels:
+            self._restore(w, start)
+        pending, found = set(levels), {}
         for k in range(n):
+            if not pending:
+                break
             before = self._states[self._current].clone()
             self.solver.moved_too_far.zero_()
-            self._launch_steps(1, self.dt)
+            self._advance(1, self._levels({w: levels[w] for w in pending}))
             for w in self._motion_problems(sorted(pending)):
                 good = State(**{name: wp.clone(v) for name, v in vars(self.model.world_state(before, w)).items()})
                 self._view(w).assign(good)
                 self.solver.set_active(w, False)
                 found[w] = (k, good)
                 pending.discard(w)
-            if not pending:
-                self._launch_steps(n - k - 1, self.dt)
-                break
         if pending:
             raise CortexwarpError(f"internal: a failure of world(s) {sorted(pending)} did not reproduce when replayed step by step")
         return found
@@ -312,7 +353,7 @@ class Batch(FrameStepper):
             stable_dt=stability.estimate_stable_dt(self._world_model(w), good, gamma=solver.gamma),
             integrator=self.solver.name,
             detail=detail,
-            adaptive=False,
+            adaptive=bool(solver.adaptive),
         )
         self.solver.set_active(w, False)
         self._errors[w] = NumericalError(message, step=bad_step, frame=frame, check=check)
@@ -356,10 +397,15 @@ class Batch(FrameStepper):
         return [self.world_measures(w, per_vertex=per_vertex) for w in range(self.num_worlds)]
 
     def world_measures(self, w: int, *, per_vertex: bool = False, hull=None) -> dict:
-        """World w's measures alone (see :meth:`measures`; ``hull`` as in :meth:`Simulation.measures`)."""
-        return surface_measures(
+        """World w's measures alone (see :meth:`measures`; ``hull`` as in :meth:`Simulation.measures`),
+        with its implicit solver's statistics and its adaptive sub-step as a single run has them."""
+        result = surface_measures(
             self._measure[w], self._constraints[w], self._view(w).x, self._world_model(w).origin, per_vertex=per_vertex, hull=hull
         )
+        result.update({k: v for k, v in self._solver_stats[w].items() if k != "steps"})
+        if self.scenes[w].solver.adaptive:
+            result["dt"] = self._last_dt[w] if self._last_dt[w] is not None else self.dt[w]
+        return result
 
     @property
     def device_bytes(self) -> int:

@@ -73,30 +73,34 @@ class FrameStepper:
     at most :data:`GRAPH_CHUNK` steps; the base of :class:`Simulation` and :class:`~cortexwarp.Batch`.
 
     Needs ``solver``, ``device``, ``steps_per_frame``, ``_states``, ``_current`` (the parity),
-    ``_graphs`` (a dict), ``_use_graph`` and ``compile_time``, and :meth:`_sub_dt`.
+    ``_graphs`` (a dict), ``_use_graph`` and ``compile_time``, and :meth:`_schedule`.
     """
 
-    def _sub_dt(self, level: int):
-        """The solver's dt argument for a sub-step of level ``level`` (dt / 2**level)."""
+    def _schedule(self, level) -> list:
+        """The solver's dt argument for each sub-step of one step at sub-step level ``level``
+        (a hashable key: dt / 2**level alone, one level per world in a batch)."""
         raise NotImplementedError
 
-    def _launch_steps(self, n: int, dt: float) -> None:
-        for _ in range(n):
+    def _launch_steps(self, n: int, schedule: list) -> None:
+        """``n`` sub-steps, sub-step k with the solver argument ``schedule[k % len(schedule)]``."""
+        for k in range(n):
             src, dst = self._states[self._current], self._states[1 - self._current]
-            self.solver.step(src, dst, dt)
+            self.solver.step(src, dst, schedule[k % len(schedule)])
             self._current = 1 - self._current
 
-    def _graph(self, count: int, level: int):
-        """The captured graph of ``count`` sub-steps of dt / 2**level from the current parity."""
+    def _graph(self, count: int, level):
+        """The captured graph of ``count`` sub-steps at ``level`` from the current parity."""
         key = (level, self._current, count)
         graph = self._graphs.get(key)
         if graph is None:
             started = time.perf_counter()
             start = self._current
-            self.solver.params(self._sub_dt(level))  # a batch's parameter array exists before the capture reads it
+            schedule = self._schedule(level)
+            for dt in schedule:  # a batch's parameter arrays exist before the capture reads them
+                self.solver.prepare(dt)
             wp.capture_begin(device=self.device)
             try:
-                self._launch_steps(count, self._sub_dt(level))
+                self._launch_steps(count, schedule)
             finally:
                 graph = wp.capture_end(device=self.device)
             self._current = start  # capture recorded the launches without running them
@@ -104,9 +108,10 @@ class FrameStepper:
             self.compile_time += time.perf_counter() - started
         return graph
 
-    def _advance(self, n: int, level: int = 0) -> None:
-        """n steps of dt, each as 2**level sub-steps of dt / 2**level."""
-        substeps, dt = 2**level, self._sub_dt(level)
+    def _advance(self, n: int, level=0) -> None:
+        """n steps, each as the sub-steps of :meth:`_schedule` at ``level``."""
+        schedule = self._schedule(level)
+        substeps = len(schedule)
         if self._use_graph and n >= self.steps_per_frame:
             chunks, rest = divmod(self.steps_per_frame * substeps, GRAPH_CHUNK)
             for _ in range(n // self.steps_per_frame):
@@ -114,7 +119,7 @@ class FrameStepper:
                     wp.capture_launch(self._graph(count, level))
                     self._current = (self._current + count) % 2
             n %= self.steps_per_frame
-        self._launch_steps(n * substeps, dt)
+        self._launch_steps(n * substeps, schedule)
 
 
 class Simulation(FrameStepper):
@@ -233,8 +238,8 @@ class Simulation(FrameStepper):
         """Model time [time units] reached: step_count * dt."""
         return self.step_count * self.dt
 
-    def _sub_dt(self, level: int) -> float:
-        return self.dt / 2**level
+    def _schedule(self, level: int) -> list[float]:
+        return [self.dt / 2**level] * 2**level
 
     def _problem(self, *, energy: bool = True) -> tuple[str, str] | None:
         """The first monitor check that fails for the current state, as (check, detail), or None.

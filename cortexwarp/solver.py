@@ -92,7 +92,7 @@ class _NewmarkSolver:
         }
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
-        self._rest_update = rest_update_kernel(self.terms)
+        self._rest_update = rest_update_kernel(self.terms, batched=self.batched)
         self._refreshes_rest_state = self.terms.elastic_plasticity or self.terms.bending_plasticity
         self._skull_refreshed = (
             self._skull_rule is not None and constraints.self_intersection is not None and self._refreshes_rest_state
@@ -117,51 +117,70 @@ class _NewmarkSolver:
         raise NotImplementedError
 
     def stats(self) -> dict:
-        """Solver statistics since the last call (and reset them); empty for a direct step."""
-        return {}
+        """Solver statistics since the last call (and reset them); empty for a direct step.
+        In a batch, the first world's (and every world's are reset): see :meth:`world_stats`."""
+        return self.world_stats()[0]
+
+    def world_stats(self) -> list[dict]:
+        """:meth:`stats` of each world (one for a single scene), all reset."""
+        return [{} for _ in self._active]
 
     @staticmethod
     def _decay(dt: float, tau: float) -> float:
         return math.exp(-dt / tau) if math.isfinite(tau) else 1.0
 
-    def _world_params(self, w: int, dt: float) -> WorldParams:
+    def _world_params(self, w: int, dt: float | None) -> WorldParams:
+        """World w's :class:`WorldParams` for a step of ``dt``; None: the world is not stepped."""
         m = self.model.worlds.models[w] if self.batched else self.model
+        t = 0.0 if dt is None else dt
         p = WorldParams()
         p.elastic_stiffness = m.elastic_stiffness
         p.bending_stiffness = m.bending_stiffness
-        p.elastic_decay = self._decay(dt, m.elastic_relaxation_time)
-        p.bending_decay = self._decay(dt, m.bending_relaxation_time)
+        p.elastic_decay = self._decay(t, m.elastic_relaxation_time)
+        p.bending_decay = self._decay(t, m.bending_relaxation_time)
         p.density = m.density
         p.damping = m.damping
-        p.dt = dt
+        p.dt = t
         p.gamma = self._world_gamma[w]
         p.displacement_limit = self.displacement_limits[w]
         p.terms = self._world_terms[w].bits()
-        p.active = self._active[w]
+        p.active = self._active[w] if dt is not None else 0
         return p
 
-    def params(self, dt: float | tuple[float, ...]):
-        """The step's :class:`~cortexwarp.kernels.worlds.WorldParams` for a step of ``dt``: by value
-        alone (from the model's constants as they are now), a device array of one per world in a
-        batch (``dt`` then one per world), kept per ``dt``: a captured graph reads the same array
-        on every replay, and :meth:`set_active` updates it in place."""
+    def _per_world_params(self, make, dtype, dt):
+        """``make(w, dt)`` for the step: by value alone, a device array of one per world in a
+        batch (``dt`` then one per world, None for a world this step leaves as it is), kept per
+        ``dt``: a captured graph reads the same array on every replay."""
         if not self.batched:
-            return self._world_params(0, float(dt))
-        key = tuple(float(t) for t in dt)
+            return make(0, float(dt))
+        key = (make.__name__, tuple(None if t is None else float(t) for t in dt))
         hit = self._params_cache.get(key)
         if hit is None:
-            hit = wp.array([self._world_params(w, t) for w, t in enumerate(key)], dtype=WorldParams, device=self.model.device)
+            hit = wp.array([make(w, t) for w, t in enumerate(key[1])], dtype=dtype, device=self.model.device)
             self._params_cache[key] = hit
         return hit
+
+    def params(self, dt: float | tuple[float | None, ...]):
+        """The step's :class:`~cortexwarp.kernels.worlds.WorldParams` for a step of ``dt``: by value
+        alone (from the model's constants as they are now), a device array of one per world in a
+        batch (``dt`` then one per world; None: the world is not stepped, its state is copied),
+        kept per ``dt``: a captured graph reads the same array on every replay, and
+        :meth:`set_active` updates it in place."""
+        return self._per_world_params(self._world_params, WorldParams, dt)
+
+    def prepare(self, dt) -> None:
+        """Make the parameter arrays of a step of ``dt`` (before a graph capture records the step)."""
+        self.params(dt)
 
     def set_active(self, w: int, active: bool) -> None:
         """Run (True) or stop (False) world ``w`` of a batch: a stopped world's state stays as it is."""
         self._active[w] = int(active)
-        for key, array in self._params_cache.items():
-            fresh = wp.array(
-                [self._world_params(v, t) for v, t in enumerate(key)], dtype=WorldParams, device=self.model.device
-            )
-            wp.copy(array, fresh)
+        for (kind, key), array in self._params_cache.items():
+            if kind == self._world_params.__name__:
+                fresh = wp.array(
+                    [self._world_params(v, t) for v, t in enumerate(key)], dtype=WorldParams, device=self.model.device
+                )
+                wp.copy(array, fresh)
 
     def _constrain_and_update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The step's end after the update: constraints (if any), then the rest-state update at the final positions.
@@ -223,15 +242,8 @@ class _NewmarkSolver:
             self._rest_update,
             dim=m.num_edges,
             inputs=[
-                m.edges,
-                m.flaps,
-                m.edge_triangles,
-                m.edge_owns,
-                m.growth_rate,
-                m.carrying_capacity,
-                self._decay(dt, m.elastic_relaxation_time),
-                self._decay(dt, m.bending_relaxation_time),
-                dt,
+                m.arrays,
+                self.params(dt),
                 state_out.x,
                 state_in.rest_length,
                 state_in.bending_rest_length,
@@ -378,6 +390,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
     """Implicit Newmark (beta > 0): Newton iterations on a_{n+1}, matrix-free PCG for each solve.
 
     Every argument is required; the defaults live in the scene (``cortexwarp.scene.SolverParams``).
+    In a batch (:meth:`Model.concatenate`) each may be one value per world.
 
     Args:
         model: the :class:`~cortexwarp.model.Model` to integrate.
@@ -394,7 +407,8 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         cg_max_iterations: CG iterations at most per linear solve.
 
     The loops run on the device (``wp.capture_while``): nothing in a step waits for the host.
-    The method is in ``kernels/implicit.py``.
+    In a batch every world iterates to its own tolerance in the same launches; a world that
+    has stopped is skipped while the others go on. The method is in ``kernels/implicit.py``.
     """
 
     name = "newmark-implicit"
@@ -403,22 +417,25 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self,
         model: Model,
         *,
-        beta: float,
-        gamma: float,
-        newton_tolerance: float,
-        newton_max_iterations: int,
-        cg_tolerance: float,
-        cg_max_iterations: int,
-        displacement_limit: float,
+        beta: float | tuple[float, ...],
+        gamma: float | tuple[float, ...],
+        newton_tolerance: float | tuple[float, ...],
+        newton_max_iterations: int | tuple[int, ...],
+        cg_tolerance: float | tuple[float, ...],
+        cg_max_iterations: int | tuple[int, ...],
+        displacement_limit: float | tuple[float, ...],
         constraints: Constraints | None = None,
     ):
         super().__init__(model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints)
-        self.beta = float(beta)
-        self.newton_tolerance = float(newton_tolerance)
-        self.newton_max_iterations = int(newton_max_iterations)
-        self.cg_tolerance = float(cg_tolerance)
-        self.cg_max_iterations = int(cg_max_iterations)
-        self._forces, self._residual, self._hessian, self._tangent = K.newton_kernels(self.terms)
+        B = len(self._active)
+        self._beta = _per_world(beta, B)
+        self._newton_tolerance = _per_world(newton_tolerance, B)
+        self._newton_max_iterations = tuple(int(n) for n in _per_world(newton_max_iterations, B))
+        self._cg_tolerance = _per_world(cg_tolerance, B)
+        self._cg_max_iterations = tuple(int(n) for n in _per_world(cg_max_iterations, B))
+        self.beta = self._beta[0]
+        """Newmark beta (the first world's in a batch)."""
+        self._k = K.implicit_kernels(self.terms, batched=self.batched)
         d, V = model.device, model.num_vertices
         vec = lambda: wp.zeros(V, dtype=wp.vec3, device=d)  # noqa: E731
         self._x_pred, self._v_pred = vec(), vec()
@@ -428,204 +445,170 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self._pinv = wp.zeros(V, dtype=wp.mat33, device=d)
         self._elastic_y = wp.zeros_like(self._elastic_force)
         self._bending_y = wp.zeros_like(self._bending_force)
-        one = lambda dtype: wp.zeros(1, dtype=dtype, device=d)  # noqa: E731
-        self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (one(wp.float32) for _ in range(6))
-        self._correction_above_rounding = one(wp.int32)
-        self._dot = Dot(d)
-        self._newton_active, self._cg_active = one(wp.int32), one(wp.int32)
-        self._scalars = wp.zeros(K.NUM_SCALARS, dtype=wp.float32, device=d)
-        self._counters = wp.zeros(K.NUM_COUNTERS, dtype=wp.int32, device=d)
+        per_world = lambda dtype: wp.zeros(B, dtype=dtype, device=d)  # noqa: E731
+        self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (per_world(wp.float32) for _ in range(6))
+        self._correction_above_rounding = per_world(wp.int32)
+        self._newton_state, self._cg_active = per_world(wp.int32), per_world(wp.int32)
+        """(B,) int32 each world's Newton loop state (``kernels/implicit.py``) and CG loop flag."""
+        self._newton_loop, self._cg_loop = wp.zeros(1, dtype=wp.int32, device=d), wp.zeros(1, dtype=wp.int32, device=d)
+        """The loop conditions: how many worlds are still in their Newton and CG iterations."""
+        self._dot = Dot(d, model.worlds.vertex_start if self.batched else (0, V))
+        self._scalars = wp.zeros((B, K.NUM_SCALARS), dtype=wp.float32, device=d)
+        self._counters = wp.zeros((B, K.NUM_COUNTERS), dtype=wp.int32, device=d)
+
+    def _newton_params(self, w: int, dt: float | None) -> K.NewtonParams:
+        """World w's :class:`~cortexwarp.kernels.implicit.NewtonParams` for a step of ``dt`` (None: not stepped)."""
+        t = 0.0 if dt is None else dt
+        gamma_dt = self._world_gamma[w] * t
+        damping = (self.model.worlds.models[w] if self.batched else self.model).damping
+        n = K.NewtonParams()
+        n.beta = self._beta[w]
+        n.h = self._beta[w] * t * t
+        n.gamma_dt = gamma_dt
+        n.mass_scale = 1.0 + damping * gamma_dt if self._world_terms[w].damping else 1.0
+        n.newton_tolerance = self._newton_tolerance[w]
+        n.newton_max_iterations = self._newton_max_iterations[w]
+        n.cg_tolerance_squared = self._cg_tolerance[w] ** 2
+        n.cg_max_iterations = self._cg_max_iterations[w]
+        return n
+
+    def newton_params(self, dt):
+        """The step's :class:`~cortexwarp.kernels.implicit.NewtonParams`, as :meth:`params` gives its ``WorldParams``."""
+        return self._per_world_params(self._newton_params, K.NewtonParams, dt)
+
+    def prepare(self, dt) -> None:
+        self.params(dt)
+        self.newton_params(dt)
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        return (
-            K.implicit_predict,
-            self._forces,
-            self._residual,
-            self._hessian,
-            self._tangent,
-            K.cg_update,
-            K.cg_step_length,
-            K.cg_check,
-            K.newton_check,
-            K.newton_start,
-            K.newton_apply,
-            K.implicit_finish,
-            self._rest_update,
-            *self._constraint_kernels(),
-            R.dot_partials,
-            R.sum_groups,
-            R.sum_final,
-        )
+        return (*self._k, self._rest_update, *self._constraint_kernels(), R.dot_partials, R.sum_groups, R.sum_final)
 
-    def stats(self) -> dict:
-        """Since the last call: steps, the largest final relative Newton residual, steps whose
-        solve stopped above its tolerance, the most Newton iterations of a step, CG iterations.
-        Reading them synchronises with the device; the run does it once per frame."""
+    def world_stats(self) -> list[dict]:
+        """Since the last call, per world: steps, the largest final relative Newton residual, steps
+        whose solve stopped above its tolerance, the most Newton iterations of a step, CG
+        iterations. Reading them synchronises with the device; the run does it once per frame."""
         s, c = self._scalars.numpy().copy(), self._counters.numpy().copy()  # on the CPU numpy() is a view
         self._scalars.zero_()
         self._counters.zero_()
-        return {
-            "steps": int(c[K.STEPS]),
-            "newton_residual": float(s[K.MAX_RESIDUAL]),
-            "newton_failed_steps": int(c[K.FAILED_STEPS]),
-            "newton_iterations": int(c[K.MAX_NEWTON]),
-            "cg_iterations": int(c[K.CG_TOTAL]),
-        }
+        return [
+            {
+                "steps": int(c[w, K.STEPS]),
+                "newton_residual": float(s[w, K.MAX_RESIDUAL]),
+                "newton_failed_steps": int(c[w, K.FAILED_STEPS]),
+                "newton_iterations": int(c[w, K.MAX_NEWTON]),
+                "cg_iterations": int(c[w, K.CG_TOTAL]),
+            }
+            for w in range(len(self._active))
+        ]
 
-    def step(self, state_in: State, state_out: State, dt: float) -> None:
-        """Advance ``state_in`` by ``dt`` into ``state_out``; the Newton and CG loops stay on the device."""
-        m, d = self.model, self.model.device
-        h = self.beta * dt * dt
-        gamma_dt = self.gamma * dt
-        mass_scale = 1.0 + m.damping * gamma_dt if self.terms.damping else 1.0
+    def step(self, state_in: State, state_out: State, dt) -> None:
+        """Advance ``state_in`` by ``dt`` (one per world in a batch, None for a world left as it is)
+        into ``state_out``; the Newton and CG loops stay on the device."""
+        m, d, k = self.model, self.model.device, self._k
+        B = len(self._active)
+        params, newton = self.params(dt), self.newton_params(dt)
         a = state_out.a
         wp.launch(
-            K.implicit_predict,
+            k.predict,
             dim=m.num_vertices,
-            inputs=[
-                m.vertex_triangle_start,
-                m.vertex_triangles,
-                m.density,
-                dt,
-                self.beta,
-                self.gamma,
-                state_in.x,
-                state_in.v,
-                state_in.a,
-                state_in.rest_area,
-            ],
-            outputs=[self._x_pred, self._v_pred, self._mass, a],
+            inputs=[m.arrays, params, newton, state_in.x, state_in.v, state_in.a, state_in.rest_area],
+            outputs=[self._x_pred, self._v_pred, self._mass, a, self._newton_loop, self._cg_loop],
             device=d,
         )
-        springs = [m.edges, m.flaps, m.elastic_stiffness, m.bending_stiffness, h]
         lengths = [state_in.rest_length, state_in.bending_rest_length]
         inner = self._dot
 
         def cg_iteration():
             wp.launch(
-                self._hessian,
+                k.hessian,
                 dim=m.num_edges,
-                inputs=springs + [self._x_pred, a] + lengths + [self._z, self._p, self._scalars],
+                inputs=[m.arrays, params, newton, self._cg_active, self._x_pred, a, *lengths, self._z, self._p, self._scalars],
                 outputs=[self._elastic_y, self._bending_y],
                 device=d,
             )
             wp.launch(
-                self._tangent,
+                k.tangent,
                 dim=m.num_vertices,
                 inputs=[
-                    m.vertex_edge_start,
-                    m.vertex_edges,
-                    m.vertex_flap_start,
-                    m.vertex_flaps,
-                    mass_scale,
-                    h,
-                    self._mass,
-                    self._z,
-                    self._elastic_y,
-                    self._bending_y,
-                    self._scalars,
-                    self._p,
+                    m.arrays, params, newton, self._cg_active, self._mass, self._z, self._elastic_y, self._bending_y,
+                    self._scalars, self._p,
                 ],
                 outputs=[self._q],
                 device=d,
             )
-            inner(self._p, self._q, self._pq)
-            wp.launch(K.cg_step_length, dim=1, inputs=[self._pq, self._scalars], device=d)
+            inner(self._p, self._q, self._pq, self._cg_active)
+            wp.launch(k.step_length, dim=B, inputs=[self._cg_active, self._pq, self._scalars], device=d)
             wp.launch(
-                K.cg_update,
+                k.cg_update,
                 dim=m.num_vertices,
-                inputs=[self._pinv, self._p, self._q, self._scalars, self._delta, self._r],
+                inputs=[m.arrays, self._cg_active, self._pinv, self._p, self._q, self._scalars, self._delta, self._r],
                 outputs=[self._z],
                 device=d,
             )
-            inner(self._r, self._z, self._rz_new)
+            inner(self._r, self._z, self._rz_new, self._cg_active)
             wp.launch(
-                K.cg_check,
-                dim=1,
-                inputs=[self._rz_new, self.cg_tolerance**2, self.cg_max_iterations, self._scalars, self._counters],
-                outputs=[self._cg_active],
+                k.cg_check,
+                dim=B,
+                inputs=[newton, self._rz_new, self._scalars, self._counters, self._cg_active, self._cg_loop],
                 device=d,
             )
 
         def newton_iteration():
             wp.launch(
-                self._forces,
+                k.forces,
                 dim=m.num_edges,
-                inputs=springs + [self._x_pred, a] + lengths,
+                inputs=[m.arrays, params, newton, self._newton_state, self._x_pred, a, *lengths],
                 outputs=[self._elastic_force, self._bending_force],
                 device=d,
             )
             wp.launch(
-                self._residual,
+                k.residual,
                 dim=m.num_vertices,
                 inputs=[
-                    m.edges,
-                    m.flaps,
-                    m.vertex_edge_start,
-                    m.vertex_edges,
-                    m.vertex_flap_start,
-                    m.vertex_flaps,
-                    m.elastic_stiffness,
-                    m.bending_stiffness,
-                    m.damping,
-                    h,
-                    gamma_dt,
-                    self._x_pred,
-                    self._v_pred,
-                    self._mass,
-                    a,
-                ]
-                + lengths
-                + [self._elastic_force, self._bending_force],
+                    m.arrays, params, newton, self._newton_state, self._x_pred, self._v_pred, self._mass, a, *lengths,
+                    self._elastic_force, self._bending_force,
+                ],
                 outputs=[
-                    self._residual_vec,
-                    self._force,
-                    self._inertia,
-                    self._pinv,
-                    self._r,
-                    self._z,
-                    self._p,
-                    self._delta,
+                    self._residual_vec, self._force, self._inertia, self._pinv, self._r, self._z, self._p, self._delta,
                 ],
                 device=d,
             )
-            inner(self._residual_vec, self._residual_vec, self._rr)
-            inner(self._force, self._force, self._ff)
-            inner(self._inertia, self._inertia, self._mm)
-            inner(self._r, self._z, self._rz)
+            running = self._newton_state
+            inner(self._residual_vec, self._residual_vec, self._rr, running)
+            inner(self._force, self._force, self._ff, running)
+            inner(self._inertia, self._inertia, self._mm, running)
+            inner(self._r, self._z, self._rz, running)
             wp.launch(
-                K.newton_check,
-                dim=1,
+                k.newton_check,
+                dim=B,
                 inputs=[
-                    self._rr,
-                    self._ff,
-                    self._mm,
-                    self._rz,
-                    self.newton_tolerance,
-                    self.newton_max_iterations,
-                    self._scalars,
-                    self._counters,
-                    self._correction_above_rounding,
+                    newton, self._rr, self._ff, self._mm, self._rz, self._scalars, self._counters,
+                    self._correction_above_rounding, self._newton_state, self._cg_active, self._newton_loop, self._cg_loop,
                 ],
-                outputs=[self._newton_active, self._cg_active],
                 device=d,
             )
-            wp.capture_while(self._cg_active, cg_iteration)
+            wp.capture_while(self._cg_loop, cg_iteration)
             wp.launch(
-                K.newton_apply,
+                k.newton_apply,
                 dim=m.num_vertices,
-                inputs=[h, self._x_pred, self._delta],
+                inputs=[m.arrays, newton, self._newton_state, self._x_pred, self._delta],
                 outputs=[a, self._correction_above_rounding],
                 device=d,
             )
 
-        wp.launch(K.newton_start, dim=1, inputs=[self._counters], outputs=[self._newton_active], device=d)
-        wp.capture_while(self._newton_active, newton_iteration)
         wp.launch(
-            K.implicit_finish,
+            k.newton_start,
+            dim=B,
+            inputs=[params, self._counters],
+            outputs=[self._newton_state, self._cg_active, self._newton_loop],
+            device=d,
+        )
+        wp.capture_while(self._newton_loop, newton_iteration)
+        wp.launch(
+            k.finish,
             dim=m.num_vertices,
-            inputs=[h, gamma_dt, self.displacement_limit, state_in.x, self._x_pred, self._v_pred, a],
+            inputs=[m.arrays, params, newton, state_in.x, state_in.v, self._x_pred, self._v_pred, a],
             outputs=[state_out.x, state_out.v, self.moved_too_far],
             device=d,
         )
@@ -651,22 +634,26 @@ def _per_world(value, count: int) -> tuple[float, ...]:
     return values
 
 
-def make_solver(model: Model, solver, *, displacement_limit: float, constraints: Constraints | None = None) -> _NewmarkSolver:
+def make_solver(model: Model, solver, *, displacement_limit, constraints: Constraints | None = None) -> _NewmarkSolver:
     """The solver a scene's ``[solver]`` section asks for (``solver`` has its keys as attributes).
 
     ``displacement_limit`` [mm] is the step monitor's bound on how far a vertex may move in one step;
-    ``constraints`` the scene's :class:`~cortexwarp.constraints.Constraints` (None: none).
+    ``constraints`` the scene's :class:`~cortexwarp.constraints.Constraints` (None: none). For a
+    batch (:meth:`Model.concatenate`), ``solver`` is a list of each world's section and
+    ``displacement_limit`` one bound per world; the worlds share ``integrator``.
     """
-    if solver.integrator == "newmark-implicit":
+    sections = list(solver) if model.worlds is not None else [solver]
+    values = lambda key: tuple(getattr(s, key) for s in sections) if model.worlds is not None else getattr(solver, key)  # noqa: E731
+    if sections[0].integrator == "newmark-implicit":
         return ImplicitNewmarkSolver(
             model,
-            beta=solver.beta,
-            gamma=solver.gamma,
-            newton_tolerance=solver.newton_tolerance,
-            newton_max_iterations=solver.newton_max_iterations,
-            cg_tolerance=solver.cg_tolerance,
-            cg_max_iterations=solver.cg_max_iterations,
+            beta=values("beta"),
+            gamma=values("gamma"),
+            newton_tolerance=values("newton_tolerance"),
+            newton_max_iterations=values("newton_max_iterations"),
+            cg_tolerance=values("cg_tolerance"),
+            cg_max_iterations=values("cg_max_iterations"),
             displacement_limit=displacement_limit,
             constraints=constraints,
         )
-    return ExplicitNewmarkSolver(model, gamma=solver.gamma, displacement_limit=displacement_limit, constraints=constraints)
+    return ExplicitNewmarkSolver(model, gamma=values("gamma"), displacement_limit=displacement_limit, constraints=constraints)

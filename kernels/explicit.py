@@ -43,12 +43,12 @@ from typing import NamedTuple
 import warp as wp
 
 from .collision import StepStart, start_correction
-from .growth import grow_edge_triangles, grown_length_scale
+from .growth import copy_rest_state, grow_edge_triangles, grown_length_scale
 from .skull import SkullQuery, SkullRule
 from .newmark import damped_acceleration, predict_position, predict_velocity
 from .springs import relax, spring_force
 from . import worlds as W
-from .worlds import ModelArrays, WorldParams, world_has
+from .worlds import ModelArrays, params_arg, world_has
 
 
 class StepTerms(NamedTuple):
@@ -118,41 +118,6 @@ def gather(
         else:
             force += f
     return force
-
-
-@wp.func
-def copy_rest_state(
-    e: int,
-    edge_triangles: wp.array(dtype=wp.vec2i),
-    edge_owns: wp.array(dtype=wp.int32),
-    areas: bool,
-    lengths: bool,
-    bending_lengths: bool,
-    rest_length: wp.array(dtype=wp.float32),
-    bending_rest_length: wp.array(dtype=wp.float32),
-    rest_area: wp.array(dtype=wp.float32),
-    rest_length_out: wp.array(dtype=wp.float32),
-    bending_rest_length_out: wp.array(dtype=wp.float32),
-    rest_area_out: wp.array(dtype=wp.float32),
-):
-    """Edge e's part of a stopped world's rest state, copied unchanged to the output state
-    (the fields the step writes: ``areas``, ``lengths``, ``bending_lengths``)."""
-    if areas:
-        tri = edge_triangles[e]
-        owns = edge_owns[e]
-        if (owns & 1) != 0:
-            rest_area_out[tri[0]] = rest_area[tri[0]]
-        if (owns & 2) != 0:
-            rest_area_out[tri[1]] = rest_area[tri[1]]
-    if lengths:
-        rest_length_out[e] = rest_length[e]
-    if bending_lengths:
-        bending_rest_length_out[e] = bending_rest_length[e]
-
-
-def params_arg(batched: bool):
-    """A kernel's parameter type: a :class:`WorldParams` array in a batch, one by value alone."""
-    return wp.array(dtype=WorldParams) if batched else WorldParams
 
 
 @functools.cache

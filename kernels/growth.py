@@ -5,7 +5,9 @@ import functools
 
 import warp as wp
 
+from . import worlds as W
 from .springs import relax
+from .worlds import ModelArrays, params_arg, world_has
 
 
 @wp.func
@@ -72,32 +74,61 @@ def grown_length_scale(
     return length_scale(rest_area[tri[0]], rest_area_out[tri[0]], a1, a1_new, tri[1] >= 0)
 
 
+@wp.func
+def copy_rest_state(
+    e: int,
+    edge_triangles: wp.array(dtype=wp.vec2i),
+    edge_owns: wp.array(dtype=wp.int32),
+    areas: bool,
+    lengths: bool,
+    bending_lengths: bool,
+    rest_length: wp.array(dtype=wp.float32),
+    bending_rest_length: wp.array(dtype=wp.float32),
+    rest_area: wp.array(dtype=wp.float32),
+    rest_length_out: wp.array(dtype=wp.float32),
+    bending_rest_length_out: wp.array(dtype=wp.float32),
+    rest_area_out: wp.array(dtype=wp.float32),
+):
+    """Edge e's part of a stopped world's rest state, copied unchanged to the output state
+    (the fields the step writes: ``areas``, ``lengths``, ``bending_lengths``)."""
+    if areas:
+        tri = edge_triangles[e]
+        owns = edge_owns[e]
+        if (owns & 1) != 0:
+            rest_area_out[tri[0]] = rest_area[tri[0]]
+        if (owns & 2) != 0:
+            rest_area_out[tri[1]] = rest_area[tri[1]]
+    if lengths:
+        rest_length_out[e] = rest_length[e]
+    if bending_lengths:
+        bending_rest_length_out[e] = bending_rest_length[e]
+
+
 @functools.cache
-def rest_update_kernel(terms) -> wp.Kernel:
+def rest_update_kernel(terms, *, batched: bool = False) -> wp.Kernel:
     """Rest-state update (growth, rest-length growth, plasticity) at the positions after the step.
 
     ``terms``: the step's :class:`~cortexwarp.kernels.explicit.StepTerms`. Used where the
     positions after the step are not the ones the springs were evaluated at (implicit
     steps, constrained steps); the plain explicit step fuses it into its edge kernel.
+    ``batched``: ``params`` is one :class:`~cortexwarp.kernels.worlds.WorldParams` per world,
+    found through ``edge_world``; a world without a term the batch has skips it, and a world
+    that is not stepped copies its rest state unchanged.
     """
     GROWTH = terms.growth
     EL_PLASTIC = terms.elastic_plasticity
     BEND_PLASTIC = terms.bending_plasticity
     L_CHANGES = terms.rest_length_changes
     B_CHANGES = terms.bending_rest_length_changes
+    MIXED = terms.mixed
+    BATCHED = batched
+    ParamsArg = params_arg(batched)
 
     @wp.kernel(enable_backward=False, module="unique")
     def rest_update(
         # Model:
-        edges: wp.array(dtype=wp.vec2i),
-        flaps: wp.array(dtype=wp.vec2i),
-        edge_triangles: wp.array(dtype=wp.vec2i),
-        edge_owns: wp.array(dtype=wp.int32),
-        growth_rate: wp.array(dtype=wp.float32),
-        carrying_capacity: wp.array(dtype=wp.float32),
-        elastic_decay: float,
-        bending_decay: float,
-        dt: float,
+        model: ModelArrays,
+        params: ParamsArg,
         # State in:
         x: wp.array(dtype=wp.vec3),
         rest_length: wp.array(dtype=wp.float32),
@@ -109,24 +140,39 @@ def rest_update_kernel(terms) -> wp.Kernel:
         rest_area_out: wp.array(dtype=wp.float32),
     ):
         e = wp.tid()
+        if wp.static(BATCHED):
+            p = params[model.edge_world[e]]
+            if p.active == 0:
+                copy_rest_state(
+                    e, model.edge_triangles, model.edge_owns, wp.static(GROWTH), wp.static(L_CHANGES), wp.static(B_CHANGES),
+                    rest_length, bending_rest_length, rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
+                )
+                return
+        else:
+            p = params
         scale = float(1.0)
         if wp.static(GROWTH):
-            scale = grow_edge_triangles(
-                e, edge_triangles, edge_owns, growth_rate, carrying_capacity, rest_area, rest_area_out, dt
-            )
+            if world_has(p, wp.static(W.GROWTH), wp.static(MIXED)):
+                scale = grow_edge_triangles(
+                    e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, rest_area, rest_area_out, p.dt
+                )
         if wp.static(L_CHANGES):
-            ij = edges[e]
-            rest = scale * rest_length[e]
-            if wp.static(EL_PLASTIC):
-                rest = relax(rest, wp.length(x[ij[0]] - x[ij[1]]), elastic_decay)
-            rest_length_out[e] = rest
+            if world_has(p, wp.static(W.REST_LENGTH_CHANGES), wp.static(MIXED)):
+                ij = model.edges[e]
+                rest = scale * rest_length[e]
+                if wp.static(EL_PLASTIC):
+                    if world_has(p, wp.static(W.ELASTIC_PLASTICITY), wp.static(MIXED)):
+                        rest = relax(rest, wp.length(x[ij[0]] - x[ij[1]]), p.elastic_decay)
+                rest_length_out[e] = rest
         if wp.static(B_CHANGES):
-            pq = flaps[e]
-            if pq[0] >= 0:
-                rest = scale * bending_rest_length[e]
-                if wp.static(BEND_PLASTIC):
-                    rest = relax(rest, wp.length(x[pq[0]] - x[pq[1]]), bending_decay)
-                bending_rest_length_out[e] = rest
+            if world_has(p, wp.static(W.BENDING_REST_LENGTH_CHANGES), wp.static(MIXED)):
+                pq = model.flaps[e]
+                if pq[0] >= 0:
+                    rest = scale * bending_rest_length[e]
+                    if wp.static(BEND_PLASTIC):
+                        if world_has(p, wp.static(W.BENDING_PLASTICITY), wp.static(MIXED)):
+                            rest = relax(rest, wp.length(x[pq[0]] - x[pq[1]]), p.bending_decay)
+                    bending_rest_length_out[e] = rest
 
     return rest_update
 

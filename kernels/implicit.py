@@ -12,23 +12,31 @@ clamped to 0; the axial one, L / l^2, is always positive). J p is applied withou
 matrix: per edge y = H (p_i - p_j), then per vertex a fixed-order gather. The
 preconditioner is block Jacobi (the inverse of each vertex's 3x3 diagonal block).
 
-All loop control lives on the device: one-thread kernels update the scalars and the
-loop flags read by ``wp.capture_while``, so a whole step (and a frame of steps) is
-one captured graph without host synchronisation. Dot products use the
-fixed-order, allocation-free reduction of :mod:`cortexwarp.kernels.reduce`
+All loop control lives on the device: one thread per world updates that world's
+scalars, counters and loop state, and the loop conditions read by ``wp.capture_while``
+count the worlds still iterating, so a whole step (and a frame of steps) is one
+captured graph without host synchronisation. Dot products use the fixed-order,
+allocation-free reduction of :mod:`cortexwarp.kernels.reduce`, one per world
 (repeatable bit for bit, and allowed inside conditional graph bodies).
+
+A batch of worlds (``batched``, ``kernels/worlds.py``) steps in the same launches:
+each world's Newton and CG iterations stop on its own tolerance, and a world that
+has stopped iterating is skipped by every launch of the loop (its update frozen)
+while the others go on, so each world takes exactly the iterations, and the
+arithmetic, of its scene alone.
 """
 
-from __future__ import annotations
-
 import functools
+from typing import NamedTuple
 
 import warp as wp
 
+from . import worlds as W
 from .explicit import StepTerms, gather
 from .springs import spring_force
+from .worlds import ModelArrays, params_arg, world_has
 
-# Indices into the float scalars array of the solver.
+# Indices into the (B, NUM_SCALARS) float scalars array of the solver, one row per world.
 RZ = wp.constant(0)  # r . z of the current CG iterate
 RZ0 = wp.constant(1)  # r . z at the start of the linear solve
 BETA_CG = wp.constant(2)  # CG direction coefficient for the next p = z + beta p
@@ -37,7 +45,7 @@ RESIDUAL = wp.constant(4)  # relative Newton residual of the current iterate
 MAX_RESIDUAL = wp.constant(5)  # largest final relative residual of any step since the last reset
 NUM_SCALARS = wp.constant(6)
 
-# Indices into the int counters array.
+# Indices into the (B, NUM_COUNTERS) int counters array, one row per world.
 NEWTON_ITERATION = wp.constant(0)  # Newton iterations done in this step
 CG_ITERATION = wp.constant(1)  # CG iterations done in this linear solve
 FAILED_STEPS = wp.constant(2)  # steps whose Newton solve stopped above its tolerance, since the last reset
@@ -45,6 +53,11 @@ MAX_NEWTON = wp.constant(3)  # most Newton iterations of any step since the last
 CG_TOTAL = wp.constant(4)  # CG iterations since the last reset
 STEPS = wp.constant(5)  # steps since the last reset
 NUM_COUNTERS = wp.constant(6)
+
+# A world's Newton loop state (the solver's newton_state array, one per world).
+NEWTON_DONE = wp.constant(0)  # not iterating in this step (converged, or a world not stepped)
+NEWTON_ITERATING = wp.constant(1)
+NEWTON_FINISHING = wp.constant(2)  # stopped by this iteration's check; applies its last correction
 
 
 @wp.func
@@ -69,53 +82,149 @@ def psd_spring_block(d: wp.vec3, rest: float, stiffness: float):
     return stiffness * (transverse * (wp.identity(n=3, dtype=float) - uu) + (rest / l2) * uu)
 
 
-@wp.kernel(enable_backward=False)
-def implicit_predict(
-    # Model:
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
-    density: float,
-    dt: float,
-    beta: float,
-    gamma: float,
-    # State in:
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    a: wp.array(dtype=wp.vec3),
-    rest_area: wp.array(dtype=wp.float32),
-    # Out:
-    x_pred: wp.array(dtype=wp.vec3),
-    v_pred: wp.array(dtype=wp.vec3),
-    mass: wp.array(dtype=wp.float32),
-    a_out: wp.array(dtype=wp.vec3),
-):
-    """Newmark predictor, the vertex masses of this step, and the first Newton guess a = a_n."""
-    i = wp.tid()
-    ai = a[i]
-    x_pred[i] = x[i] + dt * v[i] + (dt * dt * (0.5 - beta)) * ai
-    v_pred[i] = v[i] + (dt * (1.0 - gamma)) * ai
-    area = float(0.0)
-    for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
-        area += rest_area[vertex_triangles[k] // 3]
-    mass[i] = density * area / 3.0
-    a_out[i] = ai
+@wp.struct
+class NewtonParams:
+    """One world's implicit-step scalars for one step of size dt (its other scalars are in
+    :class:`~cortexwarp.kernels.worlds.WorldParams`)."""
+
+    beta: float
+    """Newmark beta [1]."""
+    h: float
+    """beta dt^2 [time^2]: x = x~ + h a."""
+    gamma_dt: float
+    """gamma dt [time]: v = v~ + gamma dt a."""
+    mass_scale: float
+    """1 + c gamma dt with damping, else 1 [1]: the tangent's mass factor."""
+    newton_tolerance: float
+    """Relative residual at which the Newton solve stops [1]."""
+    newton_max_iterations: wp.int32
+    """Newton iterations at most per step."""
+    cg_tolerance_squared: float
+    """Square of the factor by which a linear solve's preconditioned residual must fall [1]."""
+    cg_max_iterations: wp.int32
+    """CG iterations at most per linear solve."""
+
+
+def newton_arg(batched: bool):
+    """A kernel's :class:`NewtonParams` type: an array of one per world in a batch, one by value alone."""
+    return wp.array(dtype=NewtonParams) if batched else NewtonParams
+
+
+class ImplicitKernels(NamedTuple):
+    """The kernels of an implicit step, in launch order (see :func:`implicit_kernels`)."""
+
+    predict: wp.Kernel
+    newton_start: wp.Kernel
+    forces: wp.Kernel
+    residual: wp.Kernel
+    newton_check: wp.Kernel
+    hessian: wp.Kernel
+    tangent: wp.Kernel
+    step_length: wp.Kernel
+    cg_update: wp.Kernel
+    cg_check: wp.Kernel
+    newton_apply: wp.Kernel
+    finish: wp.Kernel
+
+
+ROUNDING_ULPS = wp.constant(4.0)
+"""A Newton correction this many float32 units of a vertex's coordinates or less is rounding."""
 
 
 @functools.cache
-def newton_kernels(terms: StepTerms):
-    """The per-edge and per-vertex kernels of one Newton iteration, compiled for ``terms``."""
+def implicit_kernels(terms: StepTerms, *, batched: bool = False) -> ImplicitKernels:
+    """Every kernel of an implicit step, compiled for ``terms``.
+
+    Per world (one thread each: ``newton_start``, ``newton_check``, ``step_length``,
+    ``cg_check``) they read and write that world's row of ``scalars`` and ``counters`` and
+    its entries of the per-world arrays (``newton_state``, ``cg_active``, the dot products).
+    ``newton_loop`` and ``cg_loop`` (one int each) count the worlds still iterating: the
+    conditions of the Newton and CG loops.
+
+    ``batched``: ``params`` and ``newton`` are one struct per world, a thread finds its world
+    through ``vertex_world`` or ``edge_world`` and returns at once where its world does not
+    iterate; alone they are the scene's, passed by value, and no world index is read.
+    """
     ELASTIC = terms.elastic
     BENDING = terms.bending
     DAMPING = terms.damping
+    MIXED = terms.mixed
+    BATCHED = batched
+    ParamsArg = params_arg(batched)
+    NewtonArg = newton_arg(batched)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def implicit_predict(
+        # Model:
+        model: ModelArrays,
+        params: ParamsArg,
+        newton: NewtonArg,
+        # State in:
+        x: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        a: wp.array(dtype=wp.vec3),
+        rest_area: wp.array(dtype=wp.float32),
+        # Out:
+        x_pred: wp.array(dtype=wp.vec3),
+        v_pred: wp.array(dtype=wp.vec3),
+        mass: wp.array(dtype=wp.float32),
+        a_out: wp.array(dtype=wp.vec3),
+        newton_loop: wp.array(dtype=wp.int32),
+        cg_loop: wp.array(dtype=wp.int32),
+    ):
+        """Newmark predictor, the vertex masses of this step, and the first Newton guess a = a_n
+        (a world not stepped keeps its a); clears the loop counts."""
+        i = wp.tid()
+        if i == 0:
+            newton_loop[0] = 0
+            cg_loop[0] = 0
+        if wp.static(BATCHED):
+            w = model.vertex_world[i]
+            p = params[w]
+            n = newton[w]
+        else:
+            p = params
+            n = newton
+        ai = a[i]
+        a_out[i] = ai
+        if wp.static(BATCHED):
+            if p.active == 0:
+                return
+        dt = p.dt
+        x_pred[i] = x[i] + dt * v[i] + (dt * dt * (0.5 - n.beta)) * ai
+        v_pred[i] = v[i] + (dt * (1.0 - p.gamma)) * ai
+        area = float(0.0)
+        for k in range(model.vertex_triangle_start[i], model.vertex_triangle_start[i + 1]):
+            area += rest_area[model.vertex_triangles[k] // 3]
+        mass[i] = p.density * area / 3.0
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def newton_start(
+        params: ParamsArg,
+        counters: wp.array2d(dtype=wp.int32),
+        newton_state: wp.array(dtype=wp.int32),
+        cg_active: wp.array(dtype=wp.int32),
+        newton_loop: wp.array(dtype=wp.int32),
+    ):
+        """Start each stepped world's Newton loop (one thread per world)."""
+        w = wp.tid()
+        counters[w, NEWTON_ITERATION] = 0
+        cg_active[w] = 0
+        state = NEWTON_ITERATING
+        if wp.static(BATCHED):
+            if params[w].active == 0:
+                state = NEWTON_DONE
+        newton_state[w] = state
+        if state == NEWTON_ITERATING:
+            wp.atomic_add(newton_loop, 0, 1)
 
     @wp.kernel(enable_backward=False, module="unique")
     def implicit_forces(
         # Model:
-        edges: wp.array(dtype=wp.vec2i),
-        flaps: wp.array(dtype=wp.vec2i),
-        elastic_stiffness: float,
-        bending_stiffness: float,
-        h: float,
+        model: ModelArrays,
+        params: ParamsArg,
+        newton: NewtonArg,
+        newton_state: wp.array(dtype=wp.int32),
         # In:
         x_pred: wp.array(dtype=wp.vec3),
         a: wp.array(dtype=wp.vec3),
@@ -127,30 +236,34 @@ def newton_kernels(terms: StepTerms):
     ):
         """Spring forces at x = x~ + h a, h = beta dt^2."""
         e = wp.tid()
+        if wp.static(BATCHED):
+            w = model.edge_world[e]
+            if newton_state[w] != NEWTON_ITERATING:
+                return
+            p = params[w]
+            h = newton[w].h
+        else:
+            p = params
+            h = newton.h
         if wp.static(ELASTIC):
-            ij = edges[e]
-            d = (x_pred[ij[0]] + h * a[ij[0]]) - (x_pred[ij[1]] + h * a[ij[1]])
-            elastic_force[e] = spring_force(d, wp.length(d), rest_length[e], elastic_stiffness)
+            if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
+                ij = model.edges[e]
+                d = (x_pred[ij[0]] + h * a[ij[0]]) - (x_pred[ij[1]] + h * a[ij[1]])
+                elastic_force[e] = spring_force(d, wp.length(d), rest_length[e], p.elastic_stiffness)
         if wp.static(BENDING):
-            pq = flaps[e]
-            if pq[0] >= 0:
-                d = (x_pred[pq[0]] + h * a[pq[0]]) - (x_pred[pq[1]] + h * a[pq[1]])
-                bending_force[e] = spring_force(d, wp.length(d), bending_rest_length[e], bending_stiffness)
+            if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
+                pq = model.flaps[e]
+                if pq[0] >= 0:
+                    d = (x_pred[pq[0]] + h * a[pq[0]]) - (x_pred[pq[1]] + h * a[pq[1]])
+                    bending_force[e] = spring_force(d, wp.length(d), bending_rest_length[e], p.bending_stiffness)
 
     @wp.kernel(enable_backward=False, module="unique")
     def implicit_residual(
         # Model:
-        edges: wp.array(dtype=wp.vec2i),
-        flaps: wp.array(dtype=wp.vec2i),
-        vertex_edge_start: wp.array(dtype=wp.int32),
-        vertex_edges: wp.array(dtype=wp.int32),
-        vertex_flap_start: wp.array(dtype=wp.int32),
-        vertex_flaps: wp.array(dtype=wp.int32),
-        elastic_stiffness: float,
-        bending_stiffness: float,
-        damping: float,
-        h: float,
-        gamma_dt: float,
+        model: ModelArrays,
+        params: ParamsArg,
+        newton: NewtonArg,
+        newton_state: wp.array(dtype=wp.int32),
         # In:
         x_pred: wp.array(dtype=wp.vec3),
         v_pred: wp.array(dtype=wp.vec3),
@@ -172,31 +285,46 @@ def newton_kernels(terms: StepTerms):
     ):
         """R = M a - F_s + c M v, the CG start r = -R, z = P^-1 r, and the block-Jacobi P^-1."""
         i = wp.tid()
+        if wp.static(BATCHED):
+            w = model.vertex_world[i]
+            if newton_state[w] != NEWTON_ITERATING:
+                return
+            world = params[w]
+            n = newton[w]
+        else:
+            world = params
+            n = newton
+        h = n.h
         m = mass[i]
         ai = a[i]
         xi = x_pred[i] + h * ai
         f = wp.vec3(0.0)
         block = wp.mat33(0.0)
         if wp.static(ELASTIC):
-            f += gather(vertex_edge_start, vertex_edges, elastic_force, i)
-            for k in range(vertex_edge_start[i], vertex_edge_start[i + 1]):
-                code = vertex_edges[k]
-                e = code >> 1
-                j = edges[e][1 - (code & 1)]
-                block += psd_spring_block(xi - (x_pred[j] + h * a[j]), rest_length[e], elastic_stiffness)
+            if world_has(world, wp.static(W.ELASTIC), wp.static(MIXED)):
+                f += gather(model.vertex_edge_start, model.vertex_edges, elastic_force, i)
+                for k in range(model.vertex_edge_start[i], model.vertex_edge_start[i + 1]):
+                    code = model.vertex_edges[k]
+                    e = code >> 1
+                    j = model.edges[e][1 - (code & 1)]
+                    block += psd_spring_block(xi - (x_pred[j] + h * a[j]), rest_length[e], world.elastic_stiffness)
         if wp.static(BENDING):
-            f += gather(vertex_flap_start, vertex_flaps, bending_force, i)
-            for k in range(vertex_flap_start[i], vertex_flap_start[i + 1]):
-                code = vertex_flaps[k]
-                e = code >> 1
-                j = flaps[e][1 - (code & 1)]
-                block += psd_spring_block(xi - (x_pred[j] + h * a[j]), bending_rest_length[e], bending_stiffness)
+            if world_has(world, wp.static(W.BENDING), wp.static(MIXED)):
+                f += gather(model.vertex_flap_start, model.vertex_flaps, bending_force, i)
+                for k in range(model.vertex_flap_start[i], model.vertex_flap_start[i + 1]):
+                    code = model.vertex_flaps[k]
+                    e = code >> 1
+                    j = model.flaps[e][1 - (code & 1)]
+                    block += psd_spring_block(xi - (x_pred[j] + h * a[j]), bending_rest_length[e], world.bending_stiffness)
         ma = m * ai
         res = ma - f
         mass_scale = float(1.0)
         if wp.static(DAMPING):
-            res += (damping * m) * (v_pred[i] + gamma_dt * ai)
-            mass_scale = 1.0 + damping * gamma_dt
+            if world_has(world, wp.static(W.DAMPING), wp.static(MIXED)):
+                damping = world.damping
+                gamma_dt = n.gamma_dt
+                res += (damping * m) * (v_pred[i] + gamma_dt * ai)
+                mass_scale = 1.0 + damping * gamma_dt
         residual[i] = res
         force[i] = f
         inertia[i] = ma
@@ -208,13 +336,79 @@ def newton_kernels(terms: StepTerms):
         delta[i] = wp.vec3(0.0)
 
     @wp.kernel(enable_backward=False, module="unique")
+    def newton_check(
+        newton: NewtonArg,
+        rr: wp.array(dtype=wp.float32),
+        ff: wp.array(dtype=wp.float32),
+        mm: wp.array(dtype=wp.float32),
+        rz: wp.array(dtype=wp.float32),
+        scalars: wp.array2d(dtype=wp.float32),
+        counters: wp.array2d(dtype=wp.int32),
+        correction_above_rounding: wp.array(dtype=wp.int32),
+        newton_state: wp.array(dtype=wp.int32),
+        cg_active: wp.array(dtype=wp.int32),
+        newton_loop: wp.array(dtype=wp.int32),
+        cg_loop: wp.array(dtype=wp.int32),
+    ):
+        """After a residual evaluation: convergence, whether to iterate, the CG start (one thread per world).
+
+        Converged when the relative residual |R| / (|F_s| + |M a|) (2-norms over the world's
+        vertices; 0 for a state at rest) is at most the tolerance, or when the last Newton
+        correction moved no vertex by more than :data:`ROUNDING_ULPS` float32 units of its own
+        coordinates (flagged per vertex by ``newton_apply``): there the float32 forces cannot
+        resolve a smaller residual, and the positions are as accurate as float32 allows.
+        A world that stops is ``NEWTON_FINISHING`` until the next check (it applies its last
+        correction), then ``NEWTON_DONE``.
+        """
+        w = wp.tid()
+        state = newton_state[w]
+        if state != NEWTON_ITERATING:
+            if state == NEWTON_FINISHING:
+                newton_state[w] = NEWTON_DONE
+            return
+        if wp.static(BATCHED):
+            n = newton[w]
+        else:
+            n = newton
+        scale = wp.sqrt(ff[w]) + wp.sqrt(mm[w])
+        rel = float(0.0)
+        if scale > 0.0:
+            rel = wp.sqrt(rr[w]) / scale
+        if not wp.isfinite(rr[w]):
+            rel = rr[w]
+        scalars[w, RESIDUAL] = rel
+        it = counters[w, NEWTON_ITERATION]
+        converged = rel <= n.newton_tolerance
+        if it > 0 and correction_above_rounding[w] == 0:
+            converged = True
+        correction_above_rounding[w] = 0
+        if converged or it >= n.newton_max_iterations or not wp.isfinite(rel):
+            newton_state[w] = NEWTON_FINISHING
+            wp.atomic_sub(newton_loop, 0, 1)
+            if not converged:
+                counters[w, FAILED_STEPS] = counters[w, FAILED_STEPS] + 1
+            if not (rel <= scalars[w, MAX_RESIDUAL]):
+                scalars[w, MAX_RESIDUAL] = rel
+            if it > counters[w, MAX_NEWTON]:
+                counters[w, MAX_NEWTON] = it
+            counters[w, STEPS] = counters[w, STEPS] + 1
+        else:
+            counters[w, NEWTON_ITERATION] = it + 1
+            if rz[w] > 0.0:
+                cg_active[w] = 1
+                wp.atomic_add(cg_loop, 0, 1)
+        scalars[w, RZ] = rz[w]
+        scalars[w, RZ0] = rz[w]
+        scalars[w, BETA_CG] = 0.0
+        counters[w, CG_ITERATION] = 0
+
+    @wp.kernel(enable_backward=False, module="unique")
     def hessian_apply(
         # Model:
-        edges: wp.array(dtype=wp.vec2i),
-        flaps: wp.array(dtype=wp.vec2i),
-        elastic_stiffness: float,
-        bending_stiffness: float,
-        h: float,
+        model: ModelArrays,
+        params: ParamsArg,
+        newton: NewtonArg,
+        cg_active: wp.array(dtype=wp.int32),
         # In:
         x_pred: wp.array(dtype=wp.vec3),
         a: wp.array(dtype=wp.vec3),
@@ -222,41 +416,51 @@ def newton_kernels(terms: StepTerms):
         bending_rest_length: wp.array(dtype=wp.float32),
         z: wp.array(dtype=wp.vec3),
         p_old: wp.array(dtype=wp.vec3),
-        scalars: wp.array(dtype=wp.float32),
+        scalars: wp.array2d(dtype=wp.float32),
         # Out:
         elastic_y: wp.array(dtype=wp.vec3),
         bending_y: wp.array(dtype=wp.vec3),
     ):
         """y = H (p_i - p_j) per spring, with the new direction p = z + beta_cg p_old formed on the fly."""
         e = wp.tid()
-        b = scalars[BETA_CG]
+        w = int(0)
+        if wp.static(BATCHED):
+            w = model.edge_world[e]
+            if cg_active[w] == 0:
+                return
+            p = params[w]
+            h = newton[w].h
+        else:
+            p = params
+            h = newton.h
+        b = scalars[w, BETA_CG]
         if wp.static(ELASTIC):
-            ij = edges[e]
-            d = (x_pred[ij[0]] + h * a[ij[0]]) - (x_pred[ij[1]] + h * a[ij[1]])
-            dp = (z[ij[0]] + b * p_old[ij[0]]) - (z[ij[1]] + b * p_old[ij[1]])
-            elastic_y[e] = psd_spring_apply(d, rest_length[e], elastic_stiffness, dp)
+            if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
+                ij = model.edges[e]
+                d = (x_pred[ij[0]] + h * a[ij[0]]) - (x_pred[ij[1]] + h * a[ij[1]])
+                dp = (z[ij[0]] + b * p_old[ij[0]]) - (z[ij[1]] + b * p_old[ij[1]])
+                elastic_y[e] = psd_spring_apply(d, rest_length[e], p.elastic_stiffness, dp)
         if wp.static(BENDING):
-            pq = flaps[e]
-            if pq[0] >= 0:
-                d = (x_pred[pq[0]] + h * a[pq[0]]) - (x_pred[pq[1]] + h * a[pq[1]])
-                dp = (z[pq[0]] + b * p_old[pq[0]]) - (z[pq[1]] + b * p_old[pq[1]])
-                bending_y[e] = psd_spring_apply(d, bending_rest_length[e], bending_stiffness, dp)
+            if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
+                pq = model.flaps[e]
+                if pq[0] >= 0:
+                    d = (x_pred[pq[0]] + h * a[pq[0]]) - (x_pred[pq[1]] + h * a[pq[1]])
+                    dp = (z[pq[0]] + b * p_old[pq[0]]) - (z[pq[1]] + b * p_old[pq[1]])
+                    bending_y[e] = psd_spring_apply(d, bending_rest_length[e], p.bending_stiffness, dp)
 
     @wp.kernel(enable_backward=False, module="unique")
     def tangent_apply(
         # Model:
-        vertex_edge_start: wp.array(dtype=wp.int32),
-        vertex_edges: wp.array(dtype=wp.int32),
-        vertex_flap_start: wp.array(dtype=wp.int32),
-        vertex_flaps: wp.array(dtype=wp.int32),
-        mass_scale: float,
-        h: float,
+        model: ModelArrays,
+        params: ParamsArg,
+        newton: NewtonArg,
+        cg_active: wp.array(dtype=wp.int32),
         # In:
         mass: wp.array(dtype=wp.float32),
         z: wp.array(dtype=wp.vec3),
         elastic_y: wp.array(dtype=wp.vec3),
         bending_y: wp.array(dtype=wp.vec3),
-        scalars: wp.array(dtype=wp.float32),
+        scalars: wp.array2d(dtype=wp.float32),
         # In and out:
         p: wp.array(dtype=wp.vec3),
         # Out:
@@ -264,182 +468,181 @@ def newton_kernels(terms: StepTerms):
     ):
         """p = z + beta_cg p (in place, own vertex only) and q = J p."""
         i = wp.tid()
-        pi = z[i] + scalars[BETA_CG] * p[i]
+        w = int(0)
+        if wp.static(BATCHED):
+            w = model.vertex_world[i]
+            if cg_active[w] == 0:
+                return
+            world = params[w]
+            n = newton[w]
+        else:
+            world = params
+            n = newton
+        pi = z[i] + scalars[w, BETA_CG] * p[i]
         p[i] = pi
         kp = wp.vec3(0.0)
         if wp.static(ELASTIC):
-            kp += gather(vertex_edge_start, vertex_edges, elastic_y, i)
+            if world_has(world, wp.static(W.ELASTIC), wp.static(MIXED)):
+                kp += gather(model.vertex_edge_start, model.vertex_edges, elastic_y, i)
         if wp.static(BENDING):
-            kp += gather(vertex_flap_start, vertex_flaps, bending_y, i)
-        q[i] = (mass_scale * mass[i]) * pi + h * kp
+            if world_has(world, wp.static(W.BENDING), wp.static(MIXED)):
+                kp += gather(model.vertex_flap_start, model.vertex_flaps, bending_y, i)
+        q[i] = (n.mass_scale * mass[i]) * pi + n.h * kp
 
-    return implicit_forces, implicit_residual, hessian_apply, tangent_apply
+    @wp.kernel(enable_backward=False, module="unique")
+    def cg_step_length(cg_active: wp.array(dtype=wp.int32), pq: wp.array(dtype=wp.float32), scalars: wp.array2d(dtype=wp.float32)):
+        """alpha = (r . z) / (p . J p), 0 for a degenerate direction (one thread per world)."""
+        w = wp.tid()
+        if cg_active[w] == 0:
+            return
+        alpha = float(0.0)
+        if pq[w] > 0.0:
+            alpha = scalars[w, RZ] / pq[w]
+        scalars[w, ALPHA] = alpha
 
+    @wp.kernel(enable_backward=False, module="unique")
+    def cg_update(
+        # Model:
+        model: ModelArrays,
+        cg_active: wp.array(dtype=wp.int32),
+        # In:
+        preconditioner: wp.array(dtype=wp.mat33),
+        p: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.vec3),
+        scalars: wp.array2d(dtype=wp.float32),
+        # In and out:
+        delta: wp.array(dtype=wp.vec3),
+        r: wp.array(dtype=wp.vec3),
+        # Out:
+        z: wp.array(dtype=wp.vec3),
+    ):
+        """delta += alpha p, r -= alpha q, z = P^-1 r."""
+        i = wp.tid()
+        w = int(0)
+        if wp.static(BATCHED):
+            w = model.vertex_world[i]
+            if cg_active[w] == 0:
+                return
+        alpha = scalars[w, ALPHA]
+        delta[i] = delta[i] + alpha * p[i]
+        ri = r[i] - alpha * q[i]
+        r[i] = ri
+        z[i] = preconditioner[i] * ri
 
-@wp.kernel(enable_backward=False)
-def cg_update(
-    # In:
-    preconditioner: wp.array(dtype=wp.mat33),
-    p: wp.array(dtype=wp.vec3),
-    q: wp.array(dtype=wp.vec3),
-    scalars: wp.array(dtype=wp.float32),
-    # In and out:
-    delta: wp.array(dtype=wp.vec3),
-    r: wp.array(dtype=wp.vec3),
-    # Out:
-    z: wp.array(dtype=wp.vec3),
-):
-    """delta += alpha p, r -= alpha q, z = P^-1 r."""
-    i = wp.tid()
-    alpha = scalars[ALPHA]
-    delta[i] = delta[i] + alpha * p[i]
-    ri = r[i] - alpha * q[i]
-    r[i] = ri
-    z[i] = preconditioner[i] * ri
+    @wp.kernel(enable_backward=False, module="unique")
+    def cg_check(
+        newton: NewtonArg,
+        rz_new: wp.array(dtype=wp.float32),
+        scalars: wp.array2d(dtype=wp.float32),
+        counters: wp.array2d(dtype=wp.int32),
+        cg_active: wp.array(dtype=wp.int32),
+        cg_loop: wp.array(dtype=wp.int32),
+    ):
+        """After a CG iteration: beta_cg, the convergence test, the loop state (one thread per world)."""
+        w = wp.tid()
+        if cg_active[w] == 0:
+            return
+        if wp.static(BATCHED):
+            n = newton[w]
+        else:
+            n = newton
+        rz = scalars[w, RZ]
+        rzn = rz_new[w]
+        b = float(0.0)
+        if rz > 0.0:
+            b = rzn / rz
+        scalars[w, BETA_CG] = b
+        scalars[w, RZ] = rzn
+        it = counters[w, CG_ITERATION] + 1
+        counters[w, CG_ITERATION] = it
+        counters[w, CG_TOTAL] = counters[w, CG_TOTAL] + 1
+        if rzn <= n.cg_tolerance_squared * scalars[w, RZ0] or it >= n.cg_max_iterations or not wp.isfinite(rzn):
+            cg_active[w] = 0
+            wp.atomic_sub(cg_loop, 0, 1)
 
+    @wp.kernel(enable_backward=False, module="unique")
+    def newton_apply(
+        # Model:
+        model: ModelArrays,
+        newton: NewtonArg,
+        newton_state: wp.array(dtype=wp.int32),
+        # In:
+        x_pred: wp.array(dtype=wp.vec3),
+        delta: wp.array(dtype=wp.vec3),
+        # In and out:
+        a: wp.array(dtype=wp.vec3),
+        # Out:
+        correction_above_rounding: wp.array(dtype=wp.int32),
+    ):
+        """a += delta; flags a world whose vertex moves by more than float32 rounding."""
+        i = wp.tid()
+        w = int(0)
+        if wp.static(BATCHED):
+            w = model.vertex_world[i]
+            if newton_state[w] == NEWTON_DONE:
+                return
+            h = newton[w].h
+        else:
+            h = newton.h
+        d = delta[i]
+        a_new = a[i] + d
+        a[i] = a_new
+        x = x_pred[i] + h * a_new
+        size = wp.max(wp.max(wp.abs(x[0]), wp.abs(x[1])), wp.abs(x[2]))
+        move = h * wp.max(wp.max(wp.abs(d[0]), wp.abs(d[1])), wp.abs(d[2]))
+        if move > ROUNDING_ULPS * 1.1920929e-07 * size:
+            correction_above_rounding[w] = 1
 
-@wp.kernel(enable_backward=False)
-def cg_step_length(pq: wp.array(dtype=wp.float32), scalars: wp.array(dtype=wp.float32)):
-    """alpha = (r . z) / (p . J p), 0 for a degenerate direction (one thread)."""
-    alpha = float(0.0)
-    if pq[0] > 0.0:
-        alpha = scalars[RZ] / pq[0]
-    scalars[ALPHA] = alpha
+    @wp.kernel(enable_backward=False, module="unique")
+    def implicit_finish(
+        # Model:
+        model: ModelArrays,
+        params: ParamsArg,
+        newton: NewtonArg,
+        # In:
+        x: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        x_pred: wp.array(dtype=wp.vec3),
+        v_pred: wp.array(dtype=wp.vec3),
+        a: wp.array(dtype=wp.vec3),
+        # Out:
+        x_out: wp.array(dtype=wp.vec3),
+        v_out: wp.array(dtype=wp.vec3),
+        moved_too_far: wp.array(dtype=wp.int32),
+    ):
+        """x_{n+1} = x~ + beta dt^2 a_{n+1}, v_{n+1} = v~ + gamma dt a_{n+1}; the displacement
+        monitor. A world not stepped copies x and v."""
+        i = wp.tid()
+        w = int(0)
+        if wp.static(BATCHED):
+            w = model.vertex_world[i]
+            p = params[w]
+            n = newton[w]
+            if p.active == 0:
+                x_out[i] = x[i]
+                v_out[i] = v[i]
+                return
+        else:
+            p = params
+            n = newton
+        ai = a[i]
+        x_new = x_pred[i] + n.h * ai
+        x_out[i] = x_new
+        v_out[i] = v_pred[i] + n.gamma_dt * ai
+        if wp.length(x_new - x[i]) > p.displacement_limit:
+            moved_too_far[w] = 1
 
-
-@wp.kernel(enable_backward=False)
-def cg_check(
-    rz_new: wp.array(dtype=wp.float32),
-    tolerance_squared: float,
-    max_iterations: int,
-    scalars: wp.array(dtype=wp.float32),
-    counters: wp.array(dtype=wp.int32),
-    cg_active: wp.array(dtype=wp.int32),
-):
-    """After a CG iteration: beta_cg, the convergence test, the loop flag (one thread)."""
-    rz = scalars[RZ]
-    b = float(0.0)
-    if rz > 0.0:
-        b = rz_new[0] / rz
-    scalars[BETA_CG] = b
-    scalars[RZ] = rz_new[0]
-    it = counters[CG_ITERATION] + 1
-    counters[CG_ITERATION] = it
-    counters[CG_TOTAL] = counters[CG_TOTAL] + 1
-    active = int(1)
-    if rz_new[0] <= tolerance_squared * scalars[RZ0] or it >= max_iterations or not wp.isfinite(rz_new[0]):
-        active = 0
-    cg_active[0] = active
-
-
-@wp.kernel(enable_backward=False)
-def newton_check(
-    rr: wp.array(dtype=wp.float32),
-    ff: wp.array(dtype=wp.float32),
-    mm: wp.array(dtype=wp.float32),
-    rz: wp.array(dtype=wp.float32),
-    tolerance: float,
-    max_iterations: int,
-    scalars: wp.array(dtype=wp.float32),
-    counters: wp.array(dtype=wp.int32),
-    correction_above_rounding: wp.array(dtype=wp.int32),
-    newton_active: wp.array(dtype=wp.int32),
-    cg_active: wp.array(dtype=wp.int32),
-):
-    """After a residual evaluation: convergence, whether to iterate, the CG start (one thread).
-
-    Converged when the relative residual |R| / (|F_s| + |M a|) (2-norms over all vertices;
-    0 for a state at rest) is at most ``tolerance``, or when the last Newton correction
-    moved no vertex by more than :data:`ROUNDING_ULPS` float32 units of its own coordinates
-    (flagged per vertex by :func:`newton_apply`): there the float32 forces cannot resolve a
-    smaller residual, and the positions are as accurate as float32 allows.
-    """
-    scale = wp.sqrt(ff[0]) + wp.sqrt(mm[0])
-    rel = float(0.0)
-    if scale > 0.0:
-        rel = wp.sqrt(rr[0]) / scale
-    if not wp.isfinite(rr[0]):
-        rel = rr[0]
-    scalars[RESIDUAL] = rel
-    it = counters[NEWTON_ITERATION]
-    converged = rel <= tolerance
-    if it > 0 and correction_above_rounding[0] == 0:
-        converged = True
-    correction_above_rounding[0] = 0
-    active = int(1)
-    if converged or it >= max_iterations or not wp.isfinite(rel):
-        active = 0
-        if not converged:
-            counters[FAILED_STEPS] = counters[FAILED_STEPS] + 1
-        if not (rel <= scalars[MAX_RESIDUAL]):
-            scalars[MAX_RESIDUAL] = rel
-        if it > counters[MAX_NEWTON]:
-            counters[MAX_NEWTON] = it
-        counters[STEPS] = counters[STEPS] + 1
-    else:
-        counters[NEWTON_ITERATION] = it + 1
-    newton_active[0] = active
-    scalars[RZ] = rz[0]
-    scalars[RZ0] = rz[0]
-    scalars[BETA_CG] = 0.0
-    counters[CG_ITERATION] = 0
-    go = int(0)
-    if active == 1 and rz[0] > 0.0:
-        go = 1
-    cg_active[0] = go
-
-
-@wp.kernel(enable_backward=False)
-def newton_start(counters: wp.array(dtype=wp.int32), newton_active: wp.array(dtype=wp.int32)):
-    """Start a step's Newton loop (one thread)."""
-    counters[NEWTON_ITERATION] = 0
-    newton_active[0] = 1
-
-
-ROUNDING_ULPS = wp.constant(4.0)
-"""A Newton correction this many float32 units of a vertex's coordinates or less is rounding."""
-
-
-@wp.kernel(enable_backward=False)
-def newton_apply(
-    h: float,
-    x_pred: wp.array(dtype=wp.vec3),
-    delta: wp.array(dtype=wp.vec3),
-    a: wp.array(dtype=wp.vec3),
-    correction_above_rounding: wp.array(dtype=wp.int32),
-):
-    """a += delta; flags a vertex whose position moves by more than float32 rounding."""
-    i = wp.tid()
-    d = delta[i]
-    a_new = a[i] + d
-    a[i] = a_new
-    x = x_pred[i] + h * a_new
-    size = wp.max(wp.max(wp.abs(x[0]), wp.abs(x[1])), wp.abs(x[2]))
-    move = h * wp.max(wp.max(wp.abs(d[0]), wp.abs(d[1])), wp.abs(d[2]))
-    if move > ROUNDING_ULPS * 1.1920929e-07 * size:
-        correction_above_rounding[0] = 1
-
-
-@wp.kernel(enable_backward=False)
-def implicit_finish(
-    h: float,
-    gamma_dt: float,
-    displacement_limit: float,
-    # In:
-    x: wp.array(dtype=wp.vec3),
-    x_pred: wp.array(dtype=wp.vec3),
-    v_pred: wp.array(dtype=wp.vec3),
-    a: wp.array(dtype=wp.vec3),
-    # Out:
-    x_out: wp.array(dtype=wp.vec3),
-    v_out: wp.array(dtype=wp.vec3),
-    moved_too_far: wp.array(dtype=wp.int32),
-):
-    """x_{n+1} = x~ + beta dt^2 a_{n+1}, v_{n+1} = v~ + gamma dt a_{n+1}; the displacement monitor."""
-    i = wp.tid()
-    ai = a[i]
-    x_new = x_pred[i] + h * ai
-    x_out[i] = x_new
-    v_out[i] = v_pred[i] + gamma_dt * ai
-    if wp.length(x_new - x[i]) > displacement_limit:
-        moved_too_far[0] = 1
+    return ImplicitKernels(
+        implicit_predict,
+        newton_start,
+        implicit_forces,
+        implicit_residual,
+        newton_check,
+        hessian_apply,
+        tangent_apply,
+        cg_step_length,
+        cg_update,
+        cg_check,
+        newton_apply,
+        implicit_finish,
+    )

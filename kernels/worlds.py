@@ -101,3 +101,8 @@ def world_has(p: WorldParams, bit: int, mixed: int):
     """Whether world ``p`` runs the term ``bit``, known at compile time unless ``mixed`` has the bit
     (the batch's worlds differ on it); only called where the kernel has the term at all."""
     return (mixed & bit) == 0 or (p.terms & bit) != 0
+
+
+def params_arg(batched: bool):
+    """A kernel's parameter type: a :class:`WorldParams` array in a batch, one by value alone."""
+    return wp.array(dtype=WorldParams) if batched else WorldParams

@@ -111,10 +111,17 @@ def test_batch_of_scenes_that_must_share_keys_is_an_input_error():
 
 
 def test_batch_refuses_what_it_does_not_step_yet():
-    contact = cw.Scene(mesh={"phantom": {"subdivisions": 1}}, self_intersection={}, solver={"adaptive": True})
+    contact = cw.Scene(mesh={"phantom": {"subdivisions": 1}}, self_intersection={})
+    implicit_skull = cw.Scene(
+        mesh={"phantom": {"subdivisions": 1}}, skull={"ellipsoid": {"center": [0, 0, 0], "radii": [90, 90, 90]}},
+        solver={"integrator": "newmark-implicit"},
+    )
     with pytest.raises(SceneError) as raised:
         Batch([contact], device="cpu")
-    assert "[self_intersection]" in str(raised.value) and "solver.adaptive" in str(raised.value)
+    assert "[self_intersection]" in str(raised.value)
+    with pytest.raises(SceneError) as raised:
+        Batch([implicit_skull], device="cpu")
+    assert "[skull]" in str(raised.value) and "newmark-implicit" in str(raised.value)
 
 
 def fast_growth(mesh) -> dict:
@@ -163,6 +170,87 @@ def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path):
             constrained[w] = max(constrained[w], batch.world_measures(w)["constrained_vertices"])
     assert min(constrained) > 0  # both skulls acted
     assert "constrained_vertices" not in batch.world_measures(2)
+
+
+def grown(subdivisions, seed, **model) -> tuple:
+    """A phantom and its fast growth (:func:`fast_growth`), with ``model`` on top."""
+    mesh = cw.make_phantom(subdivisions=subdivisions, seed=seed)
+    return mesh, {**fast_growth(mesh), **model}
+
+
+def implicit(mesh, model, **solver):
+    return cw.Scene(mesh=mesh, model=model, solver={"integrator": "newmark-implicit", "steps_per_frame": STEPS, **solver})
+
+
+def assert_worlds_match(batch, alone, calls):
+    """Step the batch and each scene alone by ``calls`` ((n, check) pairs); after each, every world
+    has the positions, velocities, measures (solver statistics and dt included) and status of its
+    scene alone (a world that fails alone fails in the batch with the same message). Returns
+    the batch's measures after each call."""
+    errors, seen = [None] * len(alone), []
+    for n, check in calls:
+        batch.step(n, check=check)
+        for w, sim in enumerate(alone):
+            if errors[w] is None:
+                try:
+                    sim.step(n, check=check)
+                except cw.NumericalError as e:
+                    errors[w] = e
+        for w, sim in enumerate(alone):
+            assert same_bits(batch.positions(w), sim.positions()), w
+            assert same_bits(batch.velocities(w), sim.velocities()), w
+            assert batch.world_measures(w) == sim.measures(), w
+            assert batch.status()[w] == ("running" if errors[w] is None else f"failed: {errors[w]}"), w
+        seen.append(batch.measures())
+    assert batch.step_counts == [sim.step_count for sim in alone]
+    return seen
+
+
+def test_implicit_worlds_iterate_to_their_own_tolerance(device):
+    """Implicit worlds that differ in mesh, terms and every Newton and CG setting: each takes the
+    Newton and CG iterations of its scene alone (one more Newton iteration than another), and
+    frames bit for bit its own."""
+    a, b = grown(1, 1), grown(2, 2, damping=0.0, elastic_relaxation_time=float("inf"))
+    ellipsoid = cw.make_phantom(subdivisions=1, shape="ellipsoid")
+    scenes = [
+        implicit(*a, dt=2.0, newton_tolerance=1e-6),
+        implicit(*b, dt=0.5, cg_tolerance=1e-2, newton_max_iterations=8),
+        implicit(ellipsoid, {"bending_stiffness": 0.0, "density": 2.0, "growth_rate": 0.0}, beta=0.3, gamma=0.6),
+    ]
+    batch = Batch(scenes, device=device)
+    alone = [cw.Simulation(s, device=device) for s in scenes]
+    assert batch.solver.terms.mixed != 0
+    seen = assert_worlds_match(batch, alone, ((STEPS, True), (1, False), (STEPS + 1, True)))
+    assert batch.status() == ["running"] * 3
+    newton = [m["newton_iterations"] for m in seen[0]]
+    cg = [m["cg_iterations"] for m in seen[0]]
+    assert max(newton) > min(newton) >= 1 and len(set(cg)) > 1, (newton, cg)
+
+
+@pytest.mark.parametrize("integrator", ["newmark-explicit", "newmark-implicit"])
+def test_adaptive_worlds_sub_step_alone(device, integrator):
+    """With solver.adaptive, a world whose check fails (explicit: a stiff world at too large a dt)
+    or whose Newton solve stops above its tolerance (implicit: one iteration allowed) redoes its
+    steps as sub-steps, as it does alone, while a world that passes keeps its dt."""
+    mesh, model = grown(1, 3)
+    settings = {"integrator": integrator, "steps_per_frame": STEPS, "adaptive": True}
+    if integrator == "newmark-explicit":
+        needs = {"model": {"elastic_stiffness": 2000.0, "growth_rate": 0.02}, "solver": {**settings, "dt": 1.0}}
+    else:
+        needs = {"model": model, "solver": {**settings, "dt": 2.0, "newton_tolerance": 1e-6, "newton_max_iterations": 1}}
+    other, other_model = grown(2, 4)
+    scenes = [
+        cw.Scene(mesh=mesh, **needs),
+        cw.Scene(mesh=other, model=other_model, solver={**settings, "dt": 0.5}),
+        cw.Scene(mesh=other, model=other_model, solver={**settings, "adaptive": False}),
+    ]
+    batch = Batch(scenes, device=device)
+    alone = [cw.Simulation(s, device=device) for s in scenes]
+    seen = assert_worlds_match(batch, alone, ((STEPS, True), (STEPS, True), (1, False), (STEPS, True)))
+    assert batch.status()[1:] == ["running"] * 2
+    dts = [[m.get("dt") for m in frame] for frame in seen]
+    assert all(frame[0] < scenes[0].solver.dt for frame in dts)  # the first world sub-steps
+    assert all(frame[1] == 0.5 and frame[2] is None for frame in dts)  # the others keep their dt
 
 
 def test_batch_command_writes_each_scene_s_run_folder(tmp_path, device):
