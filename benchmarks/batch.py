@@ -14,6 +14,7 @@ per measurement (to stdout, or appended to ``--json FILE``), a table at the end.
     python benchmarks/batch.py --json batch.jsonl                   # B = 1, 16, 64, 256, 1024 on GPUs, 1, 4 on the CPU
     python benchmarks/batch.py --devices cpu --worlds 1,2,4 --json batch-cpu.jsonl
     python benchmarks/batch.py --variants none,ellipsoid --json batch.jsonl   # each world in its own skull too
+    python benchmarks/batch.py --integrator newmark-implicit --json batch.jsonl  # implicit worlds (no skull)
 
 Meshes: ``--seeds N`` distinct phantoms are built (each takes about a second
 on the host) and world w has seed ``w % N``; worlds with equal seeds are
@@ -42,14 +43,20 @@ inner forbidden ellipsoid, as ``benchmarks/step.py`` builds them (the mesh shrun
 it must, ``skull.fit = "shrink"``)."""
 
 
-def measure(meshes: list, worlds: int, device: str, frames: int, steps_per_frame: int, variant: str = "none") -> dict:
+def measure(
+    meshes: list, worlds: int, device: str, frames: int, steps_per_frame: int, variant: str = "none",
+    integrator: str = "newmark-explicit",
+) -> dict:
     t0 = time.perf_counter()
     sections = [skull_sections(variant, mesh, Path(".")) for mesh in meshes]
     for section in sections:
         if "skull" in section:
             section["skull"]["fit"] = "shrink"  # the fetal phantom's lobes may reach past the ellipsoid
     scenes = [
-        cw.Scene(mesh=meshes[w % len(meshes)], solver={"steps_per_frame": steps_per_frame}, **sections[w % len(meshes)])
+        cw.Scene(
+            mesh=meshes[w % len(meshes)], solver={"steps_per_frame": steps_per_frame, "integrator": integrator},
+            **sections[w % len(meshes)],
+        )
         for w in range(worlds)
     ]
     batch = cw.Batch(scenes, device=device)
@@ -63,6 +70,8 @@ def measure(meshes: list, worlds: int, device: str, frames: int, steps_per_frame
         batch.step(steps_per_frame, check=False)
         wp.synchronize_device(device)
         times.append(time.perf_counter() - t)
+    stats = batch.solver.world_stats()  # implicit: each world's iterations over every step so far
+    steps = sum(st.get("steps", 0) for st in stats)
     t = time.perf_counter()
     batch.step(0, check=True)  # the monitor of every world alone (and the copy of the state it keeps)
     checked = time.perf_counter() - t
@@ -72,6 +81,7 @@ def measure(meshes: list, worlds: int, device: str, frames: int, steps_per_frame
     row = {
         "benchmark": "batch",
         "variant": variant,
+        "integrator": integrator,
         "device": device,
         "device_name": batch.device_name,
         "worlds": worlds,
@@ -86,6 +96,7 @@ def measure(meshes: list, worlds: int, device: str, frames: int, steps_per_frame
         "ns_per_triangle_step": per_step * 1e9 / triangles,
         "device_bytes_per_triangle": batch.device_bytes / triangles,
         "check_ms_per_frame": checked * 1e3,
+        "cg_iterations_per_world_step": sum(st["cg_iterations"] for st in stats) / steps if steps else None,
         "compile_s": compile_before,
         "graph_capture_s": batch.compile_time - compile_before,
         "setup_s": setup,
@@ -109,6 +120,7 @@ def main(argv=None) -> int:
     parser.add_argument("--steps-per-frame", type=int, default=None, help="steps per graph (default 100 on GPU, 5 on CPU)")
     parser.add_argument("--json", default=None, help="append JSON lines to this file instead of stdout")
     parser.add_argument("--variants", default="none", help=f"comma-separated: {', '.join(VARIANTS)}")
+    parser.add_argument("--integrator", default="newmark-explicit", choices=("newmark-explicit", "newmark-implicit"))
     args = parser.parse_args(argv)
     variants = args.variants.split(",")
     unknown = [v for v in variants if v not in VARIANTS]
@@ -127,7 +139,7 @@ def main(argv=None) -> int:
         for variant in variants:
             single = None  # us per step of B = 1 on this device, once measured
             for worlds in (int(b) for b in sizes.split(",")):
-                row = measure(meshes, worlds, device, frames, spf, variant)
+                row = measure(meshes, worlds, device, frames, spf, variant, args.integrator)
                 if worlds == 1:
                     single = row["us_per_batched_step"]
                 row["throughput_vs_1"] = worlds * single / row["us_per_batched_step"] if single else None
