@@ -6,8 +6,6 @@ no kernel reads what another thread of the same launch writes.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import warp as wp
 
@@ -16,9 +14,10 @@ from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
+from .kernels import bending, damping, elastic, growth, plasticity
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
-from .kernels.growth import rest_refresh_kernel, rest_update_kernel
+from .kernels.rest_state import rest_refresh_kernel, rest_update_kernel
 from .model import Model, State
 
 __all__ = ["ExplicitNewmarkSolver", "ImplicitNewmarkSolver", "make_solver"]
@@ -127,7 +126,7 @@ class _NewmarkSolver:
 
     @staticmethod
     def _decay(dt: float, tau: float) -> float:
-        return math.exp(-dt / tau) if math.isfinite(tau) else 1.0
+        return plasticity.decay(dt, tau)
 
     def _world_params(self, w: int, dt: float | None) -> WorldParams:
         """World w's :class:`WorldParams` for a step of ``dt``; None: the world is not stepped."""
@@ -201,7 +200,7 @@ class _NewmarkSolver:
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The plastic rest lengths of the springs and flaps with a vertex the self-intersection rule put
-        back (or the fused skull moved), at the final positions (``kernels/growth.py``, :func:`rest_refresh_kernel`)."""
+        back (or the fused skull moved), at the final positions (``kernels/rest_state.py``, :func:`rest_refresh_kernel`)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
@@ -234,7 +233,7 @@ class _NewmarkSolver:
         return self.constraints.self_intersection.step_start if self._starts_correction else 0
 
     def _update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The rest-state update at ``state_out.x`` (``kernels/growth.py``)."""
+        """The rest-state update at ``state_out.x`` (``kernels/rest_state.py``)."""
         m = self.model
         if not self._updates_rest_state:
             return
@@ -460,12 +459,12 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         """World w's :class:`~cortexwarp.kernels.implicit.NewtonParams` for a step of ``dt`` (None: not stepped)."""
         t = 0.0 if dt is None else dt
         gamma_dt = self._world_gamma[w] * t
-        damping = (self.model.worlds.models[w] if self.batched else self.model).damping
+        c = (self.model.worlds.models[w] if self.batched else self.model).damping
         n = K.NewtonParams()
         n.beta = self._beta[w]
         n.h = self._beta[w] * t * t
         n.gamma_dt = gamma_dt
-        n.mass_scale = 1.0 + damping * gamma_dt if self._world_terms[w].damping else 1.0
+        n.mass_scale = damping.host_mass_scale(c, gamma_dt) if self._world_terms[w].damping else 1.0
         n.newton_tolerance = self._newton_tolerance[w]
         n.newton_max_iterations = self._newton_max_iterations[w]
         n.cg_tolerance_squared = self._cg_tolerance[w] ** 2
@@ -618,12 +617,12 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
 def _terms_of(model: Model) -> StepTerms:
     """The terms one world's model runs: those whose constants do not make them vanish."""
     return StepTerms(
-        elastic=model.elastic_stiffness != 0.0,
-        bending=model.bending_stiffness != 0.0,
-        growth=model.has_growth,
-        elastic_plasticity=model.elastic_stiffness != 0.0 and model.has_elastic_plasticity,
-        bending_plasticity=model.bending_stiffness != 0.0 and model.has_bending_plasticity,
-        damping=model.damping != 0.0,
+        elastic=elastic.runs(model),
+        bending=bending.runs(model),
+        growth=growth.runs(model),
+        elastic_plasticity=plasticity.runs_elastic(model),
+        bending_plasticity=plasticity.runs_bending(model),
+        damping=damping.runs(model),
     )
 
 

@@ -31,9 +31,12 @@ from typing import NamedTuple
 
 import warp as wp
 
+from . import damping as damping_term
+from . import masses
 from . import worlds as W
-from .explicit import StepTerms, gather
-from .springs import spring_force
+from .explicit import StepTerms
+from .newmark import predict_position, predict_velocity
+from .springs import gather, gather_psd_block, pair_force, psd_spring_apply
 from .worlds import ModelArrays, params_arg, world_has
 
 # Indices into the (B, NUM_SCALARS) float scalars array of the solver, one row per world.
@@ -58,28 +61,6 @@ NUM_COUNTERS = wp.constant(6)
 NEWTON_DONE = wp.constant(0)  # not iterating in this step (converged, or a world not stepped)
 NEWTON_ITERATING = wp.constant(1)
 NEWTON_FINISHING = wp.constant(2)  # stopped by this iteration's check; applies its last correction
-
-
-@wp.func
-def psd_spring_apply(d: wp.vec3, rest: float, stiffness: float, p: wp.vec3):
-    """H p for the PSD-projected stiffness block of a spring with end difference d."""
-    l2 = wp.dot(d, d)
-    length = wp.sqrt(l2)
-    u = d / length
-    along = wp.dot(u, p)
-    transverse = wp.max(length - rest, 0.0) / l2
-    return stiffness * (transverse * (p - along * u) + (rest / l2) * along * u)
-
-
-@wp.func
-def psd_spring_block(d: wp.vec3, rest: float, stiffness: float):
-    """The PSD-projected 3x3 stiffness block of a spring with end difference d."""
-    l2 = wp.dot(d, d)
-    length = wp.sqrt(l2)
-    u = d / length
-    uu = wp.outer(u, u)
-    transverse = wp.max(length - rest, 0.0) / l2
-    return stiffness * (transverse * (wp.identity(n=3, dtype=float) - uu) + (rest / l2) * uu)
 
 
 @wp.struct
@@ -191,12 +172,9 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False) -> ImplicitKern
             if p.active == 0:
                 return
         dt = p.dt
-        x_pred[i] = x[i] + dt * v[i] + (dt * dt * (0.5 - n.beta)) * ai
-        v_pred[i] = v[i] + (dt * (1.0 - p.gamma)) * ai
-        area = float(0.0)
-        for k in range(model.vertex_triangle_start[i], model.vertex_triangle_start[i + 1]):
-            area += rest_area[model.vertex_triangles[k] // 3]
-        mass[i] = p.density * area / 3.0
+        x_pred[i] = predict_position(x[i], v[i], ai, dt, n.beta)
+        v_pred[i] = predict_velocity(v[i], ai, dt, p.gamma)
+        mass[i] = masses.mass(p.density, masses.vertex_area(model.vertex_triangle_start, model.vertex_triangles, rest_area, i))
 
     @wp.kernel(enable_backward=False, module="unique")
     def newton_start(
@@ -248,14 +226,18 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False) -> ImplicitKern
         if wp.static(ELASTIC):
             if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
                 ij = model.edges[e]
-                d = (x_pred[ij[0]] + h * a[ij[0]]) - (x_pred[ij[1]] + h * a[ij[1]])
-                elastic_force[e] = spring_force(d, wp.length(d), rest_length[e], p.elastic_stiffness)
+                force, length = pair_force(
+                    x_pred[ij[0]] + h * a[ij[0]], x_pred[ij[1]] + h * a[ij[1]], rest_length[e], p.elastic_stiffness
+                )
+                elastic_force[e] = force
         if wp.static(BENDING):
             if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
                 pq = model.flaps[e]
                 if pq[0] >= 0:
-                    d = (x_pred[pq[0]] + h * a[pq[0]]) - (x_pred[pq[1]] + h * a[pq[1]])
-                    bending_force[e] = spring_force(d, wp.length(d), bending_rest_length[e], p.bending_stiffness)
+                    force, length = pair_force(
+                        x_pred[pq[0]] + h * a[pq[0]], x_pred[pq[1]] + h * a[pq[1]], bending_rest_length[e], p.bending_stiffness
+                    )
+                    bending_force[e] = force
 
     @wp.kernel(enable_backward=False, module="unique")
     def implicit_residual(
@@ -303,28 +285,24 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False) -> ImplicitKern
         if wp.static(ELASTIC):
             if world_has(world, wp.static(W.ELASTIC), wp.static(MIXED)):
                 f += gather(model.vertex_edge_start, model.vertex_edges, elastic_force, i)
-                for k in range(model.vertex_edge_start[i], model.vertex_edge_start[i + 1]):
-                    code = model.vertex_edges[k]
-                    e = code >> 1
-                    j = model.edges[e][1 - (code & 1)]
-                    block += psd_spring_block(xi - (x_pred[j] + h * a[j]), rest_length[e], world.elastic_stiffness)
+                block = gather_psd_block(
+                    block, model.vertex_edge_start, model.vertex_edges, model.edges, rest_length, world.elastic_stiffness,
+                    x_pred, a, h, xi, i,
+                )
         if wp.static(BENDING):
             if world_has(world, wp.static(W.BENDING), wp.static(MIXED)):
                 f += gather(model.vertex_flap_start, model.vertex_flaps, bending_force, i)
-                for k in range(model.vertex_flap_start[i], model.vertex_flap_start[i + 1]):
-                    code = model.vertex_flaps[k]
-                    e = code >> 1
-                    j = model.flaps[e][1 - (code & 1)]
-                    block += psd_spring_block(xi - (x_pred[j] + h * a[j]), bending_rest_length[e], world.bending_stiffness)
+                block = gather_psd_block(
+                    block, model.vertex_flap_start, model.vertex_flaps, model.flaps, bending_rest_length, world.bending_stiffness,
+                    x_pred, a, h, xi, i,
+                )
         ma = m * ai
         res = ma - f
         mass_scale = float(1.0)
         if wp.static(DAMPING):
             if world_has(world, wp.static(W.DAMPING), wp.static(MIXED)):
-                damping = world.damping
-                gamma_dt = n.gamma_dt
-                res += (damping * m) * (v_pred[i] + gamma_dt * ai)
-                mass_scale = 1.0 + damping * gamma_dt
+                res += damping_term.residual(world.damping, m, v_pred[i], n.gamma_dt, ai)
+                mass_scale = damping_term.tangent_mass_scale(world.damping, n.gamma_dt)
         residual[i] = res
         force[i] = f
         inertia[i] = ma
