@@ -78,7 +78,7 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
     from .cli import draw_measures
     from .constraints import fit_note
     from .output import check_run_folder
-    from .runner import _read_frame, _write_frame, open_writer
+    from .runner import _read_frame, _write_frame, newton_warning, open_writer
     from .stability import stable_dt_warning
 
     if folders is None:
@@ -104,7 +104,7 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
     worlds = [_World(batch, w) for w in range(batch.num_worlds)]
     frames = [int(scene.solver.frames) for scene in scenes]
     writers = []
-    open_worlds = set()
+    open_worlds, warned = set(), set()  # warned: worlds warned of unconverged Newton solves
 
     def close(w: int, status: str, signal: str | None = None) -> None:
         wall = _time.perf_counter() - started
@@ -132,7 +132,10 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
                     if not quiet:
                         print(f"cortexwarp: error: {names[w]}: {message}", file=sys.stderr)
                     continue
-                _write_frame(writers[w], _read_frame(worlds[w]))
+                warning = newton_warning(frame, _write_frame(writers[w], _read_frame(worlds[w])))
+                if warning and w not in warned and not quiet:
+                    warned.add(w)
+                    print(f"cortexwarp: warning: {names[w]}: {warning}", file=sys.stderr)
                 if frame == frames[w]:
                     batch.finish(w)
                     close(w, "completed")

@@ -247,14 +247,10 @@ def run(
                 "vertex put back (self-intersection passes ran out: self_intersection.max_passes); "
                 "later frames may too: see fallback_steps in measures.csv",
             )
-        if measures.get("newton_failed_steps") and "newton" not in warned:
+        newton = newton_warning(done, measures)
+        if newton and "newton" not in warned:
             warned.add("newton")
-            report(
-                "warning",
-                f"frame {done}: {measures['newton_failed_steps']:.0f} implicit steps stopped "
-                f"above solver.newton_tolerance (largest relative residual {measures['newton_residual']:.3g}); "
-                "later frames may too: see newton_failed_steps in measures.csv",
-            )
+            report("warning", newton)
         if progress is not None:
             if done == 0:
                 progress(FrameProgress(0, frames, this.step, this.time, measures, None, None))
@@ -435,6 +431,17 @@ def _keep(writer, sim, frame: _Frame, number: int, scene_dict) -> None:
 
         with signals.deferred():
             write_checkpoint(writer.out, sim, frame=number, scene_dict=scene_dict, state=frame.state)
+
+
+def newton_warning(done: int, measures: dict) -> str | None:
+    """The warning of frame ``done`` whose implicit steps stopped above the Newton tolerance, or None."""
+    if not measures.get("newton_failed_steps"):
+        return None
+    return (
+        f"frame {done}: {measures['newton_failed_steps']:.0f} implicit steps stopped "
+        f"above solver.newton_tolerance (largest relative residual {measures['newton_residual']:.3g}); "
+        "later frames may too: see newton_failed_steps in measures.csv"
+    )
 
 
 def _write_frame(writer, frame: _Frame) -> dict[str, float]:
