@@ -14,10 +14,10 @@ from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
-from .kernels import bending, damping, elastic, growth, plasticity
+from .kernels import damping, plasticity
 from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
-from .kernels.rest_state import rest_refresh_kernel, rest_update_kernel
+from .kernels.rest_state import refresh_kernel
 from .model import Model, State
 
 __all__ = ["ExplicitNewmarkSolver", "ImplicitNewmarkSolver", "make_solver"]
@@ -55,7 +55,7 @@ class _NewmarkSolver:
         worlds = model.worlds.models if self.batched else (model,)
         if self.batched and constraints is not None and constraints.self_intersection is not None:
             raise ValueError("a batch of worlds has no self-intersection")
-        self._world_terms = tuple(_terms_of(m) for m in worlds)
+        self._world_terms = tuple(StepTerms.of(m) for m in worlds)
         self._world_gamma = _per_world(gamma, len(worlds))
         self.displacement_limits = _per_world(displacement_limit, len(worlds))
         """Each world's bound on one step's motion of a vertex [mm]."""
@@ -91,7 +91,7 @@ class _NewmarkSolver:
         }
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
-        self._rest_update = rest_update_kernel(self.terms, batched=self.batched)
+        self._rest_update = refresh_kernel(self.terms, batched=self.batched)
         self._refreshes_rest_state = self.terms.elastic_plasticity or self.terms.bending_plasticity
         self._skull_refreshed = (
             self._skull_rule is not None and constraints.self_intersection is not None and self._refreshes_rest_state
@@ -101,7 +101,7 @@ class _NewmarkSolver:
         hold up a whole warp of threads)."""
         self._skull_moved = wp.zeros(model.num_vertices, dtype=wp.int32, device=model.device) if self._skull_refreshed else None
         """(V,) int32 with :attr:`_skull_refreshed`: 1 for each vertex the skull moved or held in the step, else 0."""
-        self._rest_refresh = rest_refresh_kernel(self.terms, skull=self._skull_refreshed)
+        self._rest_refresh = refresh_kernel(self.terms, moved=True, skull=self._skull_refreshed) if not self.batched else None
         self._edge_kernel = edge_kernel(
             self.terms, rest_update=constraints is None or self.fuses_constraints, batched=self.batched
         )
@@ -200,26 +200,22 @@ class _NewmarkSolver:
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The plastic rest lengths of the springs and flaps with a vertex the self-intersection rule put
-        back (or the fused skull moved), at the final positions (``kernels/rest_state.py``, :func:`rest_refresh_kernel`)."""
+        back (or the fused skull moved), at the final positions (``kernels/rest_state.py``, :func:`refresh_kernel` with ``moved``)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
             dim=m.num_edges,
             inputs=[
-                m.edges,
-                m.flaps,
-                m.edge_triangles,
-                self._decay(dt, m.elastic_relaxation_time),
-                self._decay(dt, m.bending_relaxation_time),
+                m.arrays,
+                self.params(dt),
                 state_out.x,
                 state_in.rest_length,
                 state_in.bending_rest_length,
                 state_in.rest_area,
-                state_out.rest_area,
                 self.constraints.self_intersection.put_back,
                 self._skull_moved,
             ],
-            outputs=[state_out.rest_length, state_out.bending_rest_length],
+            outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,
         )
 
@@ -247,6 +243,8 @@ class _NewmarkSolver:
                 state_in.rest_length,
                 state_in.bending_rest_length,
                 state_in.rest_area,
+                None,
+                None,
             ],
             outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,
@@ -612,18 +610,6 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             device=d,
         )
         self._constrain_and_update_rest_state(state_in, state_out, dt)
-
-
-def _terms_of(model: Model) -> StepTerms:
-    """The terms one world's model runs: those whose constants do not make them vanish."""
-    return StepTerms(
-        elastic=elastic.runs(model),
-        bending=bending.runs(model),
-        growth=growth.runs(model),
-        elastic_plasticity=plasticity.runs_elastic(model),
-        bending_plasticity=plasticity.runs_bending(model),
-        damping=damping.runs(model),
-    )
 
 
 def _per_world(value, count: int) -> tuple[float, ...]:
