@@ -19,6 +19,7 @@ import platform
 import re
 import shutil
 import socket
+import threading
 import time as _time
 from importlib import metadata
 from pathlib import Path
@@ -329,6 +330,11 @@ class RunWriter:
         self._lock = None
         self._reserve = None
         self._write_error: WriteError | None = None
+        self._committing: threading.Thread | None = None
+        """The thread committing the last frame written (:meth:`wait_committed`), or None."""
+        self._commit_error: BaseException | None = None
+        self._before_commit: tuple | None = None
+        """What :meth:`write_frame` changed for the frame being committed, restored if its commit fails."""
         self._info: dict[str, Any] = {
             "status": self.status,
             "started": _time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -486,8 +492,10 @@ class RunWriter:
         positions: np.ndarray,
         measures: Mapping[str, Any],
     ) -> None:
-        """Append the next frame, force it to the disk and commit it: readers see the frame
-        only once every dataset of it is on the disk (``frames_committed``, ``docs/outputs.md``).
+        """Append the next frame and commit it: its rows are written and flushed here, then a
+        thread forces them to the disk and raises ``frames_committed`` (``docs/outputs.md``),
+        while the caller goes on (the next frame's steps); readers see the frame only then.
+        The next call, :meth:`wait_committed` and :meth:`close` wait for that commit.
 
         Args:
             step: steps done at this frame.
@@ -505,6 +513,7 @@ class RunWriter:
         """
         if self._closed:
             raise RuntimeError("write_frame on a closed RunWriter")
+        self.wait_committed()
         if self._write_error is not None:
             raise self._write_error
         positions = np.asarray(positions)
@@ -543,11 +552,14 @@ class RunWriter:
                 ds = h5[name]
                 ds.resize(frame + 1, axis=0)
                 ds[frame] = value
-            _commit(h5, frame + 1)
+            h5.flush()
         with self._writing("measures.csv"):
             self._csv.writerow([frame, int(step), repr(float(time))] + [repr(scalars[k]) for k in self._measure_names])
             self._csv_file.flush()
 
+        info = {k: self._info[k] for k in ("steps", "frames_written", "final_measures")}
+        self._before_commit = (self.frames_written, self._csv_end, info, self._last)
+        self._start_commit(frame + 1)
         self.frames_written = frame + 1
         self._csv_end = self._csv_file.tell()
         self._info["steps"] = int(step)
@@ -557,6 +569,38 @@ class RunWriter:
 
         if frame % self.mesh_every == 0 or frame == self.frames:
             self._snapshot(frame, float(time))
+
+    def _start_commit(self, frames: int) -> None:
+        """Commit the first ``frames`` frames of ``frames.h5`` on a thread of its own (the disk's
+        wait overlaps the next frame's steps)."""
+
+        def commit() -> None:
+            try:
+                with self._writing("frames.h5"):
+                    _commit(self._h5, frames)
+            except BaseException as e:  # raised again in the caller's thread by wait_committed
+                self._commit_error = e
+
+        self._committing = threading.Thread(target=commit, name="cortexwarp-commit")
+        self._committing.start()
+
+    def wait_committed(self) -> None:
+        """Wait until the last frame written is committed: forced to the disk, and counted by
+        readers. A checkpoint of a frame is written only after this, so that it never runs ahead
+        of ``frames.h5``.
+
+        Raises:
+            WriteError: the commit failed; that frame is dropped (every earlier one stays).
+        """
+        if self._committing is None:
+            return
+        self._committing.join()
+        self._committing = None
+        if self._commit_error is not None:
+            frames, self._csv_end, info, self._last = self._before_commit
+            self.frames_written = frames
+            self._info.update(info)
+            raise self._commit_error
 
     def log(self, kind: str, message: str) -> None:
         """Record a warning or note of the run: a line in ``run.log`` at once, and an entry of
@@ -710,8 +754,14 @@ class RunWriter:
         if self._closed:
             return
         self._closed = True
-        failed_before = self._write_error is not None
+        pending = self._committing
+        if pending is not None:
+            pending.join()
+        # A commit that failed unseen (no write after it) is this call's failure to report.
+        failed_before = self._write_error is not None and not (pending is not None and self._commit_error is not None)
         try:
+            with contextlib.suppress(WriteError):  # recorded in _write_error; the counts are the committed frames'
+                self.wait_committed()
             with self._writing("frames.h5"):
                 if self._h5 is not None and self._measure_names is not None:
                     for group in ("frames", "measures"):

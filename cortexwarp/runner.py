@@ -448,10 +448,12 @@ def _read_frame(sim, hulls=None, *, state: bool = False) -> _Frame:
 
 
 def _keep(writer, sim, frame: _Frame, number: int, scene_dict) -> None:
-    """Write the checkpoint of ``frame`` (number ``number``), now on disk, where it holds a state."""
+    """Write the checkpoint of ``frame`` (number ``number``) where it holds a state, once the frame
+    is committed in ``frames.h5``."""
     if frame.state is not None:
         from .checkpoint import write_checkpoint
 
+        writer.wait_committed()
         with signals.deferred():
             write_checkpoint(writer.out, sim, frame=number, scene_dict=scene_dict, state=frame.state)
 

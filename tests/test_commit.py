@@ -128,12 +128,18 @@ def test_resume_refuses_a_checkpoint_past_the_committed_frames(committed, tmp_pa
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
 
+def _writer(out, sim, scene):
+    return output.RunWriter(
+        out, faces=sim.faces, scene_toml=scene.to_toml(), scene=scene.to_dict(), frames=FRAMES,
+        mesh_every=FRAMES, formats=(), device="cpu", device_name=sim.device_name,
+    )
+
+
 def test_each_frame_is_on_the_disk_before_it_is_committed(tmp_path, monkeypatch):
-    """At some fsync of each frame the file holds the frame's data but not yet its commit (the
-    data are forced to the disk first), and at a later one its commit; between frames, the
-    marker equals the frames written."""
+    """At some fsync of each frame's commit the file holds the frame's rows but not yet its
+    marker (the rows are forced to the disk first), and at a later one the marker; once the
+    commit is done, the marker equals the frames written."""
     seen = []
-    writer = None
 
     def fsync(fd):
         h5 = writer._h5
@@ -141,19 +147,61 @@ def test_each_frame_is_on_the_disk_before_it_is_committed(tmp_path, monkeypatch)
         real_fsync(fd)
 
     real_fsync = output.os.fsync
-    sim = cw.Simulation(tiny_scene(), device="cpu")
     scene = tiny_scene()
-    writer = output.RunWriter(
-        tmp_path / "run", faces=sim.faces, scene_toml=scene.to_toml(), scene=scene.to_dict(), frames=FRAMES,
-        mesh_every=FRAMES, formats=(), device="cpu", device_name=sim.device_name,
-    )
+    sim = cw.Simulation(scene, device="cpu")
+    writer = _writer(tmp_path / "run", sim, scene)
     monkeypatch.setattr(output.os, "fsync", fsync)
     measures = sim.measures(per_vertex=True)
     for frame in range(FRAMES + 1):
         seen.clear()
         writer.write_frame(step=frame * SPF, time=float(frame), positions=sim.positions(), measures=measures)
-        first_data = seen.index((frame + 1, frame))  # the frame's data forced to the disk, not yet committed
-        assert (frame + 1, frame + 1) in seen[first_data + 1 :]  # then its commit
+        writer.wait_committed()
+        first_data = seen.index((frame + 1, frame))  # the frame's rows forced to the disk, not yet committed
+        assert (frame + 1, frame + 1) in seen[first_data + 1 :]  # then its marker
         assert writer._h5.attrs[FRAMES_COMMITTED] == frame + 1 == writer.frames_written
     monkeypatch.undo()
     writer.close("completed")
+
+
+@pytest.mark.parametrize("seen_by", ["the next frame", "close"])
+def test_a_commit_that_fails_drops_its_frame_from_every_file(tmp_path, monkeypatch, seen_by):
+    """The disk fails while frame 2 is committed: the write after it (or the close) reports it,
+    and the run folder holds frames 0 and 1 alone, in frames.h5, measures.csv and run.json."""
+    import errno
+    import json
+
+    from cortexwarp.errors import WriteError
+
+    scene = tiny_scene()
+    sim = cw.Simulation(scene, device="cpu")
+    out = tmp_path / "run"
+    writer = _writer(out, sim, scene)
+    measures = sim.measures(per_vertex=True)
+
+    def write(frame):
+        writer.write_frame(step=frame * SPF, time=float(frame), positions=sim.positions(), measures=measures)
+
+    write(0)
+    write(1)
+    writer.wait_committed()
+
+    def broken(fd):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(output.os, "fsync", broken)
+    write(2)
+    monkeypatch.undo()
+    with pytest.raises(WriteError, match="frames.h5: cannot write: Input/output error") as e:
+        if seen_by == "close":
+            writer.close("completed")  # marks the run failed
+        else:
+            write(3)
+    writer.close(f"failed: {e.value}")  # as cw.run closes after a failed write (after close: nothing)
+    with cw.open_run(out) as run:
+        assert len(run) == 2 and run.status.startswith("failed: ")
+        np.testing.assert_array_equal(run.steps, [0, SPF])
+    info = json.loads((out / "run.json").read_text())
+    assert info["frames_written"] == 2 and info["steps"] == SPF
+    assert (out / "measures.csv").read_text().count("\n") == 3  # the header and frames 0 and 1
+    with h5py.File(out / "frames.h5", "r", locking=False) as f:
+        assert f["frames/positions"].shape[0] == 2 and f.attrs[FRAMES_COMMITTED] == 2

@@ -240,6 +240,7 @@ def test_frame_cut_off_midway_is_dropped(tmp_path, cut):
     written, but not flushed) leaves exactly the finished frames in both files."""
     writer = make_writer(tmp_path)
     write_frames(writer, 2)
+    writer.wait_committed()  # the last frame's commit flushes on its own thread
 
     def interrupted_flush():
         raise KeyboardInterrupt
