@@ -914,7 +914,7 @@ class FrameArray:
 class Run:
     """A run folder read back: open with :func:`open_run` (layout in ``docs/outputs.md``).
 
-    Every frame ``frames.h5`` holds whole is read: where a run was stopped while it wrote a
+    Every frame ``frames.h5`` has committed is read: where a run was stopped while it wrote a
     frame, that frame is left out. Scalars are read at once; positions and per-vertex
     measures are read frame by frame where indexed. A run still being written is read as it
     stood when opened. Close it (or use it in a ``with`` block) to release ``frames.h5``.

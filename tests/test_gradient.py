@@ -11,10 +11,10 @@ tangent plane and leaves out the wall's curvature, whose effect is of the order 
 penetration depth over the radius; the measured errors are 0.3 % (growth rate) and 1.5 %
 (initial positions) with every vertex on the wall, and we allow 2 % and 5 %. In self-contact the
 adjoint is exact for the run with the rule's corrections held fixed (central differences of that
-run agree to 0.3 %; we allow 1e-2); against the run itself it is approximate, with errors
-measured on four targets of at most 8 % (growth rate) and 4 % (initial positions) along its own
-gradient on the contact patch and 3.4 % and 0.2 % over the whole surface; we allow 12 %, 6 %,
-5 % and 1 %.
+run agree to 0.5 %; we allow 1e-2); against the run itself it is approximate, with errors
+measured on four targets of at most 8 % (growth rate), 8.5 % (carrying capacity) and 4 % (initial
+positions) along its own gradient on the contact patch and 3.4 %, 3.6 % and 0.2 % over the whole
+surface; we allow 12 %, 12 %, 6 % and 5 %, 5 %, 1 %.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import pytest
 import cortexwarp as cw
 import reference as ref
 from cortexwarp.errors import CortexwarpError
-from cortexwarp.gradient import RunGradient, SurfaceDistance, VertexDistance, gradient_memory
+from cortexwarp.gradient import WRT, RunGradient, SurfaceDistance, VertexDistance, gradient_memory
 
 DT = 0.05
 STEPS = 30
@@ -251,8 +251,7 @@ def test_gradient_in_self_contact(device):
     rng = np.random.default_rng(1)
     target = 1.2 * x + rng.normal(0.0, 0.3, x.shape)
     losses = {steps: VertexDistance(target), steps - 10: VertexDistance(target)}
-    engine = RunGradient(scene, steps=steps, wrt=("growth_rate", "initial_positions"), device=device,
-                         checkpoint_every=steps, graph=False)
+    engine = RunGradient(scene, steps=steps, wrt=WRT, device=device, checkpoint_every=steps, graph=False)
     rule = engine.self_intersection
     corrections = engine.self_intersection = _Corrections(rule, steps)
     g = engine(losses)
@@ -274,27 +273,33 @@ def test_gradient_in_self_contact(device):
         np.testing.assert_allclose(g.positions[steps * DT], sim.positions(), rtol=0, atol=1e-4 * np.abs(x).max())
 
     h = 1e-2
-    gm, gx = g["growth_rate"], g["initial_positions"]
     on_patch = contact[faces].any(axis=1)  # the triangles of the put-back vertices
 
-    def errors(where_m, where_x):
-        """Relative error of the adjoint's derivative along its own gradient restricted to
-        ``where_m`` (triangles) and ``where_x`` (vertices), against central differences."""
-        dm = gm * where_m / np.abs(gm * where_m).max()
-        dx = gx * where_x[:, None] / np.abs(gx * where_x[:, None]).max()
-        fd_m = (engine.value(losses, growth_rate=GROWTH["growth_rate"] * (1 + h * dm))
-                - engine.value(losses, growth_rate=GROWTH["growth_rate"] * (1 - h * dm))) / (2 * h * GROWTH["growth_rate"])
-        fd_x = (engine.value(losses, initial_positions=x + h * dx) - engine.value(losses, initial_positions=x - h * dx)) / (2 * h)
-        return abs(gm @ dm - fd_m) / abs(gm @ dm), abs(np.sum(gx * dx) - fd_x) / abs(np.sum(gx * dx))
+    def errors(triangles, vertices):
+        """{name: relative error} of the adjoint's derivative along its own gradient restricted to
+        ``triangles`` (m, k) or ``vertices`` (x0), against central differences."""
+        out = {}
+        for name, where in (("growth_rate", triangles), ("carrying_capacity", triangles), ("initial_positions", vertices)):
+            gradient = g[name]
+            d = gradient * (where if gradient.ndim == 1 else where[:, None])
+            d = d / np.abs(d).max()
+            if name == "initial_positions":
+                plus, minus, scale = {name: x + h * d}, {name: x - h * d}, h
+            else:
+                plus, minus, scale = {name: GROWTH[name] * (1 + h * d)}, {name: GROWTH[name] * (1 - h * d)}, h * GROWTH[name]
+            fd = (engine.value(losses, **plus) - engine.value(losses, **minus)) / (2 * scale)
+            adjoint = float(np.sum(gradient * d))
+            out[name] = abs(adjoint - fd) / abs(adjoint)
+        return out
 
     # With the corrections held fixed the adjoint is exact (to float32 differences, as out of contact).
     corrections.frozen = True
     assert engine.value(losses) == pytest.approx(g.loss, rel=1e-6)
-    assert max(errors(on_patch, contact)) < 1e-2
+    assert max(errors(on_patch, contact).values()) < 1e-2
     # Against the run itself: the adjoint lets a put-back vertex follow its prediction, which the rule
-    # holds at its start; the error is largest on the contact patch (measured 7.6 % and 3.9 %).
+    # holds at its start; the error is largest on the contact patch (docs/inverse.md has the measures).
     engine.self_intersection = rule
-    error_m, error_x = errors(on_patch, contact)
-    assert error_m < 0.12 and error_x < 0.06
-    error_m, error_x = errors(np.ones(len(faces), bool), np.ones(len(x), bool))
-    assert error_m < 0.05 and error_x < 0.01
+    patch = errors(on_patch, contact)
+    assert patch["growth_rate"] < 0.12 and patch["carrying_capacity"] < 0.12 and patch["initial_positions"] < 0.06
+    whole = errors(np.ones(len(faces), bool), np.ones(len(x), bool))
+    assert whole["growth_rate"] < 0.05 and whole["carrying_capacity"] < 0.05 and whole["initial_positions"] < 0.01
