@@ -9,13 +9,12 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels import collision as C
 from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
 from .kernels import damping, plasticity
-from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
+from .kernels.explicit import EMPTY_STAGE, StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
 from .kernels.rest_state import refresh_kernel
 from .model import Model, State
@@ -53,8 +52,6 @@ class _NewmarkSolver:
         self.batched = model.worlds is not None
         """Whether the model is a batch of worlds (kernels indexed by world, one monitor flag per world)."""
         worlds = model.worlds.models if self.batched else (model,)
-        if self.batched and constraints is not None and constraints.self_intersection is not None:
-            raise ValueError("a batch of worlds has no self-intersection")
         self._world_terms = tuple(StepTerms.of(m) for m in worlds)
         self._world_gamma = _per_world(gamma, len(worlds))
         self.displacement_limits = _per_world(displacement_limit, len(worlds))
@@ -62,17 +59,20 @@ class _NewmarkSolver:
         self._active = [1] * len(worlds)
         self._params_cache: dict = {}
         self.constraints = constraints
-        """The scene's :class:`~cortexwarp.constraints.Constraints`, applied after the update and
-        before the rest-state update; None: an unconstrained step."""
-        self.fuses_constraints = constraints is not None and fuse
-        """Whether the step's own two kernels apply the skull's rule, start the self-intersection
-        correction and update the rest state at the final positions (the explicit step without
-        the repulsion); a constraint that moves vertices after them (self-intersection) makes the
-        step update the rest state again."""
-        self._skull_rule = constraints.skull.rule if self.fuses_constraints and constraints.skull is not None else None
-        self._starts_correction = self.fuses_constraints and constraints.self_intersection is not None
-        """Whether the vertex kernel starts the self-intersection correction (``kernels/collision.py``,
-        :func:`~cortexwarp.kernels.collision.start_correction`): one launch less a step."""
+        """The scene's constraint stage (:class:`~cortexwarp.constraints.Constraints`), run after
+        the update and before the rest-state update; None: an unconstrained step."""
+        self._runs_stage = bool(fuse)
+        """Whether the step's vertex kernel runs the constraint stage: the rules it fuses, and the
+        marks (``constraints.moved``) of every vertex."""
+        self._fused = constraints.fusable() if constraints is not None and fuse else 0
+        """How many leading constraints' rules the explicit vertex kernel applies itself."""
+        self.fused = constraints.names()[: self._fused] if constraints is not None else ()
+        """The names of the constraints whose rules the step's vertex kernel fuses, in step order."""
+        self._stage = constraints.stage(self._fused) if constraints is not None else EMPTY_STAGE
+        """The vertex kernel's :class:`~cortexwarp.kernels.stage.FusedStage`."""
+        self._rest_in_step = fuse and (constraints is None or self._fused > 0)
+        """Whether the step's edge kernel updates the rest state (at the unconstrained positions);
+        otherwise the step updates it once the constraints are done."""
         self.gamma = self._world_gamma[0]
         """Newmark gamma (the first world's in a batch)."""
         self.displacement_limit = self.displacement_limits[0]
@@ -92,18 +92,18 @@ class _NewmarkSolver:
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
         self._rest_update = refresh_kernel(self.terms, batched=self.batched)
-        self._refreshes_rest_state = self.terms.elastic_plasticity or self.terms.bending_plasticity
-        self._skull_refreshed = (
-            self._skull_rule is not None and constraints.self_intersection is not None and self._refreshes_rest_state
+        self.refreshes_rest_state = (
+            self._rest_in_step
+            and constraints is not None
+            and constraints.moves_after(self._fused)
+            and (self.terms.elastic_plasticity or self.terms.bending_plasticity)
         )
-        """Whether the self-intersection rule's refresh also redoes the rest lengths around the
-        vertices the fused skull moved (instead of the vertex kernel, where a few such vertices
-        hold up a whole warp of threads)."""
-        self._skull_moved = wp.zeros(model.num_vertices, dtype=wp.int32, device=model.device) if self._skull_refreshed else None
-        """(V,) int32 with :attr:`_skull_refreshed`: 1 for each vertex the skull moved or held in the step, else 0."""
-        self._rest_refresh = refresh_kernel(self.terms, moved=True, skull=self._skull_refreshed) if not self.batched else None
+        """Whether the step, having updated the rest state in its edge kernel, redoes the plastic
+        rest lengths around the vertices the constraints marked in ``constraints.moved`` once they
+        are done (a constraint moves vertices after the vertex kernel)."""
+        self._rest_refresh = refresh_kernel(self.terms, moved=True, batched=self.batched) if self.refreshes_rest_state else None
         self._edge_kernel = edge_kernel(
-            self.terms, rest_update=constraints is None or self.fuses_constraints, batched=self.batched
+            self.terms, rest_update=constraints is None or self._fused > 0, batched=self.batched
         )
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
@@ -116,72 +116,86 @@ class _NewmarkSolver:
         raise NotImplementedError
 
     def stats(self) -> dict:
-        """Solver statistics since the last call (and reset them); empty for a direct step."""
-        return {}
+        """Solver statistics since the last call (and reset them); empty for a direct step.
+        In a batch, the first world's (and every world's are reset): see :meth:`world_stats`."""
+        return self.world_stats()[0]
+
+    def world_stats(self) -> list[dict]:
+        """:meth:`stats` of each world (one for a single scene), all reset."""
+        return [{} for _ in self._active]
 
     @staticmethod
     def _decay(dt: float, tau: float) -> float:
         return plasticity.decay(dt, tau)
 
-    def _world_params(self, w: int, dt: float) -> WorldParams:
+    def _world_params(self, w: int, dt: float | None) -> WorldParams:
+        """World w's :class:`WorldParams` for a step of ``dt``; None: the world is not stepped."""
         m = self.model.worlds.models[w] if self.batched else self.model
+        t = 0.0 if dt is None else dt
         p = WorldParams()
         p.elastic_stiffness = m.elastic_stiffness
         p.bending_stiffness = m.bending_stiffness
-        p.elastic_decay = self._decay(dt, m.elastic_relaxation_time)
-        p.bending_decay = self._decay(dt, m.bending_relaxation_time)
+        p.elastic_decay = self._decay(t, m.elastic_relaxation_time)
+        p.bending_decay = self._decay(t, m.bending_relaxation_time)
         p.density = m.density
         p.damping = m.damping
-        p.dt = dt
+        p.dt = t
         p.gamma = self._world_gamma[w]
         p.displacement_limit = self.displacement_limits[w]
         p.terms = self._world_terms[w].bits()
-        p.active = self._active[w]
+        p.active = self._active[w] if dt is not None else 0
         return p
 
-    def params(self, dt: float | tuple[float, ...]):
-        """The step's :class:`~cortexwarp.kernels.worlds.WorldParams` for a step of ``dt``: by value
-        alone (from the model's constants as they are now), a device array of one per world in a
-        batch (``dt`` then one per world), kept per ``dt``: a captured graph reads the same array
-        on every replay, and :meth:`set_active` updates it in place."""
+    def _per_world_params(self, make, dtype, dt):
+        """``make(w, dt)`` for the step: by value alone, a device array of one per world in a
+        batch (``dt`` then one per world, None for a world this step leaves as it is), kept per
+        ``dt``: a captured graph reads the same array on every replay."""
         if not self.batched:
-            return self._world_params(0, float(dt))
-        key = tuple(float(t) for t in dt)
+            return make(0, float(dt))
+        key = (make.__name__, tuple(None if t is None else float(t) for t in dt))
         hit = self._params_cache.get(key)
         if hit is None:
-            hit = wp.array([self._world_params(w, t) for w, t in enumerate(key)], dtype=WorldParams, device=self.model.device)
+            hit = wp.array([make(w, t) for w, t in enumerate(key[1])], dtype=dtype, device=self.model.device)
             self._params_cache[key] = hit
         return hit
+
+    def params(self, dt: float | tuple[float | None, ...]):
+        """The step's :class:`~cortexwarp.kernels.worlds.WorldParams` for a step of ``dt``: by value
+        alone (from the model's constants as they are now), a device array of one per world in a
+        batch (``dt`` then one per world; None: the world is not stepped, its state is copied),
+        kept per ``dt``: a captured graph reads the same array on every replay, and
+        :meth:`set_active` updates it in place."""
+        return self._per_world_params(self._world_params, WorldParams, dt)
+
+    def prepare(self, dt) -> None:
+        """Make the parameter arrays of a step of ``dt`` (before a graph capture records the step)."""
+        self.params(dt)
 
     def set_active(self, w: int, active: bool) -> None:
         """Run (True) or stop (False) world ``w`` of a batch: a stopped world's state stays as it is."""
         self._active[w] = int(active)
-        for key, array in self._params_cache.items():
-            fresh = wp.array(
-                [self._world_params(v, t) for v, t in enumerate(key)], dtype=WorldParams, device=self.model.device
-            )
-            wp.copy(array, fresh)
+        for (kind, key), array in self._params_cache.items():
+            if kind == self._world_params.__name__:
+                fresh = wp.array(
+                    [self._world_params(v, t) for v, t in enumerate(key)], dtype=WorldParams, device=self.model.device
+                )
+                wp.copy(array, fresh)
 
     def _constrain_and_update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The step's end after the update: constraints (if any), then the rest-state update at the final positions.
-
-        A step that fuses the skull has already updated the rest state in its kernels; with
-        self-intersection it then redoes the plastic rest lengths around the vertices the rule put
-        back or the skull moved, at the final positions.
-        """
+        """The step's end after the update: the constraint stage (if any), then the rest state at
+        the final positions: updated, or, where the edge kernel updated it, refreshed around the
+        vertices the constraints moved."""
         c = self.constraints
-        if c is None:
-            self._update_rest_state(state_in, state_out, dt)
-            return
-        c.apply(state_in.x, state_out.x, state_out.v, fused=self.fuses_constraints)
-        if not self.fuses_constraints:
-            self._update_rest_state(state_in, state_out, dt)
-        elif c.self_intersection is not None and self._refreshes_rest_state:
+        if c is not None:
+            c.apply(state_in.x, state_out.x, state_out.v, fused=self._fused if self._runs_stage else None)
+        if self.refreshes_rest_state:
             self._refresh_rest_state(state_in, state_out, dt)
+        elif not self._rest_in_step:
+            self._update_rest_state(state_in, state_out, dt)
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The plastic rest lengths of the springs and flaps with a vertex the self-intersection rule put
-        back (or the fused skull moved), at the final positions (``kernels/rest_state.py``, :func:`refresh_kernel` with ``moved``)."""
+        """The plastic rest lengths of the springs and flaps with a vertex the constraints moved
+        (``constraints.moved``), at the final positions (``kernels/rest_state.py``, :func:`refresh_kernel`)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
@@ -193,21 +207,11 @@ class _NewmarkSolver:
                 state_in.rest_length,
                 state_in.bending_rest_length,
                 state_in.rest_area,
-                self.constraints.self_intersection.put_back,
-                self._skull_moved,
+                self.constraints.moved,
             ],
             outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,
         )
-
-    def _skull_query(self):
-        """The skull's query struct for a fused kernel, or the int 0 its place holds without one."""
-        return self.constraints.skull.query if self._skull_rule is not None else 0
-
-    def _step_start(self):
-        """The self-intersection rule's :class:`~cortexwarp.kernels.collision.StepStart` for the
-        vertex kernel that starts its correction, or the int 0 its place holds otherwise."""
-        return self.constraints.self_intersection.step_start if self._starts_correction else 0
 
     def _update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The rest-state update at ``state_out.x`` (``kernels/rest_state.py``)."""
@@ -225,19 +229,15 @@ class _NewmarkSolver:
                 state_in.bending_rest_length,
                 state_in.rest_area,
                 None,
-                None,
             ],
             outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,
         )
 
-    def _constraint_kernels(self) -> tuple[wp.Kernel, ...]:
-        if self.constraints is None:
-            return ()
-        fused = (self._skull_rule.project,) if self._skull_rule is not None else ()
-        if self._starts_correction:
-            fused += (C.list_motion,)
-        return tuple(k for k in self.constraints.kernels if k not in fused)
+    def _end_kernels(self) -> tuple[wp.Kernel, ...]:
+        """The kernels of the step's end (:meth:`_constrain_and_update_rest_state`)."""
+        rest = (self._rest_refresh,) if self.refreshes_rest_state else () if self._rest_in_step else (self._rest_update,)
+        return rest + (self.constraints.kernels(self._fused) if self.constraints is not None else ())
 
     def _launch_edges(self, state_in: State, rest_out: State, dt: float) -> None:
         m = self.model
@@ -301,33 +301,19 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
     name = "newmark-explicit"
 
     def __init__(self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None = None):
-        super().__init__(
-            model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints,
-            fuse=constraints is not None and not constraints.repels,
-        )
-        self._vertex_kernel = vertex_kernel(
-            self.terms,
-            skull=self._skull_rule,
-            refreshed=self._skull_refreshed,
-            starts_correction=self._starts_correction,
-            batched=self.batched,
-        )
+        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints, fuse=True)
+        self._vertex_kernel = vertex_kernel(self.terms, stage=self._stage, batched=self.batched)
+        self._stage_arg = constraints.stage_arg(self._stage) if constraints is not None else self._stage.arg(None, None)
+        """The vertex kernel's constraint argument (the fused rules' arguments and the marks)."""
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        c = self.constraints
-        if c is None:
-            return (self._edge_kernel, self._vertex_kernel)
-        if not self.fuses_constraints:
-            rest = (self._rest_update,)
-        else:
-            rest = (self._rest_refresh,) if c.self_intersection is not None and self._refreshes_rest_state else ()
-        return (self._edge_kernel, self._vertex_kernel, *rest, *self._constraint_kernels())
+        return (self._edge_kernel, self._vertex_kernel, *self._end_kernels())
 
     def step(self, state_in: State, state_out: State, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` (one per world in a batch) into ``state_out`` (two
-        launches, and those of the self-intersection rule and its rest-state refresh or of the
-        repulsion if the scene has them; no host synchronisation)."""
+        launches, and those of the constraints that run after the vertex kernel and of the
+        rest-state refresh or update after them; no host synchronisation)."""
         m = self.model
         self._launch_edges(state_in, state_out, dt)
         wp.launch(
@@ -336,7 +322,6 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
             inputs=[
                 m.arrays,
                 self.params(dt),
-                self._skull_query(),
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -354,9 +339,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 state_out.rest_length,
                 state_out.bending_rest_length,
                 self.moved_too_far,
-                self.constraints.constrained if self._skull_rule is not None else None,
-                self._skull_moved,
-                self._step_start(),
+                self._stage_arg,
             ],
             device=m.device,
         )
@@ -368,6 +351,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
     """Implicit Newmark (beta > 0): Newton iterations on a_{n+1}, matrix-free PCG for each solve.
 
     Every argument is required; the defaults live in the scene (``cortexwarp.scene.SolverParams``).
+    In a batch (:meth:`Model.concatenate`) each may be one value per world.
 
     Args:
         model: the :class:`~cortexwarp.model.Model` to integrate.
@@ -384,7 +368,8 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         cg_max_iterations: CG iterations at most per linear solve.
 
     The loops run on the device (``wp.capture_while``): nothing in a step waits for the host.
-    The method is in ``kernels/implicit.py``.
+    In a batch every world iterates to its own tolerance in the same launches; a world that
+    has stopped is skipped while the others go on. The method is in ``kernels/implicit.py``.
     """
 
     name = "newmark-implicit"
@@ -393,22 +378,25 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self,
         model: Model,
         *,
-        beta: float,
-        gamma: float,
-        newton_tolerance: float,
-        newton_max_iterations: int,
-        cg_tolerance: float,
-        cg_max_iterations: int,
-        displacement_limit: float,
+        beta: float | tuple[float, ...],
+        gamma: float | tuple[float, ...],
+        newton_tolerance: float | tuple[float, ...],
+        newton_max_iterations: int | tuple[int, ...],
+        cg_tolerance: float | tuple[float, ...],
+        cg_max_iterations: int | tuple[int, ...],
+        displacement_limit: float | tuple[float, ...],
         constraints: Constraints | None = None,
     ):
         super().__init__(model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints)
-        self.beta = float(beta)
-        self.newton_tolerance = float(newton_tolerance)
-        self.newton_max_iterations = int(newton_max_iterations)
-        self.cg_tolerance = float(cg_tolerance)
-        self.cg_max_iterations = int(cg_max_iterations)
-        self._forces, self._residual, self._hessian, self._tangent = K.newton_kernels(self.terms)
+        B = len(self._active)
+        self._beta = _per_world(beta, B)
+        self._newton_tolerance = _per_world(newton_tolerance, B)
+        self._newton_max_iterations = tuple(int(n) for n in _per_world(newton_max_iterations, B))
+        self._cg_tolerance = _per_world(cg_tolerance, B)
+        self._cg_max_iterations = tuple(int(n) for n in _per_world(cg_max_iterations, B))
+        self.beta = self._beta[0]
+        """Newmark beta (the first world's in a batch)."""
+        self._k = K.implicit_kernels(self.terms, batched=self.batched)
         d, V = model.device, model.num_vertices
         vec = lambda: wp.zeros(V, dtype=wp.vec3, device=d)  # noqa: E731
         self._x_pred, self._v_pred = vec(), vec()
@@ -418,204 +406,170 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self._pinv = wp.zeros(V, dtype=wp.mat33, device=d)
         self._elastic_y = wp.zeros_like(self._elastic_force)
         self._bending_y = wp.zeros_like(self._bending_force)
-        one = lambda dtype: wp.zeros(1, dtype=dtype, device=d)  # noqa: E731
-        self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (one(wp.float32) for _ in range(6))
-        self._correction_above_rounding = one(wp.int32)
-        self._dot = Dot(d)
-        self._newton_active, self._cg_active = one(wp.int32), one(wp.int32)
-        self._scalars = wp.zeros(K.NUM_SCALARS, dtype=wp.float32, device=d)
-        self._counters = wp.zeros(K.NUM_COUNTERS, dtype=wp.int32, device=d)
+        per_world = lambda dtype: wp.zeros(B, dtype=dtype, device=d)  # noqa: E731
+        self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (per_world(wp.float32) for _ in range(6))
+        self._correction_above_rounding = per_world(wp.int32)
+        self._newton_state, self._cg_active = per_world(wp.int32), per_world(wp.int32)
+        """(B,) int32 each world's Newton loop state (``kernels/implicit.py``) and CG loop flag."""
+        self._newton_loop, self._cg_loop = wp.zeros(1, dtype=wp.int32, device=d), wp.zeros(1, dtype=wp.int32, device=d)
+        """The loop conditions: how many worlds are still in their Newton and CG iterations."""
+        self._dot = Dot(d, model.worlds.vertex_start if self.batched else (0, V))
+        self._scalars = wp.zeros((B, K.NUM_SCALARS), dtype=wp.float32, device=d)
+        self._counters = wp.zeros((B, K.NUM_COUNTERS), dtype=wp.int32, device=d)
+
+    def _newton_params(self, w: int, dt: float | None) -> K.NewtonParams:
+        """World w's :class:`~cortexwarp.kernels.implicit.NewtonParams` for a step of ``dt`` (None: not stepped)."""
+        t = 0.0 if dt is None else dt
+        gamma_dt = self._world_gamma[w] * t
+        c = (self.model.worlds.models[w] if self.batched else self.model).damping
+        n = K.NewtonParams()
+        n.beta = self._beta[w]
+        n.h = self._beta[w] * t * t
+        n.gamma_dt = gamma_dt
+        n.mass_scale = damping.host_mass_scale(c, gamma_dt) if self._world_terms[w].damping else 1.0
+        n.newton_tolerance = self._newton_tolerance[w]
+        n.newton_max_iterations = self._newton_max_iterations[w]
+        n.cg_tolerance_squared = self._cg_tolerance[w] ** 2
+        n.cg_max_iterations = self._cg_max_iterations[w]
+        return n
+
+    def newton_params(self, dt):
+        """The step's :class:`~cortexwarp.kernels.implicit.NewtonParams`, as :meth:`params` gives its ``WorldParams``."""
+        return self._per_world_params(self._newton_params, K.NewtonParams, dt)
+
+    def prepare(self, dt) -> None:
+        self.params(dt)
+        self.newton_params(dt)
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        return (
-            K.implicit_predict,
-            self._forces,
-            self._residual,
-            self._hessian,
-            self._tangent,
-            K.cg_update,
-            K.cg_step_length,
-            K.cg_check,
-            K.newton_check,
-            K.newton_start,
-            K.newton_apply,
-            K.implicit_finish,
-            self._rest_update,
-            *self._constraint_kernels(),
-            R.dot_partials,
-            R.sum_groups,
-            R.sum_final,
-        )
+        return (*self._k, *self._end_kernels(), R.dot_partials, R.sum_groups, R.sum_final)
 
-    def stats(self) -> dict:
-        """Since the last call: steps, the largest final relative Newton residual, steps whose
-        solve stopped above its tolerance, the most Newton iterations of a step, CG iterations.
-        Reading them synchronises with the device; the run does it once per frame."""
+    def world_stats(self) -> list[dict]:
+        """Since the last call, per world: steps, the largest final relative Newton residual, steps
+        whose solve stopped above its tolerance, the most Newton iterations of a step, CG
+        iterations. Reading them synchronises with the device; the run does it once per frame."""
         s, c = self._scalars.numpy().copy(), self._counters.numpy().copy()  # on the CPU numpy() is a view
         self._scalars.zero_()
         self._counters.zero_()
-        return {
-            "steps": int(c[K.STEPS]),
-            "newton_residual": float(s[K.MAX_RESIDUAL]),
-            "newton_failed_steps": int(c[K.FAILED_STEPS]),
-            "newton_iterations": int(c[K.MAX_NEWTON]),
-            "cg_iterations": int(c[K.CG_TOTAL]),
-        }
+        return [
+            {
+                "steps": int(c[w, K.STEPS]),
+                "newton_residual": float(s[w, K.MAX_RESIDUAL]),
+                "newton_failed_steps": int(c[w, K.FAILED_STEPS]),
+                "newton_iterations": int(c[w, K.MAX_NEWTON]),
+                "cg_iterations": int(c[w, K.CG_TOTAL]),
+            }
+            for w in range(len(self._active))
+        ]
 
-    def step(self, state_in: State, state_out: State, dt: float) -> None:
-        """Advance ``state_in`` by ``dt`` into ``state_out``; the Newton and CG loops stay on the device."""
-        m, d = self.model, self.model.device
-        h = self.beta * dt * dt
-        gamma_dt = self.gamma * dt
-        mass_scale = damping.host_mass_scale(m.damping, gamma_dt) if self.terms.damping else 1.0
+    def step(self, state_in: State, state_out: State, dt) -> None:
+        """Advance ``state_in`` by ``dt`` (one per world in a batch, None for a world left as it is)
+        into ``state_out``; the Newton and CG loops stay on the device."""
+        m, d, k = self.model, self.model.device, self._k
+        B = len(self._active)
+        params, newton = self.params(dt), self.newton_params(dt)
         a = state_out.a
         wp.launch(
-            K.implicit_predict,
+            k.predict,
             dim=m.num_vertices,
-            inputs=[
-                m.vertex_triangle_start,
-                m.vertex_triangles,
-                m.density,
-                dt,
-                self.beta,
-                self.gamma,
-                state_in.x,
-                state_in.v,
-                state_in.a,
-                state_in.rest_area,
-            ],
-            outputs=[self._x_pred, self._v_pred, self._mass, a],
+            inputs=[m.arrays, params, newton, state_in.x, state_in.v, state_in.a, state_in.rest_area],
+            outputs=[self._x_pred, self._v_pred, self._mass, a, self._newton_loop, self._cg_loop],
             device=d,
         )
-        springs = [m.edges, m.flaps, m.elastic_stiffness, m.bending_stiffness, h]
         lengths = [state_in.rest_length, state_in.bending_rest_length]
         inner = self._dot
 
         def cg_iteration():
             wp.launch(
-                self._hessian,
+                k.hessian,
                 dim=m.num_edges,
-                inputs=springs + [self._x_pred, a] + lengths + [self._z, self._p, self._scalars],
+                inputs=[m.arrays, params, newton, self._cg_active, self._x_pred, a, *lengths, self._z, self._p, self._scalars],
                 outputs=[self._elastic_y, self._bending_y],
                 device=d,
             )
             wp.launch(
-                self._tangent,
+                k.tangent,
                 dim=m.num_vertices,
                 inputs=[
-                    m.vertex_edge_start,
-                    m.vertex_edges,
-                    m.vertex_flap_start,
-                    m.vertex_flaps,
-                    mass_scale,
-                    h,
-                    self._mass,
-                    self._z,
-                    self._elastic_y,
-                    self._bending_y,
-                    self._scalars,
-                    self._p,
+                    m.arrays, params, newton, self._cg_active, self._mass, self._z, self._elastic_y, self._bending_y,
+                    self._scalars, self._p,
                 ],
                 outputs=[self._q],
                 device=d,
             )
-            inner(self._p, self._q, self._pq)
-            wp.launch(K.cg_step_length, dim=1, inputs=[self._pq, self._scalars], device=d)
+            inner(self._p, self._q, self._pq, self._cg_active)
+            wp.launch(k.step_length, dim=B, inputs=[self._cg_active, self._pq, self._scalars], device=d)
             wp.launch(
-                K.cg_update,
+                k.cg_update,
                 dim=m.num_vertices,
-                inputs=[self._pinv, self._p, self._q, self._scalars, self._delta, self._r],
+                inputs=[m.arrays, self._cg_active, self._pinv, self._p, self._q, self._scalars, self._delta, self._r],
                 outputs=[self._z],
                 device=d,
             )
-            inner(self._r, self._z, self._rz_new)
+            inner(self._r, self._z, self._rz_new, self._cg_active)
             wp.launch(
-                K.cg_check,
-                dim=1,
-                inputs=[self._rz_new, self.cg_tolerance**2, self.cg_max_iterations, self._scalars, self._counters],
-                outputs=[self._cg_active],
+                k.cg_check,
+                dim=B,
+                inputs=[newton, self._rz_new, self._scalars, self._counters, self._cg_active, self._cg_loop],
                 device=d,
             )
 
         def newton_iteration():
             wp.launch(
-                self._forces,
+                k.forces,
                 dim=m.num_edges,
-                inputs=springs + [self._x_pred, a] + lengths,
+                inputs=[m.arrays, params, newton, self._newton_state, self._x_pred, a, *lengths],
                 outputs=[self._elastic_force, self._bending_force],
                 device=d,
             )
             wp.launch(
-                self._residual,
+                k.residual,
                 dim=m.num_vertices,
                 inputs=[
-                    m.edges,
-                    m.flaps,
-                    m.vertex_edge_start,
-                    m.vertex_edges,
-                    m.vertex_flap_start,
-                    m.vertex_flaps,
-                    m.elastic_stiffness,
-                    m.bending_stiffness,
-                    m.damping,
-                    h,
-                    gamma_dt,
-                    self._x_pred,
-                    self._v_pred,
-                    self._mass,
-                    a,
-                ]
-                + lengths
-                + [self._elastic_force, self._bending_force],
+                    m.arrays, params, newton, self._newton_state, self._x_pred, self._v_pred, self._mass, a, *lengths,
+                    self._elastic_force, self._bending_force,
+                ],
                 outputs=[
-                    self._residual_vec,
-                    self._force,
-                    self._inertia,
-                    self._pinv,
-                    self._r,
-                    self._z,
-                    self._p,
-                    self._delta,
+                    self._residual_vec, self._force, self._inertia, self._pinv, self._r, self._z, self._p, self._delta,
                 ],
                 device=d,
             )
-            inner(self._residual_vec, self._residual_vec, self._rr)
-            inner(self._force, self._force, self._ff)
-            inner(self._inertia, self._inertia, self._mm)
-            inner(self._r, self._z, self._rz)
+            running = self._newton_state
+            inner(self._residual_vec, self._residual_vec, self._rr, running)
+            inner(self._force, self._force, self._ff, running)
+            inner(self._inertia, self._inertia, self._mm, running)
+            inner(self._r, self._z, self._rz, running)
             wp.launch(
-                K.newton_check,
-                dim=1,
+                k.newton_check,
+                dim=B,
                 inputs=[
-                    self._rr,
-                    self._ff,
-                    self._mm,
-                    self._rz,
-                    self.newton_tolerance,
-                    self.newton_max_iterations,
-                    self._scalars,
-                    self._counters,
-                    self._correction_above_rounding,
+                    newton, self._rr, self._ff, self._mm, self._rz, self._scalars, self._counters,
+                    self._correction_above_rounding, self._newton_state, self._cg_active, self._newton_loop, self._cg_loop,
                 ],
-                outputs=[self._newton_active, self._cg_active],
                 device=d,
             )
-            wp.capture_while(self._cg_active, cg_iteration)
+            wp.capture_while(self._cg_loop, cg_iteration)
             wp.launch(
-                K.newton_apply,
+                k.newton_apply,
                 dim=m.num_vertices,
-                inputs=[h, self._x_pred, self._delta],
+                inputs=[m.arrays, newton, self._newton_state, self._x_pred, self._delta],
                 outputs=[a, self._correction_above_rounding],
                 device=d,
             )
 
-        wp.launch(K.newton_start, dim=1, inputs=[self._counters], outputs=[self._newton_active], device=d)
-        wp.capture_while(self._newton_active, newton_iteration)
         wp.launch(
-            K.implicit_finish,
+            k.newton_start,
+            dim=B,
+            inputs=[params, self._counters],
+            outputs=[self._newton_state, self._cg_active, self._newton_loop],
+            device=d,
+        )
+        wp.capture_while(self._newton_loop, newton_iteration)
+        wp.launch(
+            k.finish,
             dim=m.num_vertices,
-            inputs=[h, gamma_dt, self.displacement_limit, state_in.x, self._x_pred, self._v_pred, a],
+            inputs=[m.arrays, params, newton, state_in.x, state_in.v, self._x_pred, self._v_pred, a],
             outputs=[state_out.x, state_out.v, self.moved_too_far],
             device=d,
         )
@@ -629,22 +583,26 @@ def _per_world(value, count: int) -> tuple[float, ...]:
     return values
 
 
-def make_solver(model: Model, solver, *, displacement_limit: float, constraints: Constraints | None = None) -> _NewmarkSolver:
+def make_solver(model: Model, solver, *, displacement_limit, constraints: Constraints | None = None) -> _NewmarkSolver:
     """The solver a scene's ``[solver]`` section asks for (``solver`` has its keys as attributes).
 
     ``displacement_limit`` [mm] is the step monitor's bound on how far a vertex may move in one step;
-    ``constraints`` the scene's :class:`~cortexwarp.constraints.Constraints` (None: none).
+    ``constraints`` the scene's :class:`~cortexwarp.constraints.Constraints` (None: none). For a
+    batch (:meth:`Model.concatenate`), ``solver`` is a list of each world's section and
+    ``displacement_limit`` one bound per world; the worlds share ``integrator``.
     """
-    if solver.integrator == "newmark-implicit":
+    sections = list(solver) if model.worlds is not None else [solver]
+    values = lambda key: tuple(getattr(s, key) for s in sections) if model.worlds is not None else getattr(solver, key)  # noqa: E731
+    if sections[0].integrator == "newmark-implicit":
         return ImplicitNewmarkSolver(
             model,
-            beta=solver.beta,
-            gamma=solver.gamma,
-            newton_tolerance=solver.newton_tolerance,
-            newton_max_iterations=solver.newton_max_iterations,
-            cg_tolerance=solver.cg_tolerance,
-            cg_max_iterations=solver.cg_max_iterations,
+            beta=values("beta"),
+            gamma=values("gamma"),
+            newton_tolerance=values("newton_tolerance"),
+            newton_max_iterations=values("newton_max_iterations"),
+            cg_tolerance=values("cg_tolerance"),
+            cg_max_iterations=values("cg_max_iterations"),
             displacement_limit=displacement_limit,
             constraints=constraints,
         )
-    return ExplicitNewmarkSolver(model, gamma=solver.gamma, displacement_limit=displacement_limit, constraints=constraints)
+    return ExplicitNewmarkSolver(model, gamma=values("gamma"), displacement_limit=displacement_limit, constraints=constraints)

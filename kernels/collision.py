@@ -473,8 +473,10 @@ def repel(
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     constrained: wp.array(dtype=wp.int32),
+    moved: wp.array(dtype=wp.int32),
 ):
-    """Push each vertex off facing surface parts nearer than ``thickness``.
+    """Push each vertex off facing surface parts nearer than ``thickness`` (flagged in
+    ``constrained`` and ``moved``).
 
     For vertex i, every triangle u not containing i whose box overlaps i's box of half-width
     ``thickness`` and that faces i (the vertex normal and the triangle normal opposed), at a
@@ -516,6 +518,7 @@ def repel(
     if vn < 0.0:
         v[i] = vi - direction * vn
     constrained[i] = 1
+    moved[i] = 1
 
 
 # --------------------------------------------------------------------------- the pair list
@@ -595,7 +598,7 @@ class StepStart:
 
 
 @wp.func
-def start_correction(s: StepStart, i: int, x_prev_i: wp.vec3, x_i: wp.vec3):
+def start_correction(s: StepStart, i: int, w: int, x_prev_i: wp.vec3, x_i: wp.vec3):
     """Start a step's correction, for vertex i at ``x_prev_i`` before the step and ``x_i`` after
     it: ``rebuild[0] = 1`` if either is LIST_SLACK * delta or further from its anchor (its
     position at the list's build; ``x_prev_i`` counts, as a correction may put the vertex back
@@ -628,7 +631,7 @@ def list_motion(
     """:func:`start_correction` for every vertex (a step whose last kernel before the
     correction does not call it)."""
     i = wp.tid()
-    start_correction(start, i, x_prev[i], x[i])
+    start_correction(start, i, 0, x_prev[i], x[i])
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -982,6 +985,7 @@ def correction_pass(
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     constrained: wp.array(dtype=wp.int32),
+    moved: wp.array(dtype=wp.int32),
     n: Correction,
 ):
     """One pass of the step's correction, a grid-stride loop over ``threads`` threads: put back
@@ -1043,6 +1047,7 @@ def correction_pass(
             for i in range(k, x.shape[0], threads):
                 if has_moved(i, x_prev, x):  # the vertices of earlier passes are back already
                     put_vertex_back(i, x_prev, x, v, constrained, n.put_back)
+                    moved[i] = 1
                 elif n.put_back[i] == before:  # flagged by the last test, whose hits stay
                     n.put_back[i] = 0
             return
@@ -1064,6 +1069,7 @@ def correction_pass(
             x[i] = x_prev[i]
             v[i] = wp.vec3(0.0)
             constrained[i] = 1
+            moved[i] = 1
             count(n, 6, 1)
     stamp = before + 1
     every = ring[0] != 0
