@@ -149,10 +149,10 @@ def self_intersection_split(sim: cw.Simulation) -> dict:
         si._build_list(state.x, state.x)
 
     def test():  # a step's first test (every listed pair), at the start of a step: nothing in contact
-        si._pass(state.x, state.x, state.v, sim.constraints.constrained, si.FIRST_TEST)
+        si._pass(state.x, state.x, state.v, sim.constraints.constrained, sim.constraints.moved, si.FIRST_TEST)
 
     def idle_pass():  # the ring's slot 1 is empty after a first test
-        si._pass(state.x, state.x, state.v, sim.constraints.constrained, si.LOOP_PASSES[1])
+        si._pass(state.x, state.x, state.v, sim.constraints.constrained, sim.constraints.moved, si.LOOP_PASSES[1])
 
     def conditional_node():
         wp.capture_if(off, build)

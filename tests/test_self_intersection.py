@@ -297,7 +297,7 @@ def test_the_rest_state_follows_the_vertices_put_back(device):
     sim.solver._update_rest_state(state_in, expected, sim.dt)
     for field in ("rest_length", "bending_rest_length"):
         np.testing.assert_allclose(getattr(state_out, field).numpy(), getattr(expected, field).numpy(), rtol=1e-6, err_msg=field)
-    put_back = si.put_back.numpy().astype(bool)  # flagged: the vertices the rule put back, at x_n
+    put_back = sim.constraints.moved.numpy().astype(bool)  # marked: the vertices the rule put back, at x_n
     assert put_back.any()
     np.testing.assert_array_equal(state_out.x.numpy()[put_back], state_in.x.numpy()[put_back])
 
@@ -372,9 +372,9 @@ def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
     si = sim.constraints.self_intersection
     full_pass, found_pairs = si._pass, []
 
-    def checked_pass(x_prev, x, v, constrained, ring):
+    def checked_pass(x_prev, x, v, constrained, moved, ring):
         tests = int(si.tests.numpy()[0])
-        full_pass(x_prev, x, v, constrained, ring)
+        full_pass(x_prev, x, v, constrained, moved, ring)
         if int(si.tests.numpy()[0]) == tests + 1:  # a test after a correction (not the first, idle or the fallback)
             # it tested the positions it leaves in x: the last test's hits are back, its own are not yet
             slot = ring[2]
