@@ -21,7 +21,7 @@ import warp as wp
 
 from . import stability
 from .device import resolve_device
-from .constraints import Constraints, WorldSkulls, build_constraints
+from .constraints import Constraints, WorldSelfIntersections, WorldSkulls, build_constraints
 from .errors import CortexwarpError, NumericalError, SceneError
 from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
 from .kernels.measures import vertex_curvature
@@ -52,8 +52,9 @@ def _unsupported(scene) -> list[str]:
     found = []
     if scene.solver.integrator == "newmark-implicit" and scene.skull is not None:
         found.append('[skull]: a batch has no skull with solver.integrator = "newmark-implicit" yet; run such scenes alone')
-    if scene.self_intersection is not None:
-        found.append("[self_intersection]: a batch has no self-intersection yet; run such scenes alone")
+    si = scene.self_intersection
+    if si is not None and si.enabled and float(si.thickness) > 0.0:
+        found.append("self_intersection.thickness: a batch has no thickness repulsion yet; set it to 0 or run the scene alone")
     if isinstance(scene.mesh, MeshParams) and _is_run_frames(scene.mesh.source):
         found.append("mesh.source: a batch does not restart from a run's frames.h5 yet; run such scenes alone")
     return found
@@ -84,8 +85,10 @@ class Batch(FrameStepper):
         scenes: :class:`~cortexwarp.Scene` objects. They may differ in ``[mesh]`` (topology
             and size included), ``[model]`` and every ``[solver]`` key but
             :data:`SHARED_KEYS`, and ``[skull]`` (each world its own mask, surface or
-            ellipsoids, or none). Not yet in a batch: ``[self_intersection]``, ``[skull]`` with
-            the implicit integrator and a restart from a run's ``frames.h5`` (a
+            ellipsoids, or none) and ``[self_intersection]`` (each world its own rule, with its
+            own clearance, pass budget and measures, or none). Not yet in a batch: the
+            thickness repulsion (``self_intersection.thickness`` > 0), ``[skull]`` with the
+            implicit integrator and a restart from a run's ``frames.h5`` (a
             :class:`SceneError` names them).
         device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
         graph: replay whole frames as one captured graph, as :class:`~cortexwarp.Simulation` does.
@@ -116,11 +119,18 @@ class Batch(FrameStepper):
         self.model = Model.concatenate(worlds)
         """The batch's :class:`~cortexwarp.model.Model`; ``model.worlds`` its layout and the worlds' own models."""
         self.constraints = None
-        """The worlds' skulls as the step reads them (a :class:`~cortexwarp.constraints.Constraints`
-        of :class:`~cortexwarp.constraints.WorldSkulls`), or None when no world has one."""
-        if any(c is not None for c in self._constraints):
-            skulls = WorldSkulls([c.skull if c is not None else None for c in self._constraints], device=self.device)
-            self.constraints = Constraints([skulls], num_vertices=self.model.num_vertices, device=self.device)
+        """The worlds' constraints as the step runs them (a :class:`~cortexwarp.constraints.Constraints`
+        of :class:`~cortexwarp.constraints.WorldSkulls` and
+        :class:`~cortexwarp.constraints.WorldSelfIntersections`), or None when no world has one."""
+        present = [c for c in self._constraints if c is not None]
+        items = []
+        if any(c.skull is not None for c in present):
+            items.append(WorldSkulls([c.skull if c is not None else None for c in self._constraints], device=self.device))
+        if any(c.self_intersection is not None for c in present):
+            rules = [c.self_intersection if c is not None else None for c in self._constraints]
+            items.append(WorldSelfIntersections(rules, worlds=self.model.worlds, device=self.device))
+        if items:
+            self.constraints = Constraints(items, num_vertices=self.model.num_vertices, device=self.device)
             for w, c in enumerate(self._constraints):
                 if c is not None:
                     c.constrained = self.constraints.constrained[self.model.worlds.vertices(w)]
@@ -317,8 +327,8 @@ class Batch(FrameStepper):
     def _restore(self, w: int, start: State) -> None:
         """Put world w back to its part of ``start`` (and clear its constraint flags), as a redone call starts alone."""
         self._view(w).assign(self.model.world_state(start, w))
-        if self.constraints is not None:
-            self.constraints.constrained[self.model.worlds.vertices(w)].zero_()
+        if self._constraints[w] is not None:
+            self._constraints[w].reset()
 
     def _locate(self, start: State, n: int, levels: dict[int, int]) -> dict[int, tuple[int, State]]:
         """Replay the ``n`` steps of the worlds of ``levels`` (non-finite or moved too far; world:
@@ -428,5 +438,12 @@ class Batch(FrameStepper):
         add(self._flags)
         if self.constraints is not None:
             add(self.constraints.constrained)
-            add(self.constraints.skull.query)
+            add(self.constraints.moved)
+            skull = self.constraints.skull
+            if skull is not None:
+                add(skull.query)
+            for c in self._constraints:
+                rule = c.self_intersection if c is not None else None
+                for value in vars(rule).values() if rule is not None else ():
+                    add(value)
         return total

@@ -40,6 +40,7 @@ __all__ = [
     "Repulsion",
     "SelfIntersection",
     "Skull",
+    "WorldSelfIntersections",
     "WorldSkulls",
     "build_constraints",
     "clearance_for",
@@ -655,6 +656,52 @@ class WorldSkulls(Constraint):
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
         if not fused:
             raise ValueError("a batch's skulls run inside the explicit step's vertex kernel only")
+
+
+_START_WORLD_CORRECTIONS = VertexRule(C.WorldStepStarts, start=C.start_world_correction, complete=False)
+"""The start of each world's self-intersection correction in a batch's explicit vertex kernel."""
+
+
+class WorldSelfIntersections(Constraint):
+    """The self-intersection rules of a batch's worlds: each world's own
+    :class:`SelfIntersection` (its pair list, BVH, clearance, pass budget and measures), run on
+    the world's part of the batch's positions, so that triangles of different worlds are never
+    paired and each world's corrections are those it makes alone. The explicit vertex kernel
+    starts every world's correction (:func:`~cortexwarp.kernels.collision.start_world_correction`);
+    the rest runs world by world.
+
+    Args:
+        rules: each world's :class:`SelfIntersection`, or None.
+        worlds: the batch's :class:`~cortexwarp.model.Worlds` layout.
+        device: Warp device alias.
+    """
+
+    name = section = "self_intersection"
+    rule = _START_WORLD_CORRECTIONS
+
+    def __init__(self, rules, *, worlds, device: str):
+        self.rules = list(rules)
+        self._ranges = [worlds.vertices(w) for w in range(len(self.rules))]
+        arg = C.WorldStepStarts()
+        arg.starts = wp.array([r.step_start if r is not None else C.StepStart() for r in self.rules], dtype=C.StepStart, device=device)
+        arg.vertex_start = wp.array(np.asarray(worlds.vertex_start, dtype=np.int32), dtype=wp.int32, device=device)
+        arg.has = wp.array([int(r is not None) for r in self.rules], dtype=wp.int32, device=device)
+        self.rule_arg = arg
+
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
+        """Each world's :meth:`SelfIntersection.apply` on its own vertices."""
+        for rule, part in zip(self.rules, self._ranges):
+            if rule is not None:
+                rule.apply(x_prev[part], x[part], v[part], constrained[part], moved[part], fused=fused)
+
+    def kernels(self, fused: bool) -> tuple[wp.Kernel, ...]:
+        rule = next(r for r in self.rules if r is not None)
+        return rule.kernels(fused)
+
+    def reset(self) -> None:
+        for rule in self.rules:
+            if rule is not None:
+                rule.reset()
 
 
 CONSTRAINTS = (Skull, SelfIntersection, Repulsion)

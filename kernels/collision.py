@@ -634,6 +634,28 @@ def list_motion(
     start_correction(start, i, 0, x_prev[i], x[i])
 
 
+@wp.struct
+class WorldStepStarts:
+    """The self-intersection rules of a batch's worlds, as the explicit step's vertex kernel
+    starts them: each world's rule works on its own vertices and triangles (local indices), so
+    that no pair of triangles of different worlds is ever listed or tested."""
+
+    starts: wp.array(dtype=StepStart)
+    """(B,) each world's :class:`StepStart` (an unset one for a world without the rule)."""
+    vertex_start: wp.array(dtype=wp.int32)
+    """(B + 1,) world w owns the batch's vertices ``vertex_start[w]:vertex_start[w + 1]``."""
+    has: wp.array(dtype=wp.int32)
+    """(B,) 1 where the world has the rule."""
+
+
+@wp.func
+def start_world_correction(s: WorldStepStarts, i: int, w: int, x_prev_i: wp.vec3, x_i: wp.vec3):
+    """:func:`start_correction` of vertex i of the batch in its world w's rule (if it has one),
+    at the vertex's index within the world."""
+    if s.has[w] != 0:
+        start_correction(s.starts[w], i - s.vertex_start[w], w, x_prev_i, x_i)
+
+
 @wp.kernel(enable_backward=False, module="unique")
 def set_list_distance(
     reach: float,

@@ -180,8 +180,6 @@ def refresh_kernel(terms, *, moved: bool = False, batched: bool = False) -> wp.K
     ``params`` is one :class:`~cortexwarp.kernels.worlds.WorldParams` per world, found through
     ``edge_world``, and a stopped world copies its rest state; alone it is the scene's.
     """
-    if moved and batched:
-        raise ValueError("a batch has no self-intersection, whose moves a refresh redoes")
     MOVED = moved
     BATCHED = batched
     ParamsArg = params_arg(batched)

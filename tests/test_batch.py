@@ -111,14 +111,14 @@ def test_batch_of_scenes_that_must_share_keys_is_an_input_error():
 
 
 def test_batch_refuses_what_it_does_not_step_yet():
-    contact = cw.Scene(mesh={"phantom": {"subdivisions": 1}}, self_intersection={})
+    contact = cw.Scene(mesh={"phantom": {"subdivisions": 1}}, self_intersection={"thickness": 0.2})
     implicit_skull = cw.Scene(
         mesh={"phantom": {"subdivisions": 1}}, skull={"ellipsoid": {"center": [0, 0, 0], "radii": [90, 90, 90]}},
         solver={"integrator": "newmark-implicit"},
     )
     with pytest.raises(SceneError) as raised:
         Batch([contact], device="cpu")
-    assert "[self_intersection]" in str(raised.value)
+    assert "self_intersection.thickness" in str(raised.value)
     with pytest.raises(SceneError) as raised:
         Batch([implicit_skull], device="cpu")
     assert "[skull]" in str(raised.value) and "newmark-implicit" in str(raised.value)
@@ -170,6 +170,81 @@ def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path):
             constrained[w] = max(constrained[w], batch.world_measures(w)["constrained_vertices"])
     assert min(constrained) > 0  # both skulls acted
     assert "constrained_vertices" not in batch.world_measures(2)
+
+
+def test_worlds_with_and_without_self_intersection_match_them_alone(device):
+    """Two pairs of spheres growing into each other (different meshes, clearances and pass
+    budgets), a phantom with a skull and the rule, and a phantom without it: each world's
+    corrections, measures and frames are those of its scene alone."""
+    from test_self_intersection import two_spheres
+
+    fine, coarse = two_spheres(gap=0.3, subdivisions=2), two_spheres(gap=0.25, subdivisions=1)
+    a, b = cw.make_phantom(subdivisions=1, seed=1), cw.make_phantom(subdivisions=1, seed=3)
+    ca, ra = a.vertices.mean(axis=0), np.abs(a.vertices - a.vertices.mean(axis=0)).max(axis=0)
+    skull = {"ellipsoid": {"center": list(ca), "radii": list(1.02 * ra)}, "fit": "shrink"}
+    solver = {"steps_per_frame": 10}
+    scenes = [
+        cw.Scene(mesh=fine, model=fast_growth(fine), self_intersection={}, solver=solver),
+        cw.Scene(mesh=b, model=fast_growth(b), solver=solver),
+        cw.Scene(mesh=coarse, model=fast_growth(coarse), self_intersection={"max_passes": 2}, solver=solver),
+        cw.Scene(mesh=a, model=fast_growth(a), skull=skull, self_intersection={}, solver=solver),
+    ]
+    batch = Batch(scenes, device=device)
+    alone = [cw.Simulation(s, device=device) for s in scenes]
+    rules = batch.constraints.self_intersection.rules
+    assert rules[0].clearance == alone[0].constraints.self_intersection.clearance != rules[2].clearance
+    seen = assert_worlds_match(batch, alone, [(10, True)] * 6)
+    passes = [sum(frame[w].get("correction_passes", 0) for frame in seen) for w in range(len(scenes))]
+    assert passes[0] > 0 and passes[2] > 0  # both pairs of spheres met: the rules had work to do
+    assert "self_intersections" not in batch.world_measures(1)
+
+
+def test_implicit_worlds_with_and_without_self_intersection_match_them_alone(device):
+    from test_self_intersection import two_spheres
+
+    spheres, phantom = two_spheres(gap=0.3, subdivisions=1), cw.make_phantom(subdivisions=1, seed=2)
+    solver = {"steps_per_frame": 10, "integrator": "newmark-implicit"}
+    scenes = [
+        cw.Scene(mesh=spheres, model=fast_growth(spheres), self_intersection={}, solver=solver),
+        cw.Scene(mesh=phantom, model=fast_growth(phantom), solver=solver),
+    ]
+    batch = Batch(scenes, device=device)
+    alone = [cw.Simulation(s, device=device) for s in scenes]
+    seen = assert_worlds_match(batch, alone, [(10, True)] * 5)
+    assert sum(frame[0]["correction_passes"] for frame in seen) > 0
+
+
+def test_a_batch_never_lists_a_pair_of_triangles_of_different_worlds(device):
+    # Two worlds of the same spheres lie on top of each other in device coordinates (each about
+    # its own centroid): a pair search over the batch's triangles would pair each triangle with
+    # its copy. Every pair listed, mapped to the batch's triangles, has both in one world.
+    from test_self_intersection import two_spheres
+
+    spheres = two_spheres(gap=0.3, subdivisions=1)
+    scenes = [
+        cw.Scene(mesh=spheres, model=fast_growth(spheres), self_intersection={}, solver={"steps_per_frame": 10}),
+        cw.Scene(mesh={"phantom": {"subdivisions": 1}}, solver={"steps_per_frame": 10}),
+        cw.Scene(mesh=spheres, model=fast_growth(spheres), self_intersection={}, solver={"steps_per_frame": 10}),
+    ]
+    batch = Batch(scenes, device=device)
+    origins = [batch.model.worlds.models[w].origin for w in range(3)]
+    assert np.allclose(batch.positions(0) - origins[0], batch.positions(2) - origins[2])
+    start = batch.model.worlds.triangle_start
+    rules = batch.constraints.self_intersection.rules
+    assert rules[1] is None
+    listed = 0
+    for _ in range(5):
+        batch.step(10)
+        pairs = []
+        for w, rule in enumerate(rules):
+            if rule is not None:
+                total = min(int(rule.pair_total.numpy()[0]), len(rule.near_pairs))
+                pairs.append(rule.near_pairs.numpy()[:total] + start[w])
+        pairs = np.concatenate(pairs)
+        world = np.searchsorted(start, pairs, side="right") - 1
+        assert np.array_equal(world[:, 0], world[:, 1])
+        listed += len(pairs)
+    assert listed > 0
 
 
 def grown(subdivisions, seed, **model) -> tuple:
