@@ -14,6 +14,7 @@ per measurement (to stdout, or appended to ``--json FILE``), a table at the end.
     python benchmarks/batch.py --json batch.jsonl                   # B = 1, 16, 64, 256, 1024 on GPUs, 1, 4 on the CPU
     python benchmarks/batch.py --devices cpu --worlds 1,2,4 --json batch-cpu.jsonl
     python benchmarks/batch.py --variants none,ellipsoid --json batch.jsonl   # each world in its own skull too
+    python benchmarks/batch.py --variants none,ellipsoid+self --worlds 1,16,64,256 --json batch.jsonl  # and self-intersection
     python benchmarks/batch.py --integrator newmark-implicit --json batch.jsonl  # implicit worlds (no skull)
 
 Meshes: ``--seeds N`` distinct phantoms are built (each takes about a second
@@ -37,10 +38,11 @@ import cortexwarp as cw
 from step import emit, skull_sections  # benchmarks/step.py, beside this script
 
 
-VARIANTS = ("none", "ellipsoid")
+VARIANTS = ("none", "ellipsoid", "ellipsoid+self")
 """``none``: unconstrained worlds; ``ellipsoid``: each world in its own ellipsoid skull around an
 inner forbidden ellipsoid, as ``benchmarks/step.py`` builds them (the mesh shrunk to fit where
-it must, ``skull.fit = "shrink"``)."""
+it must, ``skull.fit = "shrink"``); ``ellipsoid+self``: that skull and each world's own
+``[self_intersection]`` rule."""
 
 
 def measure(

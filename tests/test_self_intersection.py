@@ -302,6 +302,26 @@ def test_the_rest_state_follows_the_vertices_put_back(device):
     np.testing.assert_array_equal(state_out.x.numpy()[put_back], state_in.x.numpy()[put_back])
 
 
+def test_the_step_marks_exactly_the_vertices_its_constraints_moved(device):
+    # The constraint stage's marks (constraints.moved) of a step with put-backs: every vertex
+    # left unmarked is where the integrator put it (the same step without constraints, bit for
+    # bit), every marked one back at its start; the rest-state refresh relies on it.
+    fast = {"growth_rate": 0.0, "elastic_relaxation_time": 0.2, "bending_relaxation_time": 0.2}
+    sim = cw.Simulation(cw.Scene(mesh=two_spheres(), model=fast, self_intersection={}), device=device, graph=False)
+    free = cw.Simulation(cw.Scene(mesh=two_spheres(), model=fast), device=device, graph=False)
+    approach(sim)
+    si = sim.constraints.self_intersection
+    state_in, state_out = step_until(sim, lambda: int(si.passes.numpy()[0]) > 1)
+    free_out = state_in.clone()
+    free.solver.step(state_in, free_out, sim.dt)
+    moved = sim.constraints.moved.numpy().astype(bool)
+    x, x_free, x_start = state_out.x.numpy(), free_out.x.numpy(), state_in.x.numpy()
+    assert moved.any() and not moved.all()
+    np.testing.assert_array_equal(x[~moved], x_free[~moved])
+    np.testing.assert_array_equal(x[moved], x_start[moved])
+    assert np.any(x_free[moved] != x_start[moved], axis=1).all()  # each marked vertex had moved
+
+
 def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
     # With room for one hit, the first step in contact that finds two or more intersecting pairs
     # must end where it started (every moved vertex back, at rest): the valid state. With room
