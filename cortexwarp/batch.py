@@ -44,6 +44,14 @@ def _scene_label(scene, w: int) -> str:
     return f"scene {w} ({scene.path})" if scene.path is not None else f"scene {w}"
 
 
+_WORLD_FORMS = {
+    "skull": lambda skulls, *, worlds, device: WorldSkulls(skulls, device=device),
+    "self_intersection": WorldSelfIntersections,
+}
+"""The batch form of each constraint a batch steps (by :attr:`~cortexwarp.constraints.Constraint.name`,
+in step order), built from the worlds' own constraints (None where a world has none)."""
+
+
 def _unsupported(scene) -> list[str]:
     """What a scene has that a batch cannot step yet, as ``"key: why"`` lines."""
     from .scene import MeshParams
@@ -122,13 +130,15 @@ class Batch(FrameStepper):
         """The worlds' constraints as the step runs them (a :class:`~cortexwarp.constraints.Constraints`
         of :class:`~cortexwarp.constraints.WorldSkulls` and
         :class:`~cortexwarp.constraints.WorldSelfIntersections`), or None when no world has one."""
-        present = [c for c in self._constraints if c is not None]
         items = []
-        if any(c.skull is not None for c in present):
-            items.append(WorldSkulls([c.skull if c is not None else None for c in self._constraints], device=self.device))
-        if any(c.self_intersection is not None for c in present):
-            rules = [c.self_intersection if c is not None else None for c in self._constraints]
-            items.append(WorldSelfIntersections(rules, worlds=self.model.worlds, device=self.device))
+        for name, form in _WORLD_FORMS.items():
+            own = [c.find(name) if c is not None else None for c in self._constraints]
+            if any(o is not None for o in own):
+                items.append(form(own, worlds=self.model.worlds, device=self.device))
+        for w, c in enumerate(self._constraints):
+            for item in c.items if c is not None else ():
+                if item.name not in _WORLD_FORMS:
+                    raise SceneError([f"{_scene_label(self.scenes[w], w)}: {item.name} ([{item.section}]): a batch does not step it yet; run the scene alone"])
         if items:
             self.constraints = Constraints(items, num_vertices=self.model.num_vertices, device=self.device)
             for w, c in enumerate(self._constraints):
