@@ -21,7 +21,7 @@ import warp as wp
 
 from . import stability
 from .device import resolve_device
-from .constraints import Constraints, WorldSkulls, build_constraints
+from .constraints import Constraints, WorldSelfIntersections, WorldSkulls, build_constraints
 from .errors import CortexwarpError, NumericalError, SceneError
 from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
 from .kernels.measures import vertex_curvature
@@ -44,6 +44,14 @@ def _scene_label(scene, w: int) -> str:
     return f"scene {w} ({scene.path})" if scene.path is not None else f"scene {w}"
 
 
+_WORLD_FORMS = {
+    "skull": lambda skulls, *, worlds, device: WorldSkulls(skulls, device=device),
+    "self_intersection": WorldSelfIntersections,
+}
+"""The batch form of each constraint a batch steps (by :attr:`~cortexwarp.constraints.Constraint.name`,
+in step order), built from the worlds' own constraints (None where a world has none)."""
+
+
 def _unsupported(scene) -> list[str]:
     """What a scene has that a batch cannot step yet, as ``"key: why"`` lines."""
     from .scene import MeshParams
@@ -52,8 +60,9 @@ def _unsupported(scene) -> list[str]:
     found = []
     if scene.solver.integrator == "newmark-implicit" and scene.skull is not None:
         found.append('[skull]: a batch has no skull with solver.integrator = "newmark-implicit" yet; run such scenes alone')
-    if scene.self_intersection is not None:
-        found.append("[self_intersection]: a batch has no self-intersection yet; run such scenes alone")
+    si = scene.self_intersection
+    if si is not None and si.enabled and float(si.thickness) > 0.0:
+        found.append("self_intersection.thickness: a batch has no thickness repulsion yet; set it to 0 or run the scene alone")
     if isinstance(scene.mesh, MeshParams) and _is_run_frames(scene.mesh.source):
         found.append("mesh.source: a batch does not restart from a run's frames.h5 yet; run such scenes alone")
     return found
@@ -84,8 +93,10 @@ class Batch(FrameStepper):
         scenes: :class:`~cortexwarp.Scene` objects. They may differ in ``[mesh]`` (topology
             and size included), ``[model]`` and every ``[solver]`` key but
             :data:`SHARED_KEYS`, and ``[skull]`` (each world its own mask, surface or
-            ellipsoids, or none). Not yet in a batch: ``[self_intersection]``, ``[skull]`` with
-            the implicit integrator and a restart from a run's ``frames.h5`` (a
+            ellipsoids, or none) and ``[self_intersection]`` (each world its own rule, with its
+            own clearance, pass budget and measures, or none). Not yet in a batch: the
+            thickness repulsion (``self_intersection.thickness`` > 0), ``[skull]`` with the
+            implicit integrator and a restart from a run's ``frames.h5`` (a
             :class:`SceneError` names them).
         device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
         graph: replay whole frames as one captured graph, as :class:`~cortexwarp.Simulation` does.
@@ -116,14 +127,24 @@ class Batch(FrameStepper):
         self.model = Model.concatenate(worlds)
         """The batch's :class:`~cortexwarp.model.Model`; ``model.worlds`` its layout and the worlds' own models."""
         self.constraints = None
-        """The worlds' skulls as the step reads them (a :class:`~cortexwarp.constraints.Constraints`
-        of :class:`~cortexwarp.constraints.WorldSkulls`), or None when no world has one."""
-        if any(c is not None for c in self._constraints):
-            skulls = WorldSkulls([c.skull if c is not None else None for c in self._constraints], device=self.device)
-            self.constraints = Constraints(skull=skulls, self_intersection=None, num_vertices=self.model.num_vertices, device=self.device)
+        """The worlds' constraints as the step runs them (a :class:`~cortexwarp.constraints.Constraints`
+        of :class:`~cortexwarp.constraints.WorldSkulls` and
+        :class:`~cortexwarp.constraints.WorldSelfIntersections`), or None when no world has one."""
+        items = []
+        for name, form in _WORLD_FORMS.items():
+            own = [c.find(name) if c is not None else None for c in self._constraints]
+            if any(o is not None for o in own):
+                items.append(form(own, worlds=self.model.worlds, device=self.device))
+        for w, c in enumerate(self._constraints):
+            for item in c.items if c is not None else ():
+                if item.name not in _WORLD_FORMS:
+                    raise SceneError([f"{_scene_label(self.scenes[w], w)}: {item.name} ([{item.section}]): a batch does not step it yet; run the scene alone"])
+        if items:
+            self.constraints = Constraints(items, num_vertices=self.model.num_vertices, device=self.device)
             for w, c in enumerate(self._constraints):
                 if c is not None:
                     c.constrained = self.constraints.constrained[self.model.worlds.vertices(w)]
+                    c.moved = self.constraints.moved[self.model.worlds.vertices(w)]
         initial = self.model.state()
         self.steps_per_frame = int(self.scenes[0].solver.steps_per_frame)
         self.dt = tuple(float(s.solver.dt) for s in self.scenes)
@@ -316,8 +337,8 @@ class Batch(FrameStepper):
     def _restore(self, w: int, start: State) -> None:
         """Put world w back to its part of ``start`` (and clear its constraint flags), as a redone call starts alone."""
         self._view(w).assign(self.model.world_state(start, w))
-        if self.constraints is not None:
-            self.constraints.constrained[self.model.worlds.vertices(w)].zero_()
+        if self._constraints[w] is not None:
+            self._constraints[w].reset()
 
     def _locate(self, start: State, n: int, levels: dict[int, int]) -> dict[int, tuple[int, State]]:
         """Replay the ``n`` steps of the worlds of ``levels`` (non-finite or moved too far; world:
@@ -427,5 +448,12 @@ class Batch(FrameStepper):
         add(self._flags)
         if self.constraints is not None:
             add(self.constraints.constrained)
-            add(self.constraints.skull.query)
+            add(self.constraints.moved)
+            skull = self.constraints.skull
+            if skull is not None:
+                add(skull.query)
+            for c in self._constraints:
+                rule = c.self_intersection if c is not None else None
+                for value in vars(rule).values() if rule is not None else ():
+                    add(value)
         return total

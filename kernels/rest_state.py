@@ -163,7 +163,7 @@ def copy_rest_state(
 
 
 @functools.cache
-def refresh_kernel(terms, *, moved: bool = False, skull: bool = False, batched: bool = False) -> wp.Kernel:
+def refresh_kernel(terms, *, moved: bool = False, batched: bool = False) -> wp.Kernel:
     """The rest-state update (:func:`update_func`) at the final positions ``x``, one thread per edge.
 
     Without ``moved``, of every edge: for steps whose positions after the step are not the ones
@@ -171,19 +171,16 @@ def refresh_kernel(terms, *, moved: bool = False, skull: bool = False, batched: 
     explicit vertex kernel); the plain explicit step calls the update from its edge kernel.
 
     With ``moved``, only the plastic relaxation of the springs and flaps with a vertex flagged
-    in ``put_back`` (or, with ``skull``, in ``skull_moved``): for a step whose rest state was
-    updated before a constraint moved vertices (the self-intersection rule after the explicit
-    step, and the skull's rule inside it). Only those lengths have changed; growth does not
-    depend on positions, and ``rest_area_out`` holds this step's grown areas.
+    in ``moved`` (the constraint stage's marks of the step): for a step whose rest state was
+    updated before its constraints moved vertices (the explicit step, followed by a constraint
+    that moves vertices after its vertex kernel). Only those lengths have changed; growth does
+    not depend on positions, and ``rest_area_out`` holds this step's grown areas.
 
     ``terms``: the step's :class:`~cortexwarp.kernels.explicit.StepTerms`. ``batched``:
     ``params`` is one :class:`~cortexwarp.kernels.worlds.WorldParams` per world, found through
     ``edge_world``, and a stopped world copies its rest state; alone it is the scene's.
     """
-    if moved and batched:
-        raise ValueError("a batch has no self-intersection, whose moves a refresh redoes")
     MOVED = moved
-    SKULL = skull
     BATCHED = batched
     ParamsArg = params_arg(batched)
     GROWTH = terms.growth
@@ -210,9 +207,8 @@ def refresh_kernel(terms, *, moved: bool = False, skull: bool = False, batched: 
         rest_length: wp.array(dtype=wp.float32),
         bending_rest_length: wp.array(dtype=wp.float32),
         rest_area: wp.array(dtype=wp.float32),
-        # Vertices moved since the update (read with ``moved``; ``skull_moved`` with ``skull``):
-        put_back: wp.array(dtype=wp.int32),
-        skull_moved: wp.array(dtype=wp.int32),
+        # Vertices moved since the update (read with ``moved``):
+        moved_flags: wp.array(dtype=wp.int32),
         # State out (``rest_area_out`` read with ``moved``):
         rest_length_out: wp.array(dtype=wp.float32),
         bending_rest_length_out: wp.array(dtype=wp.float32),
@@ -235,17 +231,13 @@ def refresh_kernel(terms, *, moved: bool = False, skull: bool = False, batched: 
             ij = model.edges[e]
             spring = True
             if wp.static(MOVED):
-                spring = flagged(put_back, ij)
-                if wp.static(SKULL):
-                    spring = spring or flagged(skull_moved, ij)
+                spring = flagged(moved_flags, ij)
         if wp.static(FLAPS):
             pq = model.flaps[e]
             if pq[0] >= 0:
                 flap = True
                 if wp.static(MOVED):
-                    flap = flagged(put_back, pq)
-                    if wp.static(SKULL):
-                        flap = flap or flagged(skull_moved, pq)
+                    flap = flagged(moved_flags, pq)
         if wp.static(MOVED):
             if not spring and not flap:
                 return
