@@ -4,7 +4,14 @@ on the disk) is seen by no reader; the writer forces a frame to the disk before 
 
 from __future__ import annotations
 
+import errno
+import json
+import os
 import shutil
+import subprocess
+import sys
+import threading
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -13,7 +20,7 @@ import pytest
 import cortexwarp as cw
 from cortexwarp import figures, output
 from cortexwarp.checkpoint import restart_of
-from cortexwarp.errors import CortexwarpError, MeshError
+from cortexwarp.errors import CortexwarpError, MeshError, WriteError
 from cortexwarp.mesh import FRAMES_COMMITTED, run_frame
 from cortexwarp.show import show
 
@@ -167,11 +174,6 @@ def test_each_frame_is_on_the_disk_before_it_is_committed(tmp_path, monkeypatch)
 def test_a_commit_that_fails_drops_its_frame_from_every_file(tmp_path, monkeypatch, seen_by):
     """The disk fails while frame 2 is committed: the write after it (or the close) reports it,
     and the run folder holds frames 0 and 1 alone, in frames.h5, measures.csv and run.json."""
-    import errno
-    import json
-
-    from cortexwarp.errors import WriteError
-
     scene = tiny_scene()
     sim = cw.Simulation(scene, device="cpu")
     out = tmp_path / "run"
@@ -205,3 +207,32 @@ def test_a_commit_that_fails_drops_its_frame_from_every_file(tmp_path, monkeypat
     assert (out / "measures.csv").read_text().count("\n") == 3  # the header and frames 0 and 1
     with h5py.File(out / "frames.h5", "r", locking=False) as f:
         assert f["frames/positions"].shape[0] == 2 and f.attrs[FRAMES_COMMITTED] == 2
+
+
+def test_another_process_reads_only_committed_frames_while_a_commit_waits_on_the_disk(tmp_path, monkeypatch):
+    """A run whose commit of frame 2 is held at its fsync: its rows are in the file, and a reader
+    in another process (cw.open_run, as a running run is read) sees frames 0 and 1 alone."""
+    scene = tiny_scene()
+    sim = cw.Simulation(scene, device="cpu")
+    out = tmp_path / "run"
+    writer = _writer(out, sim, scene)
+    measures = sim.measures(per_vertex=True)
+    for frame in range(2):
+        writer.write_frame(step=frame * SPF, time=float(frame), positions=sim.positions(), measures=measures)
+    writer.wait_committed()
+    held, real_fsync = threading.Event(), output.os.fsync
+    monkeypatch.setattr(output.os, "fsync", lambda fd: (held.wait(60), real_fsync(fd)))
+    writer.write_frame(step=2 * SPF, time=2.0, positions=sim.positions(), measures=measures)
+    try:
+        assert writer._h5["frames/positions"].shape[0] == 3
+        reader = "import sys, cortexwarp as cw; run = cw.open_run(sys.argv[1]); print(len(run), run.steps.tolist())"
+        env = dict(os.environ, PYTHONPATH=str(Path(cw.__file__).parents[1]))
+        result = subprocess.run([sys.executable, "-c", reader, str(out)], capture_output=True, text=True, timeout=120, env=env)
+        assert result.stdout.split("\n")[0] == f"2 [0, {SPF}]", result.stderr
+    finally:
+        held.set()
+        writer.wait_committed()
+        monkeypatch.undo()
+        writer.close("completed")
+    with cw.open_run(out) as run:
+        assert len(run) == 3
