@@ -50,8 +50,6 @@ def _unsupported(scene) -> list[str]:
     from .scene_mesh import _is_run_frames
 
     found = []
-    if scene.solver.integrator == "newmark-implicit" and scene.skull is not None:
-        found.append('[skull]: a batch has no skull with solver.integrator = "newmark-implicit" yet; run such scenes alone')
     if scene.self_intersection is not None:
         found.append("[self_intersection]: a batch has no self-intersection yet; run such scenes alone")
     if isinstance(scene.mesh, MeshParams) and _is_run_frames(scene.mesh.source):
@@ -84,9 +82,8 @@ class Batch(FrameStepper):
         scenes: :class:`~cortexwarp.Scene` objects. They may differ in ``[mesh]`` (topology
             and size included), ``[model]`` and every ``[solver]`` key but
             :data:`SHARED_KEYS`, and ``[skull]`` (each world its own mask, surface or
-            ellipsoids, or none). Not yet in a batch: ``[self_intersection]``, ``[skull]`` with
-            the implicit integrator and a restart from a run's ``frames.h5`` (a
-            :class:`SceneError` names them).
+            ellipsoids, or none). Not yet in a batch: ``[self_intersection]`` and a restart
+            from a run's ``frames.h5`` (a :class:`SceneError` names them).
         device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
         graph: replay whole frames as one captured graph, as :class:`~cortexwarp.Simulation` does.
 

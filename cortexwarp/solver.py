@@ -432,7 +432,11 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self._cg_max_iterations = tuple(int(n) for n in _per_world(cg_max_iterations, B))
         self.beta = self._beta[0]
         """Newmark beta (the first world's in a batch)."""
-        self._k = K.implicit_kernels(self.terms, batched=self.batched)
+        skulls = constraints.skull if self.batched and constraints is not None else None
+        self._skulls = skulls
+        """In a batch with skulls, the :class:`~cortexwarp.constraints.WorldSkulls` whose rules the
+        step's finish applies (a batch's only constraint); else None: constraints run after the step."""
+        self._k = K.implicit_kernels(self.terms, batched=self.batched, skull=skulls.rule if skulls is not None else None)
         d, V = model.device, model.num_vertices
         vec = lambda: wp.zeros(V, dtype=wp.vec3, device=d)  # noqa: E731
         self._x_pred, self._v_pred = vec(), vec()
@@ -605,11 +609,19 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         wp.launch(
             k.finish,
             dim=m.num_vertices,
-            inputs=[m.arrays, params, newton, state_in.x, state_in.v, self._x_pred, self._v_pred, a],
-            outputs=[state_out.x, state_out.v, self.moved_too_far],
+            inputs=[
+                m.arrays, params, newton, state_in.x, state_in.v, self._x_pred, self._v_pred, a,
+                self._skulls.query if self._skulls is not None else 0,
+            ],
+            outputs=[
+                state_out.x, state_out.v, self.moved_too_far, self.constraints.constrained if self._skulls is not None else None,
+            ],
             device=d,
         )
-        self._constrain_and_update_rest_state(state_in, state_out, dt)
+        if self._skulls is not None:
+            self._update_rest_state(state_in, state_out, dt)  # at the positions the skulls left
+        else:
+            self._constrain_and_update_rest_state(state_in, state_out, dt)
 
 
 def _per_world(value, count: int) -> tuple[float, ...]:

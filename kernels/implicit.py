@@ -35,6 +35,7 @@ from . import damping as damping_term
 from . import masses
 from . import worlds as W
 from .explicit import StepTerms
+from .skull import SkullQuery, SkullRule
 from .newmark import predict_position, predict_velocity
 from .springs import gather, gather_psd_block, pair_force, psd_spring_apply
 from .worlds import ModelArrays, params_arg, world_has
@@ -113,7 +114,7 @@ ROUNDING_ULPS = wp.constant(4.0)
 
 
 @functools.cache
-def implicit_kernels(terms: StepTerms, *, batched: bool = False) -> ImplicitKernels:
+def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRule | None = None) -> ImplicitKernels:
     """Every kernel of an implicit step, compiled for ``terms``.
 
     Per world (one thread each: ``newton_start``, ``newton_check``, ``step_length``,
@@ -125,7 +126,15 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False) -> ImplicitKern
     ``batched``: ``params`` and ``newton`` are one struct per world, a thread finds its world
     through ``vertex_world`` or ``edge_world`` and returns at once where its world does not
     iterate; alone they are the scene's, passed by value, and no world index is read.
+
+    ``skull`` (batched only; :func:`~cortexwarp.kernels.skull.worlds_skull_rule`): ``finish``
+    applies each world's skull rule to the vertex's new position and velocity, as the rule's own
+    projection does after the step alone (same function, same order), reading one
+    :class:`~cortexwarp.kernels.skull.SkullQuery` per world and flagging the vertices it moved
+    or held in ``constrained``; without it ``skull`` is an unused int and ``constrained`` None.
     """
+    if skull is not None and not batched:
+        raise ValueError("a single scene's implicit step applies its skull after the step, not in it")
     ELASTIC = terms.elastic
     BENDING = terms.bending
     DAMPING = terms.damping
@@ -133,6 +142,9 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False) -> ImplicitKern
     BATCHED = batched
     ParamsArg = params_arg(batched)
     NewtonArg = newton_arg(batched)
+    SKULL = skull is not None
+    SkullArg = wp.array(dtype=SkullQuery) if SKULL else wp.int32
+    constrain = skull.constrain if SKULL else None
 
     @wp.kernel(enable_backward=False, module="unique")
     def implicit_predict(
@@ -583,13 +595,16 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False) -> ImplicitKern
         x_pred: wp.array(dtype=wp.vec3),
         v_pred: wp.array(dtype=wp.vec3),
         a: wp.array(dtype=wp.vec3),
+        # Constraint, read only with a skull:
+        skull: SkullArg,
         # Out:
         x_out: wp.array(dtype=wp.vec3),
         v_out: wp.array(dtype=wp.vec3),
         moved_too_far: wp.array(dtype=wp.int32),
+        constrained: wp.array(dtype=wp.int32),
     ):
         """x_{n+1} = x~ + beta dt^2 a_{n+1}, v_{n+1} = v~ + gamma dt a_{n+1}; the displacement
-        monitor. A world not stepped copies x and v."""
+        monitor; with a skull, the world's rule. A world not stepped copies x and v."""
         i = wp.tid()
         w = int(0)
         if wp.static(BATCHED):
@@ -605,10 +620,17 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False) -> ImplicitKern
             n = newton
         ai = a[i]
         x_new = x_pred[i] + n.h * ai
-        x_out[i] = x_new
-        v_out[i] = v_pred[i] + n.gamma_dt * ai
+        v_new = v_pred[i] + n.gamma_dt * ai
         if wp.length(x_new - x[i]) > p.displacement_limit:
             moved_too_far[w] = 1
+        if wp.static(SKULL):
+            x_skull, v_skull, flag = wp.static(constrain)(skull[w], x[i], x_new, v_new)
+            if flag != 0:
+                x_new = x_skull
+                v_new = v_skull
+                constrained[i] = 1
+        x_out[i] = x_new
+        v_out[i] = v_new
 
     return ImplicitKernels(
         implicit_predict,

@@ -112,16 +112,9 @@ def test_batch_of_scenes_that_must_share_keys_is_an_input_error():
 
 def test_batch_refuses_what_it_does_not_step_yet():
     contact = cw.Scene(mesh={"phantom": {"subdivisions": 1}}, self_intersection={})
-    implicit_skull = cw.Scene(
-        mesh={"phantom": {"subdivisions": 1}}, skull={"ellipsoid": {"center": [0, 0, 0], "radii": [90, 90, 90]}},
-        solver={"integrator": "newmark-implicit"},
-    )
     with pytest.raises(SceneError) as raised:
         Batch([contact], device="cpu")
     assert "[self_intersection]" in str(raised.value)
-    with pytest.raises(SceneError) as raised:
-        Batch([implicit_skull], device="cpu")
-    assert "[skull]" in str(raised.value) and "newmark-implicit" in str(raised.value)
 
 
 def fast_growth(mesh) -> dict:
@@ -131,9 +124,11 @@ def fast_growth(mesh) -> dict:
     return {"growth_rate": 0.2, "carrying_capacity": 10.0 * mean_area}
 
 
-def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path):
+@pytest.mark.parametrize("integrator", ["newmark-explicit", "newmark-implicit"])
+def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path, integrator):
     """An ellipsoid skull with an inner ellipsoid, a voxel mask and no skull, on different meshes
-    and terms: the batch compiles the sources of all, each world applies its own."""
+    and terms: the batch compiles the sources of all, each world applies its own (the explicit
+    step in its vertex kernel, the implicit one in its finish)."""
     a, b, c = (cw.make_phantom(subdivisions=s, seed=s) for s in (1, 2, 1))
     centre, reach = b.vertices.mean(axis=0), np.abs(b.vertices - b.vertices.mean(axis=0)).max(axis=0)
     shape = np.ceil(2.4 * reach).astype(int) + 4
@@ -148,7 +143,9 @@ def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path):
         "fit": "shrink",
         "margin": 0.2,
     }
-    solver = {"steps_per_frame": 20}
+    # The implicit worlds take larger steps to the same model time, where the surfaces meet their skulls.
+    frames, solver = (20, {"steps_per_frame": 20}) if integrator == "newmark-explicit" else (5, {"steps_per_frame": 8, "dt": 0.5})
+    solver["integrator"] = integrator
     scenes = [
         cw.Scene(mesh=a, model=fast_growth(a), skull=ellipsoids, solver=solver),
         cw.Scene(mesh=b, model={**fast_growth(b), "bending_relaxation_time": float("inf")}, skull={"mask": str(tmp_path / "mask.npz"), "fit": "shrink"}, solver=solver),
@@ -158,10 +155,10 @@ def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path):
     alone = [cw.Simulation(s, device=device) for s in scenes]
     assert batch.fit_factors[0] == alone[0].fit_factor is not None
     constrained = [0, 0]
-    for _ in range(20):
-        batch.step(20)
+    for _ in range(frames):
+        batch.step(solver["steps_per_frame"])
         for sim in alone:
-            sim.step(20, check=True)
+            sim.step(solver["steps_per_frame"], check=True)
         for w, sim in enumerate(alone):
             assert same_bits(batch.positions(w), sim.positions()), w
             assert same_bits(batch.velocities(w), sim.velocities()), w
