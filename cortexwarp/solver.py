@@ -9,13 +9,12 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels import collision as C
 from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
 from .kernels import damping, plasticity
-from .kernels.explicit import StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
+from .kernels.explicit import EMPTY_STAGE, StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.worlds import WorldParams
 from .kernels.rest_state import refresh_kernel
 from .model import Model, State
@@ -53,8 +52,6 @@ class _NewmarkSolver:
         self.batched = model.worlds is not None
         """Whether the model is a batch of worlds (kernels indexed by world, one monitor flag per world)."""
         worlds = model.worlds.models if self.batched else (model,)
-        if self.batched and constraints is not None and constraints.self_intersection is not None:
-            raise ValueError("a batch of worlds has no self-intersection")
         self._world_terms = tuple(StepTerms.of(m) for m in worlds)
         self._world_gamma = _per_world(gamma, len(worlds))
         self.displacement_limits = _per_world(displacement_limit, len(worlds))
@@ -62,17 +59,20 @@ class _NewmarkSolver:
         self._active = [1] * len(worlds)
         self._params_cache: dict = {}
         self.constraints = constraints
-        """The scene's :class:`~cortexwarp.constraints.Constraints`, applied after the update and
-        before the rest-state update; None: an unconstrained step."""
-        self.fuses_constraints = constraints is not None and fuse
-        """Whether the step's own two kernels apply the skull's rule, start the self-intersection
-        correction and update the rest state at the final positions (the explicit step without
-        the repulsion); a constraint that moves vertices after them (self-intersection) makes the
-        step update the rest state again."""
-        self._skull_rule = constraints.skull.rule if self.fuses_constraints and constraints.skull is not None else None
-        self._starts_correction = self.fuses_constraints and constraints.self_intersection is not None
-        """Whether the vertex kernel starts the self-intersection correction (``kernels/collision.py``,
-        :func:`~cortexwarp.kernels.collision.start_correction`): one launch less a step."""
+        """The scene's constraint stage (:class:`~cortexwarp.constraints.Constraints`), run after
+        the update and before the rest-state update; None: an unconstrained step."""
+        self._runs_stage = bool(fuse)
+        """Whether the step's vertex kernel runs the constraint stage: the rules it fuses, and the
+        marks (``constraints.moved``) of every vertex."""
+        self._fused = constraints.fusable() if constraints is not None and fuse else 0
+        """How many leading constraints' rules the explicit vertex kernel applies itself."""
+        self.fused = constraints.names()[: self._fused] if constraints is not None else ()
+        """The names of the constraints whose rules the step's vertex kernel fuses, in step order."""
+        self._stage = constraints.stage(self._fused) if constraints is not None else EMPTY_STAGE
+        """The vertex kernel's :class:`~cortexwarp.kernels.stage.FusedStage`."""
+        self._rest_in_step = fuse and (constraints is None or self._fused > 0)
+        """Whether the step's edge kernel updates the rest state (at the unconstrained positions);
+        otherwise the step updates it once the constraints are done."""
         self.gamma = self._world_gamma[0]
         """Newmark gamma (the first world's in a batch)."""
         self.displacement_limit = self.displacement_limits[0]
@@ -92,18 +92,18 @@ class _NewmarkSolver:
         self.constant_fields = tuple(name for name, changed in changes.items() if not changed)
         self._updates_rest_state = self.terms.growth or self.terms.rest_length_changes or self.terms.bending_rest_length_changes
         self._rest_update = refresh_kernel(self.terms, batched=self.batched)
-        self._refreshes_rest_state = self.terms.elastic_plasticity or self.terms.bending_plasticity
-        self._skull_refreshed = (
-            self._skull_rule is not None and constraints.self_intersection is not None and self._refreshes_rest_state
+        self.refreshes_rest_state = (
+            self._rest_in_step
+            and constraints is not None
+            and constraints.moves_after(self._fused)
+            and (self.terms.elastic_plasticity or self.terms.bending_plasticity)
         )
-        """Whether the self-intersection rule's refresh also redoes the rest lengths around the
-        vertices the fused skull moved (instead of the vertex kernel, where a few such vertices
-        hold up a whole warp of threads)."""
-        self._skull_moved = wp.zeros(model.num_vertices, dtype=wp.int32, device=model.device) if self._skull_refreshed else None
-        """(V,) int32 with :attr:`_skull_refreshed`: 1 for each vertex the skull moved or held in the step, else 0."""
-        self._rest_refresh = refresh_kernel(self.terms, moved=True, skull=self._skull_refreshed) if not self.batched else None
+        """Whether the step, having updated the rest state in its edge kernel, redoes the plastic
+        rest lengths around the vertices the constraints marked in ``constraints.moved`` once they
+        are done (a constraint moves vertices after the vertex kernel)."""
+        self._rest_refresh = refresh_kernel(self.terms, moved=True, batched=self.batched) if self.refreshes_rest_state else None
         self._edge_kernel = edge_kernel(
-            self.terms, rest_update=constraints is None or self.fuses_constraints, batched=self.batched
+            self.terms, rest_update=constraints is None or self._fused > 0, batched=self.batched
         )
         self._gather_kernel = force_gather_kernel(self.terms)
         d = model.device
@@ -182,25 +182,20 @@ class _NewmarkSolver:
                 wp.copy(array, fresh)
 
     def _constrain_and_update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The step's end after the update: constraints (if any), then the rest-state update at the final positions.
-
-        A step that fuses the skull has already updated the rest state in its kernels; with
-        self-intersection it then redoes the plastic rest lengths around the vertices the rule put
-        back or the skull moved, at the final positions.
-        """
+        """The step's end after the update: the constraint stage (if any), then the rest state at
+        the final positions: updated, or, where the edge kernel updated it, refreshed around the
+        vertices the constraints moved."""
         c = self.constraints
-        if c is None:
-            self._update_rest_state(state_in, state_out, dt)
-            return
-        c.apply(state_in.x, state_out.x, state_out.v, fused=self.fuses_constraints)
-        if not self.fuses_constraints:
-            self._update_rest_state(state_in, state_out, dt)
-        elif c.self_intersection is not None and self._refreshes_rest_state:
+        if c is not None:
+            c.apply(state_in.x, state_out.x, state_out.v, fused=self._fused if self._runs_stage else None)
+        if self.refreshes_rest_state:
             self._refresh_rest_state(state_in, state_out, dt)
+        elif not self._rest_in_step:
+            self._update_rest_state(state_in, state_out, dt)
 
     def _refresh_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
-        """The plastic rest lengths of the springs and flaps with a vertex the self-intersection rule put
-        back (or the fused skull moved), at the final positions (``kernels/rest_state.py``, :func:`refresh_kernel` with ``moved``)."""
+        """The plastic rest lengths of the springs and flaps with a vertex the constraints moved
+        (``constraints.moved``), at the final positions (``kernels/rest_state.py``, :func:`refresh_kernel`)."""
         m = self.model
         wp.launch(
             self._rest_refresh,
@@ -212,21 +207,11 @@ class _NewmarkSolver:
                 state_in.rest_length,
                 state_in.bending_rest_length,
                 state_in.rest_area,
-                self.constraints.self_intersection.put_back,
-                self._skull_moved,
+                self.constraints.moved,
             ],
             outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,
         )
-
-    def _skull_query(self):
-        """The skull's query struct for a fused kernel, or the int 0 its place holds without one."""
-        return self.constraints.skull.query if self._skull_rule is not None else 0
-
-    def _step_start(self):
-        """The self-intersection rule's :class:`~cortexwarp.kernels.collision.StepStart` for the
-        vertex kernel that starts its correction, or the int 0 its place holds otherwise."""
-        return self.constraints.self_intersection.step_start if self._starts_correction else 0
 
     def _update_rest_state(self, state_in: State, state_out: State, dt: float) -> None:
         """The rest-state update at ``state_out.x`` (``kernels/rest_state.py``)."""
@@ -244,19 +229,15 @@ class _NewmarkSolver:
                 state_in.bending_rest_length,
                 state_in.rest_area,
                 None,
-                None,
             ],
             outputs=[state_out.rest_length, state_out.bending_rest_length, state_out.rest_area],
             device=m.device,
         )
 
-    def _constraint_kernels(self) -> tuple[wp.Kernel, ...]:
-        if self.constraints is None:
-            return ()
-        fused = (self._skull_rule.project,) if self._skull_rule is not None else ()
-        if self._starts_correction:
-            fused += (C.list_motion,)
-        return tuple(k for k in self.constraints.kernels if k not in fused)
+    def _end_kernels(self) -> tuple[wp.Kernel, ...]:
+        """The kernels of the step's end (:meth:`_constrain_and_update_rest_state`)."""
+        rest = (self._rest_refresh,) if self.refreshes_rest_state else () if self._rest_in_step else (self._rest_update,)
+        return rest + (self.constraints.kernels(self._fused) if self.constraints is not None else ())
 
     def _launch_edges(self, state_in: State, rest_out: State, dt: float) -> None:
         m = self.model
@@ -320,33 +301,19 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
     name = "newmark-explicit"
 
     def __init__(self, model: Model, *, gamma: float, displacement_limit: float, constraints: Constraints | None = None):
-        super().__init__(
-            model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints,
-            fuse=constraints is not None and not constraints.repels,
-        )
-        self._vertex_kernel = vertex_kernel(
-            self.terms,
-            skull=self._skull_rule,
-            refreshed=self._skull_refreshed,
-            starts_correction=self._starts_correction,
-            batched=self.batched,
-        )
+        super().__init__(model, gamma=gamma, displacement_limit=displacement_limit, constraints=constraints, fuse=True)
+        self._vertex_kernel = vertex_kernel(self.terms, stage=self._stage, batched=self.batched)
+        self._stage_arg = constraints.stage_arg(self._stage) if constraints is not None else self._stage.arg(None, None)
+        """The vertex kernel's constraint argument (the fused rules' arguments and the marks)."""
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        c = self.constraints
-        if c is None:
-            return (self._edge_kernel, self._vertex_kernel)
-        if not self.fuses_constraints:
-            rest = (self._rest_update,)
-        else:
-            rest = (self._rest_refresh,) if c.self_intersection is not None and self._refreshes_rest_state else ()
-        return (self._edge_kernel, self._vertex_kernel, *rest, *self._constraint_kernels())
+        return (self._edge_kernel, self._vertex_kernel, *self._end_kernels())
 
     def step(self, state_in: State, state_out: State, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` (one per world in a batch) into ``state_out`` (two
-        launches, and those of the self-intersection rule and its rest-state refresh or of the
-        repulsion if the scene has them; no host synchronisation)."""
+        launches, and those of the constraints that run after the vertex kernel and of the
+        rest-state refresh or update after them; no host synchronisation)."""
         m = self.model
         self._launch_edges(state_in, state_out, dt)
         wp.launch(
@@ -355,7 +322,6 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
             inputs=[
                 m.arrays,
                 self.params(dt),
-                self._skull_query(),
                 state_in.x,
                 state_in.v,
                 state_in.a,
@@ -373,9 +339,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 state_out.rest_length,
                 state_out.bending_rest_length,
                 self.moved_too_far,
-                self.constraints.constrained if self._skull_rule is not None else None,
-                self._skull_moved,
-                self._step_start(),
+                self._stage_arg,
             ],
             device=m.device,
         )
@@ -434,9 +398,12 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         """Newmark beta (the first world's in a batch)."""
         skulls = constraints.skull if self.batched and constraints is not None else None
         self._skulls = skulls
-        """In a batch with skulls, the :class:`~cortexwarp.constraints.WorldSkulls` whose rules the
-        step's finish applies (a batch's only constraint); else None: constraints run after the step."""
-        self._k = K.implicit_kernels(self.terms, batched=self.batched, skull=skulls.rule if skulls is not None else None)
+        """In a batch with skulls (the first constraint of its stage), the
+        :class:`~cortexwarp.constraints.WorldSkulls` whose rules the step's finish applies, marking
+        every vertex; the later constraints run after it. None: every constraint runs after the step."""
+        self._k = K.implicit_kernels(
+            self.terms, batched=self.batched, skull=skulls.skull_rule if skulls is not None else None
+        )
         d, V = model.device, model.num_vertices
         vec = lambda: wp.zeros(V, dtype=wp.vec3, device=d)  # noqa: E731
         self._x_pred, self._v_pred = vec(), vec()
@@ -483,7 +450,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        return (*self._k, self._rest_update, *self._constraint_kernels(), R.dot_partials, R.sum_groups, R.sum_final)
+        return (*self._k, *self._end_kernels(), R.dot_partials, R.sum_groups, R.sum_final)
 
     def world_stats(self) -> list[dict]:
         """Since the last call, per world: steps, the largest final relative Newton residual, steps
@@ -506,7 +473,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
     def step(self, state_in: State, state_out: State, dt) -> None:
         """Advance ``state_in`` by ``dt`` (one per world in a batch, None for a world left as it is)
         into ``state_out``; the Newton and CG loops stay on the device."""
-        m, d, k = self.model, self.model.device, self._k
+        m, d, k, c = self.model, self.model.device, self._k, self.constraints
         B = len(self._active)
         params, newton = self.params(dt), self.newton_params(dt)
         a = state_out.a
@@ -614,12 +581,14 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
                 self._skulls.query if self._skulls is not None else 0,
             ],
             outputs=[
-                state_out.x, state_out.v, self.moved_too_far, self.constraints.constrained if self._skulls is not None else None,
+                state_out.x, state_out.v, self.moved_too_far,
+                *((c.constrained, c.moved) if self._skulls is not None else (None, None)),
             ],
             device=d,
         )
         if self._skulls is not None:
-            self._update_rest_state(state_in, state_out, dt)  # at the positions the skulls left
+            c.apply(state_in.x, state_out.x, state_out.v, fused=1)  # the skulls ran in the finish
+            self._update_rest_state(state_in, state_out, dt)
         else:
             self._constrain_and_update_rest_state(state_in, state_out, dt)
 

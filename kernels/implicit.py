@@ -5,7 +5,8 @@ method from a = a_n. The tangent is
 
     J = (1 + c gamma dt) M + beta dt^2 K,
 
-with K the spring stiffness, each spring's 3x3 block made positive semi-definite:
+with K the spring stiffness, each spring's 3x3 block made positive semi-definite
+(``kernels/springs.py``):
 for a spring with u = d / l, H = K_s [max(l - L, 0) / l^2 (I - u u^T) + L / l^2 u u^T]
 (the transverse eigenvalue (l - L) / l^2 is negative for a compressed spring and is
 clamped to 0; the axial one, L / l^2, is always positive). J p is applied without a
@@ -131,7 +132,9 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
     applies each world's skull rule to the vertex's new position and velocity, as the rule's own
     projection does after the step alone (same function, same order), reading one
     :class:`~cortexwarp.kernels.skull.SkullQuery` per world and flagging the vertices it moved
-    or held in ``constrained``; without it ``skull`` is an unused int and ``constrained`` None.
+    or held in ``constrained`` and, for every vertex, in ``moved`` (1, else 0: the marks the
+    later constraints and the rest-state refresh read); without it ``skull`` is an unused int
+    and ``constrained`` and ``moved`` None.
     """
     if skull is not None and not batched:
         raise ValueError("a single scene's implicit step applies its skull after the step, not in it")
@@ -602,6 +605,7 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         v_out: wp.array(dtype=wp.vec3),
         moved_too_far: wp.array(dtype=wp.int32),
         constrained: wp.array(dtype=wp.int32),
+        moved: wp.array(dtype=wp.int32),
     ):
         """x_{n+1} = x~ + beta dt^2 a_{n+1}, v_{n+1} = v~ + gamma dt a_{n+1}; the displacement
         monitor; with a skull, the world's rule. A world not stepped copies x and v."""
@@ -614,6 +618,8 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
             if p.active == 0:
                 x_out[i] = x[i]
                 v_out[i] = v[i]
+                if wp.static(SKULL):
+                    moved[i] = 0
                 return
         else:
             p = params
@@ -625,6 +631,7 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
             moved_too_far[w] = 1
         if wp.static(SKULL):
             x_skull, v_skull, flag = wp.static(constrain)(skull[w], x[i], x_new, v_new)
+            moved[i] = flag
             if flag != 0:
                 x_new = x_skull
                 v_new = v_skull

@@ -16,7 +16,7 @@ def _update(sim, kernel, src, dst, x, put_back):
     wp.launch(
         kernel,
         dim=m.num_edges,
-        inputs=[m.arrays, sim.solver.params(DT), x, src.rest_length, src.bending_rest_length, src.rest_area, put_back, None],
+        inputs=[m.arrays, sim.solver.params(DT), x, src.rest_length, src.bending_rest_length, src.rest_area, put_back],
         outputs=[dst.rest_length, dst.bending_rest_length, dst.rest_area],
         device=m.device,
     )

@@ -297,9 +297,29 @@ def test_the_rest_state_follows_the_vertices_put_back(device):
     sim.solver._update_rest_state(state_in, expected, sim.dt)
     for field in ("rest_length", "bending_rest_length"):
         np.testing.assert_allclose(getattr(state_out, field).numpy(), getattr(expected, field).numpy(), rtol=1e-6, err_msg=field)
-    put_back = si.put_back.numpy().astype(bool)  # flagged: the vertices the rule put back, at x_n
+    put_back = sim.constraints.moved.numpy().astype(bool)  # marked: the vertices the rule put back, at x_n
     assert put_back.any()
     np.testing.assert_array_equal(state_out.x.numpy()[put_back], state_in.x.numpy()[put_back])
+
+
+def test_the_step_marks_exactly_the_vertices_its_constraints_moved(device):
+    # The constraint stage's marks (constraints.moved) of a step with put-backs: every vertex
+    # left unmarked is where the integrator put it (the same step without constraints, bit for
+    # bit), every marked one back at its start; the rest-state refresh relies on it.
+    fast = {"growth_rate": 0.0, "elastic_relaxation_time": 0.2, "bending_relaxation_time": 0.2}
+    sim = cw.Simulation(cw.Scene(mesh=two_spheres(), model=fast, self_intersection={}), device=device, graph=False)
+    free = cw.Simulation(cw.Scene(mesh=two_spheres(), model=fast), device=device, graph=False)
+    approach(sim)
+    si = sim.constraints.self_intersection
+    state_in, state_out = step_until(sim, lambda: int(si.passes.numpy()[0]) > 1)
+    free_out = state_in.clone()
+    free.solver.step(state_in, free_out, sim.dt)
+    moved = sim.constraints.moved.numpy().astype(bool)
+    x, x_free, x_start = state_out.x.numpy(), free_out.x.numpy(), state_in.x.numpy()
+    assert moved.any() and not moved.all()
+    np.testing.assert_array_equal(x[~moved], x_free[~moved])
+    np.testing.assert_array_equal(x[moved], x_start[moved])
+    assert np.any(x_free[moved] != x_start[moved], axis=1).all()  # each marked vertex had moved
 
 
 def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
@@ -372,9 +392,9 @@ def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
     si = sim.constraints.self_intersection
     full_pass, found_pairs = si._pass, []
 
-    def checked_pass(x_prev, x, v, constrained, ring):
+    def checked_pass(x_prev, x, v, constrained, moved, ring):
         tests = int(si.tests.numpy()[0])
-        full_pass(x_prev, x, v, constrained, ring)
+        full_pass(x_prev, x, v, constrained, moved, ring)
         if int(si.tests.numpy()[0]) == tests + 1:  # a test after a correction (not the first, idle or the fallback)
             # it tested the positions it leaves in x: the last test's hits are back, its own are not yet
             slot = ring[2]
