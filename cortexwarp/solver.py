@@ -415,14 +415,14 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self._bending_y = wp.zeros_like(self._bending_force)
         per_world = lambda dtype: wp.zeros(B, dtype=dtype, device=d)  # noqa: E731
         self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (per_world(wp.float32) for _ in range(6))
-        self._correction_above_rounding = per_world(wp.int32)
-        self._newton_state, self._cg_active = per_world(wp.int32), per_world(wp.int32)
-        """(B,) int32 each world's Newton loop state (``kernels/implicit.py``) and CG loop flag."""
-        self._newton_loop, self._cg_loop = wp.zeros(1, dtype=wp.int32, device=d), wp.zeros(1, dtype=wp.int32, device=d)
-        """The loop conditions: how many worlds are still in their Newton and CG iterations."""
         self._dot = Dot(d, model.worlds.vertex_start if self.batched else (0, V))
-        self._scalars = wp.zeros((B, K.NUM_SCALARS), dtype=wp.float32, device=d)
-        self._counters = wp.zeros((B, K.NUM_COUNTERS), dtype=wp.int32, device=d)
+        loop = K.NewtonLoop()
+        loop.scalars = wp.zeros((B, K.NUM_SCALARS), dtype=wp.float32, device=d)
+        loop.counters = wp.zeros((B, K.NUM_COUNTERS), dtype=wp.int32, device=d)
+        loop.newton_state, loop.cg_active, loop.correction_above_rounding = (per_world(wp.int32) for _ in range(3))
+        loop.newton_loop, loop.cg_loop = wp.zeros(1, dtype=wp.int32, device=d), wp.zeros(1, dtype=wp.int32, device=d)
+        self._loop = loop
+        """The Newton and CG loops' state on the device (:class:`~cortexwarp.kernels.implicit.NewtonLoop`)."""
 
     def _newton_params(self, w: int, dt: float | None) -> K.NewtonParams:
         """World w's :class:`~cortexwarp.kernels.implicit.NewtonParams` for a step of ``dt`` (None: not stepped)."""
@@ -456,9 +456,10 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         """Since the last call, per world: steps, the largest final relative Newton residual, steps
         whose solve stopped above its tolerance, the most Newton iterations of a step, CG
         iterations. Reading them synchronises with the device; the run does it once per frame."""
-        s, c = self._scalars.numpy().copy(), self._counters.numpy().copy()  # on the CPU numpy() is a view
-        self._scalars.zero_()
-        self._counters.zero_()
+        loop = self._loop
+        s, c = loop.scalars.numpy().copy(), loop.counters.numpy().copy()  # on the CPU numpy() is a view
+        loop.scalars.zero_()
+        loop.counters.zero_()
         return [
             {
                 "steps": int(c[w, K.STEPS]),
@@ -473,15 +474,15 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
     def step(self, state_in: State, state_out: State, dt) -> None:
         """Advance ``state_in`` by ``dt`` (one per world in a batch, None for a world left as it is)
         into ``state_out``; the Newton and CG loops stay on the device."""
-        m, d, k, c = self.model, self.model.device, self._k, self.constraints
+        m, d, k, c, loop = self.model, self.model.device, self._k, self.constraints, self._loop
         B = len(self._active)
         params, newton = self.params(dt), self.newton_params(dt)
         a = state_out.a
         wp.launch(
             k.predict,
             dim=m.num_vertices,
-            inputs=[m.arrays, params, newton, state_in.x, state_in.v, state_in.a, state_in.rest_area],
-            outputs=[self._x_pred, self._v_pred, self._mass, a, self._newton_loop, self._cg_loop],
+            inputs=[m.arrays, params, newton, loop, state_in.x, state_in.v, state_in.a, state_in.rest_area],
+            outputs=[self._x_pred, self._v_pred, self._mass, a],
             device=d,
         )
         lengths = [state_in.rest_length, state_in.bending_rest_length]
@@ -491,42 +492,34 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             wp.launch(
                 k.hessian,
                 dim=m.num_edges,
-                inputs=[m.arrays, params, newton, self._cg_active, self._x_pred, a, *lengths, self._z, self._p, self._scalars],
+                inputs=[m.arrays, params, newton, loop, self._x_pred, a, *lengths, self._z, self._p],
                 outputs=[self._elastic_y, self._bending_y],
                 device=d,
             )
             wp.launch(
                 k.tangent,
                 dim=m.num_vertices,
-                inputs=[
-                    m.arrays, params, newton, self._cg_active, self._mass, self._z, self._elastic_y, self._bending_y,
-                    self._scalars, self._p,
-                ],
+                inputs=[m.arrays, params, newton, loop, self._mass, self._z, self._elastic_y, self._bending_y, self._p],
                 outputs=[self._q],
                 device=d,
             )
-            inner(self._p, self._q, self._pq, self._cg_active)
-            wp.launch(k.step_length, dim=B, inputs=[self._cg_active, self._pq, self._scalars], device=d)
+            inner(self._p, self._q, self._pq, loop.cg_active)
+            wp.launch(k.step_length, dim=B, inputs=[loop, self._pq], device=d)
             wp.launch(
                 k.cg_update,
                 dim=m.num_vertices,
-                inputs=[m.arrays, self._cg_active, self._pinv, self._p, self._q, self._scalars, self._delta, self._r],
+                inputs=[m.arrays, loop, self._pinv, self._p, self._q, self._delta, self._r],
                 outputs=[self._z],
                 device=d,
             )
-            inner(self._r, self._z, self._rz_new, self._cg_active)
-            wp.launch(
-                k.cg_check,
-                dim=B,
-                inputs=[newton, self._rz_new, self._scalars, self._counters, self._cg_active, self._cg_loop],
-                device=d,
-            )
+            inner(self._r, self._z, self._rz_new, loop.cg_active)
+            wp.launch(k.cg_check, dim=B, inputs=[newton, self._rz_new, loop], device=d)
 
         def newton_iteration():
             wp.launch(
                 k.forces,
                 dim=m.num_edges,
-                inputs=[m.arrays, params, newton, self._newton_state, self._x_pred, a, *lengths],
+                inputs=[m.arrays, params, newton, loop, self._x_pred, a, *lengths],
                 outputs=[self._elastic_force, self._bending_force],
                 device=d,
             )
@@ -534,7 +527,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
                 k.residual,
                 dim=m.num_vertices,
                 inputs=[
-                    m.arrays, params, newton, self._newton_state, self._x_pred, self._v_pred, self._mass, a, *lengths,
+                    m.arrays, params, newton, loop, self._x_pred, self._v_pred, self._mass, a, *lengths,
                     self._elastic_force, self._bending_force,
                 ],
                 outputs=[
@@ -542,37 +535,23 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
                 ],
                 device=d,
             )
-            running = self._newton_state
+            running = loop.newton_state
             inner(self._residual_vec, self._residual_vec, self._rr, running)
             inner(self._force, self._force, self._ff, running)
             inner(self._inertia, self._inertia, self._mm, running)
             inner(self._r, self._z, self._rz, running)
-            wp.launch(
-                k.newton_check,
-                dim=B,
-                inputs=[
-                    newton, self._rr, self._ff, self._mm, self._rz, self._scalars, self._counters,
-                    self._correction_above_rounding, self._newton_state, self._cg_active, self._newton_loop, self._cg_loop,
-                ],
-                device=d,
-            )
-            wp.capture_while(self._cg_loop, cg_iteration)
+            wp.launch(k.newton_check, dim=B, inputs=[newton, self._rr, self._ff, self._mm, self._rz, loop], device=d)
+            wp.capture_while(loop.cg_loop, cg_iteration)
             wp.launch(
                 k.newton_apply,
                 dim=m.num_vertices,
-                inputs=[m.arrays, newton, self._newton_state, self._x_pred, self._delta],
-                outputs=[a, self._correction_above_rounding],
+                inputs=[m.arrays, newton, loop, self._x_pred, self._delta],
+                outputs=[a],
                 device=d,
             )
 
-        wp.launch(
-            k.newton_start,
-            dim=B,
-            inputs=[params, self._counters],
-            outputs=[self._newton_state, self._cg_active, self._newton_loop],
-            device=d,
-        )
-        wp.capture_while(self._newton_loop, newton_iteration)
+        wp.launch(k.newton_start, dim=B, inputs=[params, loop], device=d)
+        wp.capture_while(loop.newton_loop, newton_iteration)
         wp.launch(
             k.finish,
             dim=m.num_vertices,

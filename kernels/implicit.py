@@ -66,6 +66,26 @@ NEWTON_FINISHING = wp.constant(2)  # stopped by this iteration's check; applies 
 
 
 @wp.struct
+class NewtonLoop:
+    """The implicit step's loop state on the device, one entry or row per world (B = 1 alone)."""
+
+    scalars: wp.array2d(dtype=wp.float32)
+    """(B, NUM_SCALARS) each world's CG and Newton scalars (RZ, RZ0, BETA_CG, ALPHA, RESIDUAL, MAX_RESIDUAL)."""
+    counters: wp.array2d(dtype=wp.int32)
+    """(B, NUM_COUNTERS) each world's iteration counts and statistics."""
+    newton_state: wp.array(dtype=wp.int32)
+    """(B,) NEWTON_DONE, NEWTON_ITERATING or NEWTON_FINISHING."""
+    cg_active: wp.array(dtype=wp.int32)
+    """(B,) 1 while the world's linear solve iterates, else 0."""
+    correction_above_rounding: wp.array(dtype=wp.int32)
+    """(B,) 1 if the world's last Newton correction moved a vertex by more than float32 rounding."""
+    newton_loop: wp.array(dtype=wp.int32)
+    """(1,) how many worlds are in their Newton iterations: the Newton loop's condition."""
+    cg_loop: wp.array(dtype=wp.int32)
+    """(1,) how many worlds are in their linear solves: the CG loop's condition."""
+
+
+@wp.struct
 class NewtonParams:
     """One world's implicit-step scalars for one step of size dt (its other scalars are in
     :class:`~cortexwarp.kernels.worlds.WorldParams`)."""
@@ -119,10 +139,9 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
     """Every kernel of an implicit step, compiled for ``terms``.
 
     Per world (one thread each: ``newton_start``, ``newton_check``, ``step_length``,
-    ``cg_check``) they read and write that world's row of ``scalars`` and ``counters`` and
-    its entries of the per-world arrays (``newton_state``, ``cg_active``, the dot products).
-    ``newton_loop`` and ``cg_loop`` (one int each) count the worlds still iterating: the
-    conditions of the Newton and CG loops.
+    ``cg_check``) they read and write that world's entries of the :class:`NewtonLoop` ``loop``
+    and of the dot products; ``loop.newton_loop`` and ``loop.cg_loop`` count the worlds still
+    iterating: the conditions of the Newton and CG loops.
 
     ``batched``: ``params`` and ``newton`` are one struct per world, a thread finds its world
     through ``vertex_world`` or ``edge_world`` and returns at once where its world does not
@@ -155,6 +174,8 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         model: ModelArrays,
         params: ParamsArg,
         newton: NewtonArg,
+        # Loop state:
+        loop: NewtonLoop,
         # State in:
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -165,15 +186,13 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         v_pred: wp.array(dtype=wp.vec3),
         mass: wp.array(dtype=wp.float32),
         a_out: wp.array(dtype=wp.vec3),
-        newton_loop: wp.array(dtype=wp.int32),
-        cg_loop: wp.array(dtype=wp.int32),
     ):
         """Newmark predictor, the vertex masses of this step, and the first Newton guess a = a_n
         (a world not stepped keeps its a); clears the loop counts."""
         i = wp.tid()
         if i == 0:
-            newton_loop[0] = 0
-            cg_loop[0] = 0
+            loop.newton_loop[0] = 0
+            loop.cg_loop[0] = 0
         if wp.static(BATCHED):
             w = model.vertex_world[i]
             p = params[w]
@@ -194,22 +213,20 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
     @wp.kernel(enable_backward=False, module="unique")
     def newton_start(
         params: ParamsArg,
-        counters: wp.array2d(dtype=wp.int32),
-        newton_state: wp.array(dtype=wp.int32),
-        cg_active: wp.array(dtype=wp.int32),
-        newton_loop: wp.array(dtype=wp.int32),
+        # Loop state:
+        loop: NewtonLoop,
     ):
         """Start each stepped world's Newton loop (one thread per world)."""
         w = wp.tid()
-        counters[w, NEWTON_ITERATION] = 0
-        cg_active[w] = 0
+        loop.counters[w, NEWTON_ITERATION] = 0
+        loop.cg_active[w] = 0
         state = NEWTON_ITERATING
         if wp.static(BATCHED):
             if params[w].active == 0:
                 state = NEWTON_DONE
-        newton_state[w] = state
+        loop.newton_state[w] = state
         if state == NEWTON_ITERATING:
-            wp.atomic_add(newton_loop, 0, 1)
+            wp.atomic_add(loop.newton_loop, 0, 1)
 
     @wp.kernel(enable_backward=False, module="unique")
     def implicit_forces(
@@ -217,7 +234,8 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         model: ModelArrays,
         params: ParamsArg,
         newton: NewtonArg,
-        newton_state: wp.array(dtype=wp.int32),
+        # Loop state:
+        loop: NewtonLoop,
         # In:
         x_pred: wp.array(dtype=wp.vec3),
         a: wp.array(dtype=wp.vec3),
@@ -231,7 +249,7 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         e = wp.tid()
         if wp.static(BATCHED):
             w = model.edge_world[e]
-            if newton_state[w] != NEWTON_ITERATING:
+            if loop.newton_state[w] != NEWTON_ITERATING:
                 return
             p = params[w]
             h = newton[w].h
@@ -260,7 +278,8 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         model: ModelArrays,
         params: ParamsArg,
         newton: NewtonArg,
-        newton_state: wp.array(dtype=wp.int32),
+        # Loop state:
+        loop: NewtonLoop,
         # In:
         x_pred: wp.array(dtype=wp.vec3),
         v_pred: wp.array(dtype=wp.vec3),
@@ -284,7 +303,7 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         i = wp.tid()
         if wp.static(BATCHED):
             w = model.vertex_world[i]
-            if newton_state[w] != NEWTON_ITERATING:
+            if loop.newton_state[w] != NEWTON_ITERATING:
                 return
             world = params[w]
             n = newton[w]
@@ -335,13 +354,8 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         ff: wp.array(dtype=wp.float32),
         mm: wp.array(dtype=wp.float32),
         rz: wp.array(dtype=wp.float32),
-        scalars: wp.array2d(dtype=wp.float32),
-        counters: wp.array2d(dtype=wp.int32),
-        correction_above_rounding: wp.array(dtype=wp.int32),
-        newton_state: wp.array(dtype=wp.int32),
-        cg_active: wp.array(dtype=wp.int32),
-        newton_loop: wp.array(dtype=wp.int32),
-        cg_loop: wp.array(dtype=wp.int32),
+        # Loop state:
+        loop: NewtonLoop,
     ):
         """After a residual evaluation: convergence, whether to iterate, the CG start (one thread per world).
 
@@ -354,10 +368,10 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         correction), then ``NEWTON_DONE``.
         """
         w = wp.tid()
-        state = newton_state[w]
+        state = loop.newton_state[w]
         if state != NEWTON_ITERATING:
             if state == NEWTON_FINISHING:
-                newton_state[w] = NEWTON_DONE
+                loop.newton_state[w] = NEWTON_DONE
             return
         if wp.static(BATCHED):
             n = newton[w]
@@ -369,31 +383,31 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
             rel = wp.sqrt(rr[w]) / scale
         if not wp.isfinite(rr[w]):
             rel = rr[w]
-        scalars[w, RESIDUAL] = rel
-        it = counters[w, NEWTON_ITERATION]
+        loop.scalars[w, RESIDUAL] = rel
+        it = loop.counters[w, NEWTON_ITERATION]
         converged = rel <= n.newton_tolerance
-        if it > 0 and correction_above_rounding[w] == 0:
+        if it > 0 and loop.correction_above_rounding[w] == 0:
             converged = True
-        correction_above_rounding[w] = 0
+        loop.correction_above_rounding[w] = 0
         if converged or it >= n.newton_max_iterations or not wp.isfinite(rel):
-            newton_state[w] = NEWTON_FINISHING
-            wp.atomic_sub(newton_loop, 0, 1)
+            loop.newton_state[w] = NEWTON_FINISHING
+            wp.atomic_sub(loop.newton_loop, 0, 1)
             if not converged:
-                counters[w, FAILED_STEPS] = counters[w, FAILED_STEPS] + 1
-            if not (rel <= scalars[w, MAX_RESIDUAL]):
-                scalars[w, MAX_RESIDUAL] = rel
-            if it > counters[w, MAX_NEWTON]:
-                counters[w, MAX_NEWTON] = it
-            counters[w, STEPS] = counters[w, STEPS] + 1
+                loop.counters[w, FAILED_STEPS] = loop.counters[w, FAILED_STEPS] + 1
+            if not (rel <= loop.scalars[w, MAX_RESIDUAL]):
+                loop.scalars[w, MAX_RESIDUAL] = rel
+            if it > loop.counters[w, MAX_NEWTON]:
+                loop.counters[w, MAX_NEWTON] = it
+            loop.counters[w, STEPS] = loop.counters[w, STEPS] + 1
         else:
-            counters[w, NEWTON_ITERATION] = it + 1
+            loop.counters[w, NEWTON_ITERATION] = it + 1
             if rz[w] > 0.0:
-                cg_active[w] = 1
-                wp.atomic_add(cg_loop, 0, 1)
-        scalars[w, RZ] = rz[w]
-        scalars[w, RZ0] = rz[w]
-        scalars[w, BETA_CG] = 0.0
-        counters[w, CG_ITERATION] = 0
+                loop.cg_active[w] = 1
+                wp.atomic_add(loop.cg_loop, 0, 1)
+        loop.scalars[w, RZ] = rz[w]
+        loop.scalars[w, RZ0] = rz[w]
+        loop.scalars[w, BETA_CG] = 0.0
+        loop.counters[w, CG_ITERATION] = 0
 
     @wp.kernel(enable_backward=False, module="unique")
     def hessian_apply(
@@ -401,7 +415,8 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         model: ModelArrays,
         params: ParamsArg,
         newton: NewtonArg,
-        cg_active: wp.array(dtype=wp.int32),
+        # Loop state:
+        loop: NewtonLoop,
         # In:
         x_pred: wp.array(dtype=wp.vec3),
         a: wp.array(dtype=wp.vec3),
@@ -409,7 +424,6 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         bending_rest_length: wp.array(dtype=wp.float32),
         z: wp.array(dtype=wp.vec3),
         p_old: wp.array(dtype=wp.vec3),
-        scalars: wp.array2d(dtype=wp.float32),
         # Out:
         elastic_y: wp.array(dtype=wp.vec3),
         bending_y: wp.array(dtype=wp.vec3),
@@ -419,14 +433,14 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         w = int(0)
         if wp.static(BATCHED):
             w = model.edge_world[e]
-            if cg_active[w] == 0:
+            if loop.cg_active[w] == 0:
                 return
             p = params[w]
             h = newton[w].h
         else:
             p = params
             h = newton.h
-        b = scalars[w, BETA_CG]
+        b = loop.scalars[w, BETA_CG]
         if wp.static(ELASTIC):
             if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
                 ij = model.edges[e]
@@ -447,13 +461,13 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         model: ModelArrays,
         params: ParamsArg,
         newton: NewtonArg,
-        cg_active: wp.array(dtype=wp.int32),
+        # Loop state:
+        loop: NewtonLoop,
         # In:
         mass: wp.array(dtype=wp.float32),
         z: wp.array(dtype=wp.vec3),
         elastic_y: wp.array(dtype=wp.vec3),
         bending_y: wp.array(dtype=wp.vec3),
-        scalars: wp.array2d(dtype=wp.float32),
         # In and out:
         p: wp.array(dtype=wp.vec3),
         # Out:
@@ -464,14 +478,14 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         w = int(0)
         if wp.static(BATCHED):
             w = model.vertex_world[i]
-            if cg_active[w] == 0:
+            if loop.cg_active[w] == 0:
                 return
             world = params[w]
             n = newton[w]
         else:
             world = params
             n = newton
-        pi = z[i] + scalars[w, BETA_CG] * p[i]
+        pi = z[i] + loop.scalars[w, BETA_CG] * p[i]
         p[i] = pi
         kp = wp.vec3(0.0)
         if wp.static(ELASTIC):
@@ -483,26 +497,26 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         q[i] = (n.mass_scale * mass[i]) * pi + n.h * kp
 
     @wp.kernel(enable_backward=False, module="unique")
-    def cg_step_length(cg_active: wp.array(dtype=wp.int32), pq: wp.array(dtype=wp.float32), scalars: wp.array2d(dtype=wp.float32)):
+    def cg_step_length(loop: NewtonLoop, pq: wp.array(dtype=wp.float32)):
         """alpha = (r . z) / (p . J p), 0 for a degenerate direction (one thread per world)."""
         w = wp.tid()
-        if cg_active[w] == 0:
+        if loop.cg_active[w] == 0:
             return
         alpha = float(0.0)
         if pq[w] > 0.0:
-            alpha = scalars[w, RZ] / pq[w]
-        scalars[w, ALPHA] = alpha
+            alpha = loop.scalars[w, RZ] / pq[w]
+        loop.scalars[w, ALPHA] = alpha
 
     @wp.kernel(enable_backward=False, module="unique")
     def cg_update(
         # Model:
         model: ModelArrays,
-        cg_active: wp.array(dtype=wp.int32),
+        # Loop state:
+        loop: NewtonLoop,
         # In:
         preconditioner: wp.array(dtype=wp.mat33),
         p: wp.array(dtype=wp.vec3),
         q: wp.array(dtype=wp.vec3),
-        scalars: wp.array2d(dtype=wp.float32),
         # In and out:
         delta: wp.array(dtype=wp.vec3),
         r: wp.array(dtype=wp.vec3),
@@ -514,9 +528,9 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         w = int(0)
         if wp.static(BATCHED):
             w = model.vertex_world[i]
-            if cg_active[w] == 0:
+            if loop.cg_active[w] == 0:
                 return
-        alpha = scalars[w, ALPHA]
+        alpha = loop.scalars[w, ALPHA]
         delta[i] = delta[i] + alpha * p[i]
         ri = r[i] - alpha * q[i]
         r[i] = ri
@@ -526,53 +540,50 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
     def cg_check(
         newton: NewtonArg,
         rz_new: wp.array(dtype=wp.float32),
-        scalars: wp.array2d(dtype=wp.float32),
-        counters: wp.array2d(dtype=wp.int32),
-        cg_active: wp.array(dtype=wp.int32),
-        cg_loop: wp.array(dtype=wp.int32),
+        # Loop state:
+        loop: NewtonLoop,
     ):
         """After a CG iteration: beta_cg, the convergence test, the loop state (one thread per world)."""
         w = wp.tid()
-        if cg_active[w] == 0:
+        if loop.cg_active[w] == 0:
             return
         if wp.static(BATCHED):
             n = newton[w]
         else:
             n = newton
-        rz = scalars[w, RZ]
+        rz = loop.scalars[w, RZ]
         rzn = rz_new[w]
         b = float(0.0)
         if rz > 0.0:
             b = rzn / rz
-        scalars[w, BETA_CG] = b
-        scalars[w, RZ] = rzn
-        it = counters[w, CG_ITERATION] + 1
-        counters[w, CG_ITERATION] = it
-        counters[w, CG_TOTAL] = counters[w, CG_TOTAL] + 1
-        if rzn <= n.cg_tolerance_squared * scalars[w, RZ0] or it >= n.cg_max_iterations or not wp.isfinite(rzn):
-            cg_active[w] = 0
-            wp.atomic_sub(cg_loop, 0, 1)
+        loop.scalars[w, BETA_CG] = b
+        loop.scalars[w, RZ] = rzn
+        it = loop.counters[w, CG_ITERATION] + 1
+        loop.counters[w, CG_ITERATION] = it
+        loop.counters[w, CG_TOTAL] = loop.counters[w, CG_TOTAL] + 1
+        if rzn <= n.cg_tolerance_squared * loop.scalars[w, RZ0] or it >= n.cg_max_iterations or not wp.isfinite(rzn):
+            loop.cg_active[w] = 0
+            wp.atomic_sub(loop.cg_loop, 0, 1)
 
     @wp.kernel(enable_backward=False, module="unique")
     def newton_apply(
         # Model:
         model: ModelArrays,
         newton: NewtonArg,
-        newton_state: wp.array(dtype=wp.int32),
+        # Loop state:
+        loop: NewtonLoop,
         # In:
         x_pred: wp.array(dtype=wp.vec3),
         delta: wp.array(dtype=wp.vec3),
         # In and out:
         a: wp.array(dtype=wp.vec3),
-        # Out:
-        correction_above_rounding: wp.array(dtype=wp.int32),
     ):
         """a += delta; flags a world whose vertex moves by more than float32 rounding."""
         i = wp.tid()
         w = int(0)
         if wp.static(BATCHED):
             w = model.vertex_world[i]
-            if newton_state[w] == NEWTON_DONE:
+            if loop.newton_state[w] == NEWTON_DONE:
                 return
             h = newton[w].h
         else:
@@ -584,7 +595,7 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         size = wp.max(wp.max(wp.abs(x[0]), wp.abs(x[1])), wp.abs(x[2]))
         move = h * wp.max(wp.max(wp.abs(d[0]), wp.abs(d[1])), wp.abs(d[2]))
         if move > ROUNDING_ULPS * 1.1920929e-07 * size:
-            correction_above_rounding[w] = 1
+            loop.correction_above_rounding[w] = 1
 
     @wp.kernel(enable_backward=False, module="unique")
     def implicit_finish(
