@@ -70,6 +70,8 @@ _RUN_FILES = re.compile(
     r"frames\.h5|measures\.csv|run\.json|run\.log|final\.ply|series\.pvd|measures\.png|final\.surf\.gii|final\..+\.shape\.gii"
 )
 """The files a run writes at the top of its folder; with those of its subfolders these make up a run."""
+_LIVE_READ_ATTEMPTS, _LIVE_READ_PAUSE = 5, 0.05
+"""Reads of a running run's ``frames.h5`` before a reader gives up, and the seconds between them."""
 _STAGING = ".partial-"
 """Prefix of the hidden folder inside the run folder where a run that replaces another one writes."""
 _RESERVE = ".reserve"
@@ -945,6 +947,21 @@ class Run:
         h5_path = self.path / "frames.h5"
         if not h5_path.is_file():
             raise CortexwarpError(f"{h5_path}: missing; a run folder holds frames.h5 from its first frame")
+        # A run writing the file may be caught in the middle of a flush (HDF5 has no
+        # single-writer-many-readers mode here): the metadata then read does not hang
+        # together, and a moment later it does.
+        for attempt in range(_LIVE_READ_ATTEMPTS):
+            try:
+                self._read_frames(h5_path)
+                break
+            except CortexwarpError:
+                if attempt + 1 == _LIVE_READ_ATTEMPTS or self.info.get("status") != "running":
+                    raise
+                _time.sleep(_LIVE_READ_PAUSE)
+        self._scene = None
+
+    def _read_frames(self, h5_path: Path) -> None:
+        """Open ``frames.h5`` and read its scalars and committed frame count."""
         try:
             self._h5 = h5py.File(h5_path, "r", locking=False)
         except OSError as e:
@@ -964,10 +981,9 @@ class Run:
             self.fields = {
                 name: FrameArray(ds, n) for name, ds in frames.items() if name not in ("positions", "step", "time")
             }
-        except (KeyError, OSError) as e:
+        except (KeyError, OSError, RuntimeError) as e:  # h5py: RuntimeError for metadata that does not hang together
             self._h5.close()
             raise CortexwarpError(f"{h5_path}: not a cortexwarp frames file ({e})") from None
-        self._scene = None
 
     def __len__(self) -> int:
         """Frames readable, frame 0 (the initial mesh) included."""

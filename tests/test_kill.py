@@ -54,7 +54,7 @@ def frames_on_disk(out: Path) -> int:
     try:
         with h5py.File(out / "frames.h5", "r", locking=False) as f:
             return f["frames/step"].shape[0] if "frames/step" in f else 0
-    except (OSError, KeyError):
+    except (OSError, KeyError, RuntimeError):  # caught in the middle of the run's flush: try again
         return 0
 
 
