@@ -291,6 +291,9 @@ class SelfIntersection(Constraint):
     """Default capacity of the pair list, per triangle (a surface pressed against its skull and itself lists about 3.5)."""
     CANDIDATES_PER_TRIANGLE = 32
     """Capacity of a build's candidate pairs (boxes within delta), per triangle (about 16 in such contact)."""
+    ROW_LENGTH = 24
+    """Partners a triangle's row holds (:func:`~cortexwarp.kernels.collision.index_pairs`; beyond it the
+    later passes of the list's steps scan the whole list)."""
     CANDIDATE_ROW = 16
     """Partners a build's thread gathers before it appends them all with one reservation."""
     HITS_PER_TRIANGLE = 1
@@ -333,15 +336,17 @@ class SelfIntersection(Constraint):
         self.pass_stamp = wp.zeros(3, dtype=wp.int32, device=d)
         self.pass_number = wp.zeros(3, dtype=wp.int32, device=d)
         """(3,) int32 each, per ring slot: where its pass's hits begin, its stamp, its test number in the step."""
-        self.touched = wp.zeros(T, dtype=wp.int32, device=d)
-        """(T,) int32 the stamp of the correction pass that last moved a vertex of each triangle."""
+        self.touched = wp.zeros((3, T), dtype=wp.int32, device=d)
+        """(3, T) int32 per ring slot and triangle: the stamp of the last correction pass of that
+        slot that moved one of its vertices."""
         self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 intersecting pairs found by the last direct search (:meth:`pairs`)."""
         self.passes = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 tests run by the last step (1 when nothing intersected)."""
         self.again = self.pass_hits[0:1]
         """(1,) int32 the correction loop's condition: the pairs the last pass of the loop's body
-        (or the step's first test) found, slot 0 of the ring."""
+        (or the step's first test) found, slot 0 of the ring; or 1, set by a first test that
+        found the list stale."""
         self.fallback = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32, 1 once a test of the step found pairs with the pass budget spent."""
         self.put_back = wp.zeros(V, dtype=wp.int32, device=d)
@@ -391,11 +396,17 @@ class SelfIntersection(Constraint):
         self.counts = wp.zeros(0, dtype=wp.int64, device=d)
         """(0,), or (COUNTS,) int64 once :meth:`count_work` is on: the passes' work
         (``kernels/collision.py``, :data:`~cortexwarp.kernels.collision.COUNT_NAMES`)."""
+        self.rows = wp.zeros((T, self.ROW_LENGTH), dtype=wp.int32, device=d)
+        """(T, R) int32 row t: the partners of triangle t in the listed pairs, either side."""
+        self.row_count = wp.zeros(T, dtype=wp.int32, device=d)
+        """(T,) int32 partners of each triangle in the list."""
+        self.row_overflow = wp.ones(1, dtype=wp.int32, device=d)
+        """(1,) int32, 1 if a row of the last build did not hold its partners."""
         self.pair_list = C.PairList()
         """The :class:`~cortexwarp.kernels.collision.PairList` of the arrays above."""
         self.pair_list.bvh = self.bvh.id
         self.pair_list.pairs = self.near_pairs
-        for name in ("pair_total", "overflow", "delta"):
+        for name in ("pair_total", "overflow", "delta", "rows", "row_count", "row_overflow", "rebuild"):
             setattr(self.pair_list, name, getattr(self, name))
         self.correction = self._correction()
 
@@ -432,7 +443,7 @@ class SelfIntersection(Constraint):
         """The list's build, tests and put-backs (and the start of a step, unless the vertex kernel fuses it)."""
         own = (
             C.triangle_bounds, C.find_intersections, C.correction_pass, C.step_motion, C.set_list_distance,
-            C.find_candidates, C.keep_near_pairs, C.count_build,
+            C.find_candidates, C.keep_near_pairs, C.index_pairs, C.count_build,
         )
         return own if fused else own + (C.list_motion,)
 
@@ -494,7 +505,8 @@ class SelfIntersection(Constraint):
         wp.launch(C.step_motion, dim=V, inputs=[x_prev, x], outputs=[self._motion], device=d)
         wp.launch(
             C.set_list_distance, dim=1, inputs=[self.reach],
-            outputs=[self._motion, self.delta, self.candidate_total, self.pair_total, self.overflow, self.rebuild], device=d,
+            outputs=[self._motion, self.delta, self.candidate_total, self.pair_total, self.overflow, self.rebuild, self.again],
+            device=d,
         )
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
@@ -505,6 +517,12 @@ class SelfIntersection(Constraint):
         wp.launch(
             C.keep_near_pairs, dim=self.threads, inputs=[self.threads, self.faces, x, self.delta, self.candidates, self.candidate_total],
             outputs=[self.near_pairs, self.pair_total, self.overflow], device=d,
+        )
+        self.row_count.zero_()
+        self.row_overflow.zero_()
+        wp.launch(
+            C.index_pairs, dim=self.threads, inputs=[self.threads, self.near_pairs, self.pair_total],
+            outputs=[self.rows, self.row_count, self.row_overflow], device=d,
         )
         wp.copy(self.anchor, x)
         wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
@@ -536,19 +554,25 @@ class SelfIntersection(Constraint):
         and ``moved``. ``fused``: the step's vertex kernel has run
         :func:`~cortexwarp.kernels.collision.start_correction` on every vertex at ``x``.
 
-        The first test is a launch of its own; the loop that follows runs while the last pass
-        found pairs, three passes an iteration (each a put-back fused into the next test), so
-        that a step in contact, which takes two or three correction passes, pays one iteration
-        of the conditional node.
+        One conditional node a step: the first test is a launch of its own, which only asks the
+        loop to run if the list must be rebuilt; the loop runs while the last pass found pairs
+        (or the list is stale), each iteration a build if the list is stale (a conditional node
+        that only steps in contact or with a build meet), the first test after it, and three
+        passes, each a put-back fused into the next test: a step in contact, two or three
+        correction passes, pays for one iteration.
         """
         d = self.device
         if not fused:
             wp.launch(C.list_motion, dim=len(x), inputs=[self.step_start, x_prev, x], device=d)
         if self.rebuild_every_step:
             self.rebuild.fill_(1)
-        wp.capture_if(self.rebuild, lambda: self._build_list(x_prev, x))
+
+        def build_and_test():
+            self._build_list(x_prev, x)
+            self._pass(x_prev, x, v, constrained, moved, self.FIRST_TEST)
 
         def loop_body():
+            wp.capture_if(self.rebuild, build_and_test)
             for ring in self.LOOP_PASSES:
                 self._pass(x_prev, x, v, constrained, moved, ring)
 
@@ -631,7 +655,8 @@ class WorldSkulls(Constraint):
     """The skulls of a batch's worlds, as the fused explicit step reads them: one
     :class:`~cortexwarp.kernels.skull.SkullQuery` per world (an empty one, no sources, for a
     world without a skull) and one rule compiled for the sources they have between them.
-    Only fused: a batch steps the explicit integrator. Each world's measures come from its own
+    Only fused: the explicit vertex kernel applies it (:attr:`rule`), the implicit step's last
+    kernel its ``skull_rule`` (``kernels/implicit.py``). Each world's measures come from its own
     :class:`Skull`.
 
     Args:
@@ -655,7 +680,7 @@ class WorldSkulls(Constraint):
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
         if not fused:
-            raise ValueError("a batch's skulls run inside the explicit step's vertex kernel only")
+            raise ValueError("a batch's skulls run inside the step's kernels only")
 
 
 _START_WORLD_CORRECTIONS = VertexRule(C.WorldStepStarts, start=C.start_world_correction, complete=False)

@@ -396,7 +396,14 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self._cg_max_iterations = tuple(int(n) for n in _per_world(cg_max_iterations, B))
         self.beta = self._beta[0]
         """Newmark beta (the first world's in a batch)."""
-        self._k = K.implicit_kernels(self.terms, batched=self.batched)
+        skulls = constraints.skull if self.batched and constraints is not None else None
+        self._skulls = skulls
+        """In a batch with skulls (the first constraint of its stage), the
+        :class:`~cortexwarp.constraints.WorldSkulls` whose rules the step's finish applies, marking
+        every vertex; the later constraints run after it. None: every constraint runs after the step."""
+        self._k = K.implicit_kernels(
+            self.terms, batched=self.batched, skull=skulls.skull_rule if skulls is not None else None
+        )
         d, V = model.device, model.num_vertices
         vec = lambda: wp.zeros(V, dtype=wp.vec3, device=d)  # noqa: E731
         self._x_pred, self._v_pred = vec(), vec()
@@ -466,7 +473,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
     def step(self, state_in: State, state_out: State, dt) -> None:
         """Advance ``state_in`` by ``dt`` (one per world in a batch, None for a world left as it is)
         into ``state_out``; the Newton and CG loops stay on the device."""
-        m, d, k = self.model, self.model.device, self._k
+        m, d, k, c = self.model, self.model.device, self._k, self.constraints
         B = len(self._active)
         params, newton = self.params(dt), self.newton_params(dt)
         a = state_out.a
@@ -569,11 +576,21 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         wp.launch(
             k.finish,
             dim=m.num_vertices,
-            inputs=[m.arrays, params, newton, state_in.x, state_in.v, self._x_pred, self._v_pred, a],
-            outputs=[state_out.x, state_out.v, self.moved_too_far],
+            inputs=[
+                m.arrays, params, newton, state_in.x, state_in.v, self._x_pred, self._v_pred, a,
+                self._skulls.query if self._skulls is not None else 0,
+            ],
+            outputs=[
+                state_out.x, state_out.v, self.moved_too_far,
+                *((c.constrained, c.moved) if self._skulls is not None else (None, None)),
+            ],
             device=d,
         )
-        self._constrain_and_update_rest_state(state_in, state_out, dt)
+        if self._skulls is not None:
+            c.apply(state_in.x, state_out.x, state_out.v, fused=1)  # the skulls ran in the finish
+            self._update_rest_state(state_in, state_out, dt)
+        else:
+            self._constrain_and_update_rest_state(state_in, state_out, dt)
 
 
 def _per_world(value, count: int) -> tuple[float, ...]:

@@ -16,29 +16,34 @@ other (a Verlet list):
    :func:`find_candidates`, one thread per triangle, lists the pairs whose
    boxes are within delta (its BVH query with the box grown by delta), and
    :func:`keep_near_pairs`, a flat loop over those, keeps the pairs that lie
-   within delta or intersect. :func:`set_list_distance` picks delta: the
+   within delta or intersect, and :func:`index_pairs` enters each in the rows
+   of both its triangles. :func:`set_list_distance` picks delta: the
    larger of the reach (half the mean edge length) and four times the step's
    largest motion, so that the list also holds for the positions a
    correction puts vertices back to.
-3. :func:`test_pairs` tests the listed pairs (the first test of a step every
-   pair, a later one those with a triangle the last correction moved): a
+3. :func:`correction_pass`, the step's first test, tests the listed pairs: a
    float32 test rejects pairs whose boxes are further apart than the
-   clearance, the exact test :func:`triangles_meet` (orientation predicates
-   in float64, no tolerance) finds those that intersect, and a float32
-   distance those closer than the clearance (:func:`contact`). Each pair that
-   intersects, or lies closer than the clearance with a vertex the step
-   moved, is appended to the step's hits.
-4. :func:`put_back_hits`: the six vertices of every hit of the last test go
-   back to their position at the start of the step (valid: the previous step
-   ended without an intersection) with zero velocity, flagged for the
-   rest-state refresh; the triangles of those that move are stamped for the
-   next test.
+   clearance, a separating-axis bound (:func:`separation`) those clearly
+   further apart than it, the exact test :func:`triangles_meet`
+   (orientation predicates in float64, no tolerance) finds those that
+   intersect, and a float32 distance those closer than the clearance
+   (:func:`contact_stage`). Each pair that intersects, or lies closer than
+   the clearance with a vertex the step moved, is appended to the step's
+   hits and its six vertices flagged to go back to their position at the
+   start of the step (valid: the previous step ended without an
+   intersection); the triangles of those that move are stamped.
+4. The next :func:`correction_pass` writes the flagged vertices back (at
+   rest, flagged for the rest-state refresh) and, in the same launch, tests
+   the pairs of the stamped triangles (from the triangles' rows,
+   :func:`index_pairs`), reading every vertex through the flags
+   (:func:`seen`), so that the result does not depend on the order of its
+   threads.
 
-3 and 4 repeat until no pair is left. A test that finds pairs when the pass
-budget is spent flags the fallback, and the put-back that follows puts every
-moved vertex back instead, which is the valid state of the start of the step
-(as it does at once if the hits overflow their buffer); the test after it
-has nothing to test.
+4 repeats until no pair is left (three passes an iteration of the correction
+loop). A test that finds pairs when the pass budget is spent flags the
+fallback, and the pass that follows puts every moved vertex back instead,
+which is the valid state of the start of the step (as it does at once if the
+hits overflow their buffer), and tests nothing.
 
 Each pass that finds a pair puts back at least one vertex that had moved (a
 pair whose six vertices are all back intersected at the start of the step,
@@ -50,14 +55,14 @@ was accepted, would be found again at the start-of-step positions once the
 list holds it, and every later step would fall back (Moller's test, with
 its tolerance, is not such a predicate: see docs/constraints.md).
 
-The flat kernels (tests, put-backs) are grid-stride loops over a fixed
-number of threads, about one full GPU, so that their cost follows the work
-(pairs listed, pairs hit) and not the size of the mesh.
+The flat kernels (the passes, the build's second half) are grid-stride loops
+over a fixed number of threads, about one full GPU, so that their cost
+follows the work (pairs listed, pairs hit) and not the size of the mesh.
 
 :func:`find_intersections` searches the BVH directly at the current
 positions, for the measures and the check of an initial mesh. A step whose
 build overflowed its buffers searches the BVH as it was at the build
-(:func:`test_pairs`), and the next step builds again.
+(:func:`correction_pass`), and the next step builds again.
 """
 
 import warp as wp
@@ -283,6 +288,60 @@ def triangles_meet(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, p: wp.vec3d, q: wp.vec
     )
 
 
+@wp.func
+def axis_gap(m: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """The gap between the projections of the triangles (a, b, c) and (p, q, r) on the axis m
+    (unit, or 0) [mm]; negative where they overlap."""
+    s0 = wp.dot(m, a)
+    s1 = wp.dot(m, b)
+    s2 = wp.dot(m, c)
+    t0 = wp.dot(m, p)
+    t1 = wp.dot(m, q)
+    t2 = wp.dot(m, r)
+    low = wp.min(wp.min(s0, s1), s2)
+    high = wp.max(wp.max(s0, s1), s2)
+    low2 = wp.min(wp.min(t0, t1), t2)
+    high2 = wp.max(wp.max(t0, t1), t2)
+    return wp.max(low2 - high, low - high2)
+
+
+@wp.func
+def face_axes_gap(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """The largest gap of the two triangles' projections on the normal of (a, b, c) and on the
+    three normals of its edges in its plane [mm]."""
+    n = wp.normalize(wp.cross(b - a, c - a))
+    gap = axis_gap(n, a, b, c, p, q, r)
+    gap = wp.max(gap, axis_gap(wp.normalize(wp.cross(b - a, n)), a, b, c, p, q, r))
+    gap = wp.max(gap, axis_gap(wp.normalize(wp.cross(c - b, n)), a, b, c, p, q, r))
+    return wp.max(gap, axis_gap(wp.normalize(wp.cross(a - c, n)), a, b, c, p, q, r))
+
+
+@wp.func
+def separation(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3):
+    """A lower bound of the distance between the triangles (a, b, c) and (p, q, r) [mm], up to
+    float32 rounding: the largest gap of their projections on eight axes (each triangle's
+    normal and the normals of its edges in its plane; a gap along a unit axis is a distance).
+    It separates pairs that lie face to face (the normals) and neighbours of one sheet (the
+    edges' normals), for a fraction of :func:`triangle_distance`'s cost; 0 or less where none
+    of the axes separates them."""
+    return wp.max(face_axes_gap(a, b, c, p, q, r), face_axes_gap(p, q, r, a, b, c))
+
+
+SEPARATED_MARGIN = 1.0 / 2048.0
+"""A pair whose :func:`separation` is at least the clearance plus this fraction of its box's
+extent is apart without the exact test and the distance (:func:`contact_stage`): the
+separation's float32 error and :func:`triangle_distance`'s lie far below it (a few hundred
+rounding units of the extent at most, for triangles of :func:`well_shaped`)."""
+
+
+@wp.func
+def well_shaped(a: wp.vec3, b: wp.vec3, c: wp.vec3, extent: float):
+    """Twice the triangle's area is at least extent² / 16: its barycentric coordinates (in
+    :func:`closest_point_on_triangle`) are then computed to a few hundred rounding units."""
+    n = wp.cross(b - a, c - a)
+    return 256.0 * wp.dot(n, n) >= extent * extent * extent * extent
+
+
 APART = wp.constant(0)
 """A :func:`contact` verdict: the triangles are at least the clearance apart."""
 NEAR = wp.constant(1)
@@ -299,6 +358,9 @@ NEAR_DISTANCE = wp.constant(3)
 """... closer than the clearance by the distance (NEAR)."""
 MEETS = wp.constant(4)
 """... touching by the exact test (MEET)."""
+APART_SEPARATED = wp.constant(5)
+"""... apart by :func:`separation`, by more than the clearance (neither the exact test nor the
+distance ran)."""
 
 
 @wp.func
@@ -326,21 +388,37 @@ def corners_meet(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: 
 @wp.func
 def contact_stage(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3, r: wp.vec3, clearance: float):
     """:func:`contact` of the triangles (a, b, c) and (p, q, r), and how far its tests went:
-    BOXES_APART, APART_EXACT (apart by the exact test, no clearance to check), APART_DISTANCE
-    (apart by the distance too), NEAR_DISTANCE or MEETS (the exact test found them touching)."""
+    BOXES_APART, APART_SEPARATED, APART_EXACT (apart by the exact test, no clearance to check),
+    APART_DISTANCE (apart by the distance too), NEAR_DISTANCE or MEETS (the exact test found
+    them touching).
+
+    With a clearance, a pair of well-shaped triangles whose :func:`separation` (on the
+    coordinates relative to the boxes' corner) is at least the clearance plus SEPARATED_MARGIN
+    of the pair's extent is apart without the exact test and the distance: it is further apart
+    than the clearance by more than either's rounding, so the exact test would find it apart and
+    the float32 distance at least the clearance. The verdict is the same; only its cost changes."""
     if boxes_apart(a, b, c, p, q, r, clearance):
         return BOXES_APART
-    if corners_meet(a, b, c, p, q, r):
-        return MEETS
     if clearance > 0.0:
         o = box_corner(a, b, c, p, q, r)
-        d = triangle_distance(
-            wp.vec3(relative_double(a, o)), wp.vec3(relative_double(b, o)), wp.vec3(relative_double(c, o)),
-            wp.vec3(relative_double(p, o)), wp.vec3(relative_double(q, o)), wp.vec3(relative_double(r, o)),
-        )
-        if d < clearance:
+        ra = wp.vec3(relative_double(a, o))
+        rb = wp.vec3(relative_double(b, o))
+        rc = wp.vec3(relative_double(c, o))
+        rp = wp.vec3(relative_double(p, o))
+        rq = wp.vec3(relative_double(q, o))
+        rr = wp.vec3(relative_double(r, o))
+        top = wp.max(wp.max(wp.max(ra, rb), wp.max(rc, rp)), wp.max(rq, rr))
+        extent = wp.max(wp.max(top[0], top[1]), top[2])
+        if well_shaped(ra, rb, rc, extent) and well_shaped(rp, rq, rr, extent):
+            if separation(ra, rb, rc, rp, rq, rr) >= clearance + SEPARATED_MARGIN * extent:
+                return APART_SEPARATED
+        if corners_meet(a, b, c, p, q, r):
+            return MEETS
+        if triangle_distance(ra, rb, rc, rp, rq, rr) < clearance:
             return NEAR_DISTANCE
         return APART_DISTANCE
+    if corners_meet(a, b, c, p, q, r):
+        return MEETS
     return APART_EXACT
 
 
@@ -666,9 +744,11 @@ def set_list_distance(
     pair_total: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
     rebuild: wp.array(dtype=wp.int32),
+    again: wp.array(dtype=wp.int32),
 ):
     """Start a build: delta = max(reach, 4 x the step's largest motion) [mm]; reset the motion,
-    the lists, the overflow and the rebuild flag.
+    the lists, the overflow, the rebuild flag and the correction loop's condition (set by the
+    first test that found the list stale; the test after the build counts its hits there).
 
     A correction may put a vertex back to its start-of-step position, up to the step's motion
     from where the list is built; four times the motion keeps that under LIST_SLACK * delta.
@@ -679,6 +759,7 @@ def set_list_distance(
     pair_total[0] = 0
     overflow[0] = 0
     rebuild[0] = 0
+    again[0] = 0
 
 
 @wp.func
@@ -770,7 +851,9 @@ def keep_near_pairs(
     overflow: wp.array(dtype=wp.int32),
 ):
     """The second half, a grid-stride loop over the candidates: keep those that intersect or lie
-    closer than delta (the least vertex-triangle and edge-edge distance) in ``pairs``;
+    closer than delta (the least vertex-triangle and edge-edge distance) in ``pairs``, after
+    dropping those that :func:`separation` puts further apart than delta (most candidates, at a
+    fraction of the distance's cost; up to its float32 rounding, far within the list's slack);
     ``overflow[0] = 1`` if they do not all fit. Boxes further apart than delta hold triangles
     further apart than delta, so no pair closer than delta is missed."""
     k = wp.tid()
@@ -779,9 +862,12 @@ def keep_near_pairs(
         tu = candidates[slot]
         f = faces[tu[0]]
         g = faces[tu[1]]
+        a, b, c, p, q, r = pair_corners(x, f, g)
+        if separation(a, b, c, p, q, r) > reach:  # apart by more than delta: a cheap bound first
+            continue
         near = triangles_intersect(x, f, g)
         if not near:
-            near = triangle_distance(x[f[0]], x[f[1]], x[f[2]], x[g[0]], x[g[1]], x[g[2]]) < reach
+            near = triangle_distance(a, b, c, p, q, r) < reach
         if near:
             kept = wp.atomic_add(pair_total, 0, 1)
             if kept < pairs.shape[0]:
@@ -824,13 +910,13 @@ COUNTS = 32
 """Length of :attr:`Correction.counts` when the passes count their work (:data:`COUNT_NAMES`)."""
 COUNT_NAMES = (
     "passes", "pairs_scanned", "pairs_tested", "exact_tests", "distances", "hits", "vertices_written_back",
-    "idle_passes", "fallback_passes",
+    "idle_passes", "fallback_passes", "separated",
 )
 """What ``counts[k]`` counts, k = 0, 1, ...: the passes that tested; listed pairs read (or BVH
 partners in the direct search); those past the stamp filter; those whose boxes lie within the
 clearance (the exact test ran); those that needed the float32 distance; pairs in contact; vertex
 write-backs (a hit's corners); pass launches with nothing to do (the loop's last ones); passes
-that ran the fallback. ``counts[COUNT_HITS_BY_PASS + p - 1]`` and ``counts[COUNT_TESTED_BY_PASS
+that ran the fallback; pairs found apart by :func:`separation` alone (no exact test, no distance). ``counts[COUNT_HITS_BY_PASS + p - 1]`` and ``counts[COUNT_TESTED_BY_PASS
 + p - 1]``: the hits and the pairs tested by the step's p-th test (p > 8 in the last slot)."""
 COUNT_HITS_BY_PASS = wp.constant(16)
 COUNT_TESTED_BY_PASS = wp.constant(24)
@@ -850,6 +936,14 @@ class PairList:
     """(1,) int32, 1 if the last build did not fit (the passes search the BVH instead)."""
     delta: wp.array(dtype=wp.float32)
     """(1,) float32 the list's distance [mm]."""
+    rows: wp.array2d(dtype=wp.int32)
+    """(T, R) int32 row t: the partners u of triangle t in the listed pairs, either side (:func:`index_pairs`)."""
+    row_count: wp.array(dtype=wp.int32)
+    """(T,) int32 partners of each triangle (those beyond R are not in its row)."""
+    row_overflow: wp.array(dtype=wp.int32)
+    """(1,) int32, 1 if a row did not hold its partners (the later passes scan the list instead)."""
+    rebuild: wp.array(dtype=wp.int32)
+    """(1,) int32, 1 if the list must be rebuilt before the step's first test."""
 
 
 @wp.struct
@@ -874,8 +968,10 @@ class Correction:
     """(3,) int32 per ring slot: its pass's test number within the step (1: the first test)."""
     fallback: wp.array(dtype=wp.int32)
     """(1,) int32, 1 once a test found pairs with the pass budget spent."""
-    touched: wp.array(dtype=wp.int32)
-    """(T,) int32 per triangle: the stamp of the last pass that put back one of its vertices."""
+    touched: wp.array2d(dtype=wp.int32)
+    """(3, T) int32 per ring slot and triangle: the stamp of the last pass of that slot that put
+    back one of its vertices (a pass stamps in its own slot's row and reads the row of the pass
+    before it, which no thread of its launch writes)."""
     put_back: wp.array(dtype=wp.int32)
     """(V,) int32 per vertex: 0, or the stamp of the pass that put it back (cleared by
     :func:`start_correction`)."""
@@ -912,13 +1008,14 @@ def seen(i: int, before: int, x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype
 def flag_put_back(
     i: int,
     stamp: int,
+    slot_out: int,
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
     x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     n: Correction,
 ):
-    """Vertex i of a hit of the pass of ``stamp``: put back from the next test on (its
+    """Vertex i of a hit of the pass of ``stamp`` (ring slot ``slot_out``): put back from the next test on (its
     ``put_back`` flag, unless an earlier pass flagged it); if that moves it, its triangles are
     stamped for the next test, which tests only the pairs of stamped triangles. Threads that flag
     the same vertex write the same values."""
@@ -928,7 +1025,7 @@ def flag_put_back(
     n.put_back[i] = stamp
     if has_moved(i, x_prev, x):  # x[i] is untouched: no pass has put vertex i back
         for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
-            n.touched[vertex_triangles[k] // 3] = stamp
+            n.touched[slot_out, vertex_triangles[k] // 3] = stamp
 
 
 @wp.func
@@ -956,18 +1053,22 @@ def test_pair(
     A pair in contact is appended to the hits after ``first_hit``, asks for another pass (a
     correction while fewer than ``max_passes`` tests have run, else the fallback), and its six
     vertices are flagged (:func:`flag_put_back`)."""
-    a = seen(f[0], before, x_prev, x, n.put_back)
-    b = seen(f[1], before, x_prev, x, n.put_back)
-    c = seen(f[2], before, x_prev, x, n.put_back)
-    p = seen(g[0], before, x_prev, x, n.put_back)
-    q = seen(g[1], before, x_prev, x, n.put_back)
-    r = seen(g[2], before, x_prev, x, n.put_back)
+    a, b, c, p, q, r = pair_corners(x, f, g)
+    if number > 1:  # the step's first test runs before any put-back: x is what it sees
+        a = seen(f[0], before, x_prev, x, n.put_back)
+        b = seen(f[1], before, x_prev, x, n.put_back)
+        c = seen(f[2], before, x_prev, x, n.put_back)
+        p = seen(g[0], before, x_prev, x, n.put_back)
+        q = seen(g[1], before, x_prev, x, n.put_back)
+        r = seen(g[2], before, x_prev, x, n.put_back)
     stage = contact_stage(a, b, c, p, q, r, clearance)
     if n.counts.shape[0] > 0:
         count(n, 2, 1)
         count(n, COUNT_TESTED_BY_PASS + wp.min(number, 8) - 1, 1)
-        if stage != BOXES_APART:
+        if stage != BOXES_APART and stage != APART_SEPARATED:
             count(n, 3, 1)
+        if stage == APART_SEPARATED:
+            count(n, 9, 1)
         if stage == APART_DISTANCE or stage == NEAR_DISTANCE:
             count(n, 4, 1)
     hit = stage == MEETS
@@ -986,8 +1087,8 @@ def test_pair(
     if number >= max_passes:
         n.fallback[0] = 1
     for corner in range(3):
-        flag_put_back(f[corner], stamp, vertex_triangle_start, vertex_triangles, x_prev, x, n)
-        flag_put_back(g[corner], stamp, vertex_triangle_start, vertex_triangles, x_prev, x, n)
+        flag_put_back(f[corner], stamp, slot_out, vertex_triangle_start, vertex_triangles, x_prev, x, n)
+        flag_put_back(g[corner], stamp, slot_out, vertex_triangle_start, vertex_triangles, x_prev, x, n)
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -1014,16 +1115,17 @@ def correction_pass(
     the vertices of the last test's hits, then test (the put-back fused into the next test).
 
     ``ring`` = (first, slot_in, slot_out, slot_free). The first test (first = 1) tests every
-    listed pair at ``x``. A later pass reads the last test's hits from ring slot ``slot_in``: if
+    listed pair at ``x``, unless the list must be rebuilt: then it only sets its slot, the
+    loop's condition, for the loop to build the list and test (one conditional node a step). A later pass reads the last test's hits from ring slot ``slot_in``: if
     there are none, the loop is over and it does nothing; else it writes their six vertices back
     to the start of the step at rest (``x``, ``v``, ``constrained``; they are flagged already)
-    and tests the listed pairs with a triangle that the last test's hits moved (stamped
-    ``touched`` at least that test's stamp): every other pair has the positions at which the
-    last test found it apart. Its hits go to slot ``slot_out``; thread 0 clears ``slot_free``,
+    and tests the listed pairs with a triangle that the last test's hits moved (stamped with
+    that test's stamp in its ring slot's row of ``touched``): every other pair has the
+    positions at which the last test found it apart. Its hits go to slot ``slot_out``; thread 0 clears ``slot_free``,
     the next pass's. The test reads each vertex through :func:`seen`, the positions after the
     last pass whatever order the threads run in: a pass changes ``x`` only for vertices that
-    every test of it reads at their start-of-step position, and the flags and stamps it writes
-    are above everything it reads. So the passes find exactly the pairs that a put-back kernel
+    every test of it reads at their start-of-step position, its flags lie above everything it
+    reads, and its stamps go to a row of ``touched`` that it does not read. So the passes find exactly the pairs that a put-back kernel
     followed by a test would, pass by pass.
 
     A pass that finds the hits over their room, or the fallback flagged (the last test found
@@ -1031,8 +1133,12 @@ def correction_pass(
     the step goes back (the valid state of the start of the step), the last test's flags of
     vertices it did not move are cleared, and nothing is tested, so the loop ends.
 
-    If the last build overflowed, a test searches the BVH, which still holds the boxes of the
-    build, for the partners of each triangle instead: since then no vertex has moved
+    The first test reads the list of pairs in a grid-stride loop; a later one reads the
+    stamps of the triangles in a grid-stride loop and the rows of the stamped ones
+    (:func:`index_pairs`), so that it reads the stamp of every triangle once, in order, and only
+    the pairs it tests (the list instead, if a row overflowed). If the last build overflowed, a
+    test searches the BVH, which still holds the boxes of the build, for the partners of each
+    triangle instead: since then no vertex has moved
     LIST_SLACK * delta or more (else the list would have been rebuilt), so the triangle's box
     grown by that much, plus the clearance, meets the build-time box of every triangle whose box
     lies within the clearance of its own now.
@@ -1040,11 +1146,16 @@ def correction_pass(
     k = wp.tid()
     if k == 0:
         n.pass_hits[ring[3]] = 0
+    slot_in = ring[1]
     slot_out = ring[2]
     before = int(0)
     number = int(1)
     first_hit = int(0)
     if ring[0] != 0:
+        if pair_list.rebuild[0] != 0:  # the list is stale: the loop builds it, then tests
+            if k == 0:
+                n.pass_hits[slot_out] = 1
+            return
         before = n.tests[0] - 1
         if k == 0:
             n.pass_first[slot_out] = 0
@@ -1052,7 +1163,6 @@ def correction_pass(
             n.pass_number[slot_out] = 1
             count(n, 0, 1)
     else:
-        slot_in = ring[1]
         found = n.pass_hits[slot_in]
         if found == 0:
             if k == 0:
@@ -1095,12 +1205,30 @@ def correction_pass(
             count(n, 6, 1)
     stamp = before + 1
     every = ring[0] != 0
+    if pair_list.overflow[0] == 0 and not every and pair_list.row_overflow[0] == 0:
+        # the pairs of the stamped triangles, from the triangles' rows: each pair once, from the
+        # row of its smaller triangle unless only the larger is stamped (t < u kept in each test)
+        for t in range(k, faces.shape[0], threads):
+            if n.touched[slot_in, t] != before:
+                continue
+            for j in range(wp.min(pair_list.row_count[t], pair_list.rows.shape[1])):
+                u = pair_list.rows[t, j]
+                count(n, 1, 1)
+                if u < t and n.touched[slot_in, u] == before:
+                    continue
+                low = wp.min(t, u)
+                high = wp.max(t, u)
+                test_pair(
+                    low, high, faces[low], faces[high], before, stamp, number, slot_out, first_hit, max_passes,
+                    clearance, vertex_triangle_start, vertex_triangles, x_prev, x, n,
+                )
+        return
     if pair_list.overflow[0] == 0:
         for slot in range(k, pair_list.pair_total[0], threads):
             tu = pair_list.pairs[slot]
             count(n, 1, 1)
             if not every:
-                if n.touched[tu[0]] < before and n.touched[tu[1]] < before:
+                if n.touched[slot_in, tu[0]] != before and n.touched[slot_in, tu[1]] != before:
                     continue
             test_pair(
                 tu[0], tu[1], faces[tu[0]], faces[tu[1]], before, stamp, number, slot_out, first_hit, max_passes,
@@ -1120,7 +1248,7 @@ def correction_pass(
                 continue
             count(n, 1, 1)
             if not every:
-                if n.touched[t] < before and n.touched[u] < before:
+                if n.touched[slot_in, t] != before and n.touched[slot_in, u] != before:
                     continue
             g = faces[u]
             if share_vertex(f, g):
@@ -1129,6 +1257,37 @@ def correction_pass(
                 t, u, f, g, before, stamp, number, slot_out, first_hit, max_passes,
                 clearance, vertex_triangle_start, vertex_triangles, x_prev, x, n,
             )
+
+
+@wp.func
+def add_to_row(t: int, u: int, rows: wp.array2d(dtype=wp.int32), row_count: wp.array(dtype=wp.int32), row_overflow: wp.array(dtype=wp.int32)):
+    """Append partner u to triangle t's row, or flag the overflow."""
+    slot = wp.atomic_add(row_count, t, 1)
+    if slot < rows.shape[1]:
+        rows[t, slot] = u
+    else:
+        row_overflow[0] = 1
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def index_pairs(
+    threads: int,
+    # In:
+    pairs: wp.array(dtype=wp.vec2i),
+    pair_total: wp.array(dtype=wp.int32),
+    # Out (row_count and row_overflow zeroed before):
+    rows: wp.array2d(dtype=wp.int32),
+    row_count: wp.array(dtype=wp.int32),
+    row_overflow: wp.array(dtype=wp.int32),
+):
+    """The last part of a build, a grid-stride loop over the listed pairs: each pair (t, u) into
+    the rows of both its triangles, so that a correction pass finds the pairs of the triangles
+    it stamped without reading the whole list; ``row_overflow[0] = 1`` if a row is full."""
+    k = wp.tid()
+    for slot in range(k, wp.min(pair_total[0], pairs.shape[0]), threads):
+        tu = pairs[slot]
+        add_to_row(tu[0], tu[1], rows, row_count, row_overflow)
+        add_to_row(tu[1], tu[0], rows, row_count, row_overflow)
 
 
 @wp.kernel(enable_backward=False, module="unique")

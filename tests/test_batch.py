@@ -112,16 +112,9 @@ def test_batch_of_scenes_that_must_share_keys_is_an_input_error():
 
 def test_batch_refuses_what_it_does_not_step_yet():
     contact = cw.Scene(mesh={"phantom": {"subdivisions": 1}}, self_intersection={"thickness": 0.2})
-    implicit_skull = cw.Scene(
-        mesh={"phantom": {"subdivisions": 1}}, skull={"ellipsoid": {"center": [0, 0, 0], "radii": [90, 90, 90]}},
-        solver={"integrator": "newmark-implicit"},
-    )
     with pytest.raises(SceneError) as raised:
         Batch([contact], device="cpu")
     assert "self_intersection.thickness" in str(raised.value)
-    with pytest.raises(SceneError) as raised:
-        Batch([implicit_skull], device="cpu")
-    assert "[skull]" in str(raised.value) and "newmark-implicit" in str(raised.value)
 
 
 def fast_growth(mesh) -> dict:
@@ -131,9 +124,11 @@ def fast_growth(mesh) -> dict:
     return {"growth_rate": 0.2, "carrying_capacity": 10.0 * mean_area}
 
 
-def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path):
+@pytest.mark.parametrize("integrator", ["newmark-explicit", "newmark-implicit"])
+def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path, integrator):
     """An ellipsoid skull with an inner ellipsoid, a voxel mask and no skull, on different meshes
-    and terms: the batch compiles the sources of all, each world applies its own."""
+    and terms: the batch compiles the sources of all, each world applies its own (the explicit
+    step in its vertex kernel, the implicit one in its finish)."""
     a, b, c = (cw.make_phantom(subdivisions=s, seed=s) for s in (1, 2, 1))
     centre, reach = b.vertices.mean(axis=0), np.abs(b.vertices - b.vertices.mean(axis=0)).max(axis=0)
     shape = np.ceil(2.4 * reach).astype(int) + 4
@@ -148,7 +143,9 @@ def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path):
         "fit": "shrink",
         "margin": 0.2,
     }
-    solver = {"steps_per_frame": 20}
+    # The implicit worlds take larger steps to the same model time, where the surfaces meet their skulls.
+    frames, solver = (20, {"steps_per_frame": 20}) if integrator == "newmark-explicit" else (5, {"steps_per_frame": 8, "dt": 0.5})
+    solver["integrator"] = integrator
     scenes = [
         cw.Scene(mesh=a, model=fast_growth(a), skull=ellipsoids, solver=solver),
         cw.Scene(mesh=b, model={**fast_growth(b), "bending_relaxation_time": float("inf")}, skull={"mask": str(tmp_path / "mask.npz"), "fit": "shrink"}, solver=solver),
@@ -158,10 +155,10 @@ def test_worlds_with_their_own_skulls_match_them_alone(device, tmp_path):
     alone = [cw.Simulation(s, device=device) for s in scenes]
     assert batch.fit_factors[0] == alone[0].fit_factor is not None
     constrained = [0, 0]
-    for _ in range(20):
-        batch.step(20)
+    for _ in range(frames):
+        batch.step(solver["steps_per_frame"])
         for sim in alone:
-            sim.step(20, check=True)
+            sim.step(solver["steps_per_frame"], check=True)
         for w, sim in enumerate(alone):
             assert same_bits(batch.positions(w), sim.positions()), w
             assert same_bits(batch.velocities(w), sim.velocities()), w
@@ -200,18 +197,25 @@ def test_worlds_with_and_without_self_intersection_match_them_alone(device):
 
 
 def test_implicit_worlds_with_and_without_self_intersection_match_them_alone(device):
+    """Implicit worlds: spheres with the rule, a phantom without, and a phantom with a skull (the
+    step's last kernel applies it) and the rule after it."""
     from test_self_intersection import two_spheres
 
     spheres, phantom = two_spheres(gap=0.3, subdivisions=1), cw.make_phantom(subdivisions=1, seed=2)
+    a = cw.make_phantom(subdivisions=1, seed=1)
+    ca, ra = a.vertices.mean(axis=0), np.abs(a.vertices - a.vertices.mean(axis=0)).max(axis=0)
+    skull = {"ellipsoid": {"center": list(ca), "radii": list(1.02 * ra)}, "fit": "shrink"}
     solver = {"steps_per_frame": 10, "integrator": "newmark-implicit"}
     scenes = [
         cw.Scene(mesh=spheres, model=fast_growth(spheres), self_intersection={}, solver=solver),
         cw.Scene(mesh=phantom, model=fast_growth(phantom), solver=solver),
+        cw.Scene(mesh=a, model=fast_growth(a), skull=skull, self_intersection={}, solver={**solver, "dt": 0.5}),
     ]
     batch = Batch(scenes, device=device)
     alone = [cw.Simulation(s, device=device) for s in scenes]
     seen = assert_worlds_match(batch, alone, [(10, True)] * 5)
     assert sum(frame[0]["correction_passes"] for frame in seen) > 0
+    assert max(frame[2]["constrained_vertices"] for frame in seen) > 0  # the skull acted
 
 
 def test_a_batch_never_lists_a_pair_of_triangles_of_different_worlds(device):
