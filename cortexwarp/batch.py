@@ -58,8 +58,6 @@ def _unsupported(scene) -> list[str]:
     from .scene_mesh import _is_run_frames
 
     found = []
-    if scene.solver.integrator == "newmark-implicit" and scene.skull is not None:
-        found.append('[skull]: a batch has no skull with solver.integrator = "newmark-implicit" yet; run such scenes alone')
     si = scene.self_intersection
     if si is not None and si.enabled and float(si.thickness) > 0.0:
         found.append("self_intersection.thickness: a batch has no thickness repulsion yet; set it to 0 or run the scene alone")
@@ -95,9 +93,8 @@ class Batch(FrameStepper):
             :data:`SHARED_KEYS`, and ``[skull]`` (each world its own mask, surface or
             ellipsoids, or none) and ``[self_intersection]`` (each world its own rule, with its
             own clearance, pass budget and measures, or none). Not yet in a batch: the
-            thickness repulsion (``self_intersection.thickness`` > 0), ``[skull]`` with the
-            implicit integrator and a restart from a run's ``frames.h5`` (a
-            :class:`SceneError` names them).
+            thickness repulsion (``self_intersection.thickness`` > 0) and a restart from a
+            run's ``frames.h5`` (a :class:`SceneError` names them).
         device: "cpu", "cuda" or "cuda:N"; None: CUDA if available, else the CPU.
         graph: replay whole frames as one captured graph, as :class:`~cortexwarp.Simulation` does.
 

@@ -655,7 +655,8 @@ class WorldSkulls(Constraint):
     """The skulls of a batch's worlds, as the fused explicit step reads them: one
     :class:`~cortexwarp.kernels.skull.SkullQuery` per world (an empty one, no sources, for a
     world without a skull) and one rule compiled for the sources they have between them.
-    Only fused: a batch steps the explicit integrator. Each world's measures come from its own
+    Only fused: the explicit vertex kernel applies it (:attr:`rule`), the implicit step's last
+    kernel its ``skull_rule`` (``kernels/implicit.py``). Each world's measures come from its own
     :class:`Skull`.
 
     Args:
@@ -679,7 +680,7 @@ class WorldSkulls(Constraint):
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
         if not fused:
-            raise ValueError("a batch's skulls run inside the explicit step's vertex kernel only")
+            raise ValueError("a batch's skulls run inside the step's kernels only")
 
 
 _START_WORLD_CORRECTIONS = VertexRule(C.WorldStepStarts, start=C.start_world_correction, complete=False)
