@@ -178,7 +178,7 @@ def work_profile(sim: cw.Simulation, steps: int = PROFILED_STEPS) -> dict:
     ``loop_iterations_per_step``, iterations of the correction loop's conditional node (three
     passes each). On a GPU, ``kernel_launches_per_step`` and ``kernel_us_per_step``, by kernel:
     the launches and their GPU time, from plain launches timed by Warp (a graph's kernels are
-    not seen one by one; the BVH refit, launched by Warp's native code, is not listed), so the
+    not seen one by one; Warp's own kernels, the BVH refit's, are listed as builtin), so the
     difference between their sum and ``us_per_step`` is what the graph's launches and
     conditional nodes cost."""
     si = sim.constraints.self_intersection
@@ -192,14 +192,17 @@ def work_profile(sim: cw.Simulation, steps: int = PROFILED_STEPS) -> dict:
         out = {"work_per_step": {k: (v / steps if isinstance(v, int) else [c / steps for c in v]) for k, v in work.items()}}
         out["loop_iterations_per_step"] = (work["passes"] + work["idle_passes"] + work["fallback_passes"] - steps) / 3 / steps
         if wp.get_device(sim.device).is_cuda:
-            wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
-            sim.step(steps)
-            results = wp.timing_end()
+            try:
+                wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN)
+                sim.step(steps)
+                results = wp.timing_end()
+            except Exception as error:  # the profile is extra: keep the row's other figures
+                out["kernel_timing_error"] = repr(error)
+                results = []
             launches, us = {}, {}
             for r in results:
-                name = r.name.split("(")[0]
-                launches[name] = launches.get(name, 0) + 1 / steps
-                us[name] = us.get(name, 0.0) + r.elapsed * 1e3 / steps
+                launches[r.name] = launches.get(r.name, 0) + 1 / steps
+                us[r.name] = us.get(r.name, 0.0) + r.elapsed * 1e3 / steps
             out["kernel_launches_per_step"] = launches
             out["kernel_us_per_step"] = us
     finally:
