@@ -15,11 +15,11 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Mapping, Sequence
 
-import h5py
 import numpy as np
 
 from .errors import CortexwarpError
-from .mesh import frames_readable
+from .output import FramePositions, load_run
+from .output import Trajectory as Run
 from .render import CAMERAS, Camera, colorbar, render
 
 __all__ = ["FramePositions", "Run", "figure3", "figure4", "figure5", "figure6", "load_run", "measures_figure", "sweep_figures", "seeds_figure", "difference_figure"]
@@ -70,96 +70,6 @@ def _matplotlib() -> SimpleNamespace:
         ScalarMappable=ScalarMappable,
         colormaps=matplotlib.colormaps,
     )
-
-
-class FramePositions:
-    """The (F, V, 3) vertex positions [mm] of a run, read from ``frames.h5`` only when indexed.
-
-    ``positions[f]`` is frame ``f``'s (V, 3) float64 positions (negative ``f`` counts from the
-    last frame); any other NumPy-style index of the first axis (a slice, a list) gives a
-    float64 array of those frames.
-    """
-
-    def __init__(self, path: Path, shape: tuple[int, int, int]):
-        self.path = path
-        self.shape = shape
-
-    def __len__(self) -> int:
-        return self.shape[0]
-
-    def __getitem__(self, index) -> np.ndarray:
-        count = self.shape[0]
-        with h5py.File(self.path, "r", locking=False) as f:
-            dataset = f["frames/positions"]
-            if isinstance(index, (int, np.integer)) and not isinstance(index, bool):
-                if not -count <= index < count:
-                    raise CortexwarpError(f"{self.path.parent}: frame {index} is not in the run; it has frames 0 to {count - 1}")
-                return np.asarray(dataset[int(index) % count], dtype=np.float64)
-            # h5py reads a list of rows in increasing order, each once.
-            rows, order = np.unique(np.arange(count)[index], return_inverse=True)
-            data = dataset[rows.tolist()] if rows.size else np.empty((0, *self.shape[1:]))
-            return np.asarray(data, dtype=np.float64)[order]
-
-
-@dataclass(frozen=True, eq=False)
-class Run:
-    """One run folder's trajectory, read from its ``frames.h5``.
-
-    Attributes:
-        name: the folder's name (e.g. ``"skull-m0.002"``).
-        folder: the run folder.
-        faces: (T, 3) int32 vertex indices of each triangle.
-        frames: (F,) int64 frame numbers 0 .. F - 1; frame 0 is the initial mesh.
-        steps: (F,) int64 steps done at each frame.
-        positions: (F, V, 3) vertex positions [mm], a :class:`FramePositions` that reads a
-            frame from the file when indexed (``run.positions[-1]``: the last frame, float64).
-        mean_curvature: (F, V) float32 per-vertex mean curvature H [1/mm], NaN on boundary vertices.
-        measures: scalar measure name -> (F,) float64 value at each frame (units: ``docs/outputs.md``),
-            the four of :data:`cortexwarp.MEASURE_NAMES` first.
-    """
-
-    name: str
-    folder: Path
-    faces: np.ndarray
-    frames: np.ndarray
-    steps: np.ndarray
-    positions: FramePositions
-    mean_curvature: np.ndarray
-    measures: dict[str, np.ndarray]
-
-    @property
-    def num_vertices(self) -> int:
-        """V, the number of vertices."""
-        return self.mean_curvature.shape[1]
-
-
-def load_run(folder) -> Run:
-    """Read a run folder's ``frames.h5`` (every frame committed so far) into a :class:`Run`."""
-    if isinstance(folder, Run):
-        return folder
-    folder = Path(folder)
-    path = folder / "frames.h5"
-    if not path.is_file():
-        raise CortexwarpError(f"{folder}: not a run folder: it has no frames.h5")
-    try:
-        with h5py.File(path, "r", locking=False) as f:
-            missing = [k for k in ("mesh/faces", "frames/step", "frames/positions", "frames/mean_curvature") if k not in f]
-            if missing:
-                raise CortexwarpError(f"{path}: lacks the datasets {', '.join('/' + k for k in missing)}")
-            count = frames_readable(f)
-            steps = np.asarray(f["frames/step"][:count], dtype=np.int64)
-            if count == 0:
-                raise CortexwarpError(f"{path}: holds no frames yet")
-            faces = np.asarray(f["mesh/faces"][()], dtype=np.int32)
-            mean_curvature = np.asarray(f["frames/mean_curvature"][:count], dtype=np.float32)
-            positions = FramePositions(path, (count, *f["frames/positions"].shape[1:]))
-            group = f.get("measures", {})
-            rank = {name: index for index, name in enumerate(_MEASURE_LABELS)}
-            order = sorted(group, key=lambda name: (rank.get(name, len(rank)), name))
-            measures = {name: np.asarray(group[name][:count], dtype=np.float64) for name in order}
-    except OSError as error:
-        raise CortexwarpError(f"{path}: cannot read the file: {error}") from None
-    return Run(folder.name, folder, faces, np.arange(count, dtype=np.int64), steps, positions, mean_curvature, measures)
 
 
 # ----------------------------------------------------------------------------- helpers

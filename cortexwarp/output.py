@@ -1,5 +1,6 @@
 """The run folder: its writer (:class:`RunWriter`, frame by frame as the run goes) and its
-reader (:func:`open_run`), side by side so that both follow one layout.
+readers (:func:`open_run`, and :func:`load_run` that reads a trajectory into memory for the
+figures), side by side so that all follow one layout.
 
 The layout is a public contract (other tools read it), documented in one place:
 ``docs/outputs.md`` (``frames.h5``'s datasets, ``measures.csv``, the snapshots,
@@ -21,6 +22,7 @@ import shutil
 import socket
 import threading
 import time as _time
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -52,7 +54,7 @@ def _lock_folder(out: Path):
         raise CortexwarpError(f"{out}: another run is writing to this folder; choose another run folder (--out)") from None
     return handle
 
-__all__ = ["RunWriter", "Run", "open_run", "run_status", "check_run_folder", "PER_VERTEX_MEASURES"]
+__all__ = ["RunWriter", "Run", "open_run", "Trajectory", "FramePositions", "load_run", "run_status", "check_run_folder", "PER_VERTEX_MEASURES"]
 
 #: Per-vertex entries of a frame's measures; every other entry is a scalar measure.
 PER_VERTEX_MEASURES = ("gaussian_curvature", "mean_curvature")
@@ -1053,3 +1055,117 @@ def open_run(path: str | os.PathLike) -> Run:
         CortexwarpError: no such folder, or ``frames.h5``/``run.json`` missing or unreadable.
     """
     return Run(path)
+
+
+# ----------------------------------------------------------------------------- a trajectory read into memory
+
+_MEASURE_ORDER = (
+    "area",
+    "mean_abs_gaussian_curvature",
+    "mean_abs_mean_curvature",
+    "gyrification_index",
+    "skull_violations",
+    "self_intersections",
+    "constrained_vertices",
+    "correction_passes",
+    "fallback_steps",
+    "newton_residual",
+    "newton_failed_steps",
+    "newton_iterations",
+    "cg_iterations",
+    "dt",
+)
+"""The order of :attr:`Trajectory.measures`: these first, in this order, then any other by name."""
+
+
+class FramePositions:
+    """The (F, V, 3) vertex positions [mm] of a run, read from ``frames.h5`` only when indexed.
+
+    ``positions[f]`` is frame ``f``'s (V, 3) float64 positions (negative ``f`` counts from the
+    last frame); any other NumPy-style index of the first axis (a slice, a list) gives a
+    float64 array of those frames.
+    """
+
+    def __init__(self, path: Path, shape: tuple[int, int, int]):
+        self.path = path
+        self.shape = shape
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index) -> np.ndarray:
+        count = self.shape[0]
+        with h5py.File(self.path, "r", locking=False) as f:
+            dataset = f["frames/positions"]
+            if isinstance(index, (int, np.integer)) and not isinstance(index, bool):
+                if not -count <= index < count:
+                    raise CortexwarpError(f"{self.path.parent}: frame {index} is not in the run; it has frames 0 to {count - 1}")
+                return np.asarray(dataset[int(index) % count], dtype=np.float64)
+            # h5py reads a list of rows in increasing order, each once.
+            rows, order = np.unique(np.arange(count)[index], return_inverse=True)
+            data = dataset[rows.tolist()] if rows.size else np.empty((0, *self.shape[1:]))
+            return np.asarray(data, dtype=np.float64)[order]
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """One run folder's trajectory, read from its ``frames.h5`` by :func:`load_run`
+    (``cortexwarp.figures.Run`` is this class).
+
+    Attributes:
+        name: the folder's name (e.g. ``"skull-m0.002"``).
+        folder: the run folder.
+        faces: (T, 3) int32 vertex indices of each triangle.
+        frames: (F,) int64 frame numbers 0 .. F - 1; frame 0 is the initial mesh.
+        steps: (F,) int64 steps done at each frame.
+        positions: (F, V, 3) vertex positions [mm], a :class:`FramePositions` that reads a
+            frame from the file when indexed (``run.positions[-1]``: the last frame, float64).
+        mean_curvature: (F, V) float32 per-vertex mean curvature H [1/mm], NaN on boundary vertices.
+        measures: scalar measure name -> (F,) float64 value at each frame (units: ``docs/outputs.md``),
+            the four of :data:`cortexwarp.MEASURE_NAMES` first.
+    """
+
+    name: str
+    folder: Path
+    faces: np.ndarray
+    frames: np.ndarray
+    steps: np.ndarray
+    positions: FramePositions
+    mean_curvature: np.ndarray
+    measures: dict[str, np.ndarray]
+
+    @property
+    def num_vertices(self) -> int:
+        """V, the number of vertices."""
+        return self.mean_curvature.shape[1]
+
+
+def load_run(folder) -> Trajectory:
+    """Read a run folder's ``frames.h5`` (every frame committed so far) into a :class:`Trajectory`.
+
+    Unlike :func:`open_run` it holds no file open: positions are read from the file when indexed."""
+    if isinstance(folder, Trajectory):
+        return folder
+    folder = Path(folder)
+    path = folder / "frames.h5"
+    if not path.is_file():
+        raise CortexwarpError(f"{folder}: not a run folder: it has no frames.h5")
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            missing = [k for k in ("mesh/faces", "frames/step", "frames/positions", "frames/mean_curvature") if k not in f]
+            if missing:
+                raise CortexwarpError(f"{path}: lacks the datasets {', '.join('/' + k for k in missing)}")
+            count = frames_readable(f)
+            steps = np.asarray(f["frames/step"][:count], dtype=np.int64)
+            if count == 0:
+                raise CortexwarpError(f"{path}: holds no frames yet")
+            faces = np.asarray(f["mesh/faces"][()], dtype=np.int32)
+            mean_curvature = np.asarray(f["frames/mean_curvature"][:count], dtype=np.float32)
+            positions = FramePositions(path, (count, *f["frames/positions"].shape[1:]))
+            group = f.get("measures", {})
+            rank = {name: index for index, name in enumerate(_MEASURE_ORDER)}
+            order = sorted(group, key=lambda name: (rank.get(name, len(rank)), name))
+            measures = {name: np.asarray(group[name][:count], dtype=np.float64) for name in order}
+    except OSError as error:
+        raise CortexwarpError(f"{path}: cannot read the file: {error}") from None
+    return Trajectory(folder.name, folder, faces, np.arange(count, dtype=np.int64), steps, positions, mean_curvature, measures)
