@@ -527,3 +527,32 @@ def test_a_run_records_and_warns_of_the_steps_that_fell_back(device, tmp_path, c
     warnings = [line for line in capsys.readouterr().err.splitlines() if "fallback_steps" in line]
     first = next(frame for frame, n in enumerate(fallbacks, start=1) if n > 0)
     assert len(warnings) == 1 and f"frame {first}:" in warnings[0]
+
+
+def test_later_passes_find_the_same_pairs_through_the_rows_as_through_the_whole_list(device):
+    # A correction pass after the first reads only the rows of the triangles the last pass
+    # stamped; with the rows marked unusable it reads the whole list instead. Both must test the
+    # same pairs and find the same hits, pass by pass, so the two runs agree bit for bit. The
+    # spheres stay within the rows' capacity, so the first run really reads rows in its passes.
+    runs = []
+    for whole_list in (False, True):
+        scene = cw.Scene(mesh=two_spheres(subdivisions=3), model={"growth_rate": 0.0}, self_intersection={})
+        sim = cw.Simulation(scene, device=device, graph=False)
+        approach(sim)
+        si = sim.constraints.self_intersection
+        si.count_work()
+        read_rows = 0
+        for _ in range(60):
+            if whole_list:
+                si.row_overflow.fill_(1)
+            tests = int(si.tests.numpy()[0])
+            sim.step(1)
+            passes = int(si.tests.numpy()[0]) - tests - 1
+            read_rows += passes > 0 and int(si.row_overflow.numpy()[0]) == 0 and int(si.overflow.numpy()[0]) == 0
+        work = si.work_counts()
+        runs.append((sim.positions(), work["tested_by_pass"], work["hits_by_pass"], read_rows))
+    (rows_x, rows_tested, rows_hits, rows_read), (list_x, list_tested, list_hits, _) = runs
+    assert rows_read >= 20  # steps with correction passes that read the rows
+    assert sum(rows_tested[1:]) > 0 and sum(rows_hits[1:]) > 0  # later passes had pairs to test and hits
+    assert rows_tested == list_tested and rows_hits == list_hits
+    assert np.array_equal(rows_x, list_x)
