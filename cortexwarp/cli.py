@@ -132,10 +132,7 @@ def _main(argv: list[str] | None) -> int:
             _error(str(e))
             return e.exit_code
         except KeyboardInterrupt as e:
-            stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
-            where = f"; every finished frame is in {out}" if out is not None else ""
-            print(f"cortexwarp: {stop}{where}", file=sys.stderr)
-            return stop.exit_code
+            return signals.report(e, where=f"; every finished frame is in {out}" if out is not None else "")
     return 0
 
 

@@ -662,7 +662,5 @@ def main(argv: list[str]) -> int:
             print_error(e)
             return e.exit_code
         except KeyboardInterrupt as e:
-            stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
-            print(f"cortexwarp: {stop}; the last iterate is in {args.out}/fit_state.json (--resume goes on)", file=sys.stderr)
-            return stop.exit_code
+            return signals.report(e, where=f"; the last iterate is in {args.out}/fit_state.json (--resume goes on)")
     return 0

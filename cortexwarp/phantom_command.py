@@ -170,9 +170,7 @@ def main(argv: list[str]) -> int:
         try:
             return _main(argv)
         except KeyboardInterrupt as e:
-            stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
-            print(f"cortexwarp phantom: {stop}; the files it was writing may be incomplete", file=sys.stderr)
-            return stop.exit_code
+            return signals.report(e, command="cortexwarp phantom", where="; the files it was writing may be incomplete")
 
 
 def _main(argv: list[str]) -> int:

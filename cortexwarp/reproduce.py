@@ -223,9 +223,7 @@ def main(argv: list[str]) -> int:
             print_error(e)
             return e.exit_code
         except KeyboardInterrupt as e:
-            stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
-            print(f"cortexwarp reproduce: {stop}; the runs finished so far are in {args.out} (--reuse resumes)", file=sys.stderr)
-            return stop.exit_code
+            return signals.report(e, command="cortexwarp reproduce", where=f"; the runs finished so far are in {args.out} (--reuse resumes)")
     if not args.quiet:
         for h in summary["hypotheses"] or []:
             print(f"hypothesis {h['hypothesis']}: {h['verdict']}")

@@ -13,9 +13,8 @@ Use in an entry point::
         with signals.handled():
             try:
                 ...                                  # the work
-            except signals.Interrupted as e:
-                print(f"cortexwarp: {e}; ...", file=sys.stderr)   # "interrupted by SIGTERM"
-                return e.exit_code
+            except KeyboardInterrupt as e:
+                return signals.report(e, where="; ...")  # "cortexwarp: interrupted by SIGTERM; ..."
 
 Inside :func:`handled`, each of the three signals raises :class:`Interrupted` in the
 main thread. It is a ``KeyboardInterrupt``, so every ``except KeyboardInterrupt`` and
@@ -32,9 +31,10 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import threading
 
-__all__ = ["Interrupted", "handled", "deferred", "SIGNALS"]
+__all__ = ["Interrupted", "handled", "deferred", "report", "SIGNALS"]
 
 SIGNALS = tuple(s for s in (signal.SIGINT, getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None)
 """The signals that end a command cleanly."""
@@ -59,6 +59,15 @@ class Interrupted(KeyboardInterrupt):
 
     def __str__(self) -> str:
         return f"interrupted by {self.name}"
+
+
+def report(e: KeyboardInterrupt, *, command: str = "cortexwarp", where: str = "") -> int:
+    """Write the one stderr line of a command that ``e`` ended, ``"<command>: interrupted by
+    SIGTERM<where>"`` (a plain Ctrl-C outside :func:`handled` reads as SIGINT); return its exit
+    status."""
+    stop = e if isinstance(e, Interrupted) else Interrupted()
+    print(f"{command}: {stop}{where}", file=sys.stderr)
+    return stop.exit_code
 
 
 def _raise(signum, frame):

@@ -1128,10 +1128,7 @@ def _main(args, signals) -> int:
         print_error(e)
         return e.exit_code
     except KeyboardInterrupt as e:
-        stop = e if isinstance(e, signals.Interrupted) else signals.Interrupted()
-        where = f"; every finished member is in {Path(out) / 'members'}, --resume runs the rest" if out else ""
-        print(f"cortexwarp: {stop}{where}", file=sys.stderr)
-        return stop.exit_code
+        return signals.report(e, where=f"; every finished member is in {Path(out) / 'members'}, --resume runs the rest" if out else "")
     if result.failed:
         failed = [r for r in result.rows if r["status"] != "done"]
         for row in failed[:10]:
