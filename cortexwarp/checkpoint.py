@@ -165,7 +165,7 @@ def write_checkpoint(
     ``sim.state()`` at the frame (a run writes a frame after the next frame's steps);
     None: ``sim``'s current state.
     """
-    from .output import _jsonable
+    from .output import _jsonable, _replace
 
     state = sim.state() if state is None else state
     path = checkpoint_path(folder, frame)
@@ -183,16 +183,12 @@ def write_checkpoint(
     arrays = {f.name: getattr(state, f.name) for f in dataclasses.fields(state) if isinstance(getattr(state, f.name), np.ndarray)}
     arrays.update({f"pair_list.{k}": v for k, v in state.pair_list.items()})
     arrays["meta"] = np.frombuffer(json.dumps(_jsonable(meta)).encode("utf-8"), dtype=np.uint8)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: np.savez would add ".npz" to a name
             np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+
+    _replace(path, write, sync=True)
     _fsync_folder(path.parent)
     return path
 

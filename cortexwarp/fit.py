@@ -349,21 +349,24 @@ class _Log:
             self._write_csv()
 
     def _write_csv(self):
-        tmp = self.csv.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(self.COLUMNS)
-            for row in self.rows:
-                w.writerow([int(row["iteration"])] + [f"{row[k]:.9g}" for k in self.COLUMNS[1:4]] + [int(row["evaluations"])])
-        os.replace(tmp, self.csv)
+        from .output import _replace
+
+        def write(tmp: Path) -> None:
+            with tmp.open("w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(self.COLUMNS)
+                for row in self.rows:
+                    w.writerow([int(row["iteration"])] + [f"{row[k]:.9g}" for k in self.COLUMNS[1:4]] + [int(row["evaluations"])])
+
+        _replace(self.csv, write)
 
     def add(self, iteration, loss, gradient_norm, step, evaluations, z, extra) -> None:
+        from .output import _replace
+
         self.rows.append(dict(iteration=iteration, loss=loss, gradient_norm=gradient_norm, step=step, evaluations=evaluations))
         self._write_csv()
         state = {"iteration": iteration, "loss": loss, "z": list(map(float, z)), "scale": self.scale, **extra}
-        tmp = self.out / "fit_state.json.tmp"
-        tmp.write_text(json.dumps(state))
-        os.replace(tmp, self.out / "fit_state.json")
+        _replace(self.out / "fit_state.json", lambda tmp: tmp.write_text(json.dumps(state)))
         if not self.quiet:
             print(f"fit: iteration {iteration}: loss {loss:.6g}, gradient norm {gradient_norm:.3g}, step {step:.3g}",
                   file=sys.stderr, flush=True)

@@ -176,30 +176,31 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def _write_whole(path: Path, mesh, **options) -> None:
-    """``meshio.write`` through a temporary file renamed over ``path``, so that a run killed
-    while it writes a snapshot leaves no cut-off file under a snapshot's name."""
+def _replace(path: Path, write, *, sync: bool = False) -> None:
+    """Write ``path`` whole or not at all: ``write(tmp)`` fills a temporary file beside it, which
+    is renamed over ``path`` (``sync``: forced to the disk first). A failure, a kill included,
+    leaves ``path`` as it was and removes the temporary file where it can."""
     tmp = path.with_name(path.name + ".tmp")
     try:
-        meshio.write(tmp, mesh, **options)
+        write(tmp)
+        if sync:
+            with open(tmp, "r+b") as f:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _write_whole(path: Path, mesh, **options) -> None:
+    """``meshio.write`` through :func:`_replace`, so that a run killed while it writes a snapshot
+    leaves no cut-off file under a snapshot's name."""
+    _replace(path, lambda tmp: meshio.write(tmp, mesh, **options))
 
 
 def _replace_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file, so that ``path`` is always whole."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write ``text`` to ``path`` through :func:`_replace`, flushed to the disk, so that ``path`` is always whole."""
+    _replace(path, lambda tmp: tmp.write_text(text, encoding="utf-8"), sync=True)
 
 
 def _commit(h5: h5py.File, frames: int) -> None:

@@ -870,7 +870,7 @@ def _cell(value: Any) -> str:
 
 
 def _write_tables(out: Path, rows: list[dict], columns: list[str]) -> list[Path]:
-    from .output import _replace_text
+    from .output import _replace, _replace_text
 
     import io
 
@@ -896,9 +896,7 @@ def _write_tables(out: Path, rows: list[dict], columns: list[str]) -> list[Path]
         return values
 
     table = pa.table({name: column(name) for name in columns})
-    tmp = out / "sweep.parquet.tmp"
-    pq.write_table(table, tmp)
-    os.replace(tmp, out / "sweep.parquet")
+    _replace(out / "sweep.parquet", lambda tmp: pq.write_table(table, tmp))
     return written + [out / "sweep.parquet"]
 
 
