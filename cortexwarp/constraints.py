@@ -794,10 +794,12 @@ class Constraints:
 
     def stage(self, fused: int) -> FusedStage:
         """The vertex kernel's :class:`~cortexwarp.kernels.stage.FusedStage` with the rules of
-        the first ``fused`` constraints: it marks every vertex, and redoes the plastic rest
-        lengths itself where no constraint moves vertices after it."""
+        the first ``fused`` constraints: where a constraint moves vertices after it, it marks
+        every vertex (the later constraints and the rest-state refresh read the marks); where
+        none does, it redoes the plastic rest lengths itself and writes no marks."""
         rules = tuple(c.rule for c in self.items[:fused])
-        return fused_stage(rules, marks=True, redo_rest=not self.moves_after(fused))
+        after = self.moves_after(fused)
+        return fused_stage(rules, marks=after, redo_rest=not after)
 
     def stage_arg(self, stage: FusedStage):
         """The value of the vertex kernel's argument for ``stage``."""
@@ -834,8 +836,8 @@ class Constraints:
         velocities ``v``; ``x_prev``, the positions at the start of the step, satisfy them all.
 
         ``fused``: the step's vertex kernel has run the rules of the first ``fused`` constraints
-        and written :attr:`moved` for every vertex; None: no kernel of the step has (the marks
-        are cleared first).
+        (and written :attr:`moved` for every vertex if a constraint moves vertices after them);
+        None: no kernel of the step has (the marks are cleared first).
         """
         if fused is None:
             self.moved.zero_()

@@ -63,7 +63,7 @@ class _NewmarkSolver:
         the update and before the rest-state update; None: an unconstrained step."""
         self._runs_stage = bool(fuse)
         """Whether the step's vertex kernel runs the constraint stage: the rules it fuses, and the
-        marks (``constraints.moved``) of every vertex."""
+        marks (``constraints.moved``) of every vertex where a constraint moves vertices after it."""
         self._fused = constraints.fusable() if constraints is not None and fuse else 0
         """How many leading constraints' rules the explicit vertex kernel applies itself."""
         self.fused = constraints.names()[: self._fused] if constraints is not None else ()

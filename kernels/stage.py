@@ -9,8 +9,9 @@ kernel takes one argument for the whole stage, of the ``wp.struct`` that
 - ``constrained``: (V,) int32, set to 1 for each vertex a constraint moved or
   held since the constraints' reset (the ``constrained_vertices`` measure);
 - ``moved``: (V,) int32, 1 for each vertex a constraint moved or held in the
-  current step, else 0 (every entry is written by the kernel): the solver
-  refreshes the rest state around these once the constraints are done;
+  current step, else 0, written for every vertex where a constraint moves
+  vertices after the kernel: the solver refreshes the rest state around these
+  once the constraints are done;
 - ``rules``: the rules' own arguments, one link per rule in step order (a
   chain of structs: ``data``, the rule's argument, and ``rest``, the next link).
 
@@ -61,7 +62,8 @@ class FusedStage(NamedTuple):
     start: wp.Function | None
     """``start(rules, i, w, start, end)``: every fused rule's final-position work; None if none has any."""
     marks: bool
-    """Whether the kernel writes ``moved`` for every vertex (a step with constraints)."""
+    """Whether the kernel writes ``moved`` for every vertex: a constraint moves vertices after
+    it, and it and the rest-state refresh read the marks."""
     redo_rest: bool
     """Whether the kernel redoes the plastic rest lengths around the vertices its rules moved:
     nothing moves vertices after it, so no later refresh does."""
