@@ -18,29 +18,12 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .errors import CortexwarpError
-from .output import FramePositions, load_run
+from .output import _MEASURE_LABELS, FramePositions, load_run
 from .output import Trajectory as Run
 from .render import CAMERAS, Camera, colorbar, render
 
 __all__ = ["FramePositions", "Run", "figure3", "figure4", "figure5", "figure6", "load_run", "measures_figure", "sweep_figures", "seeds_figure", "difference_figure"]
 
-_MEASURE_LABELS = {
-    # name -> (panel title, axis label with unit)
-    "area": ("total area", "area [mm²]"),
-    "mean_abs_gaussian_curvature": ("mean |K|", "mean |K| [1/mm²]"),
-    "mean_abs_mean_curvature": ("mean |H|", "mean |H| [1/mm]"),
-    "gyrification_index": ("gyrification index", "area / convex-hull area"),
-    "skull_violations": ("skull violations", "vertices"),
-    "self_intersections": ("self-intersections", "triangle pairs"),
-    "constrained_vertices": ("constrained vertices", "vertices"),
-    "correction_passes": ("self-intersection correction passes", "passes per frame"),
-    "fallback_steps": ("steps that fell back", "steps per frame"),
-    "newton_residual": ("largest Newton residual", "relative residual"),
-    "newton_failed_steps": ("Newton solves above tolerance", "steps"),
-    "newton_iterations": ("most Newton iterations", "iterations per step"),
-    "cg_iterations": ("CG iterations", "iterations per frame"),
-    "dt": ("sub-step size", "dt [model time]"),
-}
 
 PANEL_PIXELS = 420
 """Longer side [pixels] of each rendered surface picture."""

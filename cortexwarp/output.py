@@ -1060,23 +1060,24 @@ def open_run(path: str | os.PathLike) -> Run:
 
 # ----------------------------------------------------------------------------- a trajectory read into memory
 
-_MEASURE_ORDER = (
-    "area",
-    "mean_abs_gaussian_curvature",
-    "mean_abs_mean_curvature",
-    "gyrification_index",
-    "skull_violations",
-    "self_intersections",
-    "constrained_vertices",
-    "correction_passes",
-    "fallback_steps",
-    "newton_residual",
-    "newton_failed_steps",
-    "newton_iterations",
-    "cg_iterations",
-    "dt",
-)
-"""The order of :attr:`Trajectory.measures`: these first, in this order, then any other by name."""
+_MEASURE_LABELS = {
+    "area": ("total area", "area [mm²]"),
+    "mean_abs_gaussian_curvature": ("mean |K|", "mean |K| [1/mm²]"),
+    "mean_abs_mean_curvature": ("mean |H|", "mean |H| [1/mm]"),
+    "gyrification_index": ("gyrification index", "area / convex-hull area"),
+    "skull_violations": ("skull violations", "vertices"),
+    "self_intersections": ("self-intersections", "triangle pairs"),
+    "constrained_vertices": ("constrained vertices", "vertices"),
+    "correction_passes": ("self-intersection correction passes", "passes per frame"),
+    "fallback_steps": ("steps that fell back", "steps per frame"),
+    "newton_residual": ("largest Newton residual", "relative residual"),
+    "newton_failed_steps": ("Newton solves above tolerance", "steps"),
+    "newton_iterations": ("most Newton iterations", "iterations per step"),
+    "cg_iterations": ("CG iterations", "iterations per frame"),
+    "dt": ("sub-step size", "dt [model time]"),
+}
+"""Each measure a run writes, name -> (panel title, axis label with unit), in the order of
+:attr:`Trajectory.measures` (these first, then any other by name) and of the figures' panels."""
 
 
 class FramePositions:
@@ -1164,7 +1165,7 @@ def load_run(folder) -> Trajectory:
             mean_curvature = np.asarray(f["frames/mean_curvature"][:count], dtype=np.float32)
             positions = FramePositions(path, (count, *f["frames/positions"].shape[1:]))
             group = f.get("measures", {})
-            rank = {name: index for index, name in enumerate(_MEASURE_ORDER)}
+            rank = {name: index for index, name in enumerate(_MEASURE_LABELS)}
             order = sorted(group, key=lambda name: (rank.get(name, len(rank)), name))
             measures = {name: np.asarray(group[name][:count], dtype=np.float64) for name in order}
     except OSError as error:
