@@ -77,7 +77,7 @@ def time_run(sim: cw.Simulation) -> dict:
     """Step every frame of ``sim``'s scene, timing each; the run's timings and statistics."""
     device = sim.device
     solver = sim.scene.solver
-    si = sim.constraints.self_intersection if sim.constraints else None
+    si = sim.constraints.self_intersection.correction if sim.constraints and sim.constraints.self_intersection else None
     compile_before = sim.compile_time
     times = []
     for _ in range(solver.frames):

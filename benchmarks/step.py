@@ -81,7 +81,7 @@ VARIANTS = (
     "none", "ellipsoid", "mask", "ellipsoid+self", "ellipsoid+self-every", "ellipsoid+self-contact", "mask+self", "ellipsoid+thick",
 )
 COUNTERS = ("builds", "tests", "fallbacks")
-"""The self-intersection rule's statistics (``SelfIntersection`` attributes) reported per step."""
+"""The self-intersection correction's statistics (``IntersectionCorrection`` attributes) reported per step."""
 CONTACT_WARMUP = 50.0
 """Model time [time units] of fast growth before ``+self-contact`` is timed: 10 frames of 100
 steps at the paper's dt of 0.05, and as long in model time at a finer mesh's smaller dt."""
@@ -141,11 +141,12 @@ def self_intersection_split(sim: cw.Simulation) -> dict:
     pass with nothing to do (a launch of the loop's last passes) and of a conditional graph node
     whose body does not run (the rebuild's and the loop's cost in a step that needs neither), at
     the current state."""
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     state, d = sim.device_state, sim.device
     off = wp.zeros(1, dtype=wp.int32, device=d)
 
-    def build():
+    def build():  # the list stale, as a step that must rebuild it finds it
+        si.invalidate()
         si._build_list(state.x, state.x)
 
     def test():  # a step's first test (every listed pair), at the start of a step: nothing in contact
@@ -173,7 +174,7 @@ def work_profile(sim: cw.Simulation, steps: int = PROFILED_STEPS) -> dict:
     """Where a constrained step's time goes, per step over ``steps`` more steps from the current
     state (run after the timing: it advances the state).
 
-    ``work_per_step``: the correction passes' work (``SelfIntersection.count_work``: tests,
+    ``work_per_step``: the correction passes' work (``IntersectionCorrection.count_work``: tests,
     pairs scanned and tested, exact tests, distances, hits, by pass), and
     ``loop_iterations_per_step``, iterations of the correction loop's conditional node (three
     passes each). On a GPU, ``kernel_launches_per_step`` and ``kernel_us_per_step``, by kernel:
@@ -181,7 +182,7 @@ def work_profile(sim: cw.Simulation, steps: int = PROFILED_STEPS) -> dict:
     not seen one by one; Warp's own kernels, the BVH refit's, are listed as builtin), so the
     difference between their sum and ``us_per_step`` is what the graph's launches and
     conditional nodes cost."""
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     use_graph = sim._use_graph
     sim._use_graph = False  # plain launches: each kernel seen and timed on its own
     try:
@@ -225,7 +226,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         dt = STABLE_MARGIN * sim.stable_dt
         scene = cw.Scene(mesh=mesh, model=model, solver={"steps_per_frame": steps_per_frame, "dt": dt}, **sections)
         sim = cw.Simulation(scene, device=device)
-    si = sim.constraints.self_intersection if sim.constraints else None
+    si = sim.constraints.self_intersection.correction if sim.constraints and sim.constraints.self_intersection else None
     if variant.endswith("-every"):
         si.rebuild_every_step = True
     setup = time.perf_counter() - t0
@@ -246,7 +247,7 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
         f"{name}_per_step": (int(getattr(si, name).numpy()[0]) - before[name]) / (steps_per_frame * frames) if si else None
         for name in COUNTERS
     }
-    listed = int(si.pair_total.numpy()[0]) / mesh.num_triangles if si else None
+    listed = int(si.listed.numpy()[0]) / mesh.num_triangles if si else None
     per_step = float(np.median(times)) / steps_per_frame
     nbytes = compulsory_bytes(sim)
     split = self_intersection_split(sim) if si else {}

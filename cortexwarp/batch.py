@@ -45,8 +45,8 @@ def _scene_label(scene, w: int) -> str:
 
 
 _WORLD_FORMS = {
-    "skull": lambda skulls, *, worlds, device: WorldSkulls(skulls, device=device),
-    "self_intersection": WorldSelfIntersections,
+    "skull": lambda skulls, *, model, x, device: WorldSkulls(skulls, device=device),
+    "self_intersection": lambda rules, *, model, x, device: WorldSelfIntersections(rules, model=model, x=x),
 }
 """The batch form of each constraint a batch steps (by :attr:`~cortexwarp.constraints.Constraint.name`,
 in step order), built from the worlds' own constraints (None where a world has none)."""
@@ -127,11 +127,12 @@ class Batch(FrameStepper):
         """The worlds' constraints as the step runs them (a :class:`~cortexwarp.constraints.Constraints`
         of :class:`~cortexwarp.constraints.WorldSkulls` and
         :class:`~cortexwarp.constraints.WorldSelfIntersections`), or None when no world has one."""
+        initial = self.model.state()
         items = []
         for name, form in _WORLD_FORMS.items():
             own = [c.find(name) if c is not None else None for c in self._constraints]
             if any(o is not None for o in own):
-                items.append(form(own, worlds=self.model.worlds, device=self.device))
+                items.append(form(own, model=self.model, x=initial.x, device=self.device))
         for w, c in enumerate(self._constraints):
             for item in c.items if c is not None else ():
                 if item.name not in _WORLD_FORMS:
@@ -142,7 +143,6 @@ class Batch(FrameStepper):
                 if c is not None:
                     c.constrained = self.constraints.constrained[self.model.worlds.vertices(w)]
                     c.moved = self.constraints.moved[self.model.worlds.vertices(w)]
-        initial = self.model.state()
         self.steps_per_frame = int(self.scenes[0].solver.steps_per_frame)
         self.dt = tuple(float(s.solver.dt) for s in self.scenes)
         """Each world's step [time]."""
@@ -449,8 +449,11 @@ class Batch(FrameStepper):
             skull = self.constraints.skull
             if skull is not None:
                 add(skull.query)
-            for c in self._constraints:
-                rule = c.self_intersection if c is not None else None
-                for value in vars(rule).values() if rule is not None else ():
+            rules = self.constraints.self_intersection
+            if rules is not None:
+                for value in rules.correction.arrays():
                     add(value)
+                for rule in rules.rules:
+                    for value in vars(rule).values() if rule is not None else ():
+                        add(value)
         return total

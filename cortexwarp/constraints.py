@@ -37,6 +37,7 @@ __all__ = [
     "CONSTRAINTS",
     "Constraint",
     "Constraints",
+    "IntersectionCorrection",
     "Repulsion",
     "SelfIntersection",
     "Skull",
@@ -276,32 +277,20 @@ _START_CORRECTION = VertexRule(C.StepStart, start=C.start_correction, complete=F
 
 
 class SelfIntersection(Constraint):
-    """The ``[self_intersection]`` constraint on one device: a list of the near pairs of triangles,
-    rebuilt through a BVH when the surface has moved too far, and tested every step.
+    """The ``[self_intersection]`` constraint of one scene on one device: its rule (clearance,
+    pass budget), the check of its initial mesh and its measures. The step's correction is an
+    :class:`IntersectionCorrection` (:attr:`correction`): the scene's own when it runs alone, its
+    batch's when it is a world of a :class:`~cortexwarp.Batch`.
 
     Args:
         params: the scene's :class:`~cortexwarp.scene.SelfIntersectionParams`.
-        faces: (T,) vec3i device array of the triangles.
+        mesh: the initial :class:`~cortexwarp.TriangleMesh`.
         x: (V,) vec3 device positions to build the BVH at.
+        clearance: the clearance [mm] (:func:`clearance_for`).
     """
 
     REPORTED_PAIRS = 16
     """Intersecting pairs recorded for messages (all are counted)."""
-    PAIRS_PER_TRIANGLE = 8
-    """Default capacity of the pair list, per triangle (a surface pressed against its skull and itself lists about 3.5)."""
-    CANDIDATES_PER_TRIANGLE = 32
-    """Capacity of a build's candidate pairs (boxes within delta), per triangle (about 16 in such contact)."""
-    ROW_LENGTH = 24
-    """Partners a triangle's row holds (:func:`~cortexwarp.kernels.collision.index_pairs`; beyond it the
-    later passes of the list's steps scan the whole list)."""
-    CANDIDATE_ROW = 16
-    """Partners a build's thread gathers before it appends them all with one reservation."""
-    HITS_PER_TRIANGLE = 1
-    """Capacity of a step's list of intersecting pairs, per triangle (beyond it the step puts every moved vertex back)."""
-    GPU_THREADS_PER_SM = 512
-    """The flat kernels (tests, put-backs) run this many threads per multiprocessor of a GPU, in grid-stride loops."""
-    CPU_THREADS = 64
-    """... and this many on the CPU (one core runs them one after another)."""
     name = section = "self_intersection"
     rule = _START_CORRECTION
 
@@ -310,9 +299,10 @@ class SelfIntersection(Constraint):
         self.clearance = float(clearance)
         """Least distance between triangles that share no vertex [mm] (:func:`clearance_for`)."""
         self.max_passes = int(params.max_passes)
+        """Tests a step may run before it falls back (``self_intersection.max_passes``)."""
         d = self.device = x.device
         self.faces = wp.array(mesh.faces.astype(np.int32), dtype=wp.vec3i, device=d)
-        T, V = len(self.faces), len(x)
+        T = len(self.faces)
         self.lowers = wp.empty(T, dtype=wp.vec3, device=d)
         """(T,) vec3 lower corners of the triangles' boxes [mm] (the BVH's primitives)."""
         self.uppers = wp.empty(T, dtype=wp.vec3, device=d)
@@ -321,94 +311,35 @@ class SelfIntersection(Constraint):
         self.bvh = wp.Bvh(self.lowers, self.uppers, constructor="median")
         """The BVH over the boxes, built once with median splits (a balanced tree: its depth,
         about log2 of the triangle count, stays well within the 32 entries of Warp's query
-        stack, which is not checked) and refitted as the surface moves."""
-        topology = mesh.topology
-        self._vertex_triangle_start = wp.array(topology.vertex_triangle_start, dtype=wp.int32, device=d)
-        self._vertex_triangles = wp.array(topology.vertex_triangles, dtype=wp.int32, device=d)
-        self.threads = d.sm_count * self.GPU_THREADS_PER_SM if d.is_cuda else self.CPU_THREADS
-        """Threads of the flat kernels' grid-stride loops."""
-        self.hits = wp.zeros(max(1, self.HITS_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
-        """(H,) vec2i the intersecting pairs (t, u) found by the tests of the current step, in no fixed order."""
-        self.pass_hits = wp.zeros(3, dtype=wp.int32, device=d)
-        """(3,) int32 per slot of the passes' ring: the pairs in contact that its pass found
-        (:class:`~cortexwarp.kernels.collision.Correction`)."""
-        self.pass_first = wp.zeros(3, dtype=wp.int32, device=d)
-        self.pass_stamp = wp.zeros(3, dtype=wp.int32, device=d)
-        self.pass_number = wp.zeros(3, dtype=wp.int32, device=d)
-        """(3,) int32 each, per ring slot: where its pass's hits begin, its stamp, its test number in the step."""
-        self.touched = wp.zeros((3, T), dtype=wp.int32, device=d)
-        """(3, T) int32 per ring slot and triangle: the stamp of the last correction pass of that
-        slot that moved one of its vertices."""
+        stack, which is not checked) and refitted as the surface moves (for the direct search
+        of :meth:`pairs`, and the step's alone)."""
+        self.topology = mesh.topology
         self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
         """(1,) int32 intersecting pairs found by the last direct search (:meth:`pairs`)."""
-        self.passes = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 tests run by the last step (1 when nothing intersected)."""
-        self.again = self.pass_hits[0:1]
-        """(1,) int32 the correction loop's condition: the pairs the last pass of the loop's body
-        (or the step's first test) found, slot 0 of the ring; or 1, set by a first test that
-        found the list stale."""
-        self.fallback = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32, 1 once a test of the step found pairs with the pass budget spent."""
-        self.put_back = wp.zeros(V, dtype=wp.int32, device=d)
-        """(V,) int32 vertices the rule put back in the last step (non-zero: the stamp of the pass
-        that did), around which the step's rest state is refreshed (``kernels/rest_state.py``,
-        :func:`refresh_kernel`); the next step's rule clears them."""
         self.found = wp.zeros(self.REPORTED_PAIRS, dtype=wp.vec2i, device=d)
         edges = mesh.topology.edges
         self.reach = 0.5 * float(np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).mean())
         """Least distance up to which the pair list reaches [mm]: half the mean initial edge length."""
-        self.near_pairs = wp.zeros(max(1, self.PAIRS_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
-        """(P,) vec2i the listed pairs (t, u), t < u; the first ``min(pair_total, P)`` are valid."""
-        self.pair_total = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 pairs found by the last build."""
-        self.candidates = wp.zeros(max(1, self.CANDIDATES_PER_TRIANGLE * T), dtype=wp.vec2i, device=d)
-        """(C,) vec2i scratch of a build: the pairs whose boxes are within delta."""
-        self.candidate_total = wp.zeros(1, dtype=wp.int32, device=d)
-        self._row = wp.zeros((T, self.CANDIDATE_ROW), dtype=wp.int32, device=d)
-        """(T, R) int32 scratch of a build: row t, the first partners found of triangle t."""
-        self.overflow = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32, 1 if the last build did not fit its buffers (its steps search the BVH directly)."""
-        self.delta = wp.zeros(1, dtype=wp.float32, device=d)
-        """(1,) float32 the list's distance delta [mm]."""
-        self.anchor = wp.zeros(V, dtype=wp.vec3, device=d)
-        """(V,) vec3 positions at the list's build [mm]."""
-        self.rebuild = wp.ones(1, dtype=wp.int32, device=d)
-        """(1,) int32, 1: the next step rebuilds the list."""
-        self.rebuild_every_step = False
-        """Rebuild the list in every step (to measure the worst case); set before the first step."""
-        self._motion = wp.zeros(1, dtype=wp.float32, device=d)
-        self.builds = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 list builds run (a statistic)."""
-        self.tests = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 tests of the list run, one per step and one per correction pass (a statistic)."""
-        self.fallbacks = wp.zeros(1, dtype=wp.int32, device=d)
-        """(1,) int32 steps that ended with the fallback, every moved vertex back (a statistic)."""
-        self.frame_counts = wp.zeros(2, dtype=wp.int32, device=d)
-        """(2,) int32 correction passes and fallback steps since :meth:`Constraints.reset` (the
-        ``correction_passes`` and ``fallback_steps`` measures)."""
-        self.step_start = C.StepStart()
-        """The :class:`~cortexwarp.kernels.collision.StepStart` of the arrays above, for
-        :func:`~cortexwarp.kernels.collision.start_correction` (its fields are named after them)."""
-        for name in C.StepStart.vars:
-            setattr(self.step_start, name, getattr(self, name))
-        self.rule_arg = self.step_start
+        self.world = 0
+        """The rule's world in :attr:`correction`."""
+        self._correction = None
 
-        self.counts = wp.zeros(0, dtype=wp.int64, device=d)
-        """(0,), or (COUNTS,) int64 once :meth:`count_work` is on: the passes' work
-        (``kernels/collision.py``, :data:`~cortexwarp.kernels.collision.COUNT_NAMES`)."""
-        self.rows = wp.zeros((T, self.ROW_LENGTH), dtype=wp.int32, device=d)
-        """(T, R) int32 row t: the partners of triangle t in the listed pairs, either side."""
-        self.row_count = wp.zeros(T, dtype=wp.int32, device=d)
-        """(T,) int32 partners of each triangle in the list."""
-        self.row_overflow = wp.ones(1, dtype=wp.int32, device=d)
-        """(1,) int32, 1 if a row of the last build did not hold its partners."""
-        self.pair_list = C.PairList()
-        """The :class:`~cortexwarp.kernels.collision.PairList` of the arrays above."""
-        self.pair_list.bvh = self.bvh.id
-        self.pair_list.pairs = self.near_pairs
-        for name in ("pair_total", "overflow", "delta", "rows", "row_count", "row_overflow", "rebuild"):
-            setattr(self.pair_list, name, getattr(self, name))
-        self.correction = self._correction()
+    @property
+    def correction(self) -> IntersectionCorrection:
+        """The :class:`IntersectionCorrection` that steps the rule: its batch's, or (made on first
+        use) its own, one world over its mesh alone."""
+        if self._correction is None:
+            self._correction = IntersectionCorrection.alone(self)
+        return self._correction
+
+    def join(self, correction: IntersectionCorrection, world: int) -> None:
+        """Be stepped as world ``world`` of ``correction`` (a batch's)."""
+        self._correction, self.world = correction, int(world)
+
+    @property
+    def rule_arg(self):
+        """The :class:`~cortexwarp.kernels.collision.StepStart` of the rule's correction."""
+        return self.correction.step_start
 
     @classmethod
     def build(cls, scene, mesh, *, origin: np.ndarray, device: str, where: str):
@@ -440,12 +371,12 @@ class SelfIntersection(Constraint):
         return rule, mesh
 
     def kernels(self, fused: bool) -> tuple[wp.Kernel, ...]:
-        """The list's build, tests and put-backs (and the start of a step, unless the vertex kernel fuses it)."""
-        own = (
-            C.triangle_bounds, C.find_intersections, C.correction_pass, C.step_motion, C.set_list_distance,
-            C.find_candidates, C.keep_near_pairs, C.index_pairs, C.count_build,
-        )
-        return own if fused else own + (C.list_motion,)
+        """The direct search's, and the correction's (:meth:`IntersectionCorrection.kernels`)."""
+        return (C.triangle_bounds, C.find_intersections) + IntersectionCorrection.kernels(fused)
+
+    def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
+        """Put vertices back until no pair intersects (:meth:`IntersectionCorrection.apply`)."""
+        self.correction.apply(x_prev, x, v, constrained, moved, fused=fused)
 
     def measures(self, written: wp.array, back: wp.array) -> dict:
         """``self_intersections``: pairs of ``written`` that intersect, by the exact test."""
@@ -453,19 +384,236 @@ class SelfIntersection(Constraint):
 
     def tallies(self) -> dict:
         """``correction_passes`` and ``fallback_steps`` since :meth:`reset`."""
-        passes, fallbacks = (int(c) for c in self.frame_counts.numpy())
-        return {"correction_passes": passes, "fallback_steps": fallbacks}
+        return self.correction.tallies(self.world)
 
     def reset(self) -> None:
         """Clear the counts of correction passes and fallbacks (the pair list needs no reset: each
         step checks it against the positions it starts from)."""
-        self.frame_counts.zero_()
+        self.correction.frame_counts[self.world].zero_()
+
+    def _search(self, x: wp.array, clearance: float) -> None:
+        """A direct BVH search at ``x`` of the pairs that intersect or lie closer than ``clearance``
+        (for measures and checks). It refits the BVH, which the list does not need (only a step
+        whose build overflowed searches the BVH, and the step after it builds again)."""
+        d = self.device
+        T = len(self.faces)
+        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
+        self.bvh.refit()
+        wp.launch(
+            C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, clearance, x, self.lowers, self.uppers],
+            outputs=[self.pair_count, self.found], device=d,
+        )
+
+    def pairs(self, x: wp.array, *, clearance: float = 0.0) -> tuple[int, np.ndarray]:
+        """The number of pairs at ``x`` that intersect (or lie closer than ``clearance`` [mm]) and up
+        to :attr:`REPORTED_PAIRS` of them, sorted ((P, 2) int array); a host synchronisation.
+        ``x`` may be device or absolute positions (the test depends only on differences)."""
+        self.pair_count.zero_()
+        self._search(x, clearance)
+        count = int(self.pair_count.numpy()[0])
+        found = self.found.numpy()[: min(count, self.REPORTED_PAIRS)]
+        return count, found[np.lexsort((found[:, 1], found[:, 0]))] if len(found) else found.reshape(0, 2)
+
+
+class IntersectionCorrection:
+    """The step's self-intersection correction of B worlds in one launch sequence: one BVH over
+    every world's triangles (one group per world, so a query meets the triangles of its own world
+    only), one list of the near pairs of every world, one set of correction passes and one
+    conditional loop, which runs while any world has pairs in contact (a world without makes a
+    pass a no-op for it). A scene alone is one world.
+
+    Each world keeps what its correction alone depends on: its rule (clearance, pass budget), its
+    list distance, anchors and rebuild decision, its rooms in the buffers (those it has alone, so
+    that its overflows and its fallback are its own) and its counts. The passes' results do not
+    depend on which valid list a world has nor on the order of the list or of the hits
+    (``kernels/collision.py``), so each world's frames are those it gives alone.
+
+    Args:
+        rules: each world's :class:`SelfIntersection`, or None (a world without the rule).
+        faces: (T,) vec3i device array of every world's triangles (global vertex indices).
+        vertex_start, triangle_start: (B + 1,) prefix sums of the worlds' vertex and triangle counts.
+        vertex_triangle_start, vertex_triangles: (V + 1,) and (3T,) int32 device arrays, the
+            triangles of each vertex (global indices).
+        vertex_world: (V,) int32 device array, the world of each vertex.
+        x: (V,) vec3 device positions to build the BVH at.
+        bvh: ``(lowers, uppers, wp.Bvh)`` to use (one world's own), or None: built here, one group per world.
+    """
+
+    PAIRS_PER_TRIANGLE = 8
+    """Default capacity of the pair list, per triangle (a surface pressed against its skull and itself lists about 3.5)."""
+    CANDIDATES_PER_TRIANGLE = 32
+    """Capacity of a build's candidate pairs (boxes within delta), per triangle (about 16 in such contact)."""
+    ROW_LENGTH = 24
+    """Partners a triangle's row holds (:func:`~cortexwarp.kernels.collision.index_pairs`; beyond it the
+    later passes of the world's list scan the whole list)."""
+    CANDIDATE_ROW = 16
+    """Partners a build's thread gathers before it appends them all with one reservation."""
+    HITS_PER_TRIANGLE = 1
+    """Capacity of a step's list of intersecting pairs, per triangle (beyond it the world's step puts every moved vertex back)."""
+    GPU_THREADS_PER_SM = 512
+    """The flat kernels (tests, put-backs) run this many threads per multiprocessor of a GPU, in grid-stride loops."""
+    CPU_THREADS = 64
+    """... and this many on the CPU (one core runs them one after another)."""
+    FIRST_TEST = wp.vec4i(1, 0, 0, 1)
+    """The ring of the step's first test (:func:`~cortexwarp.kernels.collision.correction_pass`):
+    (first, slot in, slot out, slot cleared)."""
+    LOOP_PASSES = (wp.vec4i(0, 0, 1, 2), wp.vec4i(0, 1, 2, 0), wp.vec4i(0, 2, 0, 1))
+    """The rings of the three passes of one iteration of the correction loop: the last writes
+    slot 0, the loop's condition, as the first test does."""
+
+    def __init__(
+        self, rules, *, faces: wp.array, vertex_start, triangle_start, vertex_triangle_start: wp.array,
+        vertex_triangles: wp.array, vertex_world: wp.array, x: wp.array, bvh=None,
+    ):
+        self.rules = list(rules)
+        d = self.device = faces.device
+        B, T, V = len(self.rules), len(faces), len(x)
+        sizes = np.diff(np.asarray(triangle_start, dtype=np.int64))
+        has = np.array([r is not None for r in self.rules], dtype=np.int32)
+        per_world = lambda values, dtype: wp.array(np.asarray(values), dtype=dtype, device=d)  # noqa: E731
+        room = lambda per_triangle: np.where(has, np.maximum(1, per_triangle * sizes), 0).astype(np.int32)  # noqa: E731
+        rooms = {
+            "hit_room": room(self.HITS_PER_TRIANGLE),
+            "pair_room": room(self.PAIRS_PER_TRIANGLE),
+            "candidate_room": room(self.CANDIDATES_PER_TRIANGLE),
+        }
+        w = C.Worlds()
+        w.faces = faces
+        w.triangle_world = per_world(np.repeat(np.arange(B, dtype=np.int32), sizes), wp.int32)
+        w.vertex_world = vertex_world
+        w.vertex_triangle_start = vertex_triangle_start
+        w.vertex_triangles = vertex_triangles
+        w.has = per_world(has, wp.int32)
+        w.rules = int(has.sum())
+        w.clearance = per_world([r.clearance if r is not None else 0.0 for r in self.rules], wp.float32)
+        w.max_passes = per_world([r.max_passes if r is not None else 0 for r in self.rules], wp.int32)
+        w.reach = per_world([r.reach if r is not None else 0.0 for r in self.rules], wp.float32)
+        for name, values in rooms.items():
+            setattr(w, name, per_world(values, wp.int32))
+        self.worlds = w
+        """The :class:`~cortexwarp.kernels.collision.Worlds` the kernels read."""
+        self.threads = d.sm_count * self.GPU_THREADS_PER_SM if d.is_cuda else self.CPU_THREADS
+        """Threads of the flat kernels' grid-stride loops."""
+        if bvh is None:
+            lowers, uppers = wp.empty(T, dtype=wp.vec3, device=d), wp.empty(T, dtype=wp.vec3, device=d)
+            wp.launch(C.triangle_bounds, dim=T, inputs=[faces, x], outputs=[lowers, uppers], device=d)
+            bvh = (lowers, uppers, wp.Bvh(lowers, uppers, constructor="median", groups=w.triangle_world))
+        self.lowers, self.uppers, self.bvh = bvh
+        """(T,) vec3 the triangles' boxes at the last build [mm], and the BVH over them (one group
+        per world, or one world's own BVH), built with median splits (see :class:`SelfIntersection`)."""
+
+        zeros = lambda shape, dtype=wp.int32: wp.zeros(shape, dtype=dtype, device=d)  # noqa: E731
+        self.anchor = zeros(V, wp.vec3)
+        """(V,) vec3 positions at the last build of each world's list [mm]."""
+        self.delta = zeros(B, wp.float32)
+        """(B,) float32 each world's list distance delta [mm]."""
+        self.rebuild = per_world(has, wp.int32)
+        """(B,) int32, 1: the world's next step rebuilds its list (every world's first step does)."""
+        self.stale = per_world([w.rules], wp.int32)
+        """(1,) int32 the worlds whose :attr:`rebuild` is set (the build's condition)."""
+        self.rebuild_every_step = False
+        """Rebuild every list in every step (to measure the worst case); set before the first step."""
+        self.near_pairs = zeros(max(1, int(rooms["pair_room"].sum())), wp.vec2i)
+        """(P,) vec2i the listed pairs (t, u), t < u, of every world, in no fixed order; the first
+        ``listed[0]`` are valid."""
+        self.listed = zeros(2)
+        """(2,) int32 pairs in the list, and in a build's new one."""
+        self.pair_total = zeros(B)
+        """(B,) int32 pairs found by each world's last build (the first up to its room are listed)."""
+        self.candidates = zeros(max(1, int(rooms["candidate_room"].sum())), wp.vec2i)
+        """(C,) vec2i scratch of a build: the pairs whose boxes are within delta."""
+        self.candidate_count = zeros(B)
+        """(B,) int32 candidates each world's last build found."""
+        self.overflow = zeros(B)
+        """(B,) int32, 1 if the world's last build did not fit its room (its steps search the BVH directly)."""
+        self.row_overflow = zeros(B)
+        """(B,) int32, 1 if a row of the world's last build did not hold its partners."""
+        self.rows = zeros((T, self.ROW_LENGTH))
+        """(T, R) int32 row t: the partners of triangle t in the listed pairs, either side."""
+        self.row_count = zeros(T)
+        """(T,) int32 partners of each triangle in the list."""
+        self.builds = zeros(B)
+        """(B,) int32 builds of each world's list (a statistic)."""
+        pl = self.pair_list = C.PairList()
+        """The :class:`~cortexwarp.kernels.collision.PairList` of the arrays above."""
+        pl.bvh = self.bvh.id
+        pl.pairs, pl.next, pl.row = self.near_pairs, zeros(len(self.near_pairs), wp.vec2i), zeros((T, self.CANDIDATE_ROW))
+        pl.candidate_total, pl.motion = zeros(1), zeros(B, wp.float32)
+        pl.overflowed, pl.row_overflowed = zeros(1), zeros(1)
+        for name in ("listed", "pair_total", "candidates", "candidate_count", "overflow", "delta", "rows", "row_count",
+                     "row_overflow", "rebuild", "stale", "builds"):
+            setattr(pl, name, getattr(self, name))
+
+        self.hits = zeros(max(1, int(rooms["hit_room"].sum())), wp.vec2i)
+        """(H,) vec2i the intersecting pairs (t, u) found by the tests of the current step, in no fixed order."""
+        self.put_back = zeros(V)
+        """(V,) int32 vertices put back in the last step (non-zero: the stamp of the pass that did);
+        the next step's rule clears them."""
+        self.passes = zeros(B)
+        """(B,) int32 tests run by each world's last step (1 when nothing intersected)."""
+        self.tests = zeros(B)
+        """(B,) int32 tests of each world's list run, one per step and one per correction pass (a statistic)."""
+        self.fallbacks = zeros(B)
+        """(B,) int32 each world's steps that ended with the fallback, every moved vertex back (a statistic)."""
+        self.frame_counts = zeros((B, 2))
+        """(B, 2) int32 each world's correction passes and fallback steps since :meth:`reset` (the
+        ``correction_passes`` and ``fallback_steps`` measures)."""
+        self.counts = zeros(0, wp.int64)
+        """(0,), or (COUNTS,) int64 once :meth:`count_work` is on: the passes' work over every world
+        (``kernels/collision.py``, :data:`~cortexwarp.kernels.collision.COUNT_NAMES`)."""
+        self.ring = {
+            "pass_found": zeros(3), "pass_stored": zeros(3), "pass_first": zeros(3), "pass_stamp": zeros(3),
+            "pass_fallback": zeros(3), "pass_pending": zeros(3), "world_found": zeros((3, B)), "world_first": zeros((3, B)),
+            "world_number": zeros((3, B)), "world_fallback": zeros((3, B)), "touched": zeros((3, T)), "clock": zeros(1),
+        }
+        self.again = self.ring["pass_found"][0:1]
+        """(1,) int32 the correction loop's condition: 1 if the last pass of the loop's body (or the
+        step's first test) found pairs in some world, or left a world's first test to the loop."""
+        self.correction = self._correction()
+        s = self.step_start = C.StepStart()
+        """The :class:`~cortexwarp.kernels.collision.StepStart` of the arrays above, for
+        :func:`~cortexwarp.kernels.collision.start_correction`."""
+        s.has, s.vertex_start = w.has, per_world(np.asarray(vertex_start, dtype=np.int32), wp.int32)
+        for name in ("anchor", "delta", "overflow", "rebuild", "stale", "tests", "passes", "put_back"):
+            setattr(s, name, getattr(self, name))
+
+    @classmethod
+    def alone(cls, rule: SelfIntersection) -> IntersectionCorrection:
+        """The correction of one scene's rule, one world over its mesh, on the rule's own BVH."""
+        t, d = rule.topology, rule.device
+        V, T = t.num_vertices, len(rule.faces)
+        return cls(
+            [rule], faces=rule.faces, vertex_start=[0, V], triangle_start=[0, T],
+            vertex_triangle_start=wp.array(t.vertex_triangle_start, dtype=wp.int32, device=d),
+            vertex_triangles=wp.array(t.vertex_triangles, dtype=wp.int32, device=d),
+            vertex_world=wp.zeros(V, dtype=wp.int32, device=d), x=wp.empty(V, dtype=wp.vec3, device=d),
+            bvh=(rule.lowers, rule.uppers, rule.bvh),
+        )
+
     def _correction(self) -> C.Correction:
         """The :class:`~cortexwarp.kernels.collision.Correction` of the arrays above (its fields are named after them)."""
         n = C.Correction()
         for name in C.Correction.vars:
-            setattr(n, name, getattr(self, name))
+            setattr(n, name, self.ring[name] if name in self.ring else getattr(self, name))
         return n
+
+    @staticmethod
+    def kernels(fused: bool) -> tuple[wp.Kernel, ...]:
+        """The lists' build, tests and put-backs (and the start of a step, unless the vertex kernel fuses it)."""
+        own = (
+            C.triangle_bounds, C.correction_pass, C.step_motion, C.set_list_distance, C.keep_listed,
+            C.find_candidates, C.keep_near_pairs, C.index_pairs, C.count_build,
+        )
+        return own if fused else own + (C.list_motion,)
+
+    def tallies(self, w: int) -> dict:
+        """World w's ``correction_passes`` and ``fallback_steps`` since :meth:`reset`."""
+        passes, fallbacks = (int(c) for c in self.frame_counts.numpy()[w])
+        return {"correction_passes": passes, "fallback_steps": fallbacks}
+
+    def reset(self) -> None:
+        """Clear every world's counts of correction passes and fallbacks."""
+        self.frame_counts.zero_()
 
     def count_work(self, on: bool = True) -> None:
         """Count the correction passes' work in :attr:`counts` (zeroed), or stop; for benchmarks
@@ -485,109 +633,93 @@ class SelfIntersection(Constraint):
         out["tested_by_pass"] = [int(v) for v in c[C.COUNT_TESTED_BY_PASS : C.COUNT_TESTED_BY_PASS + 8]]
         return out
 
-    def _search(self, x: wp.array, clearance: float) -> None:
-        """A direct BVH search at ``x`` of the pairs that intersect or lie closer than ``clearance``
-        (for measures and checks). It refits the BVH, which the list does not need (only a step
-        whose build overflowed searches the BVH, and the step after it builds again)."""
-        d = self.device
-        T = len(self.faces)
-        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
-        self.bvh.refit()
-        wp.launch(
-            C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, clearance, x, self.lowers, self.uppers],
-            outputs=[self.pair_count, self.found], device=d,
-        )
+    def arrays(self):
+        """Every device array the correction holds (its share of :attr:`Batch.device_bytes <cortexwarp.Batch.device_bytes>`)."""
+        structs = (self.worlds, self.pair_list, self.correction, self.step_start)
+        for value in (*vars(self).values(), *self.ring.values(), *(getattr(s, f) for s in structs for f in type(s).vars)):
+            if isinstance(value, wp.array):
+                yield value
+
+    def listed_pairs(self) -> np.ndarray:
+        """(P, 2) int32 the listed pairs (t, u) of every world (a host synchronisation)."""
+        return self.near_pairs.numpy()[: int(self.listed.numpy()[0])]
 
     def _build_list(self, x_prev: wp.array, x: wp.array) -> None:
-        """List the pairs within delta at ``x`` (see ``kernels/collision.py``)."""
-        d = self.device
-        T, V = len(self.faces), len(x)
-        wp.launch(C.step_motion, dim=V, inputs=[x_prev, x], outputs=[self._motion], device=d)
-        wp.launch(
-            C.set_list_distance, dim=1, inputs=[self.reach],
-            outputs=[self._motion, self.delta, self.candidate_total, self.pair_total, self.overflow, self.rebuild, self.again],
-            device=d,
-        )
-        wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
+        """List the pairs within delta at ``x`` of each world whose list is stale (see ``kernels/collision.py``)."""
+        d, w, pl = self.device, self.worlds, self.pair_list
+        T, V, B = len(w.faces), len(x), len(self.rules)
+        wp.launch(C.step_motion, dim=V, inputs=[w, self.rebuild, x_prev, x], outputs=[pl.motion, self.anchor], device=d)
+        wp.launch(C.set_list_distance, dim=B, inputs=[w], outputs=[pl], device=d)
+        wp.launch(C.keep_listed, dim=self.threads, inputs=[self.threads, w, pl], device=d)
+        wp.launch(C.triangle_bounds, dim=T, inputs=[w.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
-        wp.launch(
-            C.find_candidates, dim=T, inputs=[self.bvh.id, self.faces, self.lowers, self.uppers, self.delta, self._row],
-            outputs=[self.candidates, self.candidate_total, self.overflow], device=d,
-        )
-        wp.launch(
-            C.keep_near_pairs, dim=self.threads, inputs=[self.threads, self.faces, x, self.delta, self.candidates, self.candidate_total],
-            outputs=[self.near_pairs, self.pair_total, self.overflow], device=d,
-        )
-        self.row_count.zero_()
-        self.row_overflow.zero_()
-        wp.launch(
-            C.index_pairs, dim=self.threads, inputs=[self.threads, self.near_pairs, self.pair_total],
-            outputs=[self.rows, self.row_count, self.row_overflow], device=d,
-        )
-        wp.copy(self.anchor, x)
-        wp.launch(C.count_build, dim=1, inputs=[], outputs=[self.builds], device=d)
-
-    FIRST_TEST = wp.vec4i(1, 0, 0, 1)
-    """The ring of the step's first test (:func:`~cortexwarp.kernels.collision.correction_pass`):
-    (first, slot in, slot out, slot cleared)."""
-    LOOP_PASSES = (wp.vec4i(0, 0, 1, 2), wp.vec4i(0, 1, 2, 0), wp.vec4i(0, 2, 0, 1))
-    """The rings of the three passes of one iteration of the correction loop: the last writes
-    slot 0, the loop's condition, as the first test does."""
+        wp.launch(C.find_candidates, dim=T, inputs=[w, self.lowers, self.uppers], outputs=[pl], device=d)
+        wp.launch(C.keep_near_pairs, dim=self.threads, inputs=[self.threads, w, x], outputs=[pl], device=d)
+        wp.launch(C.index_pairs, dim=self.threads, inputs=[self.threads, w], outputs=[pl], device=d)
+        wp.launch(C.count_build, dim=B, inputs=[], outputs=[pl], device=d)
 
     def _pass(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, ring: wp.vec4i) -> None:
-        """One correction pass: put back the last test's hits and test the pairs they moved (the
-        step's first test: every listed pair) at ``x`` (``kernels/collision.py``, :func:`correction_pass`)."""
+        """One correction pass of every world: put back the last test's hits and test the pairs
+        they moved (the step's first test: every listed pair) at ``x`` (``kernels/collision.py``,
+        :func:`correction_pass`)."""
         wp.launch(
-            C.correction_pass, dim=self.threads,
-            inputs=[
-                self.threads, self.max_passes, self.clearance, ring, self.faces, self._vertex_triangle_start,
-                self._vertex_triangles, x_prev, self.pair_list,
-            ],
+            C.correction_pass, dim=self.threads, inputs=[self.threads, ring, self.worlds, x_prev, self.pair_list],
             outputs=[x, v, constrained, moved, self.correction], device=self.device,
         )
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
-        """Put vertices back until no pair intersects (see ``kernels/collision.py``); no host synchronisation.
+        """Put vertices back until no pair of any world intersects (see ``kernels/collision.py``);
+        no host synchronisation.
 
-        The pair list is rebuilt when a vertex, at the start of the step or at its end, is too far
-        from where it was at the last build; the vertices put back are flagged in ``constrained``
-        and ``moved``. ``fused``: the step's vertex kernel has run
+        A world's list is rebuilt when one of its vertices, at the start of the step or at its
+        end, is too far from where it was at the world's last build; the vertices put back are
+        flagged in ``constrained`` and ``moved``. ``fused``: the step's vertex kernel has run
         :func:`~cortexwarp.kernels.collision.start_correction` on every vertex at ``x``.
 
         One conditional node a step: the first test is a launch of its own, which only asks the
-        loop to run if the list must be rebuilt; the loop runs while the last pass found pairs
-        (or the list is stale), each iteration a build if the list is stale (a conditional node
-        that only steps in contact or with a build meet), the first test after it, and three
-        passes, each a put-back fused into the next test: a step in contact, two or three
-        correction passes, pays for one iteration.
+        loop to run if some world found pairs or must rebuild its list; the loop runs while the
+        last pass found pairs in some world, each iteration a build of the stale lists if any (a
+        conditional node that only steps in contact or with a build meet) and three passes, each
+        a put-back fused into the next test (the first, after a build, also the first test of the
+        worlds just built): a step in contact, two or three correction passes, pays for one iteration.
         """
         d = self.device
         if not fused:
-            wp.launch(C.list_motion, dim=len(x), inputs=[self.step_start, x_prev, x], device=d)
+            wp.launch(C.list_motion, dim=len(x), inputs=[self.worlds.vertex_world, self.step_start, x_prev, x], device=d)
         if self.rebuild_every_step:
-            self.rebuild.fill_(1)
-
-        def build_and_test():
-            self._build_list(x_prev, x)
-            self._pass(x_prev, x, v, constrained, moved, self.FIRST_TEST)
+            wp.copy(self.rebuild, self.worlds.has)
+            self.stale.fill_(self.worlds.rules)
 
         def loop_body():
-            wp.capture_if(self.rebuild, build_and_test)
+            wp.capture_if(self.stale, lambda: self._build_list(x_prev, x))
             for ring in self.LOOP_PASSES:
                 self._pass(x_prev, x, v, constrained, moved, ring)
 
         self._pass(x_prev, x, v, constrained, moved, self.FIRST_TEST)
         wp.capture_while(self.again, loop_body)
 
-    def pairs(self, x: wp.array, *, clearance: float = 0.0) -> tuple[int, np.ndarray]:
-        """The number of pairs at ``x`` that intersect (or lie closer than ``clearance`` [mm]) and up
-        to :attr:`REPORTED_PAIRS` of them, sorted ((P, 2) int array); a host synchronisation.
-        ``x`` may be device or absolute positions (the test depends only on differences)."""
-        self.pair_count.zero_()
-        self._search(x, clearance)
-        count = int(self.pair_count.numpy()[0])
-        found = self.found.numpy()[: min(count, self.REPORTED_PAIRS)]
-        return count, found[np.lexsort((found[:, 1], found[:, 0]))] if len(found) else found.reshape(0, 2)
+    LIST_STATE = ("anchor", "delta", "near_pairs", "pair_total", "overflow", "rebuild")
+    """The arrays of a scene's pair list that persist from one step to the next (:meth:`list_state`)."""
+
+    def list_state(self) -> dict:
+        """A host copy of a scene's pair list (one world), for :meth:`Simulation.state <cortexwarp.Simulation.state>`."""
+        state = {name: getattr(self, name).numpy().copy() for name in self.LIST_STATE}
+        state["near_pairs"] = state["near_pairs"][: int(self.listed.numpy()[0])]
+        return state
+
+    def invalidate(self) -> None:
+        """Have the next step rebuild every world's list (the positions were set from outside)."""
+        wp.copy(self.rebuild, self.worlds.has)
+        self.stale.fill_(self.worlds.rules)
+
+    def restored(self, listed: int) -> None:
+        """The arrays of :attr:`LIST_STATE` were put back, with ``listed`` pairs: recount what
+        derives from them. The triangles' rows are not kept: the list's later tests read it whole."""
+        self.listed.fill_(int(listed))
+        for flags, raised in ((self.overflow, self.pair_list.overflowed), (self.rebuild, self.stale)):
+            raised.fill_(int(flags.numpy().sum()))
+        wp.copy(self.row_overflow, self.worlds.has)
+        self.pair_list.row_overflowed.fill_(self.worlds.rules)
 
 
 class Repulsion(Constraint):
@@ -683,50 +815,47 @@ class WorldSkulls(Constraint):
             raise ValueError("a batch's skulls run inside the step's kernels only")
 
 
-_START_WORLD_CORRECTIONS = VertexRule(C.WorldStepStarts, start=C.start_world_correction, complete=False)
-"""The start of each world's self-intersection correction in a batch's explicit vertex kernel."""
-
-
 class WorldSelfIntersections(Constraint):
-    """The self-intersection rules of a batch's worlds: each world's own
-    :class:`SelfIntersection` (its pair list, BVH, clearance, pass budget and measures), run on
-    the world's part of the batch's positions, so that triangles of different worlds are never
-    paired and each world's corrections are those it makes alone. The explicit vertex kernel
-    starts every world's correction (:func:`~cortexwarp.kernels.collision.start_world_correction`);
-    the rest runs world by world.
+    """The self-intersection rules of a batch's worlds, stepped as one
+    :class:`IntersectionCorrection` over the batch's triangles: one BVH, one pair list, one set of
+    passes and one conditional loop for every world, with each world's own rule, list state,
+    overflows, fallback and counts (its :class:`SelfIntersection` reads its measures from it).
+    Triangles of different worlds are never paired, and each world's corrections are those it
+    makes alone. The explicit vertex kernel starts every world's correction
+    (:func:`~cortexwarp.kernels.collision.start_correction`).
 
     Args:
         rules: each world's :class:`SelfIntersection`, or None.
-        worlds: the batch's :class:`~cortexwarp.model.Worlds` layout.
-        device: Warp device alias.
+        model: the batch's :class:`~cortexwarp.model.Model` (its ``worlds`` layout, triangles and incidence).
+        x: (V,) vec3 the batch's device positions to build the BVH at.
     """
 
     name = section = "self_intersection"
-    rule = _START_WORLD_CORRECTIONS
+    rule = _START_CORRECTION
 
-    def __init__(self, rules, *, worlds, device: str):
+    def __init__(self, rules, *, model, x: wp.array):
         self.rules = list(rules)
-        self._ranges = [worlds.vertices(w) for w in range(len(self.rules))]
-        arg = C.WorldStepStarts()
-        arg.starts = wp.array([r.step_start if r is not None else C.StepStart() for r in self.rules], dtype=C.StepStart, device=device)
-        arg.vertex_start = wp.array(np.asarray(worlds.vertex_start, dtype=np.int32), dtype=wp.int32, device=device)
-        arg.has = wp.array([int(r is not None) for r in self.rules], dtype=wp.int32, device=device)
-        self.rule_arg = arg
+        layout = model.worlds
+        self.correction = IntersectionCorrection(
+            self.rules, faces=model.faces, vertex_start=layout.vertex_start, triangle_start=layout.triangle_start,
+            vertex_triangle_start=model.vertex_triangle_start, vertex_triangles=model.vertex_triangles,
+            vertex_world=layout.vertex_world, x=x,
+        )
+        """The batch's :class:`IntersectionCorrection`."""
+        for w, rule in enumerate(self.rules):
+            if rule is not None:
+                rule.join(self.correction, w)
+        self.rule_arg = self.correction.step_start
 
     def apply(self, x_prev: wp.array, x: wp.array, v: wp.array, constrained: wp.array, moved: wp.array, *, fused: bool) -> None:
-        """Each world's :meth:`SelfIntersection.apply` on its own vertices."""
-        for rule, part in zip(self.rules, self._ranges):
-            if rule is not None:
-                rule.apply(x_prev[part], x[part], v[part], constrained[part], moved[part], fused=fused)
+        """Every world's correction at once (:meth:`IntersectionCorrection.apply`)."""
+        self.correction.apply(x_prev, x, v, constrained, moved, fused=fused)
 
     def kernels(self, fused: bool) -> tuple[wp.Kernel, ...]:
-        rule = next(r for r in self.rules if r is not None)
-        return rule.kernels(fused)
+        return IntersectionCorrection.kernels(fused)
 
     def reset(self) -> None:
-        for rule in self.rules:
-            if rule is not None:
-                rule.reset()
+        self.correction.reset()
 
 
 CONSTRAINTS = (Skull, SelfIntersection, Repulsion)

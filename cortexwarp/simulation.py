@@ -34,8 +34,6 @@ __all__ = ["FrameStepper", "Simulation", "SimulationState", "Frame"]
 
 _DEVICE_FIELDS = ("x", "v", "a", "rest_length", "bending_rest_length", "rest_area")
 _PARAMETERS = ("growth_rate", "carrying_capacity")
-_LIST_ARRAYS = ("anchor", "delta", "near_pairs", "pair_total", "overflow", "rebuild")
-"""The self-intersection rule's arrays that persist from one step to the next (its pair list)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -378,9 +376,7 @@ class Simulation(FrameStepper):
         """A host copy of the whole state (a host synchronisation); see :class:`SimulationState`."""
         s = self.device_state
         si = self.constraints.self_intersection if self.constraints is not None else None
-        pair_list = {name: getattr(si, name).numpy().copy() for name in _LIST_ARRAYS} if si is not None else {}
-        if pair_list:  # only the listed pairs are valid: the rest of the buffer need not be kept
-            pair_list["near_pairs"] = pair_list["near_pairs"][: min(int(pair_list["pair_total"][0]), len(si.near_pairs))]
+        pair_list = si.correction.list_state() if si is not None else {}  # only the listed pairs are kept
         return SimulationState(
             step=self.step_count,
             **{name: getattr(s, name).numpy().copy() for name in _DEVICE_FIELDS},
@@ -429,14 +425,14 @@ class Simulation(FrameStepper):
             si = self.constraints.self_intersection if self.constraints is not None else None
             if si is not None:
                 if state.pair_list:
-                    for name in _LIST_ARRAYS:
-                        array = getattr(si, name)
+                    for name in si.correction.LIST_STATE:
+                        array = getattr(si.correction, name)
                         if name == "near_pairs":
                             array = array[: len(state.pair_list[name])]
                         _assign(array, state.pair_list[name], f"pair_list.{name}")
-                    si.row_overflow.fill_(1)  # the triangles' rows are not kept: the list's later tests read it whole
+                    si.correction.restored(len(state.pair_list["near_pairs"]))
                 else:
-                    si.rebuild.fill_(1)
+                    si.correction.invalidate()
         if positions is not None:
             _assign(s.x, np.asarray(positions, dtype=np.float64) - self.model.origin, "positions")
         if velocities is not None:
@@ -444,7 +440,7 @@ class Simulation(FrameStepper):
         if accelerations is not None:
             _assign(s.a, accelerations, "accelerations")
         if state is None and positions is not None and self.constraints is not None and self.constraints.self_intersection:
-            self.constraints.self_intersection.rebuild.fill_(1)
+            self.constraints.self_intersection.correction.invalidate()
 
     def set_parameters(self, *, growth_rate=None, carrying_capacity=None) -> None:
         """Change the growth rate m [1 / time] and the carrying capacity k [mm^2] for the next

@@ -3,34 +3,43 @@
 One step's correction, after the integrator and the skull (see
 ``cortexwarp/constraints.py`` for the loop), works from a list of the pairs
 of triangles that share no vertex and lie within a distance delta of each
-other (a Verlet list):
+other (a Verlet list). One correction serves B worlds at once (a batch's;
+a scene alone is one world): their triangles are concatenated, a pair is
+only ever formed of two triangles of one world (each world is a group of the
+one BVH, and every query starts at its world's root), and each world keeps
+its own delta, anchors, rebuild decision, rooms in the buffers, pass budget,
+fallback and counts (:class:`Worlds`, :class:`PairList`, :class:`Correction`):
 
 1. :func:`start_correction` (the kernel :func:`list_motion`, or the
-   explicit step's vertex kernel, which calls it) flags a rebuild of the
-   list when a vertex is LIST_SLACK * delta or more from where it was when
-   the list was built, at the step's new position or at its start. While
-   none is, two triangles that were further apart than delta cannot have
-   met, so the list holds every pair that can intersect.
-2. To rebuild, :func:`triangle_bounds` writes each triangle's bounding box,
-   the BVH over those boxes is refitted (``wp.Bvh.refit``),
-   :func:`find_candidates`, one thread per triangle, lists the pairs whose
-   boxes are within delta (its BVH query with the box grown by delta), and
-   :func:`keep_near_pairs`, a flat loop over those, keeps the pairs that lie
-   within delta or intersect, and :func:`index_pairs` enters each in the rows
-   of both its triangles. :func:`set_list_distance` picks delta: the
-   larger of the reach (half the mean edge length) and four times the step's
-   largest motion, so that the list also holds for the positions a
-   correction puts vertices back to.
-3. :func:`correction_pass`, the step's first test, tests the listed pairs: a
-   float32 test rejects pairs whose boxes are further apart than the
-   clearance, a separating-axis bound (:func:`separation`) those clearly
-   further apart than it, the exact test :func:`triangles_meet`
-   (orientation predicates in float64, no tolerance) finds those that
-   intersect, and a float32 distance those closer than the clearance
-   (:func:`contact_stage`). Each pair that intersects, or lies closer than
-   the clearance with a vertex the step moved, is appended to the step's
-   hits and its six vertices flagged to go back to their position at the
-   start of the step (valid: the previous step ended without an
+   explicit step's vertex kernel, which calls it) flags a rebuild of a
+   world's list when one of its vertices is LIST_SLACK * delta or more from
+   where it was when the list was built, at the step's new position or at
+   its start. While none is, two triangles that were further apart than
+   delta cannot have met, so the list holds every pair that can intersect.
+2. To rebuild the stale lists, :func:`step_motion` measures each stale
+   world's motion and sets its anchors, :func:`set_list_distance` picks its
+   delta (the larger of the reach, half the mean edge length, and four times
+   the step's largest motion, so that the list also holds for the positions
+   a correction puts vertices back to), :func:`keep_listed` keeps the pairs
+   of the other worlds, :func:`triangle_bounds` writes each triangle's
+   bounding box, the BVH is refitted (``wp.Bvh.refit``),
+   :func:`find_candidates`, one thread per triangle of a stale world, lists
+   the pairs whose boxes are within delta (its BVH query with the box grown
+   by delta), :func:`keep_near_pairs`, a flat loop over those, keeps the
+   pairs that lie within delta or intersect, and :func:`index_pairs` makes
+   the new list the list and enters each new pair in the rows of both its
+   triangles.
+3. :func:`correction_pass`, the step's first test, tests the listed pairs of
+   every world whose list holds (a stale world's first test follows the
+   build, in the loop's first pass): a float32 test rejects pairs whose
+   boxes are further apart than the clearance, a separating-axis bound
+   (:func:`separation`) those clearly further apart than it, the exact test
+   :func:`triangles_meet` (orientation predicates in float64, no tolerance)
+   finds those that intersect, and a float32 distance those closer than the
+   clearance (:func:`contact_stage`). Each pair that intersects, or lies
+   closer than the clearance with a vertex the step moved, is appended to the
+   step's hits and its six vertices flagged to go back to their position at
+   the start of the step (valid: the previous step ended without an
    intersection); the triangles of those that move are stamped.
 4. The next :func:`correction_pass` writes the flagged vertices back (at
    rest, flagged for the rest-state refresh) and, in the same launch, tests
@@ -39,11 +48,24 @@ other (a Verlet list):
    (:func:`seen`), so that the result does not depend on the order of its
    threads.
 
-4 repeats until no pair is left (three passes an iteration of the correction
-loop). A test that finds pairs when the pass budget is spent flags the
-fallback, and the pass that follows puts every moved vertex back instead,
-which is the valid state of the start of the step (as it does at once if the
-hits overflow their buffer), and tests nothing.
+4 repeats, for every world at once, until no world has a pair left (three
+passes an iteration of the correction loop); a world whose last test found
+nothing makes a pass a no-op for it. A test that finds pairs of a world when
+its pass budget is spent, or more than its room for hits, flags that world's
+fallback in the pass's ring slot, and the world's next pass puts every moved
+vertex of the world back instead, which is the valid state of the start of
+the step, and tests nothing. Every decision a pass takes (a world's part,
+its test number, its fallback) it reads from the slot of the pass before,
+which no thread of its launch writes.
+
+The results do not depend on which valid list a world has, nor on the order
+of the list or of the hits: a test's hits are the pairs in contact among
+those with a stamped triangle (every pair, in the first test), and any
+valid list holds every such pair (the pairs it holds beyond them are found
+apart); the positions a test sees are fixed by the flags, whatever the order
+of its threads; the hits are a set, stored in any order. So a world's
+frames are those it gives alone, in a batch as by itself, and the same with
+the list's rows as with the whole list or the BVH.
 
 Each pass that finds a pair puts back at least one vertex that had moved (a
 pair whose six vertices are all back intersected at the start of the step,
@@ -59,10 +81,10 @@ The flat kernels (the passes, the build's second half) are grid-stride loops
 over a fixed number of threads, about one full GPU, so that their cost
 follows the work (pairs listed, pairs hit) and not the size of the mesh.
 
-:func:`find_intersections` searches the BVH directly at the current
-positions, for the measures and the check of an initial mesh. A step whose
-build overflowed its buffers searches the BVH as it was at the build
-(:func:`correction_pass`), and the next step builds again.
+:func:`find_intersections` searches a BVH directly at the current
+positions, for the measures and the check of an initial mesh. A world whose
+build overflowed its room searches its group of the BVH as it was at the
+build (:func:`correction_pass`), and its next step builds again.
 """
 
 import warp as wp
@@ -627,23 +649,70 @@ def triangle_distance(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3, q: wp.vec3
     return d
 
 
+# --------------------------------------------------------------------------- the worlds
+
+
+@wp.struct
+class Worlds:
+    """The worlds a correction serves, as its kernels read them: B worlds' triangles concatenated
+    (every index global, as in a batch's model), the world of each triangle and vertex, and each
+    world's rule. A pair is only ever formed of two triangles of one world; a scene alone is one
+    world."""
+
+    faces: wp.array(dtype=wp.vec3i)
+    """(T,) vec3i the triangles (global vertex indices)."""
+    triangle_world: wp.array(dtype=wp.int32)
+    """(T,) int32 the world of each triangle (its group in the BVH)."""
+    vertex_world: wp.array(dtype=wp.int32)
+    """(V,) int32 the world of each vertex."""
+    vertex_triangle_start: wp.array(dtype=wp.int32)
+    """(V + 1,) offsets into vertex_triangles."""
+    vertex_triangles: wp.array(dtype=wp.int32)
+    """(3T,) 3 t + corner: the vertex is faces[t, corner]."""
+    has: wp.array(dtype=wp.int32)
+    """(B,) int32 1 where the world has the rule (a world without it is never listed or tested)."""
+    rules: int
+    """The worlds with the rule."""
+    clearance: wp.array(dtype=wp.float32)
+    """(B,) float32 each world's clearance [mm]."""
+    max_passes: wp.array(dtype=wp.int32)
+    """(B,) int32 each world's budget of tests a step."""
+    reach: wp.array(dtype=wp.float32)
+    """(B,) float32 each world's least list distance [mm] (half its mean initial edge)."""
+    hit_room: wp.array(dtype=wp.int32)
+    pair_room: wp.array(dtype=wp.int32)
+    candidate_room: wp.array(dtype=wp.int32)
+    """(B,) int32 each world's share of the hits, the list and a build's candidates: what it
+    would have alone, so that its overflows are those it has alone."""
+
+
 @wp.kernel(enable_backward=False, module="unique")
 def step_motion(
+    # Model:
+    worlds: Worlds,
+    rebuild: wp.array(dtype=wp.int32),
     # State in:
     x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     # Out:
     motion: wp.array(dtype=wp.float32),
+    anchor: wp.array(dtype=wp.vec3),
 ):
-    """``motion[0]`` = the largest distance a vertex moved in this step [mm] (a max: order-independent).
+    """The start of a build, for each vertex of a world whose list is rebuilt: ``motion[w]``, the
+    largest distance a vertex of world w moved in this step [mm] (a max: order-independent), and
+    the vertex's anchor, its position at the build.
 
     Only a thread whose distance beats the value it reads does the atomic, so the threads do not
     all queue on one address.
     """
     i = wp.tid()
+    w = worlds.vertex_world[i]
+    if rebuild[w] == 0:
+        return
     d = wp.length(x[i] - x_prev[i])
-    if d > motion[0]:
-        wp.atomic_max(motion, 0, d)
+    if d > motion[w]:
+        wp.atomic_max(motion, w, d)
+    anchor[i] = x[i]
 
 
 LIST_SLACK = 0.45
@@ -651,55 +720,68 @@ LIST_SLACK = 0.45
 before the list is rebuilt; under 1/2, so that 10 % of the distance is left for rounding."""
 
 
+@wp.func
+def raise_flag(flags: wp.array(dtype=wp.int32), w: int, raised: wp.array(dtype=wp.int32)):
+    """Set ``flags[w]`` to 1, counting in ``raised[0]`` the worlds whose flag this raised."""
+    if flags[w] == 0:
+        if wp.atomic_exch(flags, w, 1) == 0:
+            wp.atomic_add(raised, 0, 1)
+
+
 @wp.struct
 class StepStart:
     """What the start of a step's correction reads and resets: one argument, so that the explicit
     step's vertex kernel can start the correction itself (:func:`start_correction`)."""
 
+    has: wp.array(dtype=wp.int32)
+    """(B,) int32 1 where the world has the rule."""
+    vertex_start: wp.array(dtype=wp.int32)
+    """(B + 1,) int32 world w owns the vertices ``vertex_start[w]:vertex_start[w + 1]``."""
     anchor: wp.array(dtype=wp.vec3)
     """(V,) vec3 positions at the list's build [mm]."""
     delta: wp.array(dtype=wp.float32)
-    """(1,) float32 the list's distance [mm]."""
+    """(B,) float32 each world's list distance [mm]."""
     overflow: wp.array(dtype=wp.int32)
-    """(1,) int32, 1 if the last build overflowed."""
+    """(B,) int32, 1 if the world's last build overflowed."""
     rebuild: wp.array(dtype=wp.int32)
-    """(1,) int32 out, set to 1 if the list must be rebuilt."""
+    """(B,) int32 out, set to 1 if the world's list must be rebuilt."""
+    stale: wp.array(dtype=wp.int32)
+    """(1,) int32 the worlds whose ``rebuild`` is set (the build's condition)."""
     tests: wp.array(dtype=wp.int32)
-    """(1,) int32 the statistic of tests run, one more."""
+    """(B,) int32 the statistic of tests run, one more."""
     passes: wp.array(dtype=wp.int32)
-    again: wp.array(dtype=wp.int32)
-    fallback: wp.array(dtype=wp.int32)
-    """(1,) int32 each, the step's counters and flags, reset (``again``: the first test's hits,
-    slot 0 of :attr:`Correction.pass_hits`)."""
+    """(B,) int32 the step's tests so far, reset to 1."""
     put_back: wp.array(dtype=wp.int32)
     """(V,) int32 the flags of the last step's put-backs, cleared."""
 
 
 @wp.func
 def start_correction(s: StepStart, i: int, w: int, x_prev_i: wp.vec3, x_i: wp.vec3):
-    """Start a step's correction, for vertex i at ``x_prev_i`` before the step and ``x_i`` after
-    it: ``rebuild[0] = 1`` if either is LIST_SLACK * delta or further from its anchor (its
-    position at the list's build; ``x_prev_i`` counts, as a correction may put the vertex back
-    there), or the last build overflowed (others leave it as it is); clear the vertex's flag of
-    the last step's put-backs. The list so holds at whatever positions the step starts from,
-    however they were reached (a user's own state included). Vertex 0 resets the step's
-    counters, hits and flags (one test to come, counted in the statistic ``tests``)."""
-    if i == 0:
-        s.tests[0] = s.tests[0] + 1
-        s.passes[0] = 1
-        s.again[0] = 0
-        s.fallback[0] = 0
-        if s.overflow[0] != 0:
-            s.rebuild[0] = 1
+    """Start a step's correction, for vertex i of world w at ``x_prev_i`` before the step and
+    ``x_i`` after it: ``rebuild[w] = 1`` if either is LIST_SLACK * delta or further from its anchor
+    (its position at the list's build; ``x_prev_i`` counts, as a correction may put the vertex back
+    there), or the world's last build overflowed (others leave it as it is); clear the vertex's
+    flag of the last step's put-backs. The list so holds at whatever positions the step starts
+    from, however they were reached (a user's own state included). The world's first vertex
+    resets its counters (one test to come, counted in the statistic ``tests``)."""
+    if s.has[w] == 0:
+        return
+    if i == s.vertex_start[w]:
+        s.tests[w] = s.tests[w] + 1
+        s.passes[w] = 1
+        if s.overflow[w] != 0:
+            raise_flag(s.rebuild, w, s.stale)
     s.put_back[i] = 0
-    slack = LIST_SLACK * s.delta[0]
+    slack = LIST_SLACK * s.delta[w]
     anchor = s.anchor[i]
     if wp.length(x_i - anchor) >= slack or wp.length(x_prev_i - anchor) >= slack:
-        s.rebuild[0] = 1
+        raise_flag(s.rebuild, w, s.stale)
 
 
 @wp.kernel(enable_backward=False, module="unique")
 def list_motion(
+    # Model:
+    vertex_world: wp.array(dtype=wp.int32),
     # In and out:
     start: StepStart,
     # State in:
@@ -709,159 +791,192 @@ def list_motion(
     """:func:`start_correction` for every vertex (a step whose last kernel before the
     correction does not call it)."""
     i = wp.tid()
-    start_correction(start, i, 0, x_prev[i], x[i])
+    start_correction(start, i, vertex_world[i], x_prev[i], x[i])
 
 
 @wp.struct
-class WorldStepStarts:
-    """The self-intersection rules of a batch's worlds, as the explicit step's vertex kernel
-    starts them: each world's rule works on its own vertices and triangles (local indices), so
-    that no pair of triangles of different worlds is ever listed or tested."""
+class PairList:
+    """The pair list as the passes and the build read it: every world's pairs in one list, in no
+    fixed order, and each world's state."""
 
-    starts: wp.array(dtype=StepStart)
-    """(B,) each world's :class:`StepStart` (an unset one for a world without the rule)."""
-    vertex_start: wp.array(dtype=wp.int32)
-    """(B + 1,) world w owns the batch's vertices ``vertex_start[w]:vertex_start[w + 1]``."""
-    has: wp.array(dtype=wp.int32)
-    """(B,) 1 where the world has the rule."""
-
-
-@wp.func
-def start_world_correction(s: WorldStepStarts, i: int, w: int, x_prev_i: wp.vec3, x_i: wp.vec3):
-    """:func:`start_correction` of vertex i of the batch in its world w's rule (if it has one),
-    at the vertex's index within the world."""
-    if s.has[w] != 0:
-        start_correction(s.starts[w], i - s.vertex_start[w], w, x_prev_i, x_i)
+    bvh: wp.uint64
+    """The BVH over the triangles' boxes at the last build, one group per world."""
+    pairs: wp.array(dtype=wp.vec2i)
+    """(P,) vec2i the listed pairs (t, u), t < u, of every world; the first ``listed[0]`` are valid."""
+    next: wp.array(dtype=wp.vec2i)
+    """(P,) vec2i a build's new list (the pairs of the worlds it keeps, then the new ones)."""
+    listed: wp.array(dtype=wp.int32)
+    """(2,) int32 pairs in ``pairs`` and in ``next``."""
+    pair_total: wp.array(dtype=wp.int32)
+    """(B,) int32 pairs found by each world's last build (those beyond its room are not listed)."""
+    candidates: wp.array(dtype=wp.vec2i)
+    """(C,) vec2i a build's scratch: the pairs whose boxes are within delta."""
+    candidate_total: wp.array(dtype=wp.int32)
+    """(1,) int32 candidates stored."""
+    candidate_count: wp.array(dtype=wp.int32)
+    """(B,) int32 candidates each world's build found (beyond its room: an overflow)."""
+    row: wp.array2d(dtype=wp.int32)
+    """(T, R) int32 a build's scratch: row t, the first partners found of triangle t."""
+    overflow: wp.array(dtype=wp.int32)
+    """(B,) int32, 1 if the world's last build did not fit (its passes search the BVH instead)."""
+    overflowed: wp.array(dtype=wp.int32)
+    """(1,) int32 the worlds whose ``overflow`` is set."""
+    delta: wp.array(dtype=wp.float32)
+    """(B,) float32 each world's list distance [mm]."""
+    motion: wp.array(dtype=wp.float32)
+    """(B,) float32 scratch: each world's largest motion in the step of its build [mm]."""
+    rows: wp.array2d(dtype=wp.int32)
+    """(T, R) int32 row t: the partners u of triangle t in the listed pairs, either side."""
+    row_count: wp.array(dtype=wp.int32)
+    """(T,) int32 partners of each triangle (those beyond R are not in its row)."""
+    row_overflow: wp.array(dtype=wp.int32)
+    """(B,) int32, 1 if a row of the world did not hold its partners (its later passes scan the list)."""
+    row_overflowed: wp.array(dtype=wp.int32)
+    """(1,) int32 the worlds whose ``row_overflow`` is set."""
+    rebuild: wp.array(dtype=wp.int32)
+    """(B,) int32, 1 if the world's list must be rebuilt before its first test."""
+    stale: wp.array(dtype=wp.int32)
+    """(1,) int32 the worlds whose ``rebuild`` is set (the build's condition)."""
+    builds: wp.array(dtype=wp.int32)
+    """(B,) int32 builds of each world's list (a statistic)."""
 
 
 @wp.kernel(enable_backward=False, module="unique")
 def set_list_distance(
-    reach: float,
+    # Model:
+    worlds: Worlds,
     # In and out:
-    motion: wp.array(dtype=wp.float32),
-    delta: wp.array(dtype=wp.float32),
-    candidate_total: wp.array(dtype=wp.int32),
-    pair_total: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-    rebuild: wp.array(dtype=wp.int32),
-    again: wp.array(dtype=wp.int32),
+    pair_list: PairList,
 ):
-    """Start a build: delta = max(reach, 4 x the step's largest motion) [mm]; reset the motion,
-    the lists, the overflow, the rebuild flag and the correction loop's condition (set by the
-    first test that found the list stale; the test after the build counts its hits there).
+    """Start a build, one thread per world: for each world whose list is rebuilt, delta = max(reach,
+    4 x the step's largest motion) [mm], and its motion, counts and overflows reset; thread 0
+    empties the new list and the candidates.
 
     A correction may put a vertex back to its start-of-step position, up to the step's motion
     from where the list is built; four times the motion keeps that under LIST_SLACK * delta.
     """
-    delta[0] = wp.max(reach, 4.0 * motion[0])
-    motion[0] = 0.0
-    candidate_total[0] = 0
-    pair_total[0] = 0
-    overflow[0] = 0
-    rebuild[0] = 0
-    again[0] = 0
+    w = wp.tid()
+    if w == 0:
+        pair_list.listed[1] = 0
+        pair_list.candidate_total[0] = 0
+    if pair_list.rebuild[w] == 0:
+        return
+    pair_list.delta[w] = wp.max(worlds.reach[w], 4.0 * pair_list.motion[w])
+    pair_list.motion[w] = 0.0
+    pair_list.candidate_count[w] = 0
+    pair_list.pair_total[w] = 0
+    if pair_list.overflow[w] != 0:
+        pair_list.overflow[w] = 0
+        wp.atomic_sub(pair_list.overflowed, 0, 1)
+    if pair_list.row_overflow[w] != 0:
+        pair_list.row_overflow[w] = 0
+        wp.atomic_sub(pair_list.row_overflowed, 0, 1)
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def keep_listed(threads: int, worlds: Worlds, pair_list: PairList):
+    """A grid-stride loop over the list: the pairs of the worlds whose list is not rebuilt go to the new list."""
+    k = wp.tid()
+    for slot in range(k, pair_list.listed[0], threads):
+        tu = pair_list.pairs[slot]
+        if pair_list.rebuild[worlds.triangle_world[tu[0]]] == 0:
+            pair_list.next[wp.atomic_add(pair_list.listed, 1, 1)] = tu
 
 
 @wp.func
-def append_candidates(
-    t: int,
-    n: int,
-    row: wp.array2d(dtype=wp.int32),
-    candidates: wp.array(dtype=wp.vec2i),
-    candidate_total: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-):
+def append_candidates(t: int, w: int, n: int, worlds: Worlds, pair_list: PairList):
     """Move the first n partners of triangle t's row to ``candidates`` as pairs (t, u), with one
-    reservation for all of them; ``overflow[0] = 1`` if they do not all fit."""
-    slot = wp.atomic_add(candidate_total, 0, n)
+    reservation for all of them; an overflow of world w if they do not all fit its room."""
+    mine = wp.atomic_add(pair_list.candidate_count, w, n)
+    if mine + n > worlds.candidate_room[w]:
+        raise_flag(pair_list.overflow, w, pair_list.overflowed)
+        return False
+    slot = wp.atomic_add(pair_list.candidate_total, 0, n)
     for j in range(n):
-        if slot + j < candidates.shape[0]:
-            candidates[slot + j] = wp.vec2i(t, row[t, j])
-        else:
-            overflow[0] = 1
+        if slot + j < pair_list.candidates.shape[0]:
+            pair_list.candidates[slot + j] = wp.vec2i(t, pair_list.row[t, j])
+    return True
 
 
 @wp.kernel(enable_backward=False, module="unique")
 def find_candidates(
     # Model:
-    bvh: wp.uint64,
-    faces: wp.array(dtype=wp.vec3i),
+    worlds: Worlds,
     # State in:
     lowers: wp.array(dtype=wp.vec3),
     uppers: wp.array(dtype=wp.vec3),
-    delta: wp.array(dtype=wp.float32),
-    # Scratch:
-    row: wp.array2d(dtype=wp.int32),
-    # Out:
-    candidates: wp.array(dtype=wp.vec2i),
-    candidate_total: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
+    # In and out:
+    pair_list: PairList,
 ):
-    """The first half of a build, one thread per triangle t: every pair (t, u), t < u, sharing no
-    vertex, whose boxes are within delta along each axis (the BVH query with t's box grown by
-    delta), appended to ``candidates``; ``overflow[0] = 1`` if they do not all fit.
+    """The first part of a build, one thread per triangle t of a world whose list is rebuilt
+    (the others return): every pair (t, u), t < u, sharing no vertex, whose boxes are within
+    delta along each axis (the BVH query of t's world, with t's box grown by delta), appended to
+    ``candidates``; an overflow of the world if they do not all fit its room. Its row's count is
+    reset for the pairs to come.
 
     A thread gathers its first partners in its own row of ``row`` and appends them with one
     atomic reservation (an atomic per pair on the one counter queues the threads on its
     address: 9.7M of them cost 2.5 ms of a 1.3M-triangle build in contact on an H100); those
     beyond its row it appends one at a time. It stops at its first pair that does not fit, so
-    ``candidate_total`` ends below the capacity plus (row length + 1) per triangle, however
-    large delta is (a count of every pair could pass the int32 range and wrap to a negative slot)."""
+    a world's count ends below its room plus (row length + 1) per triangle, however large delta
+    is (a count of every pair could pass the int32 range and wrap to a negative slot)."""
     t = wp.tid()
-    f = faces[t]
-    h = wp.vec3(delta[0])
-    room = row.shape[1]
-    query = wp.bvh_query_aabb(bvh, lowers[t] - h, uppers[t] + h)
+    w = worlds.triangle_world[t]
+    if pair_list.rebuild[w] == 0:
+        return
+    pair_list.row_count[t] = 0
+    f = worlds.faces[t]
+    h = wp.vec3(pair_list.delta[w])
+    room = pair_list.row.shape[1]
+    query = wp.bvh_query_aabb(pair_list.bvh, lowers[t] - h, uppers[t] + h, wp.bvh_get_group_root(pair_list.bvh, w))
     u = int(0)
     n = int(0)
     while wp.bvh_query_next(query, u):
         if u <= t:
             continue
-        if share_vertex(f, faces[u]):
+        if share_vertex(f, worlds.faces[u]):
             continue
         if n < room:
-            row[t, n] = u
+            pair_list.row[t, n] = u
             n += 1
             continue
         if n == room:  # the row is full: append it, then the rest one at a time
-            append_candidates(t, n, row, candidates, candidate_total, overflow)
+            if not append_candidates(t, w, n, worlds, pair_list):
+                return
             n += 1
-        slot = wp.atomic_add(candidate_total, 0, 1)
-        if slot >= candidates.shape[0]:
-            overflow[0] = 1
+        if wp.atomic_add(pair_list.candidate_count, w, 1) >= worlds.candidate_room[w]:
+            raise_flag(pair_list.overflow, w, pair_list.overflowed)
             return
-        candidates[slot] = wp.vec2i(t, u)
+        slot = wp.atomic_add(pair_list.candidate_total, 0, 1)
+        if slot < pair_list.candidates.shape[0]:
+            pair_list.candidates[slot] = wp.vec2i(t, u)
     if 0 < n and n <= room:
-        append_candidates(t, n, row, candidates, candidate_total, overflow)
+        append_candidates(t, w, n, worlds, pair_list)
 
 
 @wp.kernel(enable_backward=False, module="unique")
 def keep_near_pairs(
     threads: int,
     # Model:
-    faces: wp.array(dtype=wp.vec3i),
+    worlds: Worlds,
     # State in:
     x: wp.array(dtype=wp.vec3),
-    delta: wp.array(dtype=wp.float32),
-    candidates: wp.array(dtype=wp.vec2i),
-    candidate_total: wp.array(dtype=wp.int32),
-    # Out:
-    pairs: wp.array(dtype=wp.vec2i),
-    pair_total: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
+    # In and out:
+    pair_list: PairList,
 ):
-    """The second half, a grid-stride loop over the candidates: keep those that intersect or lie
-    closer than delta (the least vertex-triangle and edge-edge distance) in ``pairs``, after
-    dropping those that :func:`separation` puts further apart than delta (most candidates, at a
-    fraction of the distance's cost; up to its float32 rounding, far within the list's slack);
-    ``overflow[0] = 1`` if they do not all fit. Boxes further apart than delta hold triangles
-    further apart than delta, so no pair closer than delta is missed."""
+    """The second part, a grid-stride loop over the candidates: keep those that intersect or lie
+    closer than their world's delta (the least vertex-triangle and edge-edge distance) in the new
+    list, after dropping those that :func:`separation` puts further apart than delta (most
+    candidates, at a fraction of the distance's cost; up to its float32 rounding, far within the
+    list's slack); an overflow of the world if they do not all fit its room. Boxes further apart
+    than delta hold triangles further apart than delta, so no pair closer than delta is missed."""
     k = wp.tid()
-    reach = delta[0]
-    for slot in range(k, wp.min(candidate_total[0], candidates.shape[0]), threads):
-        tu = candidates[slot]
-        f = faces[tu[0]]
-        g = faces[tu[1]]
+    for slot in range(k, wp.min(pair_list.candidate_total[0], pair_list.candidates.shape[0]), threads):
+        tu = pair_list.candidates[slot]
+        f = worlds.faces[tu[0]]
+        g = worlds.faces[tu[1]]
+        w = worlds.triangle_world[tu[0]]
+        reach = pair_list.delta[w]
         a, b, c, p, q, r = pair_corners(x, f, g)
         if separation(a, b, c, p, q, r) > reach:  # apart by more than delta: a cheap bound first
             continue
@@ -869,11 +984,52 @@ def keep_near_pairs(
         if not near:
             near = triangle_distance(a, b, c, p, q, r) < reach
         if near:
-            kept = wp.atomic_add(pair_total, 0, 1)
-            if kept < pairs.shape[0]:
-                pairs[kept] = tu
+            if wp.atomic_add(pair_list.pair_total, w, 1) < worlds.pair_room[w]:
+                kept = wp.atomic_add(pair_list.listed, 1, 1)
+                if kept < pair_list.next.shape[0]:
+                    pair_list.next[kept] = tu
             else:
-                overflow[0] = 1
+                raise_flag(pair_list.overflow, w, pair_list.overflowed)
+
+
+@wp.func
+def add_to_row(t: int, u: int, w: int, pair_list: PairList):
+    """Append partner u to triangle t's row, or flag world w's row overflow."""
+    slot = wp.atomic_add(pair_list.row_count, t, 1)
+    if slot < pair_list.rows.shape[1]:
+        pair_list.rows[t, slot] = u
+    else:
+        raise_flag(pair_list.row_overflow, w, pair_list.row_overflowed)
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def index_pairs(threads: int, worlds: Worlds, pair_list: PairList):
+    """The last part of a build, a grid-stride loop over the new list: it becomes the list, and
+    each new pair (t, u) enters the rows of both its triangles, so that a correction pass finds
+    the pairs of the triangles it stamped without reading the whole list."""
+    k = wp.tid()
+    total = wp.min(pair_list.listed[1], pair_list.next.shape[0])
+    if k == 0:
+        pair_list.listed[0] = total
+    for slot in range(k, total, threads):
+        tu = pair_list.next[slot]
+        pair_list.pairs[slot] = tu
+        w = worlds.triangle_world[tu[0]]
+        if pair_list.rebuild[w] != 0:
+            add_to_row(tu[0], tu[1], w, pair_list)
+            add_to_row(tu[1], tu[0], w, pair_list)
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def count_build(pair_list: PairList):
+    """The end of a build, one thread per world: one more build of each rebuilt list (a
+    statistic); the lists hold."""
+    w = wp.tid()
+    if w == 0:
+        pair_list.stale[0] = 0
+    if pair_list.rebuild[w] != 0:
+        pair_list.builds[w] = pair_list.builds[w] + 1
+        pair_list.rebuild[w] = 0
 
 
 @wp.func
@@ -912,38 +1068,24 @@ COUNT_NAMES = (
     "passes", "pairs_scanned", "pairs_tested", "exact_tests", "distances", "hits", "vertices_written_back",
     "idle_passes", "fallback_passes", "separated",
 )
-"""What ``counts[k]`` counts, k = 0, 1, ...: the passes that tested; listed pairs read (or BVH
-partners in the direct search); those past the stamp filter; those whose boxes lie within the
-clearance (the exact test ran); those that needed the float32 distance; pairs in contact; vertex
-write-backs (a hit's corners); pass launches with nothing to do (the loop's last ones); passes
-that ran the fallback; pairs found apart by :func:`separation` alone (no exact test, no distance). ``counts[COUNT_HITS_BY_PASS + p - 1]`` and ``counts[COUNT_TESTED_BY_PASS
+"""What ``counts[k]`` counts, k = 0, 1, ..., over every world: the worlds' tests; listed pairs
+read (or BVH partners in the direct search); those past the stamp filter; those whose boxes lie
+within the clearance (the exact test ran); those that needed the float32 distance; pairs in
+contact; vertex write-backs (a hit's corners); pass launches with nothing to do (the loop's last
+ones); worlds' passes that ran the fallback; pairs found apart by :func:`separation` alone (no
+exact test, no distance). ``counts[COUNT_HITS_BY_PASS + p - 1]`` and ``counts[COUNT_TESTED_BY_PASS
 + p - 1]``: the hits and the pairs tested by the step's p-th test (p > 8 in the last slot)."""
 COUNT_HITS_BY_PASS = wp.constant(16)
 COUNT_TESTED_BY_PASS = wp.constant(24)
 
-
-@wp.struct
-class PairList:
-    """The pair list as a correction pass reads it."""
-
-    bvh: wp.uint64
-    """The BVH over the triangles' boxes at the list's build."""
-    pairs: wp.array(dtype=wp.vec2i)
-    """(P,) vec2i the listed pairs (t, u), t < u."""
-    pair_total: wp.array(dtype=wp.int32)
-    """(1,) int32 pairs found by the last build (the first min(total, P) are listed)."""
-    overflow: wp.array(dtype=wp.int32)
-    """(1,) int32, 1 if the last build did not fit (the passes search the BVH instead)."""
-    delta: wp.array(dtype=wp.float32)
-    """(1,) float32 the list's distance [mm]."""
-    rows: wp.array2d(dtype=wp.int32)
-    """(T, R) int32 row t: the partners u of triangle t in the listed pairs, either side (:func:`index_pairs`)."""
-    row_count: wp.array(dtype=wp.int32)
-    """(T,) int32 partners of each triangle (those beyond R are not in its row)."""
-    row_overflow: wp.array(dtype=wp.int32)
-    """(1,) int32, 1 if a row did not hold its partners (the later passes scan the list instead)."""
-    rebuild: wp.array(dtype=wp.int32)
-    """(1,) int32, 1 if the list must be rebuilt before the step's first test."""
+IDLE = wp.constant(0)
+"""A world's part in a pass (:func:`world_mode`): nothing (its last test found no pair)."""
+PENDING = wp.constant(1)
+"""... its step's first test (its list was stale at the step's first test, and the loop built it)."""
+FALLBACK = wp.constant(2)
+"""... the fallback (its last test found pairs with its pass budget spent, or its hits overflowed)."""
+CORRECTING = wp.constant(3)
+"""... a correction: put back its last test's hits and test the pairs they moved."""
 
 
 @wp.struct
@@ -952,22 +1094,35 @@ class Correction:
 
     The passes hand their results on through a ring of three slots: a pass reads the slot of the
     pass before it, writes its own and clears the third (the next pass's), so that no thread
-    reads what another thread of its launch writes."""
+    reads what another thread of its launch writes. A slot holds the pass's results for the
+    whole batch (``pass_*``) and for each world (``world_*``)."""
 
     hits: wp.array(dtype=wp.vec2i)
-    """(H,) vec2i the pairs (t, u) in contact found by the step's tests, pass after pass."""
-    pass_hits: wp.array(dtype=wp.int32)
-    """(3,) int32 per ring slot: the pairs in contact its pass found (stored in ``hits`` or not);
-    slot 0 is the correction loop's condition (``StepStart.again``)."""
+    """(H,) vec2i the pairs (t, u) in contact found by the step's tests, pass after pass, every
+    world's (each world stores up to its own room, ``Worlds.hit_room``)."""
+    pass_found: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: 1 if its pass found a pair in any world, or left a world's first
+    test to the loop; slot 0 is the correction loop's condition."""
+    pass_stored: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: the hits its pass stored in ``hits``."""
     pass_first: wp.array(dtype=wp.int32)
     """(3,) int32 per ring slot: where its pass's hits begin in ``hits``."""
     pass_stamp: wp.array(dtype=wp.int32)
-    """(3,) int32 per ring slot: its pass's stamp, the statistic ``tests`` at that test (it only
-    grows, so a stamp left from an earlier step is below every stamp of this one)."""
-    pass_number: wp.array(dtype=wp.int32)
-    """(3,) int32 per ring slot: its pass's test number within the step (1: the first test)."""
-    fallback: wp.array(dtype=wp.int32)
-    """(1,) int32, 1 once a test found pairs with the pass budget spent."""
+    """(3,) int32 per ring slot: its pass's stamp (from ``clock``, which only grows, so a stamp
+    left from an earlier step is below every stamp of this one)."""
+    pass_fallback: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: 1 if a world falls back after its pass."""
+    pass_pending: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: 1 if a world's first test follows its pass (the build's)."""
+    world_found: wp.array2d(dtype=wp.int32)
+    """(3, B) int32 per ring slot and world: the pairs in contact its pass found (stored or not);
+    1 with ``world_number`` 0 for a world whose first test waits for the build."""
+    world_first: wp.array2d(dtype=wp.int32)
+    """(3, B) int32 per ring slot and world: the world's hits found by the step before that pass."""
+    world_number: wp.array2d(dtype=wp.int32)
+    """(3, B) int32 per ring slot and world: that pass's test number within the world's step (1: the first)."""
+    world_fallback: wp.array2d(dtype=wp.int32)
+    """(3, B) int32 per ring slot and world: 1 if the world falls back after that pass."""
     touched: wp.array2d(dtype=wp.int32)
     """(3, T) int32 per ring slot and triangle: the stamp of the last pass of that slot that put
     back one of its vertices (a pass stamps in its own slot's row and reads the row of the pass
@@ -975,13 +1130,17 @@ class Correction:
     put_back: wp.array(dtype=wp.int32)
     """(V,) int32 per vertex: 0, or the stamp of the pass that put it back (cleared by
     :func:`start_correction`)."""
+    clock: wp.array(dtype=wp.int32)
+    """(1,) int32 the stamp of the latest pass that found pairs or followed one (the step's first
+    test stamps one more: a first test that finds nothing writes no stamp, and one that does is
+    followed by a pass, so every stamp of a step lies above those of the steps before)."""
     passes: wp.array(dtype=wp.int32)
-    """(1,) int32 tests run by the step."""
+    """(B,) int32 tests run by each world's step."""
     tests: wp.array(dtype=wp.int32)
     fallbacks: wp.array(dtype=wp.int32)
-    """(1,) int32 each, the statistics of tests run and steps fallen back."""
-    frame_counts: wp.array(dtype=wp.int32)
-    """(2,) int32 correction passes and fallback steps since the frame's reset."""
+    """(B,) int32 each, the statistics of tests run and steps fallen back, per world."""
+    frame_counts: wp.array2d(dtype=wp.int32)
+    """(B, 2) int32 each world's correction passes and fallback steps since the frame's reset."""
     counts: wp.array(dtype=wp.int64)
     """(COUNTS,) int64 the passes' work (:data:`COUNT_NAMES`), or (0,): not counted."""
 
@@ -991,6 +1150,18 @@ def count(n: Correction, what: int, amount: int):
     """Add ``amount`` to ``n.counts[what]`` if the passes count their work."""
     if n.counts.shape[0] > 0:
         wp.atomic_add(n.counts, what, wp.int64(amount))
+
+
+@wp.func
+def world_mode(n: Correction, slot: int, w: int):
+    """World w's part in the pass that reads ring slot ``slot``: IDLE, PENDING, FALLBACK or CORRECTING."""
+    if n.world_found[slot, w] == 0:
+        return IDLE
+    if n.world_number[slot, w] == 0:
+        return PENDING
+    if n.world_fallback[slot, w] != 0:
+        return FALLBACK
+    return CORRECTING
 
 
 @wp.func
@@ -1009,8 +1180,7 @@ def flag_put_back(
     i: int,
     stamp: int,
     slot_out: int,
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
+    worlds: Worlds,
     x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     n: Correction,
@@ -1024,47 +1194,51 @@ def flag_put_back(
         return
     n.put_back[i] = stamp
     if has_moved(i, x_prev, x):  # x[i] is untouched: no pass has put vertex i back
-        for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
-            n.touched[slot_out, vertex_triangles[k] // 3] = stamp
+        for k in range(worlds.vertex_triangle_start[i], worlds.vertex_triangle_start[i + 1]):
+            n.touched[slot_out, worlds.vertex_triangles[k] // 3] = stamp
+
+
+@wp.struct
+class PassTest:
+    """What a pass's test of world w's pairs needs besides the pair: where it stands in the step."""
+
+    w: int
+    """The pairs' world."""
+    number: int
+    """The test's number within the world's step (1: its first test, which reads ``x`` as it is)."""
+    first_hit: int
+    """The world's hits found by the step's tests before this one."""
+    store_base: int
+    """Where the pass's stored hits begin in ``hits``."""
+    before: int
+    """The stamp of the pass before (the positions the test sees are those after it)."""
+    slot_out: int
+    """The pass's ring slot."""
 
 
 @wp.func
-def test_pair(
-    t: int,
-    u: int,
-    f: wp.vec3i,
-    g: wp.vec3i,
-    before: int,
-    stamp: int,
-    number: int,
-    slot_out: int,
-    first_hit: int,
-    max_passes: int,
-    clearance: float,
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
-    x_prev: wp.array(dtype=wp.vec3),
-    x: wp.array(dtype=wp.vec3),
-    n: Correction,
-):
-    """Test the pair (t, u) at the positions after the pass of stamp ``before``: in contact if it
-    intersects, or lies closer than ``clearance`` [mm] with a vertex away from its start-of-step
-    position (a pair the step has not moved keeps the distance it started with, accepted then).
-    A pair in contact is appended to the hits after ``first_hit``, asks for another pass (a
-    correction while fewer than ``max_passes`` tests have run, else the fallback), and its six
-    vertices are flagged (:func:`flag_put_back`)."""
-    a, b, c, p, q, r = pair_corners(x, f, g)
-    if number > 1:  # the step's first test runs before any put-back: x is what it sees
-        a = seen(f[0], before, x_prev, x, n.put_back)
-        b = seen(f[1], before, x_prev, x, n.put_back)
-        c = seen(f[2], before, x_prev, x, n.put_back)
-        p = seen(g[0], before, x_prev, x, n.put_back)
-        q = seen(g[1], before, x_prev, x, n.put_back)
-        r = seen(g[2], before, x_prev, x, n.put_back)
-    stage = contact_stage(a, b, c, p, q, r, clearance)
+def test_pair(t: int, u: int, f: wp.vec3i, g: wp.vec3i, p: PassTest, worlds: Worlds, x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3), n: Correction):
+    """Test the pair (t, u) of world ``p.w`` at the positions after the pass of stamp ``p.before``:
+    in contact if it intersects, or lies closer than the world's clearance [mm] with a vertex away
+    from its start-of-step position (a pair the step has not moved keeps the distance it started
+    with, accepted then). A pair in contact is appended to the hits (up to the world's room), asks
+    for another pass (a correction while fewer than the world's ``max_passes`` tests have run and
+    its hits fit, else the world's fallback), and its six vertices are flagged
+    (:func:`flag_put_back`)."""
+    w = p.w
+    stamp = p.before + 1
+    a, b, c, q0, q1, q2 = pair_corners(x, f, g)
+    if p.number > 1:  # the step's first test runs before any put-back: x is what it sees
+        a = seen(f[0], p.before, x_prev, x, n.put_back)
+        b = seen(f[1], p.before, x_prev, x, n.put_back)
+        c = seen(f[2], p.before, x_prev, x, n.put_back)
+        q0 = seen(g[0], p.before, x_prev, x, n.put_back)
+        q1 = seen(g[1], p.before, x_prev, x, n.put_back)
+        q2 = seen(g[2], p.before, x_prev, x, n.put_back)
+    stage = contact_stage(a, b, c, q0, q1, q2, worlds.clearance[w])
     if n.counts.shape[0] > 0:
         count(n, 2, 1)
-        count(n, COUNT_TESTED_BY_PASS + wp.min(number, 8) - 1, 1)
+        count(n, COUNT_TESTED_BY_PASS + wp.min(p.number, 8) - 1, 1)
         if stage != BOXES_APART and stage != APART_SEPARATED:
             count(n, 3, 1)
         if stage == APART_SEPARATED:
@@ -1075,32 +1249,48 @@ def test_pair(
     if stage == NEAR_DISTANCE:
         hit = (
             differs(a, x_prev[f[0]]) or differs(b, x_prev[f[1]]) or differs(c, x_prev[f[2]])
-            or differs(p, x_prev[g[0]]) or differs(q, x_prev[g[1]]) or differs(r, x_prev[g[2]])
+            or differs(q0, x_prev[g[0]]) or differs(q1, x_prev[g[1]]) or differs(q2, x_prev[g[2]])
         )
     if not hit:
         return
     count(n, 5, 1)
-    count(n, COUNT_HITS_BY_PASS + wp.min(number, 8) - 1, 1)
-    slot = first_hit + wp.atomic_add(n.pass_hits, slot_out, 1)
-    if slot < n.hits.shape[0]:
-        n.hits[slot] = wp.vec2i(t, u)
-    if number >= max_passes:
-        n.fallback[0] = 1
+    count(n, COUNT_HITS_BY_PASS + wp.min(p.number, 8) - 1, 1)
+    n.pass_found[p.slot_out] = 1
+    mine = p.first_hit + wp.atomic_add(n.world_found, p.slot_out, w, 1)
+    if mine < worlds.hit_room[w]:
+        slot = p.store_base + wp.atomic_add(n.pass_stored, p.slot_out, 1)
+        if slot < n.hits.shape[0]:
+            n.hits[slot] = wp.vec2i(t, u)
+    if p.number >= worlds.max_passes[w] or mine >= worlds.hit_room[w]:
+        n.world_fallback[p.slot_out, w] = 1
+        n.pass_fallback[p.slot_out] = 1
     for corner in range(3):
-        flag_put_back(f[corner], stamp, slot_out, vertex_triangle_start, vertex_triangles, x_prev, x, n)
-        flag_put_back(g[corner], stamp, slot_out, vertex_triangle_start, vertex_triangles, x_prev, x, n)
+        flag_put_back(f[corner], stamp, p.slot_out, worlds, x_prev, x, n)
+        flag_put_back(g[corner], stamp, p.slot_out, worlds, x_prev, x, n)
+
+
+@wp.func
+def pass_test(n: Correction, slot_in: int, w: int, mode: int, before: int, store_base: int, slot_out: int):
+    """The :class:`PassTest` of world w in the pass that reads ``slot_in``, in ``mode``."""
+    p = PassTest()
+    p.w = w
+    p.number = 1
+    p.first_hit = 0
+    if mode == CORRECTING:
+        p.number = n.world_number[slot_in, w] + 1
+        p.first_hit = n.world_first[slot_in, w] + n.world_found[slot_in, w]
+    p.store_base = store_base
+    p.before = before
+    p.slot_out = slot_out
+    return p
 
 
 @wp.kernel(enable_backward=False, module="unique")
 def correction_pass(
     threads: int,
-    max_passes: int,
-    clearance: float,
     ring: wp.vec4i,
     # Model:
-    faces: wp.array(dtype=wp.vec3i),
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
+    worlds: Worlds,
     # State in:
     x_prev: wp.array(dtype=wp.vec3),
     pair_list: PairList,
@@ -1111,186 +1301,204 @@ def correction_pass(
     moved: wp.array(dtype=wp.int32),
     n: Correction,
 ):
-    """One pass of the step's correction, a grid-stride loop over ``threads`` threads: put back
-    the vertices of the last test's hits, then test (the put-back fused into the next test).
+    """One pass of the step's correction of every world, a grid-stride loop over ``threads``
+    threads: for each world, put back the vertices of its last test's hits, then test (the
+    put-back fused into the next test).
 
-    ``ring`` = (first, slot_in, slot_out, slot_free). The first test (first = 1) tests every
-    listed pair at ``x``, unless the list must be rebuilt: then it only sets its slot, the
-    loop's condition, for the loop to build the list and test (one conditional node a step). A later pass reads the last test's hits from ring slot ``slot_in``: if
-    there are none, the loop is over and it does nothing; else it writes their six vertices back
-    to the start of the step at rest (``x``, ``v``, ``constrained``; they are flagged already)
-    and tests the listed pairs with a triangle that the last test's hits moved (stamped with
-    that test's stamp in its ring slot's row of ``touched``): every other pair has the
-    positions at which the last test found it apart. Its hits go to slot ``slot_out``; thread 0 clears ``slot_free``,
-    the next pass's. The test reads each vertex through :func:`seen`, the positions after the
-    last pass whatever order the threads run in: a pass changes ``x`` only for vertices that
-    every test of it reads at their start-of-step position, its flags lie above everything it
-    reads, and its stamps go to a row of ``touched`` that it does not read. So the passes find exactly the pairs that a put-back kernel
-    followed by a test would, pass by pass.
+    ``ring`` = (first, slot_in, slot_out, slot_free). The step's first test (first = 1) tests
+    every listed pair at ``x`` of each world whose list holds; a world whose list must be rebuilt
+    only asks the loop (the loop's condition, slot 0) to build its list and test it (one
+    conditional node a step). A later pass reads each world's part from ring slot ``slot_in``
+    (:func:`world_mode`): a world whose last test found nothing does nothing; a world whose first
+    test followed the build tests its listed pairs; a world in correction writes its last test's
+    hits' six vertices back to the start of the step at rest (``x``, ``v``, ``constrained``; they
+    are flagged already) and tests its listed pairs with a triangle that those hits moved
+    (stamped with the last pass's stamp in its ring slot's row of ``touched``): every other pair
+    has the positions at which the last test found it apart. Hits go to slot ``slot_out``; the
+    pass clears ``slot_free``, the next pass's. The test reads each vertex through :func:`seen`,
+    the positions after the last pass whatever order the threads run in: a pass changes ``x``
+    only for vertices that every test of it reads at their start-of-step position, its flags lie
+    above everything it reads, its stamps go to a row of ``touched`` that it does not read, and
+    every decision (a world's part, its test number, its fallback) comes from slot ``slot_in``,
+    which no thread of the launch writes. So the passes find exactly the pairs that a put-back
+    kernel followed by a test would, pass by pass, world by world, whatever the order of the list.
 
-    A pass that finds the hits over their room, or the fallback flagged (the last test found
-    pairs with the pass budget spent), runs the fallback instead: every vertex that moved in
-    the step goes back (the valid state of the start of the step), the last test's flags of
-    vertices it did not move are cleared, and nothing is tested, so the loop ends.
+    A world whose last test found pairs with its pass budget spent, or more hits than its room,
+    runs the fallback instead: every vertex of the world that moved in the step goes back (the
+    valid state of the start of the step), the last test's flags of vertices it did not move are
+    cleared, and it tests nothing, so its loop ends.
 
-    The first test reads the list of pairs in a grid-stride loop; a later one reads the
-    stamps of the triangles in a grid-stride loop and the rows of the stamped ones
-    (:func:`index_pairs`), so that it reads the stamp of every triangle once, in order, and only
-    the pairs it tests (the list instead, if a row overflowed). If the last build overflowed, a
-    test searches the BVH, which still holds the boxes of the build, for the partners of each
-    triangle instead: since then no vertex has moved
-    LIST_SLACK * delta or more (else the list would have been rebuilt), so the triangle's box
-    grown by that much, plus the clearance, meets the build-time box of every triangle whose box
-    lies within the clearance of its own now.
+    The first test reads the list in a grid-stride loop; a later one reads the stamps of the
+    triangles in a grid-stride loop and the rows of the stamped ones (:func:`index_pairs`), so
+    that it reads the stamp of every triangle once, in order, and only the pairs it tests (the
+    list instead, for a world with a row that overflowed). A world whose last build overflowed
+    searches the BVH, which still holds the boxes of the build, for the partners of each of its
+    triangles instead: since then no vertex has moved LIST_SLACK * delta or more (else the list
+    would have been rebuilt), so the triangle's box grown by that much, plus the clearance, meets
+    the build-time box of every triangle whose box lies within the clearance of its own now.
     """
     k = wp.tid()
-    if k == 0:
-        n.pass_hits[ring[3]] = 0
     slot_in = ring[1]
     slot_out = ring[2]
+    slot_free = ring[3]
+    B = worlds.has.shape[0]
+    if k == 0:
+        n.pass_found[slot_free] = 0
+        n.pass_stored[slot_free] = 0
+        n.pass_fallback[slot_free] = 0
+        n.pass_pending[slot_free] = 0
+    for w in range(k, B, threads):
+        n.world_found[slot_free, w] = 0
+        n.world_fallback[slot_free, w] = 0
+    first = ring[0] != 0
     before = int(0)
-    number = int(1)
-    first_hit = int(0)
-    if ring[0] != 0:
-        if pair_list.rebuild[0] != 0:  # the list is stale: the loop builds it, then tests
-            if k == 0:
-                n.pass_hits[slot_out] = 1
-            return
-        before = n.tests[0] - 1
+    store_base = int(0)
+    if first:
+        before = n.clock[0]
         if k == 0:
             n.pass_first[slot_out] = 0
             n.pass_stamp[slot_out] = before + 1
-            n.pass_number[slot_out] = 1
-            count(n, 0, 1)
+        for w in range(k, B, threads):
+            if worlds.has[w] == 0:
+                continue
+            if pair_list.rebuild[w] != 0:  # the list is stale: the loop builds it, then tests
+                n.world_found[slot_out, w] = 1
+                n.world_number[slot_out, w] = 0
+                n.pass_found[slot_out] = 1
+                n.pass_pending[slot_out] = 1
+            else:
+                n.world_number[slot_out, w] = 1
+                n.world_first[slot_out, w] = 0
+                count(n, 0, 1)
+        if pair_list.stale[0] == worlds.rules:  # every list is stale: nothing to test yet
+            return
     else:
-        found = n.pass_hits[slot_in]
-        if found == 0:
+        if n.pass_found[slot_in] == 0:
             if k == 0:
                 count(n, 7, 1)
             return
-        begin = n.pass_first[slot_in]
-        first_hit = begin + found
         before = n.pass_stamp[slot_in]
-        if first_hit > n.hits.shape[0] or n.fallback[0] != 0:
-            if k == 0:
-                n.fallbacks[0] = n.fallbacks[0] + 1
-                n.frame_counts[1] = n.frame_counts[1] + 1
+        store_base = n.pass_first[slot_in] + n.pass_stored[slot_in]
+        if k == 0:
+            n.pass_first[slot_out] = store_base
+            n.pass_stamp[slot_out] = before + 1
+            n.clock[0] = before + 1
+        for w in range(k, B, threads):
+            mode = world_mode(n, slot_in, w)
+            if mode == PENDING:
+                n.world_number[slot_out, w] = 1
+                n.world_first[slot_out, w] = 0
+                count(n, 0, 1)
+            elif mode == FALLBACK:
+                n.fallbacks[w] = n.fallbacks[w] + 1
+                n.frame_counts[w, 1] = n.frame_counts[w, 1] + 1
                 count(n, 8, 1)
+            elif mode == CORRECTING:
+                number = n.world_number[slot_in, w] + 1
+                n.passes[w] = number
+                n.tests[w] = n.tests[w] + 1
+                n.frame_counts[w, 0] = n.frame_counts[w, 0] + 1
+                n.world_number[slot_out, w] = number
+                n.world_first[slot_out, w] = n.world_first[slot_in, w] + n.world_found[slot_in, w]
+                count(n, 0, 1)
+        if n.pass_fallback[slot_in] != 0:
             for i in range(k, x.shape[0], threads):
+                if world_mode(n, slot_in, worlds.vertex_world[i]) != FALLBACK:
+                    continue
                 if has_moved(i, x_prev, x):  # the vertices of earlier passes are back already
                     put_vertex_back(i, x_prev, x, v, constrained, n.put_back)
                     moved[i] = 1
                 elif n.put_back[i] == before:  # flagged by the last test, whose hits stay
                     n.put_back[i] = 0
-            return
-        number = n.pass_number[slot_in] + 1
-        if k == 0:
-            n.passes[0] = number
-            n.tests[0] = n.tests[0] + 1
-            n.frame_counts[0] = n.frame_counts[0] + 1
-            n.pass_first[slot_out] = first_hit
-            n.pass_stamp[slot_out] = before + 1
-            n.pass_number[slot_out] = number
-            count(n, 0, 1)
-        for j in range(k, 6 * (wp.min(first_hit, n.hits.shape[0]) - begin), threads):
+        begin = n.pass_first[slot_in]
+        for j in range(k, 6 * n.pass_stored[slot_in], threads):
             tu = n.hits[begin + j // 6]
+            if world_mode(n, slot_in, worlds.triangle_world[tu[0]]) != CORRECTING:
+                continue
             corner = j % 6
-            i = faces[tu[0]][corner % 3]
+            i = worlds.faces[tu[0]][corner % 3]
             if corner >= 3:
-                i = faces[tu[1]][corner - 3]
+                i = worlds.faces[tu[1]][corner - 3]
             x[i] = x_prev[i]
             v[i] = wp.vec3(0.0)
             constrained[i] = 1
             moved[i] = 1
             count(n, 6, 1)
-    stamp = before + 1
-    every = ring[0] != 0
-    if pair_list.overflow[0] == 0 and not every and pair_list.row_overflow[0] == 0:
-        # the pairs of the stamped triangles, from the triangles' rows: each pair once, from the
-        # row of its smaller triangle unless only the larger is stamped (t < u kept in each test)
-        for t in range(k, faces.shape[0], threads):
-            if n.touched[slot_in, t] != before:
-                continue
-            for j in range(wp.min(pair_list.row_count[t], pair_list.rows.shape[1])):
-                u = pair_list.rows[t, j]
-                count(n, 1, 1)
-                if u < t and n.touched[slot_in, u] == before:
-                    continue
-                low = wp.min(t, u)
-                high = wp.max(t, u)
-                test_pair(
-                    low, high, faces[low], faces[high], before, stamp, number, slot_out, first_hit, max_passes,
-                    clearance, vertex_triangle_start, vertex_triangles, x_prev, x, n,
-                )
-        return
-    if pair_list.overflow[0] == 0:
-        for slot in range(k, pair_list.pair_total[0], threads):
+    if first or n.pass_pending[slot_in] != 0 or pair_list.row_overflowed[0] != 0:
+        # the list: every pair of a world whose first test this is (in the step's first test, of
+        # each world whose list holds), the pairs of the stamped triangles of a world with a row
+        # that overflowed
+        for slot in range(k, pair_list.listed[0], threads):
             tu = pair_list.pairs[slot]
+            w = worlds.triangle_world[tu[0]]
             count(n, 1, 1)
-            if not every:
-                if n.touched[slot_in, tu[0]] != before and n.touched[slot_in, tu[1]] != before:
+            mode = PENDING
+            if first:
+                if pair_list.rebuild[w] != 0:
+                    continue
+            else:
+                if pair_list.overflow[w] != 0:
+                    continue
+                mode = world_mode(n, slot_in, w)
+                if mode == CORRECTING:
+                    if pair_list.row_overflow[w] == 0:
+                        continue
+                    if n.touched[slot_in, tu[0]] != before and n.touched[slot_in, tu[1]] != before:
+                        continue
+                elif mode != PENDING:
                     continue
             test_pair(
-                tu[0], tu[1], faces[tu[0]], faces[tu[1]], before, stamp, number, slot_out, first_hit, max_passes,
-                clearance, vertex_triangle_start, vertex_triangles, x_prev, x, n,
+                tu[0], tu[1], worlds.faces[tu[0]], worlds.faces[tu[1]], pass_test(n, slot_in, w, mode, before, store_base, slot_out),
+                worlds, x_prev, x, n,
             )
+    if first:
         return
-    h = wp.vec3(LIST_SLACK * pair_list.delta[0] + clearance)
-    for t in range(k, faces.shape[0], threads):
-        f = faces[t]
+    # the pairs of the stamped triangles, from the triangles' rows: each pair once, from the
+    # row of its smaller triangle unless only the larger is stamped (t < u kept in each test)
+    for t in range(k, worlds.faces.shape[0], threads):
+        if n.touched[slot_in, t] != before:
+            continue
+        w = worlds.triangle_world[t]
+        if pair_list.overflow[w] != 0 or pair_list.row_overflow[w] != 0:
+            continue
+        if world_mode(n, slot_in, w) != CORRECTING:
+            continue
+        p = pass_test(n, slot_in, w, CORRECTING, before, store_base, slot_out)
+        for j in range(wp.min(pair_list.row_count[t], pair_list.rows.shape[1])):
+            u = pair_list.rows[t, j]
+            count(n, 1, 1)
+            if u < t and n.touched[slot_in, u] == before:
+                continue
+            low = wp.min(t, u)
+            high = wp.max(t, u)
+            test_pair(low, high, worlds.faces[low], worlds.faces[high], p, worlds, x_prev, x, n)
+    if pair_list.overflowed[0] == 0:
+        return
+    # the worlds whose build overflowed: each triangle's partners from its world's BVH
+    for t in range(k, worlds.faces.shape[0], threads):
+        w = worlds.triangle_world[t]
+        if pair_list.overflow[w] == 0:
+            continue
+        mode = world_mode(n, slot_in, w)
+        if mode != PENDING and mode != CORRECTING:
+            continue
+        p = pass_test(n, slot_in, w, mode, before, store_base, slot_out)
+        f = worlds.faces[t]
         a = seen(f[0], before, x_prev, x, n.put_back)
         b = seen(f[1], before, x_prev, x, n.put_back)
         c = seen(f[2], before, x_prev, x, n.put_back)
-        query = wp.bvh_query_aabb(pair_list.bvh, wp.min(wp.min(a, b), c) - h, wp.max(wp.max(a, b), c) + h)
+        h = wp.vec3(LIST_SLACK * pair_list.delta[w] + worlds.clearance[w])
+        root = wp.bvh_get_group_root(pair_list.bvh, w)
+        query = wp.bvh_query_aabb(pair_list.bvh, wp.min(wp.min(a, b), c) - h, wp.max(wp.max(a, b), c) + h, root)
         u = int(0)
         while wp.bvh_query_next(query, u):
             if u <= t:
                 continue
             count(n, 1, 1)
-            if not every:
+            if mode == CORRECTING:
                 if n.touched[slot_in, t] != before and n.touched[slot_in, u] != before:
                     continue
-            g = faces[u]
+            g = worlds.faces[u]
             if share_vertex(f, g):
                 continue
-            test_pair(
-                t, u, f, g, before, stamp, number, slot_out, first_hit, max_passes,
-                clearance, vertex_triangle_start, vertex_triangles, x_prev, x, n,
-            )
-
-
-@wp.func
-def add_to_row(t: int, u: int, rows: wp.array2d(dtype=wp.int32), row_count: wp.array(dtype=wp.int32), row_overflow: wp.array(dtype=wp.int32)):
-    """Append partner u to triangle t's row, or flag the overflow."""
-    slot = wp.atomic_add(row_count, t, 1)
-    if slot < rows.shape[1]:
-        rows[t, slot] = u
-    else:
-        row_overflow[0] = 1
-
-
-@wp.kernel(enable_backward=False, module="unique")
-def index_pairs(
-    threads: int,
-    # In:
-    pairs: wp.array(dtype=wp.vec2i),
-    pair_total: wp.array(dtype=wp.int32),
-    # Out (row_count and row_overflow zeroed before):
-    rows: wp.array2d(dtype=wp.int32),
-    row_count: wp.array(dtype=wp.int32),
-    row_overflow: wp.array(dtype=wp.int32),
-):
-    """The last part of a build, a grid-stride loop over the listed pairs: each pair (t, u) into
-    the rows of both its triangles, so that a correction pass finds the pairs of the triangles
-    it stamped without reading the whole list; ``row_overflow[0] = 1`` if a row is full."""
-    k = wp.tid()
-    for slot in range(k, wp.min(pair_total[0], pairs.shape[0]), threads):
-        tu = pairs[slot]
-        add_to_row(tu[0], tu[1], rows, row_count, row_overflow)
-        add_to_row(tu[1], tu[0], rows, row_count, row_overflow)
-
-
-@wp.kernel(enable_backward=False, module="unique")
-def count_build(builds: wp.array(dtype=wp.int32)):
-    """One more list build run (a statistic)."""
-    builds[0] = builds[0] + 1
+            test_pair(t, u, f, g, p, worlds, x_prev, x, n)

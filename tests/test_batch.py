@@ -234,21 +234,16 @@ def test_a_batch_never_lists_a_pair_of_triangles_of_different_worlds(device):
     origins = [batch.model.worlds.models[w].origin for w in range(3)]
     assert np.allclose(batch.positions(0) - origins[0], batch.positions(2) - origins[2])
     start = batch.model.worlds.triangle_start
-    rules = batch.constraints.self_intersection.rules
-    assert rules[1] is None
-    listed = 0
+    rules = batch.constraints.self_intersection
+    assert rules.rules[1] is None
+    listed = []
     for _ in range(5):
         batch.step(10)
-        pairs = []
-        for w, rule in enumerate(rules):
-            if rule is not None:
-                total = min(int(rule.pair_total.numpy()[0]), len(rule.near_pairs))
-                pairs.append(rule.near_pairs.numpy()[:total] + start[w])
-        pairs = np.concatenate(pairs)
+        pairs = rules.correction.listed_pairs()  # the batch's one list, in the batch's triangles
         world = np.searchsorted(start, pairs, side="right") - 1
         assert np.array_equal(world[:, 0], world[:, 1])
-        listed += len(pairs)
-    assert listed > 0
+        listed.append(np.bincount(world[:, 0], minlength=3))
+    assert all(n[0] > 0 and n[1] == 0 and n[2] > 0 for n in listed)
 
 
 def grown(subdivisions, seed, **model) -> tuple:
@@ -364,3 +359,42 @@ def test_batch_command_writes_each_scene_s_run_folder(tmp_path, device):
         status_alone = json.loads((alone / "run.json").read_text())["status"]
         status_batch = json.loads((together / "run.json").read_text())["status"]
         assert status_batch == status_alone.replace(str(alone), str(together))
+
+
+def test_worlds_pressed_into_contact_keep_their_own_lists_and_passes(device):
+    """Two ellipsoid phantoms grown fast into their skulls (outer and inner ellipsoid) and into
+    themselves, at different dt, one with a larger clearance and a pass budget of two, beside an
+    unconstrained world. The batch corrects them in one list and one loop, yet each rebuilds its
+    list, tests, corrects and falls back at its own steps, as it does alone (the two differ), and
+    its frames are its own bit for bit."""
+    a, b = (cw.make_phantom(subdivisions=3, seed=s, shape="ellipsoid") for s in (1, 2))
+    free = cw.make_phantom(subdivisions=2, seed=3)
+
+    def skull(mesh):
+        centre, reach = mesh.vertices.mean(axis=0), np.abs(mesh.vertices - mesh.vertices.mean(axis=0)).max(axis=0)
+        return {"ellipsoid": {"center": list(centre), "radii": list(1.12 * reach)},
+                "inner_ellipsoid": {"center": list(centre), "radii": list(0.35 * reach)}}
+
+    edges = b.topology.edges
+    wide = 0.02 * float(np.linalg.norm(b.vertices[edges[:, 0]] - b.vertices[edges[:, 1]], axis=1).mean())
+    solver = {"steps_per_frame": 10}
+    scenes = [
+        cw.Scene(mesh=a, model=fast_growth(a), skull=skull(a), self_intersection={}, solver={**solver, "dt": 1.0}),
+        cw.Scene(mesh=free, model=fast_growth(free), solver={**solver, "dt": 1.0}),
+        cw.Scene(mesh=b, model=fast_growth(b), skull=skull(b), self_intersection={"clearance": wide, "max_passes": 2},
+                 solver={**solver, "dt": 0.8}),
+    ]
+    batch = Batch(scenes, device=device)
+    alone = [cw.Simulation(s, device=device) for s in scenes]
+    seen = assert_worlds_match(batch, alone, [(10, True)] * 10)
+    together = batch.constraints.self_intersection.correction
+    stats = {}
+    for w in (0, 2):
+        own = alone[w].constraints.self_intersection.correction
+        for name in ("builds", "tests", "fallbacks", "pair_total", "delta", "overflow"):
+            assert same_bits(getattr(together, name).numpy()[w : w + 1], getattr(own, name).numpy()), (w, name)
+        stats[w] = (int(own.builds.numpy()[0]), [frame[w]["correction_passes"] for frame in seen])
+    assert stats[0][0] != stats[2][0] and stats[0][1] != stats[2][1]  # their own rebuild timing and passes
+    assert min(sum(stats[w][1]) for w in (0, 2)) > 0  # both in contact with themselves
+    assert int(together.fallbacks.numpy()[2]) > 0 == int(together.fallbacks.numpy()[0])  # its own budget ran out
+    assert int(together.builds.numpy()[1]) == 0 and "correction_passes" not in seen[-1][1]

@@ -9,7 +9,7 @@ import trimesh
 import warp as wp
 
 import cortexwarp as cw
-from cortexwarp.constraints import SelfIntersection
+from cortexwarp.constraints import IntersectionCorrection
 from cortexwarp.kernels import collision as C
 from constraint_checks import intersecting_pairs
 from constraint_checks import triangle_pair_intersects as cc_intersects
@@ -91,7 +91,7 @@ def test_parts_driven_into_each_other_never_intersect(device, make):
     assert_never_intersects(pairs, measures)
     assert "self_intersection" in sim.terms
     # Each step runs one test and one more per correction pass: the frames' passes add up to the rest.
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     steps = sim.step_count
     assert sum(m["correction_passes"] for m in measures) == int(si.tests.numpy()[0]) - steps > 0
     assert all(m["fallback_steps"] == 0 for m in measures) and int(si.fallbacks.numpy()[0]) == 0
@@ -107,7 +107,7 @@ def test_one_pass_then_the_fallback_still_keeps_the_rule(device):
     # vertex back to its previous position), which is valid by construction.
     sim, pairs, measures = simulate(two_spheres(), device, section={"max_passes": 1})
     assert_never_intersects(pairs, measures)
-    fallbacks = int(sim.constraints.self_intersection.fallbacks.numpy()[0])
+    fallbacks = int(sim.constraints.self_intersection.correction.fallbacks.numpy()[0])
     assert fallbacks > 0 and sum(m["fallback_steps"] for m in measures) == fallbacks  # counted, frame by frame
     assert all(m["correction_passes"] == 0 for m in measures)  # one test a step: no pass
 
@@ -130,7 +130,7 @@ def test_thickness_keeps_facing_parts_apart(device):
     # The flattened faces held apart are nearly coplanar neighbours: none may be taken for an
     # intersection (a false positive there is found again at the start-of-step positions, and
     # every later step falls back: the surface freezes).
-    assert int(padded.constraints.self_intersection.fallbacks.numpy()[0]) == 0
+    assert int(padded.constraints.self_intersection.correction.fallbacks.numpy()[0]) == 0
 
 
 def test_graph_replay_matches_plain_launches_bit_for_bit(device):
@@ -175,7 +175,7 @@ def test_the_pair_list_holds_every_near_pair(device):
     scene = cw.Scene(mesh=two_spheres(gap=0.3), model={"growth_rate": 0.0}, self_intersection={})
     sim = cw.Simulation(scene, device=device)
     sim.step(1)
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     x, faces = sim.positions() - sim.model.origin, sim.faces
     delta = float(si.delta.numpy()[0])
     total = int(si.pair_total.numpy()[0])
@@ -205,7 +205,7 @@ def test_the_list_is_rebuilt_only_after_a_vertex_moved_far(device):
         scene = cw.Scene(mesh=two_spheres(gap=3.0), model={"growth_rate": 0.0}, self_intersection={})
         sim = cw.Simulation(scene, device=device)
         approach(sim)
-        si = sim.constraints.self_intersection
+        si = sim.constraints.self_intersection.correction
         si.rebuild_every_step = every_step
         builds = []
         for _ in range(8):
@@ -224,18 +224,17 @@ def test_an_overflowing_list_falls_back_to_the_direct_search(device, monkeypatch
     # With room for one pair and one candidate, a build in contact overflows: its steps search the BVH directly,
     # which finds the same pairs, so the run is the same bit for bit and keeps the rule.
     reference, _, _ = simulate(two_spheres(), device, section={}, frames=4)
-    monkeypatch.setattr(SelfIntersection, "PAIRS_PER_TRIANGLE", 0)
-    monkeypatch.setattr(SelfIntersection, "CANDIDATES_PER_TRIANGLE", 0)
+    monkeypatch.setattr(IntersectionCorrection, "PAIRS_PER_TRIANGLE", 0)
+    monkeypatch.setattr(IntersectionCorrection, "CANDIDATES_PER_TRIANGLE", 0)
     sim, pairs, measures = simulate(two_spheres(), device, section={}, frames=4)
     assert_never_intersects(pairs, measures)
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     assert len(si.near_pairs) == len(si.candidates) == 1 and int(si.overflow.numpy()[0]) == 1
     assert np.array_equal(sim.positions(), reference.positions())
 
 
 def listed_pairs(si) -> set:
-    total = int(si.pair_total.numpy()[0])
-    return {tuple(int(i) for i in p) for p in si.near_pairs.numpy()[:total]}
+    return {tuple(int(i) for i in p) for p in si.listed_pairs()}
 
 
 def test_a_build_lists_the_same_pairs_whatever_its_rows_hold(device, monkeypatch):
@@ -243,12 +242,13 @@ def test_a_build_lists_the_same_pairs_whatever_its_rows_hold(device, monkeypatch
     # one at a time: rows of two (most triangles in contact have more partners, some fewer) must
     # give the same candidates and the same list as rows that hold them all, and the same run.
     def build(row):
-        monkeypatch.setattr(SelfIntersection, "CANDIDATE_ROW", row)
+        monkeypatch.setattr(IntersectionCorrection, "CANDIDATE_ROW", row)
         sim, pairs, measures = simulate(two_spheres(), device, section={}, frames=4)
-        si = sim.constraints.self_intersection
+        si = sim.constraints.self_intersection.correction
         x = sim.device_state.x
+        si.invalidate()
         si._build_list(x, x)
-        candidates = {tuple(int(i) for i in p) for p in si.candidates.numpy()[: int(si.candidate_total.numpy()[0])]}
+        candidates = {tuple(int(i) for i in p) for p in si.candidates.numpy()[: int(si.pair_list.candidate_total.numpy()[0])]}
         return sim, si, candidates, pairs, measures
 
     reference, full, full_candidates, _, _ = build(32)
@@ -257,7 +257,7 @@ def test_a_build_lists_the_same_pairs_whatever_its_rows_hold(device, monkeypatch
     partners = np.bincount([t for t, _ in full_candidates])
     assert np.any(partners > 2) and np.any((partners > 0) & (partners <= 2))  # both ways of appending
     assert int(full.overflow.numpy()[0]) == int(narrow.overflow.numpy()[0]) == 0
-    assert candidates == full_candidates and len(candidates) == int(narrow.candidate_total.numpy()[0])
+    assert candidates == full_candidates and len(candidates) == int(narrow.pair_list.candidate_total.numpy()[0])
     assert listed_pairs(narrow) == listed_pairs(full) and len(listed_pairs(full)) > 0
     assert np.array_equal(sim.positions(), reference.positions())
 
@@ -269,14 +269,14 @@ def test_a_build_far_over_capacity_stops_counting(device):
     # of every pair could pass the int32 range on a large mesh and wrap to a negative slot).
     scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={})
     sim = cw.Simulation(scene, device=device)
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     x = sim.device_state.x
-    si._motion.fill_(1.0e3)  # as if the step had moved a vertex 1 m: delta = 4 m
+    si.pair_list.motion.fill_(1.0e3)  # as if the step had moved a vertex 1 m: delta = 4 m
     si._build_list(x, x)
-    T, capacity = len(si.faces), len(si.candidates)
+    T, capacity = len(sim.faces), len(si.candidates)
     every_pair = T * (T - 1) // 2
     assert float(si.delta.numpy()[0]) == 4.0e3 and int(si.overflow.numpy()[0]) == 1
-    total = int(si.candidate_total.numpy()[0])
+    total = int(si.candidate_count.numpy()[0])
     assert capacity <= total <= capacity + (si.CANDIDATE_ROW + 1) * T < every_pair // 5
     faces = sim.faces
     for t, u in si.candidates.numpy():
@@ -291,7 +291,7 @@ def test_the_rest_state_follows_the_vertices_put_back(device):
     scene = cw.Scene(mesh=two_spheres(), model=fast, self_intersection={})
     sim = cw.Simulation(scene, device=device, graph=False)
     approach(sim)
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     state_in, state_out = step_until(sim, lambda: int(si.passes.numpy()[0]) > 1)  # a step that put vertices back
     expected = state_out.clone()
     sim.solver._update_rest_state(state_in, expected, sim.dt)
@@ -310,7 +310,7 @@ def test_the_step_marks_exactly_the_vertices_its_constraints_moved(device):
     sim = cw.Simulation(cw.Scene(mesh=two_spheres(), model=fast, self_intersection={}), device=device, graph=False)
     free = cw.Simulation(cw.Scene(mesh=two_spheres(), model=fast), device=device, graph=False)
     approach(sim)
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     state_in, state_out = step_until(sim, lambda: int(si.passes.numpy()[0]) > 1)
     free_out = state_in.clone()
     free.solver.step(state_in, free_out, sim.dt)
@@ -326,14 +326,14 @@ def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
     # With room for one hit, the first step in contact that finds two or more intersecting pairs
     # must end where it started (every moved vertex back, at rest): the valid state. With room
     # for the hits, the same step keeps the vertices that are not part of a pair where they moved.
-    room = SelfIntersection.HITS_PER_TRIANGLE
+    room = IntersectionCorrection.HITS_PER_TRIANGLE
 
     def first_step_with_hits(capacity_per_triangle):
-        monkeypatch.setattr(SelfIntersection, "HITS_PER_TRIANGLE", capacity_per_triangle)
+        monkeypatch.setattr(IntersectionCorrection, "HITS_PER_TRIANGLE", capacity_per_triangle)
         scene = cw.Scene(mesh=two_spheres(), model={"growth_rate": 0.0}, self_intersection={})
         sim = cw.Simulation(scene, device=device, graph=False)
         approach(sim)
-        si = sim.constraints.self_intersection
+        si = sim.constraints.self_intersection.correction
         si.count_work()
         hits = [0]
 
@@ -354,7 +354,7 @@ def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
     assert not state_out.v.numpy().any()  # every vertex moved in the step, so every one is at rest
     si, state_in, state_out = first_step_with_hits(room)
     assert (state_out.x.numpy() != state_in.x.numpy()).any(axis=1).sum() > 0
-    assert len(intersecting_pairs(state_out.x.numpy(), si.faces.numpy())) == 0
+    assert len(intersecting_pairs(state_out.x.numpy(), si.worlds.faces.numpy())) == 0
 
 
 def test_a_state_that_already_intersects_is_held_and_its_step_ends(device):
@@ -370,7 +370,7 @@ def test_a_state_that_already_intersects_is_held_and_its_step_ends(device):
     assert len(intersecting_pairs(x, sim.faces)) > 0
     approach(sim)
     sim.step(1)
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     np.testing.assert_array_equal(sim.device_state.x.numpy(), x)
     assert int(si.fallbacks.numpy()[0]) == 1 and int(si.tests.numpy()[0]) == passes
     measures = sim.measures()
@@ -389,7 +389,7 @@ def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
     approach(sim)
     noise = np.random.default_rng(0).standard_normal((mesh.num_vertices, 3))
     sim.device_state.v.assign(sim.device_state.v.numpy() + (1.5 * SPEED * noise).astype(np.float32))
-    si = sim.constraints.self_intersection
+    si = sim.constraints.self_intersection.correction
     full_pass, found_pairs = si._pass, []
 
     def checked_pass(x_prev, x, v, constrained, moved, ring):
@@ -398,8 +398,8 @@ def test_a_test_after_a_correction_finds_every_intersecting_pair(device):
         if int(si.tests.numpy()[0]) == tests + 1:  # a test after a correction (not the first, idle or the fallback)
             # it tested the positions it leaves in x: the last test's hits are back, its own are not yet
             slot = ring[2]
-            start = int(si.pass_first.numpy()[slot])
-            found = sorted(map(tuple, si.hits.numpy()[start : start + int(si.pass_hits.numpy()[slot])].tolist()))
+            start = int(si.ring["pass_first"].numpy()[slot])
+            found = sorted(map(tuple, si.hits.numpy()[start : start + int(si.ring["pass_stored"].numpy()[slot])].tolist()))
             expected = sorted(map(tuple, intersecting_pairs(x.numpy(), sim.faces).tolist()))
             assert found == expected, (found, expected)
             found_pairs.append(len(found))
@@ -539,12 +539,13 @@ def test_later_passes_find_the_same_pairs_through_the_rows_as_through_the_whole_
         scene = cw.Scene(mesh=two_spheres(subdivisions=3), model={"growth_rate": 0.0}, self_intersection={})
         sim = cw.Simulation(scene, device=device, graph=False)
         approach(sim)
-        si = sim.constraints.self_intersection
+        si = sim.constraints.self_intersection.correction
         si.count_work()
         read_rows = 0
         for _ in range(60):
             if whole_list:
                 si.row_overflow.fill_(1)
+                si.pair_list.row_overflowed.fill_(1)
             tests = int(si.tests.numpy()[0])
             sim.step(1)
             passes = int(si.tests.numpy()[0]) - tests - 1
