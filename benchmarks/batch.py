@@ -15,6 +15,8 @@ per measurement (to stdout, or appended to ``--json FILE``), a table at the end.
     python benchmarks/batch.py --devices cpu --worlds 1,2,4 --json batch-cpu.jsonl
     python benchmarks/batch.py --variants none,ellipsoid --json batch.jsonl   # each world in its own skull too
     python benchmarks/batch.py --variants none,ellipsoid+self --worlds 1,16,64,256 --json batch.jsonl  # and self-intersection
+    python benchmarks/batch.py --variants ellipsoid+self-contact --worlds 1,256 --json batch.jsonl  # pressed into contact
+    python benchmarks/batch.py --variants phantom,phantom-skull --worlds 256 --devices cuda:0 --json batch.jsonl  # whole runs
     python benchmarks/batch.py --integrator newmark-implicit --json batch.jsonl  # implicit worlds (no skull)
 
 Meshes: ``--seeds N`` distinct phantoms are built (each takes about a second
@@ -35,37 +37,63 @@ import numpy as np
 import warp as wp
 
 import cortexwarp as cw
-from step import emit, skull_sections  # benchmarks/step.py, beside this script
+from step import CONTACT_WARMUP, COUNTERS, emit, fast_growth, skull_sections  # benchmarks/step.py, beside this script
 
 
-VARIANTS = ("none", "ellipsoid", "ellipsoid+self")
+VARIANTS = ("none", "ellipsoid", "ellipsoid+self", "ellipsoid+self-contact", "phantom", "phantom-skull")
 """``none``: unconstrained worlds; ``ellipsoid``: each world in its own ellipsoid skull around an
 inner forbidden ellipsoid, as ``benchmarks/step.py`` builds them (the mesh shrunk to fit where
 it must, ``skull.fit = "shrink"``); ``ellipsoid+self``: that skull and each world's own
-``[self_intersection]`` rule."""
+``[self_intersection]`` rule; ``ellipsoid+self-contact``: the same, grown fast into the skull and
+into itself for ``CONTACT_WARMUP`` time units first (untimed), as ``benchmarks/step.py``'s
+``+self-contact``. ``phantom`` and ``phantom-skull``: whole runs of ``scenes/phantom.toml`` and
+``scenes/phantom-skull.toml`` (skull and self-intersection), world w with ``mesh.phantom.seed =
+w % N``, every frame after the first (which captures the graph) timed (``--frames``: that many),
+at the scene's ``steps_per_frame``: what a run of the scene costs, from the free surface to the
+folded one pressed into its skull and into itself."""
+SCENE_VARIANTS = {"phantom": "phantom.toml", "phantom-skull": "phantom-skull.toml"}
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
 def measure(
-    meshes: list, worlds: int, device: str, frames: int, steps_per_frame: int, variant: str = "none",
-    integrator: str = "newmark-explicit",
+    meshes: list, worlds: int, device: str, frames: int | None, steps_per_frame: int, variant: str = "none",
+    integrator: str = "newmark-explicit", subdivisions: int = 5,
 ) -> dict:
     t0 = time.perf_counter()
-    sections = [skull_sections(variant, mesh, Path(".")) for mesh in meshes]
-    for section in sections:
-        if "skull" in section:
-            section["skull"]["fit"] = "shrink"  # the fetal phantom's lobes may reach past the ellipsoid
-    scenes = [
-        cw.Scene(
-            mesh=meshes[w % len(meshes)], solver={"steps_per_frame": steps_per_frame, "integrator": integrator},
-            **sections[w % len(meshes)],
-        )
-        for w in range(worlds)
-    ]
+    if variant in SCENE_VARIANTS:
+        overrides = {"mesh.phantom.subdivisions": subdivisions, "solver.integrator": integrator}
+        if variant == "phantom-skull":
+            overrides["skull.fit"] = "shrink"  # another seed's lobes may reach past the scene's ellipsoid
+        scenes = [
+            cw.load_scene(SCENES / SCENE_VARIANTS[variant], overrides={**overrides, "mesh.phantom.seed": w % len(meshes)})
+            for w in range(worlds)
+        ]
+        steps_per_frame = int(scenes[0].solver.steps_per_frame)
+        frames = frames or int(scenes[0].solver.frames) - 1
+    else:
+        sections = [skull_sections(variant, mesh, Path(".")) for mesh in meshes]
+        for section in sections:
+            if "skull" in section:
+                section["skull"]["fit"] = "shrink"  # the fetal phantom's lobes may reach past the ellipsoid
+        contact = variant.endswith("-contact")
+        scenes = [
+            cw.Scene(
+                mesh=meshes[w % len(meshes)], model=fast_growth(meshes[w % len(meshes)]) if contact else {},
+                solver={"steps_per_frame": steps_per_frame, "integrator": integrator}, **sections[w % len(meshes)],
+            )
+            for w in range(worlds)
+        ]
     batch = cw.Batch(scenes, device=device)
     setup = time.perf_counter() - t0
     compile_before = batch.compile_time
     batch.step(steps_per_frame, check=False)  # captures the frame graph
+    if variant.endswith("-contact"):
+        for _ in range(int(np.ceil(CONTACT_WARMUP / (batch.dt[0] * steps_per_frame)))):
+            batch.step(steps_per_frame, check=False)
     wp.synchronize_device(device)
+    rules = batch.constraints.self_intersection if batch.constraints is not None else None
+    si = rules.correction if rules is not None else None
+    before = {name: getattr(si, name).numpy().copy() for name in COUNTERS} if si else {}
     times = []
     for _ in range(frames):
         t = time.perf_counter()
@@ -74,10 +102,15 @@ def measure(
         times.append(time.perf_counter() - t)
     stats = batch.solver.world_stats()  # implicit: each world's iterations over every step so far
     steps = sum(st.get("steps", 0) for st in stats)
+    per_world_step = {  # the self-intersection statistics of the timed steps, over every world
+        f"{name}_per_world_step": float((getattr(si, name).numpy() - before[name]).sum()) / (worlds * frames * steps_per_frame)
+        for name in COUNTERS
+    } if si else {}
+    listed = int(si.listed.numpy()[0]) / batch.model.num_triangles if si else None
     t = time.perf_counter()
     batch.step(0, check=True)  # the monitor of every world alone (and the copy of the state it keeps)
     checked = time.perf_counter() - t
-    per_step = float(np.median(times)) / steps_per_frame
+    per_step = float(np.mean(times) if variant in SCENE_VARIANTS else np.median(times)) / steps_per_frame
     triangles = batch.model.num_triangles
     assert all(s == "running" for s in batch.status()), batch.status()
     row = {
@@ -94,6 +127,8 @@ def measure(
         "dt": batch.dt[0],
         "steps_per_frame": steps_per_frame,
         "frames_timed": frames,
+        **per_world_step,
+        "listed_per_triangle": listed,
         "us_per_batched_step": per_step * 1e6,
         "ns_per_triangle_step": per_step * 1e9 / triangles,
         "device_bytes_per_triangle": batch.device_bytes / triangles,
@@ -141,7 +176,8 @@ def main(argv=None) -> int:
         for variant in variants:
             single = None  # us per step of B = 1 on this device, once measured
             for worlds in (int(b) for b in sizes.split(",")):
-                row = measure(meshes, worlds, device, frames, spf, variant, args.integrator)
+                timed = args.frames if variant in SCENE_VARIANTS else frames  # a whole run unless --frames
+                row = measure(meshes, worlds, device, timed, spf, variant, args.integrator, args.subdivisions)
                 if worlds == 1:
                     single = row["us_per_batched_step"]
                 row["throughput_vs_1"] = worlds * single / row["us_per_batched_step"] if single else None

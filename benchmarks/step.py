@@ -92,6 +92,14 @@ limit where that is smaller: finer phantoms are stiffer (the limit is 0.23 at 20
 surface."""
 
 
+def fast_growth(mesh: cw.TriangleMesh) -> dict:
+    """The ``[model]`` of ``+self-contact``, as tests/test_skull.py's fast growth: 100 x the
+    paper's rate, toward 10 x the mean triangle area."""
+    p = mesh.vertices[mesh.faces]
+    mean_area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).mean()
+    return {"growth_rate": 0.2, "carrying_capacity": 10.0 * mean_area}
+
+
 def skull_sections(variant: str, mesh: cw.TriangleMesh, folder: Path) -> dict:
     """The scene sections of a benchmark variant for the phantom ``mesh``."""
     sections = {}
@@ -214,11 +222,7 @@ def work_profile(sim: cw.Simulation, steps: int = PROFILED_STEPS) -> dict:
 def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, variant: str = "none", folder: Path = Path(".")) -> dict:
     t0 = time.perf_counter()
     mesh = cw.make_phantom(subdivisions=subdivisions, shape="ellipsoid")
-    model = {}
-    if variant.endswith("-contact"):  # as tests/test_skull.py's fast growth: 100 x the paper's rate, toward 10 x the area
-        p = mesh.vertices[mesh.faces]
-        mean_area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).mean()
-        model = {"growth_rate": 0.2, "carrying_capacity": 10.0 * mean_area}
+    model = fast_growth(mesh) if variant.endswith("-contact") else {}
     sections = skull_sections(variant, mesh, folder)
     scene = cw.Scene(mesh=mesh, model=model, solver={"steps_per_frame": steps_per_frame}, **sections)
     sim = cw.Simulation(scene, device=device)

@@ -591,10 +591,17 @@ class IntersectionCorrection:
         )
 
     def _correction(self) -> C.Correction:
-        """The :class:`~cortexwarp.kernels.collision.Correction` of the arrays above (its fields are named after them)."""
+        """The :class:`~cortexwarp.kernels.collision.Correction` of the arrays above, with its
+        :class:`~cortexwarp.kernels.collision.Hits` (their fields are named after them)."""
+        value = lambda name: self.ring[name] if name in self.ring else getattr(self, name)  # noqa: E731
+        h = C.Hits()
+        for name in C.Hits.vars:
+            setattr(h, name, value(name))
         n = C.Correction()
+        n.h = h
         for name in C.Correction.vars:
-            setattr(n, name, self.ring[name] if name in self.ring else getattr(self, name))
+            if name != "h":
+                setattr(n, name, value(name))
         return n
 
     @staticmethod
@@ -635,8 +642,9 @@ class IntersectionCorrection:
 
     def arrays(self):
         """Every device array the correction holds (its share of :attr:`Batch.device_bytes <cortexwarp.Batch.device_bytes>`)."""
-        structs = (self.worlds, self.pair_list, self.correction, self.step_start)
-        for value in (*vars(self).values(), *self.ring.values(), *(getattr(s, f) for s in structs for f in type(s).vars)):
+        structs = ((self.worlds, C.Worlds), (self.pair_list, C.PairList), (self.correction, C.Correction),
+                   (self.correction.h, C.Hits), (self.step_start, C.StepStart))
+        for value in (*vars(self).values(), *self.ring.values(), *(getattr(s, f) for s, kind in structs for f in kind.vars)):
             if isinstance(value, wp.array):
                 yield value
 

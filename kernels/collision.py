@@ -1063,7 +1063,7 @@ def has_moved(i: int, x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3
 # --------------------------------------------------------------------------- the correction passes
 
 COUNTS = 32
-"""Length of :attr:`Correction.counts` when the passes count their work (:data:`COUNT_NAMES`)."""
+"""Length of :attr:`Hits.counts` when the passes count their work (:data:`COUNT_NAMES`)."""
 COUNT_NAMES = (
     "passes", "pairs_scanned", "pairs_tested", "exact_tests", "distances", "hits", "vertices_written_back",
     "idle_passes", "fallback_passes", "separated",
@@ -1089,13 +1089,9 @@ CORRECTING = wp.constant(3)
 
 
 @wp.struct
-class Correction:
-    """What a step's correction passes (:func:`correction_pass`) read and write.
-
-    The passes hand their results on through a ring of three slots: a pass reads the slot of the
-    pass before it, writes its own and clears the third (the next pass's), so that no thread
-    reads what another thread of its launch writes. A slot holds the pass's results for the
-    whole batch (``pass_*``) and for each world (``world_*``)."""
+class Hits:
+    """What a test of a pair writes when it finds the pair in contact (:func:`test_pair`), per
+    ring slot of the pass that tests (for the whole batch, ``pass_*``, and per world, ``world_*``)."""
 
     hits: wp.array(dtype=wp.vec2i)
     """(H,) vec2i the pairs (t, u) in contact found by the step's tests, pass after pass, every
@@ -1105,22 +1101,11 @@ class Correction:
     test to the loop; slot 0 is the correction loop's condition."""
     pass_stored: wp.array(dtype=wp.int32)
     """(3,) int32 per ring slot: the hits its pass stored in ``hits``."""
-    pass_first: wp.array(dtype=wp.int32)
-    """(3,) int32 per ring slot: where its pass's hits begin in ``hits``."""
-    pass_stamp: wp.array(dtype=wp.int32)
-    """(3,) int32 per ring slot: its pass's stamp (from ``clock``, which only grows, so a stamp
-    left from an earlier step is below every stamp of this one)."""
     pass_fallback: wp.array(dtype=wp.int32)
     """(3,) int32 per ring slot: 1 if a world falls back after its pass."""
-    pass_pending: wp.array(dtype=wp.int32)
-    """(3,) int32 per ring slot: 1 if a world's first test follows its pass (the build's)."""
     world_found: wp.array2d(dtype=wp.int32)
     """(3, B) int32 per ring slot and world: the pairs in contact its pass found (stored or not);
-    1 with ``world_number`` 0 for a world whose first test waits for the build."""
-    world_first: wp.array2d(dtype=wp.int32)
-    """(3, B) int32 per ring slot and world: the world's hits found by the step before that pass."""
-    world_number: wp.array2d(dtype=wp.int32)
-    """(3, B) int32 per ring slot and world: that pass's test number within the world's step (1: the first)."""
+    1 with ``Correction.world_number`` 0 for a world whose first test waits for the build."""
     world_fallback: wp.array2d(dtype=wp.int32)
     """(3, B) int32 per ring slot and world: 1 if the world falls back after that pass."""
     touched: wp.array2d(dtype=wp.int32)
@@ -1130,6 +1115,32 @@ class Correction:
     put_back: wp.array(dtype=wp.int32)
     """(V,) int32 per vertex: 0, or the stamp of the pass that put it back (cleared by
     :func:`start_correction`)."""
+    counts: wp.array(dtype=wp.int64)
+    """(COUNTS,) int64 the passes' work (:data:`COUNT_NAMES`), or (0,): not counted."""
+
+
+@wp.struct
+class Correction:
+    """What a step's correction passes (:func:`correction_pass`) read and write.
+
+    The passes hand their results on through a ring of three slots: a pass reads the slot of the
+    pass before it, writes its own and clears the third (the next pass's), so that no thread
+    reads what another thread of its launch writes. A slot holds the pass's results for the
+    whole batch (``pass_*``) and for each world (``world_*``)."""
+
+    h: Hits
+    """What the tests write."""
+    pass_first: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: where its pass's hits begin in ``hits``."""
+    pass_stamp: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: its pass's stamp (from ``clock``, which only grows, so a stamp
+    left from an earlier step is below every stamp of this one)."""
+    pass_pending: wp.array(dtype=wp.int32)
+    """(3,) int32 per ring slot: 1 if a world's first test follows its pass (the build's)."""
+    world_first: wp.array2d(dtype=wp.int32)
+    """(3, B) int32 per ring slot and world: the world's hits found by the step before that pass."""
+    world_number: wp.array2d(dtype=wp.int32)
+    """(3, B) int32 per ring slot and world: that pass's test number within the world's step (1: the first)."""
     clock: wp.array(dtype=wp.int32)
     """(1,) int32 the stamp of the latest pass that found pairs or followed one (the step's first
     test stamps one more: a first test that finds nothing writes no stamp, and one that does is
@@ -1141,25 +1152,23 @@ class Correction:
     """(B,) int32 each, the statistics of tests run and steps fallen back, per world."""
     frame_counts: wp.array2d(dtype=wp.int32)
     """(B, 2) int32 each world's correction passes and fallback steps since the frame's reset."""
-    counts: wp.array(dtype=wp.int64)
-    """(COUNTS,) int64 the passes' work (:data:`COUNT_NAMES`), or (0,): not counted."""
 
 
 @wp.func
-def count(n: Correction, what: int, amount: int):
-    """Add ``amount`` to ``n.counts[what]`` if the passes count their work."""
-    if n.counts.shape[0] > 0:
-        wp.atomic_add(n.counts, what, wp.int64(amount))
+def count(h: Hits, what: int, amount: int):
+    """Add ``amount`` to ``h.counts[what]`` if the passes count their work."""
+    if h.counts.shape[0] > 0:
+        wp.atomic_add(h.counts, what, wp.int64(amount))
 
 
 @wp.func
 def world_mode(n: Correction, slot: int, w: int):
     """World w's part in the pass that reads ring slot ``slot``: IDLE, PENDING, FALLBACK or CORRECTING."""
-    if n.world_found[slot, w] == 0:
+    if n.h.world_found[slot, w] == 0:
         return IDLE
     if n.world_number[slot, w] == 0:
         return PENDING
-    if n.world_fallback[slot, w] != 0:
+    if n.h.world_fallback[slot, w] != 0:
         return FALLBACK
     return CORRECTING
 
@@ -1180,27 +1189,29 @@ def flag_put_back(
     i: int,
     stamp: int,
     slot_out: int,
-    worlds: Worlds,
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
     x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
-    n: Correction,
+    h: Hits,
 ):
     """Vertex i of a hit of the pass of ``stamp`` (ring slot ``slot_out``): put back from the next test on (its
     ``put_back`` flag, unless an earlier pass flagged it); if that moves it, its triangles are
     stamped for the next test, which tests only the pairs of stamped triangles. Threads that flag
     the same vertex write the same values."""
-    flag = n.put_back[i]
+    flag = h.put_back[i]
     if flag != 0 and flag != stamp:
         return
-    n.put_back[i] = stamp
+    h.put_back[i] = stamp
     if has_moved(i, x_prev, x):  # x[i] is untouched: no pass has put vertex i back
-        for k in range(worlds.vertex_triangle_start[i], worlds.vertex_triangle_start[i + 1]):
-            n.touched[slot_out, worlds.vertex_triangles[k] // 3] = stamp
+        for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
+            h.touched[slot_out, vertex_triangles[k] // 3] = stamp
 
 
 @wp.struct
 class PassTest:
-    """What a pass's test of world w's pairs needs besides the pair: where it stands in the step."""
+    """What a pass's test of world w's pairs needs besides the pair: where it stands in the step,
+    and the world's rule."""
 
     w: int
     """The pairs' world."""
@@ -1214,10 +1225,25 @@ class PassTest:
     """The stamp of the pass before (the positions the test sees are those after it)."""
     slot_out: int
     """The pass's ring slot."""
+    clearance: float
+    max_passes: int
+    hit_room: int
+    """The world's clearance [mm], pass budget and room for hits."""
 
 
 @wp.func
-def test_pair(t: int, u: int, f: wp.vec3i, g: wp.vec3i, p: PassTest, worlds: Worlds, x_prev: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3), n: Correction):
+def test_pair(
+    t: int,
+    u: int,
+    f: wp.vec3i,
+    g: wp.vec3i,
+    p: PassTest,
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    h: Hits,
+):
     """Test the pair (t, u) of world ``p.w`` at the positions after the pass of stamp ``p.before``:
     in contact if it intersects, or lies closer than the world's clearance [mm] with a vertex away
     from its start-of-step position (a pair the step has not moved keeps the distance it started
@@ -1225,26 +1251,25 @@ def test_pair(t: int, u: int, f: wp.vec3i, g: wp.vec3i, p: PassTest, worlds: Wor
     for another pass (a correction while fewer than the world's ``max_passes`` tests have run and
     its hits fit, else the world's fallback), and its six vertices are flagged
     (:func:`flag_put_back`)."""
-    w = p.w
     stamp = p.before + 1
     a, b, c, q0, q1, q2 = pair_corners(x, f, g)
     if p.number > 1:  # the step's first test runs before any put-back: x is what it sees
-        a = seen(f[0], p.before, x_prev, x, n.put_back)
-        b = seen(f[1], p.before, x_prev, x, n.put_back)
-        c = seen(f[2], p.before, x_prev, x, n.put_back)
-        q0 = seen(g[0], p.before, x_prev, x, n.put_back)
-        q1 = seen(g[1], p.before, x_prev, x, n.put_back)
-        q2 = seen(g[2], p.before, x_prev, x, n.put_back)
-    stage = contact_stage(a, b, c, q0, q1, q2, worlds.clearance[w])
-    if n.counts.shape[0] > 0:
-        count(n, 2, 1)
-        count(n, COUNT_TESTED_BY_PASS + wp.min(p.number, 8) - 1, 1)
+        a = seen(f[0], p.before, x_prev, x, h.put_back)
+        b = seen(f[1], p.before, x_prev, x, h.put_back)
+        c = seen(f[2], p.before, x_prev, x, h.put_back)
+        q0 = seen(g[0], p.before, x_prev, x, h.put_back)
+        q1 = seen(g[1], p.before, x_prev, x, h.put_back)
+        q2 = seen(g[2], p.before, x_prev, x, h.put_back)
+    stage = contact_stage(a, b, c, q0, q1, q2, p.clearance)
+    if h.counts.shape[0] > 0:
+        count(h, 2, 1)
+        count(h, COUNT_TESTED_BY_PASS + wp.min(p.number, 8) - 1, 1)
         if stage != BOXES_APART and stage != APART_SEPARATED:
-            count(n, 3, 1)
+            count(h, 3, 1)
         if stage == APART_SEPARATED:
-            count(n, 9, 1)
+            count(h, 9, 1)
         if stage == APART_DISTANCE or stage == NEAR_DISTANCE:
-            count(n, 4, 1)
+            count(h, 4, 1)
     hit = stage == MEETS
     if stage == NEAR_DISTANCE:
         hit = (
@@ -1253,24 +1278,24 @@ def test_pair(t: int, u: int, f: wp.vec3i, g: wp.vec3i, p: PassTest, worlds: Wor
         )
     if not hit:
         return
-    count(n, 5, 1)
-    count(n, COUNT_HITS_BY_PASS + wp.min(p.number, 8) - 1, 1)
-    n.pass_found[p.slot_out] = 1
-    mine = p.first_hit + wp.atomic_add(n.world_found, p.slot_out, w, 1)
-    if mine < worlds.hit_room[w]:
-        slot = p.store_base + wp.atomic_add(n.pass_stored, p.slot_out, 1)
-        if slot < n.hits.shape[0]:
-            n.hits[slot] = wp.vec2i(t, u)
-    if p.number >= worlds.max_passes[w] or mine >= worlds.hit_room[w]:
-        n.world_fallback[p.slot_out, w] = 1
-        n.pass_fallback[p.slot_out] = 1
+    count(h, 5, 1)
+    count(h, COUNT_HITS_BY_PASS + wp.min(p.number, 8) - 1, 1)
+    h.pass_found[p.slot_out] = 1
+    mine = p.first_hit + wp.atomic_add(h.world_found, p.slot_out, p.w, 1)
+    if mine < p.hit_room:
+        slot = p.store_base + wp.atomic_add(h.pass_stored, p.slot_out, 1)
+        if slot < h.hits.shape[0]:
+            h.hits[slot] = wp.vec2i(t, u)
+    if p.number >= p.max_passes or mine >= p.hit_room:
+        h.world_fallback[p.slot_out, p.w] = 1
+        h.pass_fallback[p.slot_out] = 1
     for corner in range(3):
-        flag_put_back(f[corner], stamp, p.slot_out, worlds, x_prev, x, n)
-        flag_put_back(g[corner], stamp, p.slot_out, worlds, x_prev, x, n)
+        flag_put_back(f[corner], stamp, p.slot_out, vertex_triangle_start, vertex_triangles, x_prev, x, h)
+        flag_put_back(g[corner], stamp, p.slot_out, vertex_triangle_start, vertex_triangles, x_prev, x, h)
 
 
 @wp.func
-def pass_test(n: Correction, slot_in: int, w: int, mode: int, before: int, store_base: int, slot_out: int):
+def pass_test(worlds: Worlds, n: Correction, slot_in: int, w: int, mode: int, before: int, store_base: int, slot_out: int):
     """The :class:`PassTest` of world w in the pass that reads ``slot_in``, in ``mode``."""
     p = PassTest()
     p.w = w
@@ -1278,10 +1303,13 @@ def pass_test(n: Correction, slot_in: int, w: int, mode: int, before: int, store
     p.first_hit = 0
     if mode == CORRECTING:
         p.number = n.world_number[slot_in, w] + 1
-        p.first_hit = n.world_first[slot_in, w] + n.world_found[slot_in, w]
+        p.first_hit = n.world_first[slot_in, w] + n.h.world_found[slot_in, w]
     p.store_base = store_base
     p.before = before
     p.slot_out = slot_out
+    p.clearance = worlds.clearance[w]
+    p.max_passes = worlds.max_passes[w]
+    p.hit_room = worlds.hit_room[w]
     return p
 
 
@@ -1343,13 +1371,13 @@ def correction_pass(
     slot_free = ring[3]
     B = worlds.has.shape[0]
     if k == 0:
-        n.pass_found[slot_free] = 0
-        n.pass_stored[slot_free] = 0
-        n.pass_fallback[slot_free] = 0
+        n.h.pass_found[slot_free] = 0
+        n.h.pass_stored[slot_free] = 0
+        n.h.pass_fallback[slot_free] = 0
         n.pass_pending[slot_free] = 0
     for w in range(k, B, threads):
-        n.world_found[slot_free, w] = 0
-        n.world_fallback[slot_free, w] = 0
+        n.h.world_found[slot_free, w] = 0
+        n.h.world_fallback[slot_free, w] = 0
     first = ring[0] != 0
     before = int(0)
     store_base = int(0)
@@ -1362,23 +1390,23 @@ def correction_pass(
             if worlds.has[w] == 0:
                 continue
             if pair_list.rebuild[w] != 0:  # the list is stale: the loop builds it, then tests
-                n.world_found[slot_out, w] = 1
+                n.h.world_found[slot_out, w] = 1
                 n.world_number[slot_out, w] = 0
-                n.pass_found[slot_out] = 1
+                n.h.pass_found[slot_out] = 1
                 n.pass_pending[slot_out] = 1
             else:
                 n.world_number[slot_out, w] = 1
                 n.world_first[slot_out, w] = 0
-                count(n, 0, 1)
+                count(n.h, 0, 1)
         if pair_list.stale[0] == worlds.rules:  # every list is stale: nothing to test yet
             return
     else:
-        if n.pass_found[slot_in] == 0:
+        if n.h.pass_found[slot_in] == 0:
             if k == 0:
-                count(n, 7, 1)
+                count(n.h, 7, 1)
             return
         before = n.pass_stamp[slot_in]
-        store_base = n.pass_first[slot_in] + n.pass_stored[slot_in]
+        store_base = n.pass_first[slot_in] + n.h.pass_stored[slot_in]
         if k == 0:
             n.pass_first[slot_out] = store_base
             n.pass_stamp[slot_out] = before + 1
@@ -1388,31 +1416,31 @@ def correction_pass(
             if mode == PENDING:
                 n.world_number[slot_out, w] = 1
                 n.world_first[slot_out, w] = 0
-                count(n, 0, 1)
+                count(n.h, 0, 1)
             elif mode == FALLBACK:
                 n.fallbacks[w] = n.fallbacks[w] + 1
                 n.frame_counts[w, 1] = n.frame_counts[w, 1] + 1
-                count(n, 8, 1)
+                count(n.h, 8, 1)
             elif mode == CORRECTING:
                 number = n.world_number[slot_in, w] + 1
                 n.passes[w] = number
                 n.tests[w] = n.tests[w] + 1
                 n.frame_counts[w, 0] = n.frame_counts[w, 0] + 1
                 n.world_number[slot_out, w] = number
-                n.world_first[slot_out, w] = n.world_first[slot_in, w] + n.world_found[slot_in, w]
-                count(n, 0, 1)
-        if n.pass_fallback[slot_in] != 0:
+                n.world_first[slot_out, w] = n.world_first[slot_in, w] + n.h.world_found[slot_in, w]
+                count(n.h, 0, 1)
+        if n.h.pass_fallback[slot_in] != 0:
             for i in range(k, x.shape[0], threads):
                 if world_mode(n, slot_in, worlds.vertex_world[i]) != FALLBACK:
                     continue
                 if has_moved(i, x_prev, x):  # the vertices of earlier passes are back already
-                    put_vertex_back(i, x_prev, x, v, constrained, n.put_back)
+                    put_vertex_back(i, x_prev, x, v, constrained, n.h.put_back)
                     moved[i] = 1
-                elif n.put_back[i] == before:  # flagged by the last test, whose hits stay
-                    n.put_back[i] = 0
+                elif n.h.put_back[i] == before:  # flagged by the last test, whose hits stay
+                    n.h.put_back[i] = 0
         begin = n.pass_first[slot_in]
-        for j in range(k, 6 * n.pass_stored[slot_in], threads):
-            tu = n.hits[begin + j // 6]
+        for j in range(k, 6 * n.h.pass_stored[slot_in], threads):
+            tu = n.h.hits[begin + j // 6]
             if world_mode(n, slot_in, worlds.triangle_world[tu[0]]) != CORRECTING:
                 continue
             corner = j % 6
@@ -1423,7 +1451,7 @@ def correction_pass(
             v[i] = wp.vec3(0.0)
             constrained[i] = 1
             moved[i] = 1
-            count(n, 6, 1)
+            count(n.h, 6, 1)
     if first or n.pass_pending[slot_in] != 0 or pair_list.row_overflowed[0] != 0:
         # the list: every pair of a world whose first test this is (in the step's first test, of
         # each world whose list holds), the pairs of the stamped triangles of a world with a row
@@ -1431,7 +1459,7 @@ def correction_pass(
         for slot in range(k, pair_list.listed[0], threads):
             tu = pair_list.pairs[slot]
             w = worlds.triangle_world[tu[0]]
-            count(n, 1, 1)
+            count(n.h, 1, 1)
             mode = PENDING
             if first:
                 if pair_list.rebuild[w] != 0:
@@ -1443,35 +1471,35 @@ def correction_pass(
                 if mode == CORRECTING:
                     if pair_list.row_overflow[w] == 0:
                         continue
-                    if n.touched[slot_in, tu[0]] != before and n.touched[slot_in, tu[1]] != before:
+                    if n.h.touched[slot_in, tu[0]] != before and n.h.touched[slot_in, tu[1]] != before:
                         continue
                 elif mode != PENDING:
                     continue
             test_pair(
-                tu[0], tu[1], worlds.faces[tu[0]], worlds.faces[tu[1]], pass_test(n, slot_in, w, mode, before, store_base, slot_out),
-                worlds, x_prev, x, n,
+                tu[0], tu[1], worlds.faces[tu[0]], worlds.faces[tu[1]], pass_test(worlds, n, slot_in, w, mode, before, store_base, slot_out),
+                worlds.vertex_triangle_start, worlds.vertex_triangles, x_prev, x, n.h,
             )
     if first:
         return
     # the pairs of the stamped triangles, from the triangles' rows: each pair once, from the
     # row of its smaller triangle unless only the larger is stamped (t < u kept in each test)
     for t in range(k, worlds.faces.shape[0], threads):
-        if n.touched[slot_in, t] != before:
+        if n.h.touched[slot_in, t] != before:
             continue
         w = worlds.triangle_world[t]
         if pair_list.overflow[w] != 0 or pair_list.row_overflow[w] != 0:
             continue
         if world_mode(n, slot_in, w) != CORRECTING:
             continue
-        p = pass_test(n, slot_in, w, CORRECTING, before, store_base, slot_out)
+        p = pass_test(worlds, n, slot_in, w, CORRECTING, before, store_base, slot_out)
         for j in range(wp.min(pair_list.row_count[t], pair_list.rows.shape[1])):
             u = pair_list.rows[t, j]
-            count(n, 1, 1)
-            if u < t and n.touched[slot_in, u] == before:
+            count(n.h, 1, 1)
+            if u < t and n.h.touched[slot_in, u] == before:
                 continue
             low = wp.min(t, u)
             high = wp.max(t, u)
-            test_pair(low, high, worlds.faces[low], worlds.faces[high], p, worlds, x_prev, x, n)
+            test_pair(low, high, worlds.faces[low], worlds.faces[high], p, worlds.vertex_triangle_start, worlds.vertex_triangles, x_prev, x, n.h)
     if pair_list.overflowed[0] == 0:
         return
     # the worlds whose build overflowed: each triangle's partners from its world's BVH
@@ -1482,11 +1510,11 @@ def correction_pass(
         mode = world_mode(n, slot_in, w)
         if mode != PENDING and mode != CORRECTING:
             continue
-        p = pass_test(n, slot_in, w, mode, before, store_base, slot_out)
+        p = pass_test(worlds, n, slot_in, w, mode, before, store_base, slot_out)
         f = worlds.faces[t]
-        a = seen(f[0], before, x_prev, x, n.put_back)
-        b = seen(f[1], before, x_prev, x, n.put_back)
-        c = seen(f[2], before, x_prev, x, n.put_back)
+        a = seen(f[0], before, x_prev, x, n.h.put_back)
+        b = seen(f[1], before, x_prev, x, n.h.put_back)
+        c = seen(f[2], before, x_prev, x, n.h.put_back)
         h = wp.vec3(LIST_SLACK * pair_list.delta[w] + worlds.clearance[w])
         root = wp.bvh_get_group_root(pair_list.bvh, w)
         query = wp.bvh_query_aabb(pair_list.bvh, wp.min(wp.min(a, b), c) - h, wp.max(wp.max(a, b), c) + h, root)
@@ -1494,11 +1522,11 @@ def correction_pass(
         while wp.bvh_query_next(query, u):
             if u <= t:
                 continue
-            count(n, 1, 1)
+            count(n.h, 1, 1)
             if mode == CORRECTING:
-                if n.touched[slot_in, t] != before and n.touched[slot_in, u] != before:
+                if n.h.touched[slot_in, t] != before and n.h.touched[slot_in, u] != before:
                     continue
             g = worlds.faces[u]
             if share_vertex(f, g):
                 continue
-            test_pair(t, u, f, g, p, worlds, x_prev, x, n)
+            test_pair(t, u, f, g, p, worlds.vertex_triangle_start, worlds.vertex_triangles, x_prev, x, n.h)
