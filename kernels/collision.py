@@ -1456,6 +1456,8 @@ def correction_pass(
         # the list: every pair of a world whose first test this is (in the step's first test, of
         # each world whose list holds), the pairs of the stamped triangles of a world with a row
         # that overflowed
+        p = PassTest()
+        p.w = -1
         for slot in range(k, pair_list.listed[0], threads):
             tu = pair_list.pairs[slot]
             w = worlds.triangle_world[tu[0]]
@@ -1475,8 +1477,10 @@ def correction_pass(
                         continue
                 elif mode != PENDING:
                     continue
+            if w != p.w:  # a world's part is the same for all its pairs in a pass
+                p = pass_test(worlds, n, slot_in, w, mode, before, store_base, slot_out)
             test_pair(
-                tu[0], tu[1], worlds.faces[tu[0]], worlds.faces[tu[1]], pass_test(worlds, n, slot_in, w, mode, before, store_base, slot_out),
+                tu[0], tu[1], worlds.faces[tu[0]], worlds.faces[tu[1]], p,
                 worlds.vertex_triangle_start, worlds.vertex_triangles, x_prev, x, n.h,
             )
     if first:
