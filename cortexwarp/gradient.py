@@ -229,6 +229,8 @@ class RunGradient:
             raise CortexwarpError(
                 f"grad: solver.integrator = {scene.solver.integrator!r} is not differentiated; use \"newmark-explicit\""
             )
+        if float(scene.model.pressure) != 0.0:
+            raise CortexwarpError("grad: model.pressure != 0 is not differentiated (the differentiable step has no pressure term); set it to 0")
         if scene.self_intersection is not None and float(scene.self_intersection.thickness) > 0.0:
             raise CortexwarpError("grad: self_intersection.thickness > 0 (the repulsion) is not differentiated; set it to 0")
         self.sim = Simulation(scene, device=device, graph=False)

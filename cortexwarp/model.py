@@ -150,6 +150,7 @@ class Model:
         "bending_relaxation_time",
         "density",
         "damping",
+        "pressure",
         "growth_rate",
         "carrying_capacity",
         "growth_rate_host",
@@ -175,6 +176,7 @@ class Model:
         carrying_capacity,
         density: float,
         damping: float,
+        pressure: float = 0.0,
         device: str,
     ):
         """
@@ -190,6 +192,7 @@ class Model:
             carrying_capacity: k [mm^2], a scalar or (T,) per triangle.
             density: rho [mass / mm^2]; vertex mass m_i = rho * A_i.
             damping: c [1 / time], mass-proportional damping.
+            pressure: P [force / mm^2], the pressure inside the closed surface; 0: none.
             device: Warp device alias.
         """
         self.device = device
@@ -203,6 +206,7 @@ class Model:
         self.bending_relaxation_time = float(bending_relaxation_time)
         self.density = float(density)
         self.damping = float(damping)
+        self.pressure = float(pressure)
         self.growth_rate_host = _per_triangle(growth_rate, self.num_triangles)
         self.carrying_capacity_host = _per_triangle(carrying_capacity, self.num_triangles)
         vertices = np.asarray(vertices, dtype=np.float64)
@@ -234,6 +238,7 @@ class Model:
             carrying_capacity=fields.get("carrying_capacity", params.carrying_capacity),
             density=params.density,
             damping=params.damping,
+            pressure=params.pressure,
             device=device,
         )
 
@@ -254,7 +259,7 @@ class Model:
         self.num_triangles = self.topology.num_triangles
         for name in ("elastic_stiffness", "elastic_relaxation_time", "bending_stiffness", "bending_relaxation_time"):
             setattr(self, name, None)
-        self.density = self.damping = None
+        self.density = self.damping = self.pressure = None
         self.growth_rate_host = np.concatenate([m.growth_rate_host for m in models])
         self.carrying_capacity_host = np.concatenate([m.carrying_capacity_host for m in models])
         self.origin = None
@@ -312,7 +317,7 @@ class Model:
 
     def __setattr__(self, name: str, value) -> None:
         if name in self.FIXED and getattr(self, "_built", False):
-            where = f"set model.{name} in the scene" if name in self.FIXED[:8] else "build it from another mesh"
+            where = f"set model.{name} in the scene" if name in self.FIXED[:9] else "build it from another mesh"
             raise AttributeError(
                 f"Model.{name} is fixed once the Simulation is built (its kernels and graphs are made for it); "
                 f"{where} and build a new Simulation"

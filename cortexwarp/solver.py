@@ -14,8 +14,10 @@ from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
 from .kernels import damping, plasticity
-from .kernels.explicit import EMPTY_STAGE, StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
-from .kernels.worlds import WorldParams
+from .kernels import terms as T
+from .kernels.explicit import EMPTY_STAGE, edge_kernel, force_gather_kernel, vertex_kernel
+from .kernels.terms import StepTerms
+from .kernels.worlds import PairForces, WorldParams
 from .kernels.rest_state import refresh_kernel
 from .model import Model, State
 
@@ -109,6 +111,8 @@ class _NewmarkSolver:
         d = model.device
         self._elastic_force = wp.empty(model.num_edges if self.terms.elastic else 0, dtype=wp.vec3, device=d)
         self._bending_force = wp.empty(model.num_edges if self.terms.bending else 0, dtype=wp.vec3, device=d)
+        self._pair_forces = _pairs(self._elastic_force, self._bending_force)
+        """The spring forces the edge kernel writes, as the vertex pass reads them."""
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
@@ -133,12 +137,9 @@ class _NewmarkSolver:
         m = self.model.worlds.models[w] if self.batched else self.model
         t = 0.0 if dt is None else dt
         p = WorldParams()
-        p.elastic_stiffness = m.elastic_stiffness
-        p.bending_stiffness = m.bending_stiffness
-        p.elastic_decay = self._decay(t, m.elastic_relaxation_time)
-        p.bending_decay = self._decay(t, m.bending_relaxation_time)
-        p.density = m.density
-        p.damping = m.damping
+        for term in T.ALL:
+            for name, value in term.params(m, t).items():
+                setattr(p, name, value)
         p.dt = t
         p.gamma = self._world_gamma[w]
         p.displacement_limit = self.displacement_limits[w]
@@ -328,8 +329,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 state_in.rest_area,
                 state_in.rest_length,
                 state_in.bending_rest_length,
-                self._elastic_force,
-                self._bending_force,
+                self._pair_forces,
             ],
             outputs=[
                 state_out.x,
@@ -413,6 +413,8 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self._pinv = wp.zeros(V, dtype=wp.mat33, device=d)
         self._elastic_y = wp.zeros_like(self._elastic_force)
         self._bending_y = wp.zeros_like(self._bending_force)
+        self._pair_products = _pairs(self._elastic_y, self._bending_y)
+        """The springs' per-edge products H (p_i - p_j), as the tangent kernel gathers them."""
         per_world = lambda dtype: wp.zeros(B, dtype=dtype, device=d)  # noqa: E731
         self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (per_world(wp.float32) for _ in range(6))
         self._dot = Dot(d, model.worlds.vertex_start if self.batched else (0, V))
@@ -499,7 +501,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             wp.launch(
                 k.tangent,
                 dim=m.num_vertices,
-                inputs=[m.arrays, params, newton, loop, self._mass, self._z, self._elastic_y, self._bending_y, self._p],
+                inputs=[m.arrays, params, newton, loop, self._mass, self._z, self._pair_products, self._p],
                 outputs=[self._q],
                 device=d,
             )
@@ -527,8 +529,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
                 k.residual,
                 dim=m.num_vertices,
                 inputs=[
-                    m.arrays, params, newton, loop, self._x_pred, self._v_pred, self._mass, a, *lengths,
-                    self._elastic_force, self._bending_force,
+                    m.arrays, params, newton, loop, self._x_pred, self._v_pred, self._mass, a, *lengths, self._pair_forces,
                 ],
                 outputs=[
                     self._residual_vec, self._force, self._inertia, self._pinv, self._r, self._z, self._p, self._delta,
@@ -570,6 +571,13 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             self._update_rest_state(state_in, state_out, dt)
         else:
             self._constrain_and_update_rest_state(state_in, state_out, dt)
+
+
+def _pairs(elastic: wp.array, bending: wp.array) -> PairForces:
+    pairs = PairForces()
+    pairs.elastic = elastic
+    pairs.bending = bending
+    return pairs
 
 
 def _per_world(value, count: int) -> tuple[float, ...]:

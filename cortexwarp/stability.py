@@ -20,8 +20,8 @@ from decimal import Decimal
 import numpy as np
 import warp as wp
 
-from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
-from .kernels.explicit import TERMS
+from .kernels.energy import edge_spring_energy, triangle_pressure_energy, vertex_kinetic_energy
+from .kernels.terms import ALL as TERMS
 from .kernels.masses import host_masses
 from .model import Model, State
 
@@ -55,7 +55,8 @@ def energy(model: Model, state: State) -> dict:
     Returns floats ``"kinetic"`` (sum of 1/2 m_i |v_i|^2, m_i = density * A_i from
     the rest areas), ``"elastic"`` (sum over edges of K_c (l - L - L ln(l / L))),
     ``"bending"`` (the same law over interior edges with K_b and the bending rest
-    lengths) and ``"total"`` (their sum). A non-finite state gives non-finite values.
+    lengths), with a pressure ``"pressure"`` (-P V, V the enclosed volume), and ``"total"``
+    (their sum). A non-finite state gives non-finite values.
     """
     d = model.device
     V, E = model.num_vertices, model.num_edges
@@ -84,13 +85,14 @@ def energy(model: Model, state: State) -> dict:
         outputs=[elastic, bending],
         device=d,
     )
+    parts = {"kinetic": kinetic, "elastic": elastic, "bending": bending}
+    if model.pressure:
+        parts["pressure"] = wp.empty(model.num_triangles, dtype=wp.float64, device=d)
+        wp.launch(triangle_pressure_energy, dim=model.num_triangles, inputs=[model.faces, model.pressure, state.x],
+                  outputs=[parts["pressure"]], device=d)
     with np.errstate(invalid="ignore", over="ignore"):
-        out = {
-            "kinetic": float(np.sum(kinetic.numpy())),
-            "elastic": float(np.sum(elastic.numpy())),
-            "bending": float(np.sum(bending.numpy())),
-        }
-        out["total"] = out["kinetic"] + out["elastic"] + out["bending"]
+        out = {name: float(np.sum(values.numpy())) for name, values in parts.items()}
+        out["total"] = sum(out.values())
     return out
 
 
@@ -143,8 +145,8 @@ def estimate_stable_dt(model: Model, state: State, *, gamma: float = 0.5) -> flo
     m_i = density * A_i from the rest areas): the diagonal block of vertex i has
     largest eigenvalue at most sum_e k_e / m_i and its off-diagonal blocks norms
     k_e / m_i, so omega_max^2 <= max_i 2 sum_{e at i} k_e / m_i. The springs are the
-    elastic edges (K_c, L_e) and the bending flaps (K_b, B_e): each term of the explicit
-    step (``kernels/explicit.py``, ``TERMS``) with a ``stable_rate`` adds its per-vertex sum
+    elastic edges (K_c, L_e) and the bending flaps (K_b, B_e): each term module
+    (``kernels/terms.py``, ``ALL``) with a ``stable_rate`` adds its per-vertex sum
     (``kernels/springs.py``, ``stable_rates``; masses from ``kernels/masses.py``). Returned:
     sqrt(2 / gamma) / sqrt(that bound). For an equilateral triangle at rest the
     bound is 4 K / (L m) against the exact 3 K / (L m), and it stays within a small

@@ -9,15 +9,60 @@ it per vertex along ``vertex_flaps``. Its rest length grows with the edge's tria
 relaxes with tau_cb (``rest_state.py``). K_b = 0 leaves the term out of the kernels.
 """
 
+from typing import Any
+
 import numpy as np
 import warp as wp
 
 from . import springs
 
+SWITCHES = ("bending",)
+"""The term's ``StepTerms`` field."""
+
+PARAMS = {"bending_stiffness": "K_b [force]."}
+"""The term's ``WorldParams`` fields."""
+
 
 def switches(model) -> dict[str, bool]:
-    """The term's compile-time switch for a model (a ``StepTerms`` field): on where K_b != 0."""
+    """The term's compile-time switch for a model: on where K_b != 0."""
     return {"bending": model.bending_stiffness != 0.0}
+
+
+def params(model, dt: float) -> dict[str, float]:
+    """The term's ``WorldParams`` values for one world's step of ``dt``."""
+    return {"bending_stiffness": model.bending_stiffness}
+
+
+@wp.func
+def explicit_force(model: Any, p: Any, pairs: Any, x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3),
+                   a: wp.array(dtype=wp.vec3), i: int):
+    """Vertex i's force from its flap springs: the per-edge forces the edge kernel wrote to
+    ``pairs.bending``, gathered in list order."""
+    return springs.gather(model.vertex_flap_start, model.vertex_flaps, pairs.bending, i)
+
+
+@wp.func
+def implicit_force(model: Any, p: Any, pairs: Any, x_pred: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3),
+                   h: float, i: int):
+    """Vertex i's force from its flap springs at x~ + h a, gathered from ``pairs.bending``."""
+    return springs.gather(model.vertex_flap_start, model.vertex_flaps, pairs.bending, i)
+
+
+@wp.func
+def tangent(model: Any, p: Any, pairs: Any, i: int):
+    """Vertex i's part of K p from its flap springs, gathered from the per-edge products ``pairs.bending``."""
+    return springs.gather(model.vertex_flap_start, model.vertex_flaps, pairs.bending, i)
+
+
+@wp.func
+def psd_block(block: wp.mat33, model: Any, p: Any, rest_length: wp.array(dtype=wp.float32),
+              bending_rest_length: wp.array(dtype=wp.float32), x_pred: wp.array(dtype=wp.vec3),
+              a: wp.array(dtype=wp.vec3), h: float, xi: wp.vec3, i: int):
+    """``block`` plus the PSD stiffness blocks of vertex i's flap springs at x~ + h a."""
+    return springs.gather_psd_block(
+        block, model.vertex_flap_start, model.vertex_flaps, model.flaps, bending_rest_length, p.bending_stiffness,
+        x_pred, a, h, xi, i,
+    )
 
 
 @wp.func

@@ -8,12 +8,25 @@ Mass-proportional damping does not lower the explicit step's stability limit, so
 no stable-rate bound.
 """
 
+from typing import Any
+
 import warp as wp
+
+SWITCHES = ("damping",)
+"""The term's ``StepTerms`` field."""
+
+PARAMS = {"damping": "c [1 / time]."}
+"""The term's ``WorldParams`` fields."""
 
 
 def switches(model) -> dict[str, bool]:
-    """The term's compile-time switch for a model (a ``StepTerms`` field): on where c != 0."""
+    """The term's compile-time switch for a model: on where c != 0."""
     return {"damping": model.damping != 0.0}
+
+
+def params(model, dt: float) -> dict[str, float]:
+    """The term's ``WorldParams`` values for one world's step of ``dt``."""
+    return {"damping": model.damping}
 
 
 @wp.func
@@ -23,15 +36,33 @@ def damped_acceleration(force: wp.vec3, mass: float, v_pred: wp.vec3, damping: f
 
 
 @wp.func
+def explicit_acceleration(p: Any, force: wp.vec3, mass: float, v_pred: wp.vec3, a: wp.vec3):
+    """The explicit step's a_{n+1} with damping (``a``, F / m undamped, is replaced), in the vertex kernel."""
+    return damped_acceleration(force, mass, v_pred, p.damping, p.dt, p.gamma)
+
+
+@wp.func
 def residual(damping: float, mass: float, v_pred: wp.vec3, gamma_dt: float, a: wp.vec3):
     """The term's part of the implicit residual, c m (v~ + gamma dt a) [force units]."""
     return (damping * mass) * (v_pred + gamma_dt * a)
 
 
 @wp.func
+def implicit_residual(p: Any, gamma_dt: float, mass: float, v_pred: wp.vec3, a: wp.vec3):
+    """:func:`residual` with the world's c, in the implicit residual kernel."""
+    return residual(p.damping, mass, v_pred, gamma_dt, a)
+
+
+@wp.func
 def tangent_mass_scale(damping: float, gamma_dt: float):
     """The factor 1 + c gamma dt of the mass in the implicit tangent's diagonal block."""
     return 1.0 + damping * gamma_dt
+
+
+@wp.func
+def mass_scale(p: Any, gamma_dt: float):
+    """:func:`tangent_mass_scale` with the world's c, in the implicit residual kernel's block."""
+    return tangent_mass_scale(p.damping, gamma_dt)
 
 
 def host_mass_scale(damping: float, gamma_dt: float) -> float:

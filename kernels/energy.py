@@ -1,14 +1,14 @@
 """Per-element energies of a state, for the stability monitor.
 
 Every value is computed in float64 from the float32 state by the terms' own energy functions
-(``masses.py``, ``elastic.py``, ``bending.py``) and written to its own slot (one thread per
-vertex or edge, no atomics); the sums are taken on the host, so the totals are repeatable bit
+(``masses.py``, ``elastic.py``, ``bending.py``, ``pressure.py``) and written to its own slot
+(one thread per vertex, edge or triangle, no atomics); the sums are taken on the host, so the totals are repeatable bit
 for bit on every device.
 """
 
 import warp as wp
 
-from . import bending, elastic, masses
+from . import bending, elastic, masses, pressure
 
 
 @wp.kernel(enable_backward=False)
@@ -47,3 +47,18 @@ def edge_spring_energy(
     e = wp.tid()
     elastic_energy[e] = elastic.energy(edges, x, rest_length, elastic_stiffness, e)
     bending_energy[e] = bending.energy(flaps, x, bending_rest_length, bending_stiffness, e)
+
+
+@wp.kernel(enable_backward=False)
+def triangle_pressure_energy(
+    # Model:
+    faces: wp.array(dtype=wp.vec3i),
+    pressure_value: wp.float64,
+    # State in:
+    x: wp.array(dtype=wp.vec3),
+    # Out:
+    energy: wp.array(dtype=wp.float64),
+):
+    """energy[t]: triangle t's part of the pressure energy -P V."""
+    t = wp.tid()
+    energy[t] = pressure.energy(faces, x, pressure_value, t)

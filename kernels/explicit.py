@@ -8,10 +8,12 @@ One step from state n to n+1 is
    measured, updates the rest state (logistic growth of the edge's
    triangles, rest-length growth, plasticity: ``kernels/rest_state.py``)
    into the output state.
-2. :func:`vertex_kernel`, one thread per vertex: gathers the spring forces of
-   its edges and flaps in a fixed order (no atomics, so a run repeats bit for
-   bit), takes its mass from the rest areas of its triangles, finishes the
-   Newmark update of x, v and a, and raises the monitor flag if the vertex
+2. :func:`vertex_kernel`, one thread per vertex: sums the forces of the term
+   list's ``explicit_force`` roles (the springs gather theirs from their edges
+   and flaps, the pressure sums its triangles), each in a fixed order (no
+   atomics, so a run repeats bit for bit), takes its mass from the rest areas
+   of its triangles, applies the ``explicit_acceleration`` roles (damping),
+   finishes the Newmark update of x, v and a, and raises the monitor flag if the vertex
    moved further than the displacement limit in this step.
 
 Rest-state updates are fused into the edge kernel because the lengths
@@ -30,8 +32,9 @@ vertices after the kernel, the kernel marks the vertices its rules moved in
 the stage's ``moved`` array, as the later constraints do, and the solver
 refreshes the rest state around them once they are done.
 
-Every term is a compile-time switch: a term switched off, or a constraint a
-scene does not have, is not in the generated code at all.
+The terms are :data:`TERMS` (``kernels/terms.py``, ``EXPLICIT``), each a
+compile-time switch: a term switched off, or a constraint a scene does not
+have, is not in the generated code at all.
 
 Both kernels also step a batch of worlds (``batched``, ``kernels/worlds.py``):
 each thread reads its world's :class:`~cortexwarp.kernels.worlds.WorldParams`,
@@ -39,89 +42,24 @@ a term any world has is compiled, and a world without it skips it at run time.
 """
 
 import functools
-from typing import NamedTuple
 
 import warp as wp
 
-from . import bending, damping, elastic, growth, masses, newmark, plasticity
-from .damping import damped_acceleration
+from . import masses
+from . import terms as T
 from .newmark import corrected_velocity, predict_position, predict_velocity
 from .rest_state import copy_rest_state, update_func
 from .springs import gather, pair_force
 from .stage import FusedStage, fused_stage
 from . import worlds as W
-from .worlds import ModelArrays, params_arg, world_has
+from .terms import StepTerms
+from .worlds import ModelArrays, PairForces, params_arg, world_has
 
 EMPTY_STAGE = fused_stage()
 """The constraint stage of a step without constraints: nothing fused, no marks."""
 
-
-TERMS = (newmark, masses, elastic, bending, growth, plasticity, damping)
-"""The step's term modules, in the order the explicit kernels apply them: the predictor, the
-masses, the two springs' forces, then (per edge, at the lengths after the step) growth and
-plasticity, and damping in the corrector. Each module holds everything about its term
-(docs/architecture.md): its ``switches`` make the step's :class:`StepTerms`
-(:meth:`StepTerms.of`), and the stable-dt bound sums the ``stable_rate`` of those that have
-one (``cortexwarp/stability.py``)."""
-
-
-class StepTerms(NamedTuple):
-    """Which physics terms the step is compiled with: in a batch, those any world has.
-
-    ``mixed``: bit set (:mod:`~cortexwarp.kernels.worlds` term bits) of the terms the
-    batch's worlds differ on; a world without such a term skips it at run time.
-    """
-
-    elastic: bool
-    bending: bool
-    growth: bool
-    elastic_plasticity: bool
-    bending_plasticity: bool
-    damping: bool
-    mixed: int = 0
-
-    def names(self) -> tuple[str, ...]:
-        """The terms the step runs, in step order."""
-        return ("predict",) + tuple(name for name in self._fields[:6] if getattr(self, name))
-
-    def bits(self) -> int:
-        """The terms as a :mod:`~cortexwarp.kernels.worlds` bit set."""
-        on = (
-            (W.ELASTIC, self.elastic),
-            (W.BENDING, self.bending),
-            (W.GROWTH, self.growth),
-            (W.ELASTIC_PLASTICITY, self.elastic_plasticity),
-            (W.BENDING_PLASTICITY, self.bending_plasticity),
-            (W.DAMPING, self.damping),
-            (W.REST_LENGTH_CHANGES, self.rest_length_changes),
-            (W.BENDING_REST_LENGTH_CHANGES, self.bending_rest_length_changes),
-        )
-        return sum(bit for bit, flag in on if flag)
-
-    @staticmethod
-    def of(model) -> "StepTerms":
-        """The terms one world's model runs: those whose constants do not make them vanish, as
-        each module of :data:`TERMS` says (its ``switches``)."""
-        on = {}
-        for term in TERMS:
-            on.update(term.switches(model))
-        return StepTerms(**on)
-
-    @staticmethod
-    def union(worlds: "list[StepTerms]") -> "StepTerms":
-        """The terms of a batch: each one any world has, and ``mixed`` where they differ."""
-        bits = [t.bits() for t in worlds]
-        anyof = functools.reduce(lambda x, y: x | y, bits, 0)
-        allof = functools.reduce(lambda x, y: x & y, bits, anyof)
-        return StepTerms(*(any(getattr(t, name) for t in worlds) for name in StepTerms._fields[:6]), mixed=anyof & ~allof)
-
-    @property
-    def rest_length_changes(self) -> bool:
-        return self.elastic and (self.growth or self.elastic_plasticity)
-
-    @property
-    def bending_rest_length_changes(self) -> bool:
-        return self.bending and (self.growth or self.bending_plasticity)
+TERMS = T.EXPLICIT
+"""The step's term list (``kernels/terms.py``, ``EXPLICIT``)."""
 
 
 @functools.cache
@@ -241,13 +179,12 @@ def vertex_kernel(terms: StepTerms, *, stage: FusedStage = EMPTY_STAGE, batched:
     START = stage.start is not None
     start = stage.start
     MARKS = stage.marks
-    ELASTIC = terms.elastic
-    BENDING = terms.bending
-    DAMPING = terms.damping
     EL_PLASTIC = stage.redo_rest and terms.rest_length_changes and terms.elastic_plasticity
     BEND_PLASTIC = stage.redo_rest and terms.bending_rest_length_changes and terms.bending_plasticity
     RulesArg = stage.type.vars["rules"].type if stage.rules else wp.int32
     refresh = update_func(terms, refresh=True)
+    FORCES, FORCE_BITS = T.roles(TERMS, "explicit_force", terms)
+    ACCELERATIONS, ACCELERATION_BITS = T.roles(TERMS, "explicit_acceleration", terms)
 
     @wp.func
     def final_position(
@@ -270,8 +207,7 @@ def vertex_kernel(terms: StepTerms, *, stage: FusedStage = EMPTY_STAGE, batched:
         rest_length: wp.array(dtype=wp.float32),
         bending_rest_length: wp.array(dtype=wp.float32),
         # Scratch in:
-        elastic_force: wp.array(dtype=wp.vec3),
-        bending_force: wp.array(dtype=wp.vec3),
+        pairs: PairForces,
         # State out (the rest state, written by the edge kernel, read and rewritten only with stage.redo_rest):
         x_out: wp.array(dtype=wp.vec3),
         v_out: wp.array(dtype=wp.vec3),
@@ -302,19 +238,16 @@ def vertex_kernel(terms: StepTerms, *, stage: FusedStage = EMPTY_STAGE, batched:
         dt = p.dt
         gamma = p.gamma
         force = wp.vec3(0.0)
-        if wp.static(ELASTIC):
-            if world_has(p, wp.static(W.ELASTIC), wp.static(MIXED)):
-                force += gather(model.vertex_edge_start, model.vertex_edges, elastic_force, i)
-        if wp.static(BENDING):
-            if world_has(p, wp.static(W.BENDING), wp.static(MIXED)):
-                force += gather(model.vertex_flap_start, model.vertex_flaps, bending_force, i)
+        for k in range(wp.static(len(FORCES))):
+            if world_has(p, wp.static(FORCE_BITS[k]), wp.static(MIXED)):
+                force += wp.static(FORCES[k])(model, p, pairs, x, v, a, i)
         mass = masses.mass(p.density, masses.vertex_area(model.vertex_triangle_start, model.vertex_triangles, rest_area, i))
 
         v_pred = predict_velocity(vi, ai, dt, gamma)
         a_new = force / mass
-        if wp.static(DAMPING):
-            if world_has(p, wp.static(W.DAMPING), wp.static(MIXED)):
-                a_new = damped_acceleration(force, mass, v_pred, p.damping, dt, gamma)
+        for k in range(wp.static(len(ACCELERATIONS))):
+            if world_has(p, wp.static(ACCELERATION_BITS[k]), wp.static(MIXED)):
+                a_new = wp.static(ACCELERATIONS[k])(p, force, mass, v_pred, a_new)
         x_new = predict_position(xi, vi, ai, dt, 0.0)
         v_new = corrected_velocity(v_pred, a_new, dt, gamma)
         if wp.length(x_new - xi) > p.displacement_limit:

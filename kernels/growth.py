@@ -10,10 +10,21 @@ whose every triangle has m = 0 leaves the term out of the kernels.
 import warp as wp
 
 
+SWITCHES = ("growth",)
+"""The term's ``StepTerms`` field."""
+
+PARAMS = {}
+"""None: its constants are per triangle (``ModelArrays.growth_rate``, ``carrying_capacity``)."""
+
+
 def switches(model) -> dict[str, bool]:
-    """The term's compile-time switch for a model (a ``StepTerms`` field): on where some
-    triangle has m != 0."""
+    """The term's compile-time switch for a model: on where some triangle has m != 0."""
     return {"growth": model.has_growth}
+
+
+def params(model, dt: float) -> dict[str, float]:
+    """The term's ``WorldParams`` values: none."""
+    return {}
 
 
 @wp.func

@@ -1,7 +1,9 @@
 """Implicit Newmark (beta > 0): Newton iterations on a_{n+1}, each linear solve by matrix-free PCG.
 
 The step solves R(a) = M a - F_s(x~ + beta dt^2 a) + c M (v~ + gamma dt a) = 0 by Newton's
-method from a = a_n. The tangent is
+method from a = a_n. Its terms are :data:`TERMS` (``kernels/terms.py``, ``IMPLICIT``): the
+residual, preconditioner and tangent kernels sum their roles (``implicit_force``,
+``psd_block``, ``implicit_residual``, ``mass_scale``, ``tangent``) in list order. The tangent is
 
     J = (1 + c gamma dt) M + beta dt^2 K,
 
@@ -32,14 +34,17 @@ from typing import NamedTuple
 
 import warp as wp
 
-from . import damping as damping_term
 from . import masses
+from . import terms as T
 from . import worlds as W
-from .explicit import StepTerms
 from .skull import SkullQuery, SkullRule
 from .newmark import predict_position, predict_velocity
-from .springs import gather, gather_psd_block, pair_force, psd_spring_apply
-from .worlds import ModelArrays, params_arg, world_has
+from .springs import pair_force, psd_spring_apply
+from .terms import StepTerms
+from .worlds import ModelArrays, PairForces, params_arg, world_has
+
+TERMS = T.IMPLICIT
+"""The step's term list (``kernels/terms.py``, ``IMPLICIT``)."""
 
 # Indices into the (B, NUM_SCALARS) float scalars array of the solver, one row per world.
 RZ = wp.constant(0)  # r . z of the current CG iterate
@@ -157,9 +162,16 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
     """
     if skull is not None and not batched:
         raise ValueError("a single scene's implicit step applies its skull after the step, not in it")
+    missing = terms.missing(TERMS)
+    if missing:
+        raise ValueError(f"the implicit step has no term {', '.join(missing)}")
     ELASTIC = terms.elastic
     BENDING = terms.bending
-    DAMPING = terms.damping
+    FORCES, FORCE_BITS = T.roles(TERMS, "implicit_force", terms)
+    BLOCKS, BLOCK_BITS = T.roles(TERMS, "psd_block", terms)
+    INERTIAL, INERTIAL_BITS = T.roles(TERMS, "implicit_residual", terms)
+    SCALES, SCALE_BITS = T.roles(TERMS, "mass_scale", terms)
+    TANGENTS, TANGENT_BITS = T.roles(TERMS, "tangent", terms)
     MIXED = terms.mixed
     BATCHED = batched
     ParamsArg = params_arg(batched)
@@ -287,8 +299,7 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         a: wp.array(dtype=wp.vec3),
         rest_length: wp.array(dtype=wp.float32),
         bending_rest_length: wp.array(dtype=wp.float32),
-        elastic_force: wp.array(dtype=wp.vec3),
-        bending_force: wp.array(dtype=wp.vec3),
+        pairs: PairForces,
         # Out:
         residual: wp.array(dtype=wp.vec3),
         force: wp.array(dtype=wp.vec3),
@@ -315,28 +326,22 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         ai = a[i]
         xi = x_pred[i] + h * ai
         f = wp.vec3(0.0)
+        for k in range(wp.static(len(FORCES))):
+            if world_has(world, wp.static(FORCE_BITS[k]), wp.static(MIXED)):
+                f += wp.static(FORCES[k])(model, world, pairs, x_pred, a, h, i)
         block = wp.mat33(0.0)
-        if wp.static(ELASTIC):
-            if world_has(world, wp.static(W.ELASTIC), wp.static(MIXED)):
-                f += gather(model.vertex_edge_start, model.vertex_edges, elastic_force, i)
-                block = gather_psd_block(
-                    block, model.vertex_edge_start, model.vertex_edges, model.edges, rest_length, world.elastic_stiffness,
-                    x_pred, a, h, xi, i,
-                )
-        if wp.static(BENDING):
-            if world_has(world, wp.static(W.BENDING), wp.static(MIXED)):
-                f += gather(model.vertex_flap_start, model.vertex_flaps, bending_force, i)
-                block = gather_psd_block(
-                    block, model.vertex_flap_start, model.vertex_flaps, model.flaps, bending_rest_length, world.bending_stiffness,
-                    x_pred, a, h, xi, i,
-                )
+        for k in range(wp.static(len(BLOCKS))):
+            if world_has(world, wp.static(BLOCK_BITS[k]), wp.static(MIXED)):
+                block = wp.static(BLOCKS[k])(block, model, world, rest_length, bending_rest_length, x_pred, a, h, xi, i)
         ma = m * ai
         res = ma - f
+        for k in range(wp.static(len(INERTIAL))):
+            if world_has(world, wp.static(INERTIAL_BITS[k]), wp.static(MIXED)):
+                res += wp.static(INERTIAL[k])(world, n.gamma_dt, m, v_pred[i], ai)
         mass_scale = float(1.0)
-        if wp.static(DAMPING):
-            if world_has(world, wp.static(W.DAMPING), wp.static(MIXED)):
-                res += damping_term.residual(world.damping, m, v_pred[i], n.gamma_dt, ai)
-                mass_scale = damping_term.tangent_mass_scale(world.damping, n.gamma_dt)
+        for k in range(wp.static(len(SCALES))):
+            if world_has(world, wp.static(SCALE_BITS[k]), wp.static(MIXED)):
+                mass_scale = mass_scale * wp.static(SCALES[k])(world, n.gamma_dt)
         residual[i] = res
         force[i] = f
         inertia[i] = ma
@@ -466,8 +471,7 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         # In:
         mass: wp.array(dtype=wp.float32),
         z: wp.array(dtype=wp.vec3),
-        elastic_y: wp.array(dtype=wp.vec3),
-        bending_y: wp.array(dtype=wp.vec3),
+        products: PairForces,
         # In and out:
         p: wp.array(dtype=wp.vec3),
         # Out:
@@ -488,12 +492,9 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         pi = z[i] + loop.scalars[w, BETA_CG] * p[i]
         p[i] = pi
         kp = wp.vec3(0.0)
-        if wp.static(ELASTIC):
-            if world_has(world, wp.static(W.ELASTIC), wp.static(MIXED)):
-                kp += gather(model.vertex_edge_start, model.vertex_edges, elastic_y, i)
-        if wp.static(BENDING):
-            if world_has(world, wp.static(W.BENDING), wp.static(MIXED)):
-                kp += gather(model.vertex_flap_start, model.vertex_flaps, bending_y, i)
+        for k in range(wp.static(len(TANGENTS))):
+            if world_has(world, wp.static(TANGENT_BITS[k]), wp.static(MIXED)):
+                kp += wp.static(TANGENTS[k])(model, world, products, i)
         q[i] = (n.mass_scale * mass[i]) * pi + n.h * kp
 
     @wp.kernel(enable_backward=False, module="unique")

@@ -10,9 +10,21 @@ import numpy as np
 import warp as wp
 
 
+SWITCHES = ()
+"""None: every step has masses."""
+
+PARAMS = {"density": "rho [mass / mm^2]."}
+"""The term's ``WorldParams`` fields."""
+
+
 def switches(model) -> dict[str, bool]:
     """The term's compile-time switches for a model: none, every step has masses."""
     return {}
+
+
+def params(model, dt: float) -> dict[str, float]:
+    """The term's ``WorldParams`` values for one world's step of ``dt``."""
+    return {"density": model.density}
 
 
 @wp.func

@@ -10,8 +10,20 @@ v_{n+1} = v~ + gamma dt a_{n+1}. The integrators (``explicit.py``, ``implicit.py
 import warp as wp
 
 
+SWITCHES = ()
+"""None: every step predicts and corrects."""
+
+PARAMS = {}
+"""None of its own: dt and gamma are every step's (``WorldParams``)."""
+
+
 def switches(model) -> dict[str, bool]:
     """The term's compile-time switches for a model: none, every step predicts and corrects."""
+    return {}
+
+
+def params(model, dt: float) -> dict[str, float]:
+    """The term's ``WorldParams`` values: none of its own."""
     return {}
 
 

@@ -12,13 +12,30 @@ import math
 import warp as wp
 
 
+SWITCHES = ("elastic_plasticity", "bending_plasticity")
+"""The term's ``StepTerms`` fields."""
+
+PARAMS = {
+    "elastic_decay": "exp(-dt / tau_ce) [1]; 1 without elastic plasticity.",
+    "bending_decay": "exp(-dt / tau_cb) [1]; 1 without bending plasticity.",
+}
+"""The term's ``WorldParams`` fields."""
+
+
 def switches(model) -> dict[str, bool]:
-    """The term's compile-time switches for a model (``StepTerms`` fields): the elastic rest
-    lengths relax where K_c != 0 and tau_ce is finite, the bending ones where K_b != 0 and
-    tau_cb is finite."""
+    """The term's compile-time switches for a model: the elastic rest lengths relax where
+    K_c != 0 and tau_ce is finite, the bending ones where K_b != 0 and tau_cb is finite."""
     return {
         "elastic_plasticity": model.elastic_stiffness != 0.0 and model.has_elastic_plasticity,
         "bending_plasticity": model.bending_stiffness != 0.0 and model.has_bending_plasticity,
+    }
+
+
+def params(model, dt: float) -> dict[str, float]:
+    """The term's ``WorldParams`` values for one world's step of ``dt``: the decays."""
+    return {
+        "elastic_decay": decay(dt, model.elastic_relaxation_time),
+        "bending_decay": decay(dt, model.bending_relaxation_time),
     }
 
 

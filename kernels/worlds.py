@@ -13,23 +13,25 @@ the worlds differ on a term, a world without it skips it at run time
 (:func:`world_has`), so its arithmetic is exactly that of the scene alone.
 """
 
+from typing import Any
+
 import warp as wp
 
-ELASTIC = 1
+from . import terms as T
+
+ELASTIC = T.BIT["elastic"]
 """Term bit: edge springs (K_c != 0)."""
-BENDING = 2
+BENDING = T.BIT["bending"]
 """Term bit: bending springs (K_b != 0)."""
-GROWTH = 4
+GROWTH = T.BIT["growth"]
 """Term bit: logistic growth (some triangle with m != 0)."""
-ELASTIC_PLASTICITY = 8
+ELASTIC_PLASTICITY = T.BIT["elastic_plasticity"]
 """Term bit: plastic relaxation of the edge springs (K_c != 0 and tau_ce finite)."""
-BENDING_PLASTICITY = 16
+BENDING_PLASTICITY = T.BIT["bending_plasticity"]
 """Term bit: plastic relaxation of the bending springs (K_b != 0 and tau_cb finite)."""
-DAMPING = 32
-"""Term bit: mass-proportional damping (c != 0)."""
-REST_LENGTH_CHANGES = 64
+REST_LENGTH_CHANGES = T.REST_LENGTH_CHANGES
 """Term bit: the elastic rest lengths change (edge springs with growth or plasticity)."""
-BENDING_REST_LENGTH_CHANGES = 128
+BENDING_REST_LENGTH_CHANGES = T.BENDING_REST_LENGTH_CHANGES
 """Term bit: the bending rest lengths change (bending springs with growth or plasticity)."""
 
 
@@ -58,6 +60,8 @@ class ModelArrays:
     """(V + 1,) offsets into vertex_triangles."""
     vertex_triangles: wp.array(dtype=wp.int32)
     """(3T,) 3 t + corner: the vertex is faces[t, corner]."""
+    faces: wp.array(dtype=wp.vec3i)
+    """(T,) triangle vertices, in outward order."""
     growth_rate: wp.array(dtype=wp.float32)
     """(T,) m per triangle [1 / time]."""
     carrying_capacity: wp.array(dtype=wp.float32)
@@ -68,36 +72,48 @@ class ModelArrays:
     """(E,) the world of each edge in a batch; unset alone."""
 
 
-@wp.struct
-class WorldParams:
-    """One world's scalars for one step of size ``dt``."""
+_STEP_FIELDS = {
+    "dt": (float, "The step [time]."),
+    "gamma": (float, "Newmark gamma [1]."),
+    "displacement_limit": (float, "The monitor's bound on one step's motion of a vertex [mm]."),
+    "terms": (wp.int32, "Bit set of the world's terms (``kernels/terms.py``, ``BIT``)."),
+    "active": (wp.int32, "1 while the world runs; 0 once it stopped: its threads copy their state unchanged."),
+}
 
-    elastic_stiffness: float
-    """K_c [force]."""
-    bending_stiffness: float
-    """K_b [force]."""
-    elastic_decay: float
-    """exp(-dt / tau_ce) [1]; 1 without elastic plasticity."""
-    bending_decay: float
-    """exp(-dt / tau_cb) [1]; 1 without bending plasticity."""
-    density: float
-    """rho [mass / mm^2]."""
-    damping: float
-    """c [1 / time]."""
-    dt: float
-    """The step [time]."""
-    gamma: float
-    """Newmark gamma [1]."""
-    displacement_limit: float
-    """The monitor's bound on one step's motion of a vertex [mm]."""
-    terms: wp.int32
-    """Bit set of the world's terms (the module's term bits)."""
-    active: wp.int32
-    """1 while the world runs; 0 once it stopped: its threads copy their state unchanged."""
+
+def _world_params():
+    """The :class:`WorldParams` struct: every term module's ``PARAMS`` (floats), in step order,
+    then the step's own scalars."""
+    fields = {name: (float, doc) for term in T.ALL for name, doc in term.PARAMS.items()}
+    fields.update(_STEP_FIELDS)
+    doc = "One world's scalars for one step of size ``dt``:\n\n" + "\n".join(
+        f"- ``{name}``: {text}" for name, (_, text) in fields.items()
+    )
+    cls = type("WorldParams", (), {
+        "__annotations__": {name: kind for name, (kind, _) in fields.items()},
+        "__doc__": doc,
+        "__module__": __name__,
+        "__qualname__": "WorldParams",
+    })
+    return wp.struct(cls)
+
+
+WorldParams = _world_params()
+
+
+@wp.struct
+class PairForces:
+    """The springs' per-edge values a vertex pass gathers: the force on the first end of each
+    pair, or, in the implicit tangent, the pair's product H (p_i - p_j)."""
+
+    elastic: wp.array(dtype=wp.vec3)
+    """(E,) of the edge springs (empty without them)."""
+    bending: wp.array(dtype=wp.vec3)
+    """(E,) of the flap springs (empty without them)."""
 
 
 @wp.func
-def world_has(p: WorldParams, bit: int, mixed: int):
+def world_has(p: Any, bit: int, mixed: int):
     """Whether world ``p`` runs the term ``bit``, known at compile time unless ``mixed`` has the bit
     (the batch's worlds differ on it); only called where the kernel has the term at all."""
     return (mixed & bit) == 0 or (p.terms & bit) != 0

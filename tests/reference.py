@@ -30,6 +30,8 @@ __all__ = [
     "icosphere",
     "jittered_sphere",
     "measures",
+    "pressure_energy",
+    "pressure_forces",
     "reference_topology",
     "spring_energy",
     "spring_forces",
@@ -213,6 +215,7 @@ class ReferenceSimulation:
         carrying_capacity=3.0,
         density=1.0,
         damping=0.5,
+        pressure=0.0,
         dt=0.05,
         beta=0.0,
         gamma=0.5,
@@ -236,6 +239,7 @@ class ReferenceSimulation:
         self.k = np.broadcast_to(np.asarray(carrying_capacity, dtype=np.float64), (T,)).copy()
         self.rho = float(density)
         self.c = float(damping)
+        self.P = float(pressure)
         self.dt = float(dt)
         self.gamma = float(gamma)
         self.time = 0.0
@@ -289,7 +293,7 @@ class ReferenceSimulation:
         x_new = self.x + dt * self.v + 0.5 * dt * dt * self.a
         v_pred = self.v + dt * (1.0 - gamma) * self.a
         # 2. acceleration at x_{n+1}, masses from the current rest areas
-        force = self.spring_forces(x_new)
+        force = self.spring_forces(x_new) + pressure_forces(x_new, self.faces, self.P)
         a_new = (force / self.masses[:, None] - c * v_pred) / (1.0 + gamma * dt * c)
         # 3. corrector
         v_new = v_pred + gamma * dt * a_new
@@ -298,6 +302,25 @@ class ReferenceSimulation:
         self._update_rest_state(x_new)
         self.step_count += 1
         self.time = self.step_count * dt
+
+
+def pressure_energy(x, faces, pressure: float) -> float:
+    """-P V of a closed surface, V = (1/6) sum over triangles of x_0 . (x_1 x x_2)."""
+    x = np.asarray(x, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    volume = np.einsum("ij,ij->", x[f[:, 0]], np.cross(x[f[:, 1]], x[f[:, 2]])) / 6.0
+    return -float(pressure) * volume
+
+
+def pressure_forces(x, faces, pressure: float) -> np.ndarray:
+    """(V, 3) forces P dV/dx_i of a pressure P inside a closed surface: triangle (0, 1, 2) adds
+    P (x_1 x x_2) / 6 to vertex 0, and likewise cyclically."""
+    x = np.asarray(x, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    out = np.zeros_like(x)
+    for k in range(3):
+        np.add.at(out, f[:, k], np.cross(x[f[:, (k + 1) % 3]], x[f[:, (k + 2) % 3]]))
+    return float(pressure) / 6.0 * out
 
 
 # --------------------------------------------------------------------------- measures

@@ -1,4 +1,4 @@
-"""The term list (kernels/explicit.py, TERMS): each term module sets its own switches, and a
+"""The term lists (kernels/terms.py): each term module sets its own switches, and a
 constant that makes a term vanish turns off that term and what depends on it, nothing else."""
 
 from __future__ import annotations
@@ -8,7 +8,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from cortexwarp.kernels.explicit import TERMS, StepTerms
+from cortexwarp.kernels import terms as T
+from cortexwarp.kernels.terms import ALL as TERMS, StepTerms
 
 SWITCHES = StepTerms._fields[:-1]
 
@@ -16,7 +17,7 @@ SWITCHES = StepTerms._fields[:-1]
 def _model(**change):
     """The attributes the switches read, every term on unless ``change`` turns it off."""
     values = dict(elastic_stiffness=1.0, bending_stiffness=0.5, damping=0.1, growth_rate=0.01,
-                  elastic_relaxation_time=100.0, bending_relaxation_time=200.0)
+                  elastic_relaxation_time=100.0, bending_relaxation_time=200.0, pressure=0.01)
     values.update(change)
     return SimpleNamespace(
         **values,
@@ -33,6 +34,24 @@ def test_each_switch_is_set_by_one_term_module():
             owners.setdefault(name, []).append(term.__name__)
     assert sorted(owners) == sorted(SWITCHES)
     assert all(len(modules) == 1 for modules in owners.values()), owners
+    assert all(tuple(term.switches(_model())) == term.SWITCHES for term in TERMS)
+
+
+def test_the_world_bits_and_params_come_from_the_term_modules():
+    from cortexwarp.kernels.worlds import WorldParams
+
+    bits = [T.BIT[name] for name in SWITCHES] + [T.REST_LENGTH_CHANGES, T.BENDING_REST_LENGTH_CHANGES]
+    assert len(set(bits)) == len(bits) and all(b & (b - 1) == 0 for b in bits)
+    declared = [name for term in TERMS for name in term.PARAMS]
+    assert declared == list(WorldParams.vars)[: len(declared)]
+    for term in TERMS:
+        assert set(term.params(_model(density=1.0), 0.1)) == set(term.PARAMS)
+
+
+def test_the_implicit_list_lacks_the_pressure():
+    assert StepTerms.of(_model()).missing(T.IMPLICIT) == ("pressure",)
+    assert StepTerms.of(_model(pressure=0.0)).missing(T.IMPLICIT) == ()
+    assert StepTerms.of(_model()).missing(T.EXPLICIT) == ()
 
 
 @pytest.mark.parametrize(
@@ -43,6 +62,7 @@ def test_each_switch_is_set_by_one_term_module():
         ({"bending_stiffness": 0.0}, {"bending", "bending_plasticity"}),
         ({"damping": 0.0}, {"damping"}),
         ({"growth_rate": 0.0}, {"growth"}),
+        ({"pressure": 0.0}, {"pressure"}),
         ({"elastic_relaxation_time": math.inf}, {"elastic_plasticity"}),
         ({"bending_relaxation_time": math.inf}, {"bending_plasticity"}),
     ],
