@@ -23,7 +23,7 @@ from . import stability
 from .device import resolve_device
 from .constraints import Constraints, WorldSelfIntersections, WorldSkulls, build_constraints
 from .errors import CortexwarpError, NumericalError, SceneError
-from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
+from .kernels.energy import KERNELS as ENERGY_KERNELS
 from .kernels.measures import vertex_curvature
 from .kernels.monitor import flag_non_finite_worlds
 from .measure import MeasureEvaluator
@@ -170,7 +170,7 @@ class Batch(FrameStepper):
         self._status = [RUNNING] * self.num_worlds
         self._errors: list[NumericalError | None] = [None] * self.num_worlds
         compile_started = time.perf_counter()
-        monitor_kernels = (flag_non_finite_worlds, vertex_curvature, vertex_kinetic_energy, edge_spring_energy)
+        monitor_kernels = (flag_non_finite_worlds, vertex_curvature, *ENERGY_KERNELS.values())
         for kernel in self.solver.kernels + monitor_kernels:
             wp.load_module(kernel.module, device=self.device)
         self.compile_time = time.perf_counter() - compile_started

@@ -14,7 +14,7 @@ from .checkpoint import SimulationState, restart_of
 from .constraints import build_constraints
 from .device import resolve_device
 from .errors import CortexwarpError, NumericalError
-from .kernels.energy import edge_spring_energy, vertex_kinetic_energy
+from .kernels.energy import KERNELS as ENERGY_KERNELS
 from .kernels.measures import vertex_curvature
 from .kernels.monitor import flag_non_finite
 from .measure import MeasureEvaluator
@@ -190,7 +190,7 @@ class Simulation(FrameStepper):
         self.dt_history: list[tuple[int, float]] = []
         """(step count after a checked call, sub-step size it used) for every ``step(check=True)``."""
         compile_started = time.perf_counter()
-        monitor_kernels = (flag_non_finite, vertex_curvature, vertex_kinetic_energy, edge_spring_energy)
+        monitor_kernels = (flag_non_finite, vertex_curvature, *ENERGY_KERNELS.values())
         for kernel in self.solver.kernels + monitor_kernels:
             wp.load_module(kernel.module, device=self.device)
         self.compile_time = time.perf_counter() - compile_started

@@ -20,8 +20,11 @@ from decimal import Decimal
 import numpy as np
 import warp as wp
 
-from .kernels.energy import edge_spring_energy, triangle_pressure_energy, vertex_kinetic_energy
+from .kernels.energy import COUNT as ENERGY_COUNT
+from .kernels.energy import KERNELS as ENERGY_KERNELS
+from .kernels.energy import state_arrays
 from .kernels.terms import ALL as TERMS
+from .kernels.terms import StepTerms
 from .kernels.masses import host_masses
 from .model import Model, State
 
@@ -50,48 +53,34 @@ _CHECK_WHAT = {
 
 
 def energy(model: Model, state: State) -> dict:
-    """Kinetic and spring energy of ``state`` [force * mm].
+    """The energies of ``state``, one per term module with an energy, in step order, and their
+    sum ``"total"`` [force * mm].
 
-    Returns floats ``"kinetic"`` (sum of 1/2 m_i |v_i|^2, m_i = density * A_i from
-    the rest areas), ``"elastic"`` (sum over edges of K_c (l - L - L ln(l / L))),
-    ``"bending"`` (the same law over interior edges with K_b and the bending rest
-    lengths), with a pressure ``"pressure"`` (-P V, V the enclosed volume), and ``"total"``
-    (their sum). A non-finite state gives non-finite values.
+    ``"kinetic"`` (sum of 1/2 m_i |v_i|^2, m_i = density * A_i from the rest areas),
+    ``"elastic"`` (sum over edges of K_c (l - L - L ln(l / L))), ``"bending"`` (the same law
+    over interior edges with K_b and the bending rest lengths), ``"pressure"`` (-P V, V the
+    enclosed volume). A term the model lacks is 0 and not launched (``kernels/energy.py``). A
+    non-finite state gives non-finite values.
     """
     d = model.device
-    V, E = model.num_vertices, model.num_edges
-    kinetic = wp.empty(V, dtype=wp.float64, device=d)
-    elastic = wp.empty(E, dtype=wp.float64, device=d)
-    bending = wp.empty(E, dtype=wp.float64, device=d)
-    wp.launch(
-        vertex_kinetic_energy,
-        dim=V,
-        inputs=[model.vertex_triangle_start, model.vertex_triangles, model.density, state.v, state.rest_area],
-        outputs=[kinetic],
-        device=d,
-    )
-    wp.launch(
-        edge_spring_energy,
-        dim=E,
-        inputs=[
-            model.edges,
-            model.flaps,
-            model.elastic_stiffness,
-            model.bending_stiffness,
-            state.x,
-            state.rest_length,
-            state.bending_rest_length,
-        ],
-        outputs=[elastic, bending],
-        device=d,
-    )
-    parts = {"kinetic": kinetic, "elastic": elastic, "bending": bending}
-    if model.pressure:
-        parts["pressure"] = wp.empty(model.num_triangles, dtype=wp.float64, device=d)
-        wp.launch(triangle_pressure_energy, dim=model.num_triangles, inputs=[model.faces, model.pressure, state.x],
-                  outputs=[parts["pressure"]], device=d)
+    terms = StepTerms.of(model)
+    arrays = state_arrays(state)
+    out = {}
     with np.errstate(invalid="ignore", over="ignore"):
-        out = {name: float(np.sum(values.numpy())) for name, values in parts.items()}
+        for term, kernel in ENERGY_KERNELS.items():
+            if not terms.runs(term):
+                out[term.ENERGY] = 0.0
+                continue
+            count = getattr(model, ENERGY_COUNT[term.ENERGY_OVER])
+            values = wp.empty(count, dtype=wp.float64, device=d)
+            wp.launch(
+                kernel,
+                dim=count,
+                inputs=[model.arrays, term.energy_constant(model), arrays],
+                outputs=[values],
+                device=d,
+            )
+            out[term.ENERGY] = float(np.sum(values.numpy()))
         out["total"] = sum(out.values())
     return out
 

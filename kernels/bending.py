@@ -65,18 +65,23 @@ def psd_block(block: wp.mat33, model: Any, p: Any, rest_length: wp.array(dtype=w
     )
 
 
+ENERGY = "bending"
+"""The name of the term's energy (``cortexwarp.stability.energy``)."""
+ENERGY_OVER = "edges"
+"""The elements its energy is summed over."""
+
+
+def energy_constant(model) -> float:
+    """The energy's constant: K_b."""
+    return model.bending_stiffness
+
+
 @wp.func
-def energy(
-    flaps: wp.array(dtype=wp.vec2i),
-    x: wp.array(dtype=wp.vec3),
-    bending_rest_length: wp.array(dtype=wp.float32),
-    stiffness: wp.float64,
-    e: int,
-):
-    """Edge e's flap spring energy in float64 [energy units]; 0 on a boundary edge."""
-    pq = flaps[e]
+def energy(model: Any, constant: wp.float64, state: Any, e: int):
+    """Edge e's flap spring energy in float64 (``constant`` = K_b) [energy units]; 0 on a boundary edge."""
+    pq = model.flaps[e]
     if pq[0] >= 0:
-        return springs.pair_energy(x[pq[0]], x[pq[1]], bending_rest_length[e], stiffness)
+        return springs.pair_energy(state.x[pq[0]], state.x[pq[1]], state.bending_rest_length[e], constant)
     return wp.float64(0.0)
 
 

@@ -63,17 +63,22 @@ def psd_block(block: wp.mat33, model: Any, p: Any, rest_length: wp.array(dtype=w
     )
 
 
+ENERGY = "elastic"
+"""The name of the term's energy (``cortexwarp.stability.energy``)."""
+ENERGY_OVER = "edges"
+"""The elements its energy is summed over."""
+
+
+def energy_constant(model) -> float:
+    """The energy's constant: K_c."""
+    return model.elastic_stiffness
+
+
 @wp.func
-def energy(
-    edges: wp.array(dtype=wp.vec2i),
-    x: wp.array(dtype=wp.vec3),
-    rest_length: wp.array(dtype=wp.float32),
-    stiffness: wp.float64,
-    e: int,
-):
-    """Edge e's spring energy in float64 [energy units]."""
-    ij = edges[e]
-    return springs.pair_energy(x[ij[0]], x[ij[1]], rest_length[e], stiffness)
+def energy(model: Any, constant: wp.float64, state: Any, e: int):
+    """Edge e's spring energy in float64 (``constant`` = K_c) [energy units]."""
+    ij = model.edges[e]
+    return springs.pair_energy(state.x[ij[0]], state.x[ij[1]], state.rest_length[e], constant)
 
 
 def stable_rate(model, state, x: np.ndarray):

@@ -6,6 +6,8 @@ not stored: each step computes them again, so growth changes them with no extra 
 Units: rho [mass / mm^2], areas [mm^2].
 """
 
+from typing import Any
+
 import numpy as np
 import warp as wp
 
@@ -47,21 +49,25 @@ def mass(density: float, area: float):
     return density * area / 3.0
 
 
+ENERGY = "kinetic"
+"""The name of the term's energy (``cortexwarp.stability.energy``)."""
+ENERGY_OVER = "vertices"
+"""The elements its energy is summed over."""
+
+
+def energy_constant(model) -> float:
+    """The energy's constant: rho."""
+    return model.density
+
+
 @wp.func
-def kinetic_energy(
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
-    density: wp.float64,
-    rest_area: wp.array(dtype=wp.float32),
-    v: wp.vec3,
-    i: int,
-):
-    """1/2 m_i |v_i|^2 of vertex i in float64 [energy units], its mass summed in float64."""
+def energy(model: Any, constant: wp.float64, state: Any, i: int):
+    """1/2 m_i |v_i|^2 of vertex i in float64 [energy units], its mass (``constant`` = rho) summed in float64."""
     area = wp.float64(0.0)
-    for k in range(vertex_triangle_start[i], vertex_triangle_start[i + 1]):
-        area += wp.float64(rest_area[vertex_triangles[k] // 3])
-    vi = wp.vec3d(v)
-    return wp.float64(0.5) * (density * area / wp.float64(3.0)) * wp.dot(vi, vi)
+    for k in range(model.vertex_triangle_start[i], model.vertex_triangle_start[i + 1]):
+        area += wp.float64(state.rest_area[model.vertex_triangles[k] // 3])
+    vi = wp.vec3d(state.v[i])
+    return wp.float64(0.5) * (constant * area / wp.float64(3.0)) * wp.dot(vi, vi)
 
 
 def host_masses(faces: np.ndarray, rest_area: np.ndarray, density: float, num_vertices: int) -> np.ndarray:

@@ -60,11 +60,22 @@ def explicit_force(model: Any, p: Any, pairs: Any, x: wp.array(dtype=wp.vec3), v
     return (p.pressure / 6.0) * area2
 
 
+ENERGY = "pressure"
+"""The name of the term's energy (``cortexwarp.stability.energy``)."""
+ENERGY_OVER = "triangles"
+"""The elements its energy is summed over."""
+
+
+def energy_constant(model) -> float:
+    """The energy's constant: P."""
+    return model.pressure
+
+
 @wp.func
-def energy(faces: wp.array(dtype=wp.vec3i), x: wp.array(dtype=wp.vec3), pressure: wp.float64, t: int):
-    """Triangle t's part of -P V, -P x_0 . (x_1 x x_2) / 6, in float64 [energy units]."""
-    tri = faces[t]
-    x0 = wp.vec3d(x[tri[0]])
-    x1 = wp.vec3d(x[tri[1]])
-    x2 = wp.vec3d(x[tri[2]])
-    return -pressure * wp.dot(x0, wp.cross(x1, x2)) / wp.float64(6.0)
+def energy(model: Any, constant: wp.float64, state: Any, t: int):
+    """Triangle t's part of -P V, -P x_0 . (x_1 x x_2) / 6 (``constant`` = P), in float64 [energy units]."""
+    tri = model.faces[t]
+    x0 = wp.vec3d(state.x[tri[0]])
+    x1 = wp.vec3d(state.x[tri[1]])
+    x2 = wp.vec3d(state.x[tri[2]])
+    return -constant * wp.dot(x0, wp.cross(x1, x2)) / wp.float64(6.0)

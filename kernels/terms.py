@@ -29,8 +29,9 @@ A term module holds everything about its term and declares it through one small 
   ``model`` is the :class:`~cortexwarp.kernels.worlds.ModelArrays`, ``p`` the world's
   ``WorldParams``, ``pairs`` the per-edge spring values of the step
   (:class:`~cortexwarp.kernels.worlds.PairForces`: forces, or H (p_i - p_j) in the tangent).
-- ``stable_rate(model, state, x)`` where the term adds stiffness (``cortexwarp/stability.py``),
-  and an energy ``wp.func`` where it has one (``kernels/energy.py``).
+- where the term has an energy, ``ENERGY``, ``ENERGY_OVER``, ``energy_constant(model)`` and
+  the ``energy`` ``wp.func`` (``kernels/energy.py`` says their signature);
+  ``stable_rate(model, state, x)`` where the term adds stiffness (``cortexwarp/stability.py``).
 
 The springs' per-edge values are evaluated in the integrators' edge kernels, fused with the
 rest-state update (``kernels/rest_state.py``) that growth and plasticity make; their modules

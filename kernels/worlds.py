@@ -102,6 +102,22 @@ WorldParams = _world_params()
 
 
 @wp.struct
+class StateArrays:
+    """A state's arrays (``cortexwarp.model.State``) as one struct, as the energy kernels read them."""
+
+    x: wp.array(dtype=wp.vec3)
+    """(V,) positions [mm]."""
+    v: wp.array(dtype=wp.vec3)
+    """(V,) velocities [mm / time]."""
+    rest_length: wp.array(dtype=wp.float32)
+    """(E,) L_e [mm]."""
+    bending_rest_length: wp.array(dtype=wp.float32)
+    """(E,) B_e [mm]."""
+    rest_area: wp.array(dtype=wp.float32)
+    """(T,) A_t [mm^2]."""
+
+
+@wp.struct
 class PairForces:
     """The springs' per-edge values a vertex pass gathers: the force on the first end of each
     pair, or, in the implicit tangent, the pair's product H (p_i - p_j)."""

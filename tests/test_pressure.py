@@ -14,8 +14,8 @@ from cortexwarp.batch import Batch
 from cortexwarp.errors import CortexwarpError, SceneError
 from cortexwarp.gradient import RunGradient
 from cortexwarp.kernels import pressure
-from cortexwarp.kernels.energy import triangle_pressure_energy
-from cortexwarp.kernels.worlds import ModelArrays, PairForces, WorldParams
+from cortexwarp.kernels.energy import KERNELS
+from cortexwarp.kernels.worlds import ModelArrays, PairForces, StateArrays, WorldParams
 from cortexwarp.model import Model
 
 P = 0.3
@@ -51,7 +51,10 @@ def _device_energy(model, x):
     d = model.device
     out = wp.empty(model.num_triangles, dtype=wp.float64, device=d)
     xs = wp.array(np.asarray(x, dtype=np.float32), dtype=wp.vec3, device=d)
-    wp.launch(triangle_pressure_energy, dim=model.num_triangles, inputs=[model.faces, P, xs], outputs=[out], device=d)
+    state = StateArrays()
+    state.x = xs
+    inputs = [model.arrays, P, state]
+    wp.launch(KERNELS[pressure], dim=model.num_triangles, inputs=inputs, outputs=[out], device=d)
     return float(np.sum(out.numpy()))
 
 
