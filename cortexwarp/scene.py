@@ -44,7 +44,6 @@ from .scene_schema import (
     SolverParams,
     _raw,
     _top_sections,
-    _integrator_problems,
     _triangle_count_problems,
 )
 from .scene_validate import _PHANTOM, _cwd_origin, _is_field, _Origin, _show
@@ -152,8 +151,6 @@ class Scene:
             count = None  # a file: checked by build_mesh
         if count is not None:
             resolver.problems.extend(_triangle_count_problems(built["model"], count, resolver.origin_of))
-        if built["model"] is not None and built["solver"] is not None:
-            resolver.problems.extend(_integrator_problems(built["model"], built["solver"], resolver.origin_of))
         if resolver.problems:
             raise SceneError(resolver.problems)
         self.path = path

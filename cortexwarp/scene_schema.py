@@ -159,7 +159,7 @@ class ModelParams:
 
     pressure: float = _key(0.0, _Number())
     """P, pressure inside the closed surface, force P * A_t * n_t on each triangle
-    [force/length²]; negative pulls inward; 0: none. The explicit integrator only."""
+    [force/length²]; negative pulls inward; 0: none."""
 
 
 @dataclass(frozen=True)
@@ -408,18 +408,6 @@ def _raw(params: Any, section: str) -> dict[str, Any]:
 
 #: The keys of ``[model]`` that may vary per triangle: a number, a (T,) array from Python, or a field.
 _FIELD_KEYS = ("growth_rate", "carrying_capacity")
-
-
-def _integrator_problems(model: ModelParams, solver: SolverParams, origin_of) -> list[str]:
-    """Problems of model terms the scene's integrator does not have: the implicit one has no
-    pressure (``kernels/terms.py``, ``IMPLICIT``)."""
-    if solver.integrator == "newmark-implicit" and model.pressure != 0.0:
-        return [
-            origin_of("model.pressure").problem(
-                "model.pressure", 'must be 0 with integrator "newmark-implicit" (its step has no pressure term); use "newmark-explicit"'
-            )
-        ]
-    return []
 
 
 def _triangle_count_problems(model: ModelParams, num_triangles: int, origin_of) -> list[str]:

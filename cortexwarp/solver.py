@@ -414,6 +414,8 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self._elastic_y = wp.zeros_like(self._elastic_force)
         self._bending_y = wp.zeros_like(self._bending_force)
         self._pair_products = _pairs(self._elastic_y, self._bending_y)
+        self._direction = vec() if self._k.direction is not None else None
+        """The CG direction, for the tangents that read other vertices' (``kernels/implicit.py``, ``cg_direction``)."""
         """The springs' per-edge products H (p_i - p_j), as the tangent kernel gathers them."""
         per_world = lambda dtype: wp.zeros(B, dtype=dtype, device=d)  # noqa: E731
         self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (per_world(wp.float32) for _ in range(6))
@@ -452,7 +454,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        return (*self._k, *self._end_kernels(), R.dot_partials, R.sum_groups, R.sum_final)
+        return (*(k for k in self._k if k is not None), *self._end_kernels(), R.dot_partials, R.sum_groups, R.sum_final)
 
     def world_stats(self) -> list[dict]:
         """Since the last call, per world: steps, the largest final relative Newton residual, steps
@@ -491,6 +493,10 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         inner = self._dot
 
         def cg_iteration():
+            if k.direction is not None:
+                wp.launch(
+                    k.direction, dim=m.num_vertices, inputs=[m.arrays, loop, self._z, self._p], outputs=[self._direction], device=d
+                )
             wp.launch(
                 k.hessian,
                 dim=m.num_edges,
@@ -501,7 +507,10 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             wp.launch(
                 k.tangent,
                 dim=m.num_vertices,
-                inputs=[m.arrays, params, newton, loop, self._mass, self._z, self._pair_products, self._p],
+                inputs=[
+                    m.arrays, params, newton, loop, self._mass, self._x_pred, a, self._z, self._pair_products,
+                    self._direction, self._p,
+                ],
                 outputs=[self._q],
                 device=d,
             )

@@ -48,7 +48,8 @@ def implicit_force(model: Any, p: Any, pairs: Any, x_pred: wp.array(dtype=wp.vec
 
 
 @wp.func
-def tangent(model: Any, p: Any, pairs: Any, i: int):
+def tangent(model: Any, p: Any, pairs: Any, x_pred: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), h: float,
+            direction: wp.array(dtype=wp.vec3), i: int):
     """Vertex i's part of K p from its edge springs, gathered from the per-edge products ``pairs.elastic``."""
     return springs.gather(model.vertex_edge_start, model.vertex_edges, pairs.elastic, i)
 

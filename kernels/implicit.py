@@ -126,6 +126,8 @@ class ImplicitKernels(NamedTuple):
     forces: wp.Kernel
     residual: wp.Kernel
     newton_check: wp.Kernel
+    direction: wp.Kernel | None
+    """Only where a term's tangent reads other vertices' CG directions (``DIRECTIONS``)."""
     hessian: wp.Kernel
     tangent: wp.Kernel
     step_length: wp.Kernel
@@ -172,6 +174,7 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
     INERTIAL, INERTIAL_BITS = T.roles(TERMS, "implicit_residual", terms)
     SCALES, SCALE_BITS = T.roles(TERMS, "mass_scale", terms)
     TANGENTS, TANGENT_BITS = T.roles(TERMS, "tangent", terms)
+    DIRECTIONS = any(getattr(term, "DIRECTIONS", False) for term in TERMS if hasattr(term, "tangent") and terms.runs(term))
     MIXED = terms.mixed
     BATCHED = batched
     ParamsArg = params_arg(batched)
@@ -470,14 +473,18 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         loop: NewtonLoop,
         # In:
         mass: wp.array(dtype=wp.float32),
+        x_pred: wp.array(dtype=wp.vec3),
+        a: wp.array(dtype=wp.vec3),
         z: wp.array(dtype=wp.vec3),
         products: PairForces,
+        direction: wp.array(dtype=wp.vec3),
         # In and out:
         p: wp.array(dtype=wp.vec3),
         # Out:
         q: wp.array(dtype=wp.vec3),
     ):
-        """p = z + beta_cg p (in place, own vertex only) and q = J p."""
+        """p = z + beta_cg p (in place, own vertex only) and q = J p; ``direction`` (with a term
+        whose tangent reads other vertices' directions, from ``cg_direction``) is the same p."""
         i = wp.tid()
         w = int(0)
         if wp.static(BATCHED):
@@ -494,8 +501,29 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         kp = wp.vec3(0.0)
         for k in range(wp.static(len(TANGENTS))):
             if world_has(world, wp.static(TANGENT_BITS[k]), wp.static(MIXED)):
-                kp += wp.static(TANGENTS[k])(model, world, products, i)
+                kp += wp.static(TANGENTS[k])(model, world, products, x_pred, a, n.h, direction, i)
         q[i] = (n.mass_scale * mass[i]) * pi + n.h * kp
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def cg_direction(
+        # Model:
+        model: ModelArrays,
+        # Loop state:
+        loop: NewtonLoop,
+        # In:
+        z: wp.array(dtype=wp.vec3),
+        p: wp.array(dtype=wp.vec3),
+        # Out:
+        direction: wp.array(dtype=wp.vec3),
+    ):
+        """The new CG direction z + beta_cg p, for the tangents that read other vertices' (``DIRECTIONS``)."""
+        i = wp.tid()
+        w = int(0)
+        if wp.static(BATCHED):
+            w = model.vertex_world[i]
+            if loop.cg_active[w] == 0:
+                return
+        direction[i] = z[i] + loop.scalars[w, BETA_CG] * p[i]
 
     @wp.kernel(enable_backward=False, module="unique")
     def cg_step_length(loop: NewtonLoop, pq: wp.array(dtype=wp.float32)):
@@ -657,6 +685,7 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
         implicit_forces,
         implicit_residual,
         newton_check,
+        cg_direction if DIRECTIONS else None,
         hessian_apply,
         tangent_apply,
         cg_step_length,

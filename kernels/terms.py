@@ -23,8 +23,9 @@ A term module holds everything about its term and declares it through one small 
   ``implicit_residual(p, gamma_dt, mass, v_pred, a) -> vec3``
       an inertial part of the residual; ``mass_scale(p, gamma_dt) -> float`` its factor of the
       mass in the diagonal block;
-  ``tangent(model, p, pairs, i) -> vec3``
-      vertex i's part of K p (implicit tangent kernel).
+  ``tangent(model, p, pairs, x_pred, a, h, direction, i) -> vec3``
+      vertex i's part of K u, u the CG direction (implicit tangent kernel; ``direction`` holds
+      u only where a term of the step sets ``DIRECTIONS``, its tangent reading other vertices').
 
   ``model`` is the :class:`~cortexwarp.kernels.worlds.ModelArrays`, ``p`` the world's
   ``WorldParams``, ``pairs`` the per-edge spring values of the step
@@ -48,9 +49,9 @@ EXPLICIT = (newmark, masses, elastic, bending, growth, plasticity, damping, pres
 predictor, the masses, the forces (springs, pressure), growth and plasticity in the edge
 kernel's rest-state update, damping in the corrector."""
 
-IMPLICIT = (newmark, masses, elastic, bending, growth, plasticity, damping)
+IMPLICIT = (newmark, masses, elastic, bending, growth, plasticity, damping, pressure)
 """The implicit step's terms (``kernels/implicit.py``), in the same order. A model with a term
-not in it (the pressure) cannot be stepped implicitly."""
+not in it cannot be stepped implicitly."""
 
 ALL = tuple(dict.fromkeys(EXPLICIT + IMPLICIT))
 """Every term module, once, in step order."""

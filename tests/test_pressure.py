@@ -1,6 +1,6 @@
 """The pressure term (kernels/pressure.py): its force against finite differences of its energy
-and against the float64 reference, a run against the reference, batches, and the integrators
-that do not have it."""
+and against the float64 reference, its implicit tangent against differences of its force, runs
+against the reference and across the integrators, batches, and the gradient that refuses it."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import warp as wp
 import cortexwarp as cw
 import reference as ref
 from cortexwarp.batch import Batch
-from cortexwarp.errors import CortexwarpError, SceneError
+from cortexwarp.errors import CortexwarpError
 from cortexwarp.gradient import RunGradient
 from cortexwarp.kernels import pressure
 from cortexwarp.kernels.energy import KERNELS
@@ -26,6 +26,15 @@ def _pressure_forces(model: ModelArrays, p: WorldParams, pairs: PairForces, x: w
                      v: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3)):
     i = wp.tid()
     out[i] = pressure.explicit_force(model, p, pairs, x, v, a, i)
+
+
+@wp.kernel(enable_backward=False)
+def _pressure_tangent(model: ModelArrays, p: WorldParams, pairs: PairForces, x_pred: wp.array(dtype=wp.vec3),
+                      a: wp.array(dtype=wp.vec3), h: float, u: wp.array(dtype=wp.vec3),
+                      force: wp.array(dtype=wp.vec3), ku: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    force[i] = pressure.implicit_force(model, p, pairs, x_pred, a, h, i)
+    ku[i] = pressure.tangent(model, p, pairs, x_pred, a, h, u, i)
 
 
 def _model(x, faces, device):
@@ -103,6 +112,30 @@ def test_pressure_force_at_the_predicted_positions_matches_the_reference(device)
     assert np.allclose(expected[i], -np.array(grad), rtol=1e-7, atol=1e-9)
 
 
+def test_pressure_tangent_is_minus_the_derivative_of_its_force(device):
+    x_pred, faces = ref.jittered_sphere(2, 10.0, 0.04, seed=5)
+    rng = np.random.default_rng(6)
+    a, u = rng.normal(0.0, 1.0, x_pred.shape), rng.normal(0.0, 1.0, x_pred.shape)
+    h = 0.01
+    x_pred, a, u = (np.asarray(y, dtype=np.float32).astype(np.float64) for y in (x_pred, a, u))
+    model = _model(x_pred, faces, device)
+    p = WorldParams()
+    p.pressure = P
+    d = model.device
+    arr = lambda y: wp.array(np.asarray(y, dtype=np.float32), dtype=wp.vec3, device=d)  # noqa: E731
+    force, ku = (wp.empty(len(x_pred), dtype=wp.vec3, device=d) for _ in range(2))
+    wp.launch(_pressure_tangent, dim=len(x_pred), inputs=[model.arrays, p, PairForces(), arr(x_pred), arr(a), h, arr(u)],
+              outputs=[force, ku], device=d)
+    x = x_pred + h * a
+    assert np.max(np.abs(force.numpy() - ref.pressure_forces(x, faces, P))) <= 1e-5 * P * 10.0**2
+    # The reference force is quadratic in x: central differences are exact up to rounding.
+    eps = 1e-3
+    expected = -(ref.pressure_forces(x + eps * u, faces, P) - ref.pressure_forces(x - eps * u, faces, P)) / (2.0 * eps)
+    scale = np.max(np.linalg.norm(expected, axis=1))
+    assert scale > 0.1 * P
+    assert np.max(np.abs(ku.numpy() - expected)) <= 1e-5 * scale
+
+
 def test_a_run_with_pressure_follows_the_reference(device):
     x, faces = ref.jittered_sphere(2, 10.0, 0.04, seed=7)
     model = {"pressure": 0.05, "growth_rate": 0.0, "damping": 0.5, "elastic_relaxation_time": 5.0}
@@ -121,9 +154,30 @@ def test_a_run_with_pressure_follows_the_reference(device):
     assert np.isfinite(list(energy.values())).all()
 
 
-def test_worlds_with_and_without_pressure_match_them_alone(device):
+def test_the_implicit_step_with_pressure_converges_to_the_explicit_run(device):
+    x, faces = ref.jittered_sphere(2, 10.0, 0.04, seed=7)
+    model = {"pressure": 0.05, "growth_rate": 0.0, "damping": 0.5, "elastic_relaxation_time": 5.0}
+    runs = {}
+    for integrator in ("newmark-explicit", "newmark-implicit"):
+        scene = cw.Scene(mesh=cw.TriangleMesh(x, faces), model=model, solver={"dt": 0.05, "integrator": integrator})
+        sim = cw.Simulation(scene, device=device)
+        sim.step(100)
+        runs[integrator] = sim
+    implicit = runs["newmark-implicit"]
+    assert "pressure" in implicit.solver.terms.names()
+    stats = implicit.solver.stats()
+    assert stats["newton_failed_steps"] == 0 and stats["newton_iterations"] <= 3
+    x_explicit, x_implicit = runs["newmark-explicit"].positions(), implicit.positions()
+    moved = np.max(np.linalg.norm(x_explicit - x, axis=1))
+    assert moved > 0.2  # the pressure inflated it by far more than the two schemes differ
+    assert np.max(np.linalg.norm(x_implicit - x_explicit, axis=1)) <= 1e-3 * moved
+
+
+@pytest.mark.parametrize("integrator", ["newmark-explicit", "newmark-implicit"])
+def test_worlds_with_and_without_pressure_match_them_alone(device, integrator):
+    solver = {"steps_per_frame": 4, "integrator": integrator}
     scenes = [
-        cw.Scene(mesh={"phantom": {"subdivisions": 1, "seed": s}}, model={"pressure": p}, solver={"steps_per_frame": 4})
+        cw.Scene(mesh={"phantom": {"subdivisions": 1, "seed": s}}, model={"pressure": p}, solver=solver)
         for s, p in ((1, 0.2), (2, 0.0))
     ]
     batch = Batch(scenes, device=device)
@@ -135,9 +189,7 @@ def test_worlds_with_and_without_pressure_match_them_alone(device):
         assert batch.positions(w).tobytes() == sim.positions().tobytes(), w
 
 
-def test_the_integrators_without_the_term_refuse_it():
-    with pytest.raises(SceneError, match=r"model\.pressure: must be 0 with integrator \"newmark-implicit\""):
-        cw.Scene(mesh={"phantom": {"subdivisions": 1}}, model={"pressure": 0.1}, solver={"integrator": "newmark-implicit"})
+def test_the_gradient_refuses_the_term():
     scene = cw.Scene(mesh={"phantom": {"subdivisions": 1}}, model={"pressure": 0.1})
     with pytest.raises(CortexwarpError, match="model.pressure"):
         RunGradient(scene, steps=2)

@@ -48,10 +48,12 @@ def test_the_world_bits_and_params_come_from_the_term_modules():
         assert set(term.params(_model(density=1.0), 0.1)) == set(term.PARAMS)
 
 
-def test_the_implicit_list_lacks_the_pressure():
-    assert StepTerms.of(_model()).missing(T.IMPLICIT) == ("pressure",)
-    assert StepTerms.of(_model(pressure=0.0)).missing(T.IMPLICIT) == ()
-    assert StepTerms.of(_model()).missing(T.EXPLICIT) == ()
+def test_each_integrator_has_every_term_and_a_list_without_one_misses_it():
+    on = StepTerms.of(_model())
+    assert on.missing(T.EXPLICIT) == () and on.missing(T.IMPLICIT) == ()
+    without = tuple(term for term in T.IMPLICIT if term.__name__.rsplit(".", 1)[-1] != "pressure")
+    assert on.missing(without) == ("pressure",)
+    assert StepTerms.of(_model(pressure=0.0)).missing(without) == ()
 
 
 @pytest.mark.parametrize(
