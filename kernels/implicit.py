@@ -164,9 +164,6 @@ def implicit_kernels(terms: StepTerms, *, batched: bool = False, skull: SkullRul
     """
     if skull is not None and not batched:
         raise ValueError("a single scene's implicit step applies its skull after the step, not in it")
-    missing = terms.missing(TERMS)
-    if missing:
-        raise ValueError(f"the implicit step has no term {', '.join(missing)}")
     ELASTIC = terms.elastic
     BENDING = terms.bending
     FORCES, FORCE_BITS = T.roles(TERMS, "implicit_force", terms)

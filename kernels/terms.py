@@ -133,6 +133,11 @@ class StepTerms(collections.namedtuple("StepTerms", SWITCHES + ("mixed",), defau
 
 def roles(terms, role: str, step: StepTerms) -> tuple[tuple, tuple[int, ...]]:
     """(functions, bits): the ``role`` functions of the terms of the list ``terms`` that have the
-    role and that ``step`` runs, in list order, with each term's bit (for ``world_has``)."""
+    role and that ``step`` runs, in list order, with each term's bit (for ``world_has``).
+
+    Raises ValueError where ``step`` has a term the list lacks: the integrator cannot step it."""
+    missing = step.missing(terms)
+    if missing:
+        raise ValueError(f"this integrator's term list has no {', '.join(missing)}")
     on = [term for term in terms if hasattr(term, role) and step.runs(term)]
     return tuple(getattr(term, role) for term in on), tuple(_bit(term) for term in on)

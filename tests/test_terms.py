@@ -54,6 +54,13 @@ def test_each_integrator_has_every_term_and_a_list_without_one_misses_it():
     without = tuple(term for term in T.IMPLICIT if term.__name__.rsplit(".", 1)[-1] != "pressure")
     assert on.missing(without) == ("pressure",)
     assert StepTerms.of(_model(pressure=0.0)).missing(without) == ()
+    with pytest.raises(ValueError, match="has no pressure"):
+        T.roles(without, "explicit_force", on)
+    forces, bits = T.roles(T.EXPLICIT, "explicit_force", on)
+    assert [f.key.rsplit(".", 1)[-1] for f in forces] == ["explicit_force"] * 3 and bits == (
+        T.BIT["elastic"], T.BIT["bending"], T.BIT["pressure"])
+    forces, bits = T.roles(T.EXPLICIT, "explicit_force", StepTerms.of(_model(bending_stiffness=0.0)))
+    assert bits == (T.BIT["elastic"], T.BIT["pressure"])  # a term the step lacks is not compiled
 
 
 @pytest.mark.parametrize(
