@@ -13,7 +13,7 @@ from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
-from .kernels import damping, plasticity
+from .kernels import plasticity
 from .kernels import terms as T
 from .kernels.explicit import EMPTY_STAGE, edge_kernel, force_gather_kernel, vertex_kernel
 from .kernels.terms import StepTerms
@@ -432,12 +432,15 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         """World w's :class:`~cortexwarp.kernels.implicit.NewtonParams` for a step of ``dt`` (None: not stepped)."""
         t = 0.0 if dt is None else dt
         gamma_dt = self._world_gamma[w] * t
-        c = (self.model.worlds.models[w] if self.batched else self.model).damping
+        model = self.model.worlds.models[w] if self.batched else self.model
         n = K.NewtonParams()
         n.beta = self._beta[w]
         n.h = self._beta[w] * t * t
         n.gamma_dt = gamma_dt
-        n.mass_scale = damping.host_mass_scale(c, gamma_dt) if self._world_terms[w].damping else 1.0
+        n.mass_scale = 1.0
+        for term in K.TERMS:  # the mass_scale roles' product, in float64 on the host
+            if hasattr(term, "host_mass_scale") and self._world_terms[w].runs(term):
+                n.mass_scale *= term.host_mass_scale(model, gamma_dt)
         n.newton_tolerance = self._newton_tolerance[w]
         n.newton_max_iterations = self._newton_max_iterations[w]
         n.cg_tolerance_squared = self._cg_tolerance[w] ** 2

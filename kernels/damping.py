@@ -65,6 +65,7 @@ def mass_scale(p: Any, gamma_dt: float):
     return tangent_mass_scale(p.damping, gamma_dt)
 
 
-def host_mass_scale(damping: float, gamma_dt: float) -> float:
-    """1 + c gamma dt in float64 on the host: the implicit tangent's mass factor in J p."""
-    return 1.0 + damping * gamma_dt
+def host_mass_scale(model, gamma_dt: float) -> float:
+    """:func:`mass_scale`, 1 + c gamma dt, in float64 on the host: the implicit tangent's mass
+    factor in J p (``NewtonParams.mass_scale``)."""
+    return 1.0 + model.damping * gamma_dt

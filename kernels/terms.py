@@ -22,7 +22,8 @@ A term module holds everything about its term and declares it through one small 
       ``block`` plus the term's PSD diagonal stiffness block (block-Jacobi preconditioner);
   ``implicit_residual(p, gamma_dt, mass, v_pred, a) -> vec3``
       an inertial part of the residual; ``mass_scale(p, gamma_dt) -> float`` its factor of the
-      mass in the diagonal block;
+      mass in the diagonal block, with ``host_mass_scale(model, gamma_dt)`` the same in float64
+      for J p (the solver's ``NewtonParams.mass_scale``);
   ``tangent(model, p, pairs, x_pred, a, h, direction, i) -> vec3``
       vertex i's part of K u, u the CG direction (implicit tangent kernel; ``direction`` holds
       u only where a term of the step sets ``DIRECTIONS``, its tangent reading other vertices').
