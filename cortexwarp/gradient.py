@@ -35,6 +35,7 @@ import warp as wp
 
 from .errors import CortexwarpError, NumericalError
 from .kernels import adjoint as A
+from .kernels import terms as T
 from .model import State
 
 __all__ = ["Gradient", "RunGradient", "SurfaceDistance", "VertexDistance", "WRT", "grad", "gradient_memory"]
@@ -229,11 +230,14 @@ class RunGradient:
             raise CortexwarpError(
                 f"grad: solver.integrator = {scene.solver.integrator!r} is not differentiated; use \"newmark-explicit\""
             )
-        if float(scene.model.pressure) != 0.0:
-            raise CortexwarpError("grad: model.pressure != 0 is not differentiated (the differentiable step has no pressure term); set it to 0")
         if scene.self_intersection is not None and float(scene.self_intersection.thickness) > 0.0:
             raise CortexwarpError("grad: self_intersection.thickness > 0 (the repulsion) is not differentiated; set it to 0")
         self.sim = Simulation(scene, device=device, graph=False)
+        missing = self.sim.solver.terms.missing(T.ADJOINT)
+        if missing:
+            raise CortexwarpError(
+                f"grad: the term {', '.join(missing)} is not differentiated (kernels/terms.py, ADJOINT); turn it off in [model]"
+            )
         self.model = m = self.sim.model
         self.device = d = m.device
         self.dt = self.sim.dt

@@ -54,7 +54,12 @@ IMPLICIT = (newmark, masses, elastic, bending, growth, plasticity, damping, pres
 """The implicit step's terms (``kernels/implicit.py``), in the same order. A model with a term
 not in it cannot be stepped implicitly."""
 
-ALL = tuple(dict.fromkeys(EXPLICIT + IMPLICIT))
+ADJOINT = (newmark, masses, elastic, bending, growth, plasticity, damping)
+"""The differentiable explicit step's terms (``kernels/adjoint.py``, ``cw.grad``), which calls
+their forward functions in kernels Warp can differentiate; ``cw.grad`` refuses a scene with a
+term not in it (the pressure)."""
+
+ALL = tuple(dict.fromkeys(EXPLICIT + IMPLICIT + ADJOINT))
 """Every term module, once, in step order."""
 
 SWITCHES = tuple(name for term in ALL for name in term.SWITCHES)

@@ -191,5 +191,5 @@ def test_worlds_with_and_without_pressure_match_them_alone(device, integrator):
 
 def test_the_gradient_refuses_the_term():
     scene = cw.Scene(mesh={"phantom": {"subdivisions": 1}}, model={"pressure": 0.1})
-    with pytest.raises(CortexwarpError, match="model.pressure"):
+    with pytest.raises(CortexwarpError, match="the term pressure is not differentiated"):
         RunGradient(scene, steps=2)
