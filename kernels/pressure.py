@@ -9,7 +9,8 @@ P A_t n_t, shared by its three corners: on vertex i,
 -P V, V = (1/6) sum_t x_0 . (x_1 x x_2) the volume the closed surface encloses. The step
 evaluates the force per vertex at its positions (x~ explicitly, x~ + h a in a Newton
 iteration), summing its triangles in list order (no atomics, so a run repeats bit for bit).
-0, the default, leaves the term out of the kernels.
+0, the default, leaves the term out of the kernels. On an open surface the force is the same
+load on each triangle (a pressure difference across the sheet); -P V is then not its energy.
 
 In the implicit step its stiffness K = -df/dx enters J p exactly (:func:`tangent`, the
 derivative of the force in the CG direction u, which reads the direction of its triangles'
