@@ -46,9 +46,9 @@ import functools
 from . import bending, damping, elastic, growth, masses, newmark, plasticity, pressure
 
 EXPLICIT = (newmark, masses, elastic, bending, growth, plasticity, damping, pressure)
-"""The explicit step's terms (``kernels/explicit.py``), in the order it applies them: the
-predictor, the masses, the forces (springs, pressure), growth and plasticity in the edge
-kernel's rest-state update, damping in the corrector."""
+"""The explicit step's terms (``kernels/explicit.py``). Each role is summed in this order (the
+vertex force: the edge springs', the flap springs', the pressure's), so a run repeats bit for
+bit; growth and plasticity act in the rest-state update, damping in the corrector."""
 
 IMPLICIT = (newmark, masses, elastic, bending, growth, plasticity, damping, pressure)
 """The implicit step's terms (``kernels/implicit.py``), in the same order. A model with a term
