@@ -157,6 +157,10 @@ class ModelParams:
     damping: float = _key(0.5, _Number(lo=0))
     """c, mass-proportional damping, force -c * m_i * v_i [1/time]; 0: undamped."""
 
+    pressure: float = _key(0.0, _Number())
+    """P, pressure inside the closed surface, force P * A_t * n_t on each triangle
+    [force/length²]; negative pulls inward; 0: none."""
+
 
 @dataclass(frozen=True)
 class _Integrator:

@@ -13,9 +13,11 @@ from .kernels import implicit as K
 from .kernels import reduce as R
 from .kernels.reduce import Dot
 from .constraints import Constraints
-from .kernels import damping, plasticity
-from .kernels.explicit import EMPTY_STAGE, StepTerms, edge_kernel, force_gather_kernel, vertex_kernel
-from .kernels.worlds import WorldParams
+from .kernels import plasticity
+from .kernels import terms as T
+from .kernels.explicit import EMPTY_STAGE, edge_kernel, force_gather_kernel, vertex_kernel
+from .kernels.terms import StepTerms
+from .kernels.worlds import PairForces, WorldParams
 from .kernels.rest_state import refresh_kernel
 from .model import Model, State
 
@@ -109,6 +111,8 @@ class _NewmarkSolver:
         d = model.device
         self._elastic_force = wp.empty(model.num_edges if self.terms.elastic else 0, dtype=wp.vec3, device=d)
         self._bending_force = wp.empty(model.num_edges if self.terms.bending else 0, dtype=wp.vec3, device=d)
+        self._pair_forces = _pairs(self._elastic_force, self._bending_force)
+        """The spring forces the edge kernel writes, as the vertex pass reads them."""
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
@@ -133,12 +137,9 @@ class _NewmarkSolver:
         m = self.model.worlds.models[w] if self.batched else self.model
         t = 0.0 if dt is None else dt
         p = WorldParams()
-        p.elastic_stiffness = m.elastic_stiffness
-        p.bending_stiffness = m.bending_stiffness
-        p.elastic_decay = self._decay(t, m.elastic_relaxation_time)
-        p.bending_decay = self._decay(t, m.bending_relaxation_time)
-        p.density = m.density
-        p.damping = m.damping
+        for term in T.ALL:
+            for name, value in term.params(m, t).items():
+                setattr(p, name, value)
         p.dt = t
         p.gamma = self._world_gamma[w]
         p.displacement_limit = self.displacement_limits[w]
@@ -328,8 +329,7 @@ class ExplicitNewmarkSolver(_NewmarkSolver):
                 state_in.rest_area,
                 state_in.rest_length,
                 state_in.bending_rest_length,
-                self._elastic_force,
-                self._bending_force,
+                self._pair_forces,
             ],
             outputs=[
                 state_out.x,
@@ -413,6 +413,10 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         self._pinv = wp.zeros(V, dtype=wp.mat33, device=d)
         self._elastic_y = wp.zeros_like(self._elastic_force)
         self._bending_y = wp.zeros_like(self._bending_force)
+        self._pair_products = _pairs(self._elastic_y, self._bending_y)
+        self._direction = vec() if self._k.direction is not None else None
+        """The CG direction, for the tangents that read other vertices' (``kernels/implicit.py``, ``cg_direction``)."""
+        """The springs' per-edge products H (p_i - p_j), as the tangent kernel gathers them."""
         per_world = lambda dtype: wp.zeros(B, dtype=dtype, device=d)  # noqa: E731
         self._rr, self._ff, self._mm, self._rz, self._pq, self._rz_new = (per_world(wp.float32) for _ in range(6))
         self._dot = Dot(d, model.worlds.vertex_start if self.batched else (0, V))
@@ -428,12 +432,15 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         """World w's :class:`~cortexwarp.kernels.implicit.NewtonParams` for a step of ``dt`` (None: not stepped)."""
         t = 0.0 if dt is None else dt
         gamma_dt = self._world_gamma[w] * t
-        c = (self.model.worlds.models[w] if self.batched else self.model).damping
+        model = self.model.worlds.models[w] if self.batched else self.model
         n = K.NewtonParams()
         n.beta = self._beta[w]
         n.h = self._beta[w] * t * t
         n.gamma_dt = gamma_dt
-        n.mass_scale = damping.host_mass_scale(c, gamma_dt) if self._world_terms[w].damping else 1.0
+        n.mass_scale = 1.0
+        for term in K.TERMS:  # the mass_scale roles' product, in float64 on the host
+            if hasattr(term, "host_mass_scale") and self._world_terms[w].runs(term):
+                n.mass_scale *= term.host_mass_scale(model, gamma_dt)
         n.newton_tolerance = self._newton_tolerance[w]
         n.newton_max_iterations = self._newton_max_iterations[w]
         n.cg_tolerance_squared = self._cg_tolerance[w] ** 2
@@ -450,7 +457,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
 
     @property
     def kernels(self) -> tuple[wp.Kernel, ...]:
-        return (*self._k, *self._end_kernels(), R.dot_partials, R.sum_groups, R.sum_final)
+        return (*(k for k in self._k if k is not None), *self._end_kernels(), R.dot_partials, R.sum_groups, R.sum_final)
 
     def world_stats(self) -> list[dict]:
         """Since the last call, per world: steps, the largest final relative Newton residual, steps
@@ -489,6 +496,10 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
         inner = self._dot
 
         def cg_iteration():
+            if k.direction is not None:
+                wp.launch(
+                    k.direction, dim=m.num_vertices, inputs=[m.arrays, loop, self._z, self._p], outputs=[self._direction], device=d
+                )
             wp.launch(
                 k.hessian,
                 dim=m.num_edges,
@@ -499,7 +510,10 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             wp.launch(
                 k.tangent,
                 dim=m.num_vertices,
-                inputs=[m.arrays, params, newton, loop, self._mass, self._z, self._elastic_y, self._bending_y, self._p],
+                inputs=[
+                    m.arrays, params, newton, loop, self._mass, self._x_pred, a, self._z, self._pair_products,
+                    self._direction, self._p,
+                ],
                 outputs=[self._q],
                 device=d,
             )
@@ -527,8 +541,7 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
                 k.residual,
                 dim=m.num_vertices,
                 inputs=[
-                    m.arrays, params, newton, loop, self._x_pred, self._v_pred, self._mass, a, *lengths,
-                    self._elastic_force, self._bending_force,
+                    m.arrays, params, newton, loop, self._x_pred, self._v_pred, self._mass, a, *lengths, self._pair_forces,
                 ],
                 outputs=[
                     self._residual_vec, self._force, self._inertia, self._pinv, self._r, self._z, self._p, self._delta,
@@ -570,6 +583,13 @@ class ImplicitNewmarkSolver(_NewmarkSolver):
             self._update_rest_state(state_in, state_out, dt)
         else:
             self._constrain_and_update_rest_state(state_in, state_out, dt)
+
+
+def _pairs(elastic: wp.array, bending: wp.array) -> PairForces:
+    pairs = PairForces()
+    pairs.elastic = elastic
+    pairs.bending = bending
+    return pairs
 
 
 def _per_world(value, count: int) -> tuple[float, ...]:
