@@ -48,7 +48,7 @@ it must, ``skull.fit = "shrink"``); ``ellipsoid+self``: that skull and each worl
 into itself for ``CONTACT_WARMUP`` time units first (untimed), as ``benchmarks/step.py``'s
 ``+self-contact``. ``phantom`` and ``phantom-skull``: whole runs of ``scenes/phantom.toml`` and
 ``scenes/phantom-skull.toml`` (skull and self-intersection), world w with ``mesh.phantom.seed =
-w % N``, every frame after the first (which captures the graph) timed (``--frames``: that many),
+w % N``, every frame after the first two (the graph's capture and first replay) timed (``--frames``: that many),
 at the scene's ``steps_per_frame``: what a run of the scene costs, from the free surface to the
 folded one pressed into its skull and into itself."""
 SCENE_VARIANTS = {"phantom": "phantom.toml", "phantom-skull": "phantom-skull.toml"}
@@ -69,7 +69,7 @@ def measure(
             for w in range(worlds)
         ]
         steps_per_frame = int(scenes[0].solver.steps_per_frame)
-        frames = frames or int(scenes[0].solver.frames) - 1
+        frames = frames or int(scenes[0].solver.frames) - 2
     else:
         sections = [skull_sections(variant, mesh, Path(".")) for mesh in meshes]
         for section in sections:
@@ -87,6 +87,7 @@ def measure(
     setup = time.perf_counter() - t0
     compile_before = batch.compile_time
     batch.step(steps_per_frame, check=False)  # captures the frame graph
+    batch.step(steps_per_frame, check=False)  # its first replay, which pays one-time costs (50 ms on a CPU)
     if variant.endswith("-contact"):
         for _ in range(int(np.ceil(CONTACT_WARMUP / (batch.dt[0] * steps_per_frame)))):
             batch.step(steps_per_frame, check=False)

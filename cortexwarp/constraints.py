@@ -435,8 +435,8 @@ class IntersectionCorrection:
         vertex_triangle_start, vertex_triangles: (V + 1,) and (3T,) int32 device arrays, the
             triangles of each vertex (global indices).
         vertex_world: (V,) int32 device array, the world of each vertex.
-        x: (V,) vec3 device positions to build the BVH at.
-        bvh: ``(lowers, uppers, wp.Bvh)`` to use (one world's own), or None: built here, one group per world.
+        x: (V,) vec3 device positions to build the BVH at (only without ``bvh``).
+        bvh: ``(lowers, uppers, wp.Bvh)`` to use (one world's own), or None: built here at ``x``, one group per world.
     """
 
     PAIRS_PER_TRIANGLE = 8
@@ -463,11 +463,11 @@ class IntersectionCorrection:
 
     def __init__(
         self, rules, *, faces: wp.array, vertex_start, triangle_start, vertex_triangle_start: wp.array,
-        vertex_triangles: wp.array, vertex_world: wp.array, x: wp.array, bvh=None,
+        vertex_triangles: wp.array, vertex_world: wp.array, x: wp.array | None = None, bvh=None,
     ):
         self.rules = list(rules)
         d = self.device = faces.device
-        B, T, V = len(self.rules), len(faces), len(x)
+        B, T, V = len(self.rules), len(faces), int(np.asarray(vertex_start)[-1])
         sizes = np.diff(np.asarray(triangle_start, dtype=np.int64))
         has = np.array([r is not None for r in self.rules], dtype=np.int32)
         per_world = lambda values, dtype: wp.array(np.asarray(values), dtype=dtype, device=d)  # noqa: E731
@@ -501,6 +501,8 @@ class IntersectionCorrection:
         self.lowers, self.uppers, self.bvh = bvh
         """(T,) vec3 the triangles' boxes at the last build [mm], and the BVH over them (one group
         per world, or one world's own BVH), built with median splits (see :class:`SelfIntersection`)."""
+        w.root = wp.empty(B, dtype=wp.int32, device=d)
+        wp.launch(C.group_roots, dim=B, inputs=[self.bvh.id], outputs=[w.root], device=d)
 
         zeros = lambda shape, dtype=wp.int32: wp.zeros(shape, dtype=dtype, device=d)  # noqa: E731
         self.anchor = zeros(V, wp.vec3)
@@ -586,8 +588,7 @@ class IntersectionCorrection:
             [rule], faces=rule.faces, vertex_start=[0, V], triangle_start=[0, T],
             vertex_triangle_start=wp.array(t.vertex_triangle_start, dtype=wp.int32, device=d),
             vertex_triangles=wp.array(t.vertex_triangles, dtype=wp.int32, device=d),
-            vertex_world=wp.zeros(V, dtype=wp.int32, device=d), x=wp.empty(V, dtype=wp.vec3, device=d),
-            bvh=(rule.lowers, rule.uppers, rule.bvh),
+            vertex_world=wp.zeros(V, dtype=wp.int32, device=d), bvh=(rule.lowers, rule.uppers, rule.bvh),
         )
 
     def _correction(self) -> C.Correction:
@@ -608,7 +609,7 @@ class IntersectionCorrection:
     def kernels(fused: bool) -> tuple[wp.Kernel, ...]:
         """The lists' build, tests and put-backs (and the start of a step, unless the vertex kernel fuses it)."""
         own = (
-            C.triangle_bounds, C.correction_pass, C.step_motion, C.set_list_distance, C.keep_listed,
+            C.group_roots, C.triangle_bounds, C.correction_pass, C.step_motion, C.set_list_distance, C.keep_listed,
             C.find_candidates, C.keep_near_pairs, C.index_pairs, C.count_build,
         )
         return own if fused else own + (C.list_motion,)

@@ -679,11 +679,20 @@ class Worlds:
     """(B,) int32 each world's budget of tests a step."""
     reach: wp.array(dtype=wp.float32)
     """(B,) float32 each world's least list distance [mm] (half its mean initial edge)."""
+    root: wp.array(dtype=wp.int32)
+    """(B,) int32 the root of each world's group in the BVH (:func:`group_roots`), where its queries start."""
     hit_room: wp.array(dtype=wp.int32)
     pair_room: wp.array(dtype=wp.int32)
     candidate_room: wp.array(dtype=wp.int32)
     """(B,) int32 each world's share of the hits, the list and a build's candidates: what it
     would have alone, so that its overflows are those it has alone."""
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def group_roots(bvh: wp.uint64, roots: wp.array(dtype=wp.int32)):
+    """The root node of each world's group in the BVH (a refit keeps them)."""
+    w = wp.tid()
+    roots[w] = wp.bvh_get_group_root(bvh, w)
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -928,7 +937,7 @@ def find_candidates(
     f = worlds.faces[t]
     h = wp.vec3(pair_list.delta[w])
     room = pair_list.row.shape[1]
-    query = wp.bvh_query_aabb(pair_list.bvh, lowers[t] - h, uppers[t] + h, wp.bvh_get_group_root(pair_list.bvh, w))
+    query = wp.bvh_query_aabb(pair_list.bvh, lowers[t] - h, uppers[t] + h, worlds.root[w])
     u = int(0)
     n = int(0)
     while wp.bvh_query_next(query, u):
@@ -1520,8 +1529,7 @@ def correction_pass(
         b = seen(f[1], before, x_prev, x, n.h.put_back)
         c = seen(f[2], before, x_prev, x, n.h.put_back)
         h = wp.vec3(LIST_SLACK * pair_list.delta[w] + worlds.clearance[w])
-        root = wp.bvh_get_group_root(pair_list.bvh, w)
-        query = wp.bvh_query_aabb(pair_list.bvh, wp.min(wp.min(a, b), c) - h, wp.max(wp.max(a, b), c) + h, root)
+        query = wp.bvh_query_aabb(pair_list.bvh, wp.min(wp.min(a, b), c) - h, wp.max(wp.max(a, b), c) + h, worlds.root[w])
         u = int(0)
         while wp.bvh_query_next(query, u):
             if u <= t:
