@@ -34,14 +34,6 @@ STABLE_MARGIN = 0.5
 smaller (finer phantoms are stiffer; as in ``step.py``)."""
 
 
-def _commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def measure(subdivisions: int, steps: int, device: str, scene_file: str | None, checkpoint_every: int | None) -> dict:
     """One size: forward and gradient wall times, memory; run in a fresh process."""
     sys.path.insert(0, str(ROOT))
@@ -51,6 +43,7 @@ def measure(subdivisions: int, steps: int, device: str, scene_file: str | None, 
     from cortexwarp.gradient import RunGradient, VertexDistance
 
     from cortexwarp.device import resolve_device
+    from step import commit  # benchmarks/step.py, beside this script
 
     scene = cw.load_scene(scene_file) if scene_file else cw.Scene()
     scene = scene.with_overrides({"mesh.phantom.subdivisions": subdivisions})
@@ -89,7 +82,7 @@ def measure(subdivisions: int, steps: int, device: str, scene_file: str | None, 
     result = {
         "benchmark": "grad",
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
-        "commit": _commit(),
+        "commit": commit(),
         "device": device,
         "card": wp.get_device(device).name,
         "warp": wp.__version__,

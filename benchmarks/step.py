@@ -43,8 +43,10 @@ time, a lower bound on the traffic the step really causes.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -286,9 +288,20 @@ def measure(subdivisions: int, device: str, frames: int, steps_per_frame: int, v
     }
 
 
+@functools.cache
+def commit() -> str | None:
+    """The short commit of the checkout the benchmarks run from (None outside a git checkout)."""
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).resolve().parent,
+                              capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def emit(row: dict, path: str | None) -> None:
-    """Write a result as one JSON line: appended to the file ``path``, or to stdout."""
-    line = json.dumps(row)
+    """Write a result as one JSON line, with the checkout's :func:`commit`: appended to the file
+    ``path``, or to stdout."""
+    line = json.dumps({**row, "commit": commit()})
     if path:
         with open(path, "a") as f:
             f.write(line + "\n")

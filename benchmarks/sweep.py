@@ -37,6 +37,7 @@ import h5py
 import numpy as np
 
 import cortexwarp as cw
+from step import commit  # benchmarks/step.py, beside this script
 
 BASE = """
 [mesh.phantom]
@@ -91,17 +92,6 @@ def stepping_alone(sweep_path: Path, device: str, count: int) -> float:
         wp.synchronize_device(sim.device)
         times.append((time.perf_counter() - t) * solver.frames / (solver.frames - 1))
     return float(np.mean(times[1:] if len(times) > 1 else times))  # the first member warms up
-
-
-def commit() -> str | None:
-    """The checkout's commit, where this runs from one."""
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def run_configs(kind: str, configs: list[int], sweep_path: Path, work: Path, args) -> list[dict]:
