@@ -380,7 +380,7 @@ class SelfIntersection(Constraint):
 
     def measures(self, written: wp.array, back: wp.array) -> dict:
         """``self_intersections``: pairs of ``written`` that intersect, by the exact test."""
-        return {"self_intersections": self.pairs(written)[0]}
+        return {"self_intersections": self.count(written)}
 
     def tallies(self) -> dict:
         """``correction_passes`` and ``fallback_steps`` since :meth:`reset`."""
@@ -391,28 +391,38 @@ class SelfIntersection(Constraint):
         step checks it against the positions it starts from)."""
         self.correction.frame_counts[self.world].zero_()
 
-    def _search(self, x: wp.array, clearance: float) -> None:
+    def _search(self, x: wp.array, clearance: float, found: wp.array) -> None:
         """A direct BVH search at ``x`` of the pairs that intersect or lie closer than ``clearance``
-        (for measures and checks). It refits the BVH, which the list does not need (only a step
+        (for measures and checks): their count into :attr:`pair_count`, the first ``len(found)``
+        to arrive into ``found``. It refits the BVH, which the list does not need (only a step
         whose build overflowed searches the BVH, and the step after it builds again)."""
         d = self.device
         T = len(self.faces)
+        self.pair_count.zero_()
         wp.launch(C.triangle_bounds, dim=T, inputs=[self.faces, x], outputs=[self.lowers, self.uppers], device=d)
         self.bvh.refit()
         wp.launch(
             C.find_intersections, dim=T, inputs=[self.bvh.id, self.faces, clearance, x, self.lowers, self.uppers],
-            outputs=[self.pair_count, self.found], device=d,
+            outputs=[self.pair_count, found], device=d,
         )
 
+    def count(self, x: wp.array, *, clearance: float = 0.0) -> int:
+        """The number of pairs at ``x`` that intersect (or lie closer than ``clearance`` [mm]); a
+        host synchronisation. ``x`` may be device or absolute positions (the test depends only on
+        differences)."""
+        self._search(x, clearance, self.found)
+        return int(self.pair_count.numpy()[0])
+
     def pairs(self, x: wp.array, *, clearance: float = 0.0) -> tuple[int, np.ndarray]:
-        """The number of pairs at ``x`` that intersect (or lie closer than ``clearance`` [mm]) and up
-        to :attr:`REPORTED_PAIRS` of them, sorted ((P, 2) int array); a host synchronisation.
-        ``x`` may be device or absolute positions (the test depends only on differences)."""
-        self.pair_count.zero_()
-        self._search(x, clearance)
-        count = int(self.pair_count.numpy()[0])
-        found = self.found.numpy()[: min(count, self.REPORTED_PAIRS)]
-        return count, found[np.lexsort((found[:, 1], found[:, 0]))] if len(found) else found.reshape(0, 2)
+        """:meth:`count`, and the first :attr:`REPORTED_PAIRS` of all those pairs in lexicographic
+        order ((P, 2) int array), the same on every run: where there are more, a second search
+        gathers them all, since the first ones a GPU finds differ from run to run."""
+        count = self.count(x, clearance=clearance)
+        found = self.found
+        if count > len(found):
+            found = wp.empty(count, dtype=wp.vec2i, device=self.device)
+            self._search(x, clearance, found)
+        return count, _sorted_pairs(found.numpy()[:count])[: self.REPORTED_PAIRS]
 
 
 class IntersectionCorrection:
@@ -563,6 +573,8 @@ class IntersectionCorrection:
         self.counts = zeros(0, wp.int64)
         """(0,), or (COUNTS,) int64 once :meth:`count_work` is on: the passes' work over every world
         (``kernels/collision.py``, :data:`~cortexwarp.kernels.collision.COUNT_NAMES`)."""
+        self._retired = []
+        """Earlier :attr:`counts` arrays, which graphs captured with them still write to."""
         self.ring = {
             "pass_found": zeros(3), "pass_stored": zeros(3), "pass_first": zeros(3), "pass_stamp": zeros(3),
             "pass_fallback": zeros(3), "pass_pending": zeros(3), "world_found": zeros((3, B)), "world_first": zeros((3, B)),
@@ -625,7 +637,9 @@ class IntersectionCorrection:
 
     def count_work(self, on: bool = True) -> None:
         """Count the correction passes' work in :attr:`counts` (zeroed), or stop; for benchmarks
-        (it adds atomics to every test). Graphs captured before keep counting or not as they were."""
+        (it adds atomics to every test). Graphs captured before keep counting or not as they were,
+        into the arrays they were captured with (kept, since a graph holds their addresses only)."""
+        self._retired.append(self.counts)
         self.counts = wp.zeros(C.COUNTS if on else 0, dtype=wp.int64, device=self.device)
         self.correction = self._correction()
 
@@ -650,8 +664,11 @@ class IntersectionCorrection:
                 yield value
 
     def listed_pairs(self) -> np.ndarray:
-        """(P, 2) int32 the listed pairs (t, u) of every world (a host synchronisation)."""
-        return self.near_pairs.numpy()[: int(self.listed.numpy()[0])]
+        """(P, 2) int32 the listed pairs (t, u) of every world, sorted (a host synchronisation).
+
+        The list's own order is the order its builder threads reserved their slots in, which a
+        GPU does not repeat; its tests do not depend on it."""
+        return _sorted_pairs(self.near_pairs.numpy()[: int(self.listed.numpy()[0])])
 
     def _build_list(self, x_prev: wp.array, x: wp.array) -> None:
         """List the pairs within delta at ``x`` of each world whose list is stale (see ``kernels/collision.py``)."""
@@ -711,9 +728,15 @@ class IntersectionCorrection:
     """The arrays of a scene's pair list that persist from one step to the next (:meth:`list_state`)."""
 
     def list_state(self) -> dict:
-        """A host copy of a scene's pair list (one world), for :meth:`Simulation.state <cortexwarp.Simulation.state>`."""
+        """A host copy of a scene's pair list (one world), for :meth:`Simulation.state
+        <cortexwarp.Simulation.state>`, the same on every run of the same step: the pairs sorted,
+        and where the list's last build overflowed (its next step builds again, and no test
+        reads it), no pairs and a zero count, since which pairs found room is a race."""
         state = {name: getattr(self, name).numpy().copy() for name in self.LIST_STATE}
-        state["near_pairs"] = state["near_pairs"][: int(self.listed.numpy()[0])]
+        state["near_pairs"] = _sorted_pairs(state["near_pairs"][: int(self.listed.numpy()[0])])
+        if state["overflow"].any():
+            state["near_pairs"] = state["near_pairs"][:0]
+            state["pair_total"][:] = 0
         return state
 
     def invalidate(self) -> None:
@@ -1071,3 +1094,8 @@ def build_constraints(scene, mesh, *, origin: np.ndarray, device: str):
     constraints = Constraints(items, num_vertices=mesh.num_vertices, device=device)
     skull = constraints.skull
     return constraints, mesh, skull.fit_factor if skull is not None else None
+
+
+def _sorted_pairs(pairs: np.ndarray) -> np.ndarray:
+    """(P, 2) pairs (t, u) in lexicographic order."""
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs

@@ -26,7 +26,9 @@ plastic rest-length update of its edges and flaps at the final positions:
 with beta = 0 a vertex's new position depends only on its own state, and a
 rule's correction only on the vertex's start and new positions, so the
 thread computes the final position of each neighbour with the same
-functions the neighbour's own thread uses. A skull thus costs no extra pass,
+functions the neighbour's own thread uses (a spring both of whose ends
+moved is redone by its lower-numbered end alone, so each is written by one
+thread). A skull thus costs no extra pass,
 and extra work only around the vertices it moves. Where a constraint moves
 vertices after the kernel, the kernel marks the vertices its rules moved in
 the stage's ``moved`` array, as the later constraints do, and the solver
@@ -190,9 +192,9 @@ def vertex_kernel(terms: StepTerms, *, stage: FusedStage = EMPTY_STAGE, batched:
     def final_position(
         rules: RulesArg, x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), w: int, j: int, dt: float
     ):
-        """Vertex j's position after this step and the fused corrections, as its own thread computes it."""
-        p, unused_v, unused_flag = wp.static(constrain)(rules, w, x[j], predict_position(x[j], v[j], a[j], dt, 0.0), v[j])
-        return p
+        """(position, flag) of vertex j after this step and the fused corrections, as its own thread computes them."""
+        p, unused_v, flag = wp.static(constrain)(rules, w, x[j], predict_position(x[j], v[j], a[j], dt, 0.0), v[j])
+        return p, flag
 
     @wp.kernel(enable_backward=False, module="unique")
     def explicit_vertices(
@@ -259,7 +261,9 @@ def vertex_kernel(terms: StepTerms, *, stage: FusedStage = EMPTY_STAGE, batched:
             if flag != 0:
                 constraints.constrained[i] = 1
                 # The edge kernel relaxed these rest lengths to the unconstrained lengths: redo
-                # them at the final ones (a neighbour moved too writes the same value).
+                # them at the final ones. Where both ends moved, the lower-numbered end alone
+                # writes, so no two threads write one spring (their values could differ in the
+                # last bit where the compiler contracts the two threads' arithmetic differently).
                 # In a batch, only where the world has the term (world_has).
                 relaxes = world_has(p, wp.static(W.REST_LENGTH_CHANGES), wp.static(MIXED)) and world_has(
                     p, wp.static(W.ELASTIC_PLASTICITY), wp.static(MIXED)
@@ -272,23 +276,27 @@ def vertex_kernel(terms: StepTerms, *, stage: FusedStage = EMPTY_STAGE, batched:
                         for k in range(model.vertex_edge_start[i], model.vertex_edge_start[i + 1]):
                             e = model.vertex_edges[k] >> 1
                             ij = model.edges[e]
-                            other = final_position(constraints.rules, x, v, a, w, ij[0] + ij[1] - i, dt)
-                            wp.static(refresh)(
-                                e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, p,
-                                True, wp.length(x_new - other), rest_length[e], False, 0.0, 0.0,
-                                rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
-                            )
+                            j = ij[0] + ij[1] - i
+                            other, moved_too = final_position(constraints.rules, x, v, a, w, j, dt)
+                            if moved_too == 0 or i < j:  # one writer per spring
+                                wp.static(refresh)(
+                                    e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, p,
+                                    True, wp.length(x_new - other), rest_length[e], False, 0.0, 0.0,
+                                    rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
+                                )
                 if wp.static(BEND_PLASTIC):
                     if bends:
                         for k in range(model.vertex_flap_start[i], model.vertex_flap_start[i + 1]):
                             e = model.vertex_flaps[k] >> 1
                             pq = model.flaps[e]
-                            other = final_position(constraints.rules, x, v, a, w, pq[0] + pq[1] - i, dt)
-                            wp.static(refresh)(
-                                e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, p,
-                                False, 0.0, 0.0, True, wp.length(x_new - other), bending_rest_length[e],
-                                rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
-                            )
+                            j = pq[0] + pq[1] - i
+                            other, moved_too = final_position(constraints.rules, x, v, a, w, j, dt)
+                            if moved_too == 0 or i < j:  # one writer per spring
+                                wp.static(refresh)(
+                                    e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, p,
+                                    False, 0.0, 0.0, True, wp.length(x_new - other), bending_rest_length[e],
+                                    rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
+                                )
         if wp.static(MARKS and not CONSTRAIN):
             constraints.moved[i] = 0
         if wp.static(START):

@@ -357,6 +357,49 @@ def test_overflowing_hits_put_every_moved_vertex_back(device, monkeypatch):
     assert len(intersecting_pairs(state_out.x.numpy(), si.worlds.faces.numpy())) == 0
 
 
+@pytest.mark.parametrize("overflow", [False, True], ids=["listed", "overflowed"])
+def test_a_saved_list_is_the_same_whatever_order_its_pairs_were_found_in(device, overflow, monkeypatch):
+    # On a GPU the build's threads reserve their slots in any order, and where a build overflows,
+    # which pairs found room is a race: a saved state keeps the pairs sorted, and none of an
+    # overflowed list (its next step builds again). Put back in reverse order, the state steps to
+    # the same bits as the run that never stopped.
+    if overflow:
+        monkeypatch.setattr(IntersectionCorrection, "PAIRS_PER_TRIANGLE", 0)
+        monkeypatch.setattr(IntersectionCorrection, "CANDIDATES_PER_TRIANGLE", 0)
+    sim, _, _ = simulate(two_spheres(), device, section={}, frames=2)
+    state = sim.state()
+    pairs = state.pair_list["near_pairs"]
+    si = sim.constraints.self_intersection.correction
+    if overflow:
+        assert int(si.overflow.numpy()[0]) == 1 and len(pairs) == 0 and state.pair_list["pair_total"][0] == 0
+    else:
+        assert len(pairs) > 1 and np.array_equal(pairs, pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))])
+        assert {tuple(p) for p in pairs} == listed_pairs(si)
+        state.pair_list["near_pairs"] = pairs[::-1].copy()
+    other = cw.Simulation(sim.scene, device=device)
+    other.set_state(state)
+    sim.step(20)
+    other.step(20)
+    np.testing.assert_array_equal(other.device_state.x.numpy(), sim.device_state.x.numpy())
+    np.testing.assert_array_equal(other.device_state.rest_length.numpy(), sim.device_state.rest_length.numpy())
+
+
+def test_an_initial_mesh_names_its_first_pairs_in_order_however_many(device):
+    # More pairs than the search records: the message names the lexicographically first ones, as
+    # on every run and device, not the first a GPU's threads happened to find.
+    s = trimesh.creation.icosphere(subdivisions=3, radius=5.0)
+    vertices = s.vertices.copy()
+    cap = vertices[:, 2] > 4.9
+    vertices[cap, 2] *= -1.2  # a cap of 7 vertices pushed through the far side
+    expected = intersecting_pairs(vertices, s.faces)
+    expected = expected[np.lexsort((expected[:, 1], expected[:, 0]))]
+    assert len(expected) > cw.constraints.SelfIntersection.REPORTED_PAIRS
+    with pytest.raises(cw.MeshError) as caught:
+        cw.Simulation(cw.Scene(mesh=cw.TriangleMesh(vertices, s.faces, name="capped.ply"), self_intersection={}), device=device)
+    listed = ", ".join(f"({t}, {u})" for t, u in expected[:5])
+    assert f"{len(expected)} pairs" in str(caught.value) and f"(first: {listed})" in str(caught.value)
+
+
 def test_a_state_that_already_intersects_is_held_and_its_step_ends(device):
     # A state set by the caller may break the rule before a step (the initial check sees only the
     # scene's mesh). No correction mends it: the first step must use its passes, fall back to
