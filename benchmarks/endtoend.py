@@ -9,8 +9,10 @@ holds them), then timed. The timed run's parts are measured by wrapping the
 functions that do them (each call is timed to its end; a part that reads the
 device, as every one here does, waits for the steps before it):
 
-- ``step_s``: :meth:`Simulation.step`, the frames' steps and their stability check
-  (graph captures left out: they count as compile time);
+- ``step_s``: :meth:`Simulation.begin_step` and :meth:`Simulation.end_step`, launching
+  each frame's steps and waiting for them and their stability check (graph captures
+  left out: they count as compile time). The run writes the frames before between the
+  two, so on a GPU ``write_s`` overlaps the steps and ``step_s`` is only the wait left;
 - ``surface_measures_s``: area, mean |K| and mean |H| (the curvature kernel and
   the host sums) and the start of the gyrification index;
 - ``convex_hull_s``: the gyrification index's convex hull (Qhull), which the run
@@ -44,21 +46,22 @@ from cortexwarp.device import available_devices
 from cortexwarp import constraints, figures, measure, output, simulation
 from step import emit  # benchmarks/step.py, beside this script
 
-PARTS = {
-    "step_s": (simulation.Simulation, "step"),
-    "constraint_measures_s": (constraints.Constraints, "measures"),
-    "surface_measures_s": (measure.MeasureEvaluator, "__call__"),
-    "convex_hull_s": (measure, "convex_hull_area"),
-    "write_s": (output.RunWriter, "write_frame"),
-    "figure_s": (figures, "measures_figure"),
-}
-"""Each part's seconds and the function that does it (owner, attribute)."""
+PARTS = (
+    ("step_s", simulation.Simulation, "begin_step"),
+    ("step_s", simulation.Simulation, "end_step"),
+    ("constraint_measures_s", constraints.Constraints, "measures"),
+    ("surface_measures_s", measure.MeasureEvaluator, "__call__"),
+    ("convex_hull_s", measure, "convex_hull_area"),
+    ("write_s", output.RunWriter, "write_frame"),
+    ("figure_s", figures, "measures_figure"),
+)
+"""Each part's seconds and the functions that do it: (part, owner, attribute)."""
 
 
 @contextlib.contextmanager
 def timed_parts(totals: dict[str, float]):
     """Wrap the functions of PARTS so that each call adds its seconds to ``totals``."""
-    originals = {name: getattr(owner, attr) for name, (owner, attr) in PARTS.items()}
+    originals = [(owner, attr, getattr(owner, attr)) for _, owner, attr in PARTS]
 
     def wrap(name, function):
         def timed(*args, **kwargs):
@@ -73,13 +76,13 @@ def timed_parts(totals: dict[str, float]):
         return timed
 
     try:
-        for name, (owner, attr) in PARTS.items():
+        for (name, _, _), (owner, attr, function) in zip(PARTS, originals):
             totals[name] = 0.0
-            setattr(owner, attr, wrap(name, originals[name]))
+            setattr(owner, attr, wrap(name, function))
         yield totals
     finally:
-        for name, (owner, attr) in PARTS.items():
-            setattr(owner, attr, originals[name])
+        for owner, attr, function in originals:
+            setattr(owner, attr, function)
 
 
 def measure_run(path: Path, device: str, overrides: list[str]) -> dict:
@@ -132,7 +135,7 @@ def main(argv=None) -> int:
                 parser.error(str(e))
             rows.append(row)
             emit(row, args.json)
-    names = ["run_time_s", "compile_time_s", *PARTS, "other_s"]
+    names = ["run_time_s", "compile_time_s", *dict.fromkeys(name for name, _, _ in PARTS), "other_s"]
     print("\n" + " ".join(f"{n[:-2]:>12s}" for n in ["device_s", *names]), file=sys.stderr)
     for row in rows:
         print(f"{row['device']:>12s} " + " ".join(f"{row[n]:12.3f}" for n in names), file=sys.stderr)

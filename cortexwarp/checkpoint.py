@@ -162,7 +162,7 @@ def write_checkpoint(
 
     ``scene_dict``: the run's resolved scene (``Scene.to_dict()``), kept to refuse a resume
     whose scene would change the trajectory. ``state``: the state to keep, taken with
-    ``sim.state()`` at the frame (a run writes a frame after the next frame's steps);
+    ``sim.state()`` at the frame (a run writes a frame after later frames' steps);
     None: ``sim``'s current state.
     """
     from .output import _jsonable, _replace

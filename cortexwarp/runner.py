@@ -6,6 +6,7 @@ writers load when a run starts.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import os
@@ -103,10 +104,12 @@ def run(
 
     Frame 0 is the initial mesh; each further frame is ``scene.solver.steps_per_frame``
     steps later, up to ``scene.solver.frames``. Each frame is read from the device after
-    its steps and written after the next frame's steps, during which the host computes its
-    convex hull (the gyrification index, the measures' largest cost): every frame is on disk
-    before the one after the next is computed, and a run that stops (a numerical failure,
-    an interrupt) first writes every frame it finished.
+    its steps; the host computes its convex hull (the gyrification index, the measures'
+    largest cost) on a thread of its own while the device steps the next frames, and the
+    frame is written once the hull is done: after the next frame's steps, or where the
+    device steps a frame faster than the host computes a hull, up to :func:`hull_threads`
+    frames later (that many hulls at once). A run that stops (a numerical failure, an
+    interrupt) first writes every frame it finished.
 
     Args:
         scene: a :class:`~cortexwarp.Scene`.
@@ -231,12 +234,12 @@ def run(
     warned = set()
     stepping = 0.0  # wall seconds inside sim.step, compiling left out
     framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
+    depth = hull_threads()
 
-    def write(done: int) -> dict[str, float]:
-        """Write the pending frame, number ``done``; then the first warning of each kind and the
-        progress callback. Returns its scalar measures."""
-        nonlocal pending
-        this, pending = pending, None  # an interrupt after the write must not write it again
+    def write() -> dict[str, float]:
+        """Write the oldest pending frame; then the first warning of each kind and the progress
+        callback. Returns its scalar measures."""
+        done, this = pending.popleft()  # an interrupt after the write must not write it again
         measures = _write_frame(writer, this)
         _keep(writer, sim, this, done, scene_dict)
         if measures.get("fallback_steps") and "fallback" not in warned:
@@ -255,42 +258,54 @@ def run(
             if done == 0:
                 progress(FrameProgress(0, frames, this.step, this.time, measures, None, None))
             else:
-                stepped = frame - first  # frames stepped so far (one more than written while a frame is pending)
+                stepped = frame - first  # frames stepped so far (more than written while frames are pending)
                 rate = stepped * sim.steps_per_frame / stepping if stepping > 0 else math.inf
                 progress(FrameProgress(done, frames, this.step, this.time, measures, rate, framing / stepped * (frames - done)))
         return measures
 
-    # Frame k is read from the device right after its steps, and written (with its measures)
-    # after the steps of frame k + 1, during which its convex hull is computed on the host.
-    hulls = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cortexwarp-hull")
-    pending = None
+    def write_all() -> dict[str, float]:
+        measures = {}
+        while pending:
+            measures = write()
+        return measures
+
+    # Frame k is read from the device right after its steps, and its convex hull computed on
+    # one of ``depth`` host threads while the device steps the next frames. Each frame is
+    # written once its hull is done, and at the latest during the steps of frame k + depth:
+    # a run on a fast device, whose frame of steps takes less than a hull, keeps up to
+    # ``depth`` hulls going at once instead of waiting for each. The writes happen between
+    # launching a frame's steps and checking them, so that on a GPU they overlap the steps.
+    hulls = ThreadPoolExecutor(max_workers=depth, thread_name_prefix="cortexwarp-hull")
+    pending: collections.deque = collections.deque()  # (frame number, _Frame), oldest first
     try:
         for kind, message in notes:
             report(kind, message)
         if checkpoint is None:
-            pending = _read_frame(sim, hulls, state=due(0))  # frame 0
+            pending.append((0, _read_frame(sim, hulls, state=due(0))))  # frame 0
         for frame in range(first + 1, frames + 1):
             t0, c0 = _time.perf_counter(), sim.compile_time
             try:
-                sim.step(sim.steps_per_frame, check=True)
+                steps = sim.begin_step(sim.steps_per_frame)  # on a GPU the device steps while the host writes
+                t1 = _time.perf_counter()
+                while pending and (len(pending) >= depth or _hull_done(pending[0][1])):
+                    write()
+                t2 = _time.perf_counter()
+                sim.end_step(steps)
             except NumericalError as e:
-                if pending is not None:
-                    write(frame - 1)
+                write_all()
                 raise NumericalError(
                     f"{e} Every frame up to {frame - 1} is in {folder}.", step=e.step, frame=frame, check=e.check
                 ) from e
-            t1, c1 = _time.perf_counter(), sim.compile_time
-            stepping += (t1 - t0) - (c1 - c0)
-            if pending is not None:
-                write(frame - 1)
-            pending = _read_frame(sim, hulls, state=due(frame))
+            t3, c3 = _time.perf_counter(), sim.compile_time
+            stepping += (t1 - t0) + (t3 - t2) - (c3 - c0)
+            pending.append((frame, _read_frame(sim, hulls, state=due(frame))))
             framing += (_time.perf_counter() - t0) - (sim.compile_time - c0)
-        measures = write(frames)
+        measures = write_all()
     except KeyboardInterrupt as e:
-        if pending is not None:
-            this, pending = pending, None
+        while pending:
+            done, this = pending.popleft()
             _write_frame(writer, this)
-            _keep(writer, sim, this, this.step // sim.steps_per_frame, scene_dict)
+            _keep(writer, sim, this, done, scene_dict)
         close("interrupted", getattr(e, "name", "SIGINT"))
         raise
     except BaseException as e:
@@ -471,6 +486,18 @@ def _write_frame(writer, frame: _Frame) -> dict[str, float]:
     with signals.deferred():
         writer.write_frame(step=frame.step, time=frame.time, positions=frame.positions, measures=measures)
     return {k: float(v) for k, v in measures.items() if getattr(v, "ndim", 0) == 0}
+
+
+def hull_threads() -> int:
+    """Host threads a run computes its frames' convex hulls on (Qhull releases the GIL): up to
+    8, leaving one core to the run's own thread; also the most frames a frame is written late.
+    A hull of the paper's 10,242 vertices takes 15 to 30 ms, its frame of steps on a GPU about 5."""
+    return max(1, min(8, (os.cpu_count() or 1) - 1))
+
+
+def _hull_done(frame: _Frame) -> bool:
+    """Whether ``frame``'s measures are all known (its convex hull, on a host thread, is done)."""
+    return all(v.done() for v in frame.measures.values() if isinstance(v, Future))
 
 
 def summary(result: RunResult) -> str:

@@ -30,7 +30,7 @@ rest, so capture memory (about 10 KB per recorded step on the CPU) is bounded, w
 ``steps_per_frame`` is."""
 
 
-__all__ = ["FrameStepper", "Simulation", "SimulationState", "Frame"]
+__all__ = ["FrameStepper", "Simulation", "SimulationState", "Frame", "PendingSteps"]
 
 _DEVICE_FIELDS = ("x", "v", "a", "rest_length", "bending_rest_length", "rest_area")
 _PARAMETERS = ("growth_rate", "carrying_capacity")
@@ -49,6 +49,23 @@ class Frame:
     index: int
     step: int
     time: float
+
+
+@dataclasses.dataclass(frozen=True)
+class PendingSteps:
+    """Steps :meth:`Simulation.begin_step` launched, for :meth:`Simulation.end_step`: ``n`` steps
+    at sub-step level ``level``, from the device copy ``state`` at parity ``parity``."""
+
+    n: int
+    level: int
+    state: State
+    parity: int
+
+
+def _whole_steps(n) -> int:
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
+        raise CortexwarpError(f"step: n must be a whole number of steps >= 0, got {n!r}")
+    return int(n)
 
 
 def surface_measures(
@@ -300,29 +317,45 @@ class Simulation(FrameStepper):
         step and :class:`~cortexwarp.errors.NumericalError` is raised, naming the step,
         the check, the estimated stable dt and the options.
         """
-        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
-            raise CortexwarpError(f"step: n must be a whole number of steps >= 0, got {n!r}")
-        n = int(n)
-        if self.constraints is not None:
-            self.constraints.reset()
         if not check:
+            n = _whole_steps(n)
+            if self.constraints is not None:
+                self.constraints.reset()
             self._advance(n, self._level)
             self.step_count += n
             return
-        start_state, start_parity = self.device_state.clone(), self._current
-        level = self._level
+        self.end_step(self.begin_step(n))
+
+    def begin_step(self, n: int) -> "PendingSteps":
+        """The first half of ``step(n, check=True)``: launch the steps from a copy of the state,
+        with no host synchronisation on a GPU, so that the host can work (write the last frame)
+        while the device steps. :meth:`end_step` with what it returns checks them; call
+        nothing else on the simulation in between."""
+        n = _whole_steps(n)
+        if self.constraints is not None:
+            self.constraints.reset()
+        pending = PendingSteps(n, self._level, self.device_state.clone(), self._current)
+        self.solver.moved_too_far.zero_()
+        self._advance(n, pending.level)
+        return pending
+
+    def end_step(self, pending: "PendingSteps") -> None:
+        """The second half of ``step(n, check=True)``: wait for the steps :meth:`begin_step`
+        launched and run the stability monitor on them (redone as sub-steps, or
+        :class:`~cortexwarp.errors.NumericalError`, as :meth:`step` says)."""
+        n, level = pending.n, pending.level
         while True:
-            self.solver.moved_too_far.zero_()
-            self._advance(n, level)
             problem = self._problem()
             if problem is None:
                 stats = self.solver.stats()
                 if not (self.adaptive and stats.get("newton_failed_steps") and level < MAX_SUBSTEP_LEVEL):
                     break
             elif not (self.adaptive and level < MAX_SUBSTEP_LEVEL):
-                self._fail(problem, start_state, start_parity, n, level)
-            self._restore(start_state, start_parity)
+                self._fail(problem, pending.state, pending.parity, n, level)
+            self._restore(pending.state, pending.parity)
             level += 1
+            self.solver.moved_too_far.zero_()
+            self._advance(n, level)
         self.step_count += n
         self._energy = self._checked_energy
         self._solver_stats = stats

@@ -210,3 +210,71 @@ def test_fit_and_sweep_end_on_sigterm_like_a_run(tmp_path, monkeypatch, capsys, 
     code, err = main(argv, capsys)
     assert code == 143 and len(err) == 1 and err[0].startswith("cortexwarp: interrupted by SIGTERM")
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+
+
+def _slow_hulls(monkeypatch, threads: int, seconds: float = 0.05):
+    """Hulls slower than a frame's steps, on ``threads`` host threads: the regime of a fast GPU."""
+    from cortexwarp import measure, runner
+
+    hull = measure._gyrification_index
+
+    def slow(area, positions):
+        time.sleep(seconds)
+        return hull(area, positions)
+
+    monkeypatch.setattr(measure, "_gyrification_index", slow)
+    monkeypatch.setattr(runner, "hull_threads", lambda: threads)
+
+
+def test_slow_hulls_run_ahead_and_every_frame_is_written_in_order(tmp_path, device, monkeypatch):
+    # Where a hull takes longer than a frame's steps, the run keeps several hulls going and
+    # writes each frame once its hull is done, at most hull_threads frames late: the files are
+    # those of a run that waits for each hull, and the progress reports each frame in order.
+    scene = cw.load_scene(REPO / "scenes" / "phantom.toml", overrides={
+        "mesh.phantom.subdivisions": 1, "solver.frames": 8, "solver.steps_per_frame": 2,
+    })
+    cw.run(scene, out=tmp_path / "plain", device=device)
+    _slow_hulls(monkeypatch, threads=3)
+    stepped, lags, written = [0], [], []
+    begin = cw.Simulation.begin_step
+
+    def counting(self, n):
+        stepped[0] += 1  # frames whose steps have started
+        return begin(self, n)
+
+    def progress(p):
+        written.append(p.frame)
+        lags.append(stepped[0] - p.frame)
+
+    monkeypatch.setattr(cw.Simulation, "begin_step", counting)
+    cw.run(scene, out=tmp_path / "ahead", device=device, progress=progress)
+    assert written == list(range(9))
+    assert 2 <= max(lags) <= 3  # frames written during later frames' steps, at most hull_threads late
+    with h5py.File(tmp_path / "plain" / "frames.h5") as a, h5py.File(tmp_path / "ahead" / "frames.h5") as b:
+        np.testing.assert_array_equal(a["frames/positions"][()], b["frames/positions"][()])
+        for name in cw.MEASURE_NAMES:
+            np.testing.assert_array_equal(a[f"measures/{name}"][()], b[f"measures/{name}"][()])
+    assert (tmp_path / "plain" / "measures.csv").read_bytes() == (tmp_path / "ahead" / "measures.csv").read_bytes()
+
+
+def test_a_run_stopped_with_hulls_pending_writes_every_frame_it_finished(tmp_path, device, monkeypatch):
+    scene = cw.load_scene(REPO / "scenes" / "phantom.toml", overrides={
+        "mesh.phantom.subdivisions": 1, "solver.frames": 8, "solver.steps_per_frame": 2,
+    })
+    _slow_hulls(monkeypatch, threads=3)
+    calls = [0]
+    begin = cw.Simulation.begin_step
+
+    def interrupted(self, n):
+        calls[0] += 1
+        if calls[0] == 6:
+            raise KeyboardInterrupt
+        return begin(self, n)
+
+    monkeypatch.setattr(cw.Simulation, "begin_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        cw.run(scene, out=tmp_path / "out", device=device)
+    with h5py.File(tmp_path / "out" / "frames.h5") as f:
+        np.testing.assert_array_equal(f["frames/step"][()], np.arange(6) * 2)  # frames 0-5: all that were stepped
+        assert np.isfinite(f["measures/gyrification_index"][()]).all()
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["status"] == "interrupted"
