@@ -14,8 +14,10 @@ numerically, 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import collections
 import sys
 import time as _time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from .errors import CortexwarpError, NumericalError, print_error
@@ -75,10 +77,9 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
     """
     from . import signals
     from .batch import Batch
-    from .cli import draw_measures
     from .constraints import fit_note
     from .output import check_run_folder
-    from .runner import _read_frame, _write_frame, newton_warning, open_writer
+    from .runner import _read_frame, _write_frame, hull_threads, newton_warning, open_writer
     from .stability import stable_dt_warning
 
     if folders is None:
@@ -112,36 +113,55 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
             writers[w].close(
                 status, compile_time=batch.compile_time, run_time=wall - batch.compile_time, wall_time=wall, signal=signal
             )
-        draw_measures(folders[w])
         open_worlds.discard(w)
 
+    def write(w: int, frame: int, this) -> None:
+        """Write world w's frame (waiting for its hull); close the world after its last one."""
+        warning = newton_warning(frame, _write_frame(writers[w], this))
+        if warning and w not in warned and not quiet:
+            warned.add(w)
+            print(f"cortexwarp: warning: {names[w]}: {warning}", file=sys.stderr)
+        if frame == frames[w]:
+            close(w, "completed")
+            if not quiet:
+                print(f"{names[w]}: completed, {frame} frames in {folders[w]}")
+
+    # Each world's frame is read right after the batch's steps, its convex hull started on one
+    # of the host's hull threads, and written after the next frame's steps and reads: with
+    # many worlds, their hulls (the measures' largest cost) run side by side.
+    hulls = ThreadPoolExecutor(max_workers=hull_threads(), thread_name_prefix="cortexwarp-hull")
+    pending: collections.deque = collections.deque()  # (world, frame number, frame read), oldest first
     try:
         for w, (scene, world) in enumerate(zip(scenes, batch.model.worlds.models)):
             writers.append(
                 open_writer(scene, folders[w], faces=batch.faces(w), model=world, device=batch.device, device_name=batch.device_name)
             )
             open_worlds.add(w)
-            _write_frame(writers[w], _read_frame(worlds[w]))
+            pending.append((w, 0, _read_frame(worlds[w], hulls)))
         for frame in range(1, max(frames) + 1):
             batch.step(batch.steps_per_frame)
             status = batch.status()
+            earlier = len(pending)  # the last frame's reads, written below
             for w in sorted(open_worlds):
-                if status[w] != "running":
+                if status[w] == "running":
+                    pending.append((w, frame, _read_frame(worlds[w], hulls)))
+                    if frame == frames[w]:
+                        batch.finish(w)
+            for _ in range(earlier):
+                write(*pending.popleft())  # popped first: an interrupt in the write does not write it again
+            for w in sorted(open_worlds):
+                if status[w].startswith("failed"):
                     message = f"{batch.error(w)} Every frame up to {frame - 1} is in {folders[w]}."
                     close(w, f"failed: {message}")
                     if not quiet:
                         print(f"cortexwarp: error: {names[w]}: {message}", file=sys.stderr)
-                    continue
-                warning = newton_warning(frame, _write_frame(writers[w], _read_frame(worlds[w])))
-                if warning and w not in warned and not quiet:
-                    warned.add(w)
-                    print(f"cortexwarp: warning: {names[w]}: {warning}", file=sys.stderr)
-                if frame == frames[w]:
-                    batch.finish(w)
-                    close(w, "completed")
-                    if not quiet:
-                        print(f"{names[w]}: completed, {frame} frames in {folders[w]}")
+        while pending:
+            write(*pending.popleft())
     except KeyboardInterrupt as e:
+        while pending:
+            w, _, this = pending.popleft()
+            if w in open_worlds:
+                _write_frame(writers[w], this)
         for w in sorted(open_worlds):
             close(w, "interrupted", getattr(e, "name", "SIGINT"))
         raise
@@ -149,6 +169,8 @@ def run_batch(scenes, *, out=None, folders=None, device: str | None = None, quie
         for w in sorted(open_worlds):
             close(w, f"failed: {e}")
         raise
+    finally:
+        hulls.shutdown(wait=True, cancel_futures=True)
     return batch.status()
 
 
@@ -172,7 +194,15 @@ def _main(argv: list[str]) -> int:
 
         scenes = [load_scene(path) for path in args.scenes]
         device = resolve_device(args.device) if args.device is not None else None
-        status = run_batch(scenes, out=args.out, device=device, quiet=args.quiet)
+        from .cli import draw_measures, run_json_stamp
+
+        folders = [Path(args.out).absolute() / scene.name for scene in scenes]
+        before = [run_json_stamp(folder) for folder in folders]
+        try:
+            status = run_batch(scenes, out=args.out, device=device, quiet=args.quiet)
+        finally:  # a run writes data only: each world's measures.png, however the batch ended
+            for folder, stamp in zip(folders, before):
+                draw_measures(folder, stamp)
     except CortexwarpError as e:
         print_error(e)
         return e.exit_code

@@ -359,6 +359,41 @@ def test_batch_command_writes_each_scene_s_run_folder(tmp_path, device):
         status_alone = json.loads((alone / "run.json").read_text())["status"]
         status_batch = json.loads((together / "run.json").read_text())["status"]
         assert status_batch == status_alone.replace(str(alone), str(together))
+        assert (alone / "measures.png").is_file() and (together / "measures.png").is_file()  # drawn by the command
+
+
+def test_run_batch_with_hulls_on_many_threads_writes_what_it_writes_with_one(tmp_path, device, monkeypatch):
+    """Slow hulls on three threads (the many worlds of a GPU batch): the same files as with one
+    thread, and, as cw.run, data only (no measures.png: the command draws it)."""
+    import time
+
+    import h5py
+
+    from cortexwarp import measure, runner
+    from cortexwarp.batch_command import run_batch
+
+    scenes = [
+        cw.Scene(mesh={"phantom": {"subdivisions": 1, "seed": seed}}, solver={"frames": 4, "steps_per_frame": STEPS},
+                 output={"formats": []})
+        for seed in (1, 2, 3)
+    ]
+    monkeypatch.setattr(runner, "hull_threads", lambda: 1)
+    run_batch(scenes, folders=[tmp_path / "one" / str(k) for k in range(3)], device=device)
+    hull = measure._gyrification_index
+
+    def slow(area, positions):
+        time.sleep(0.03)
+        return hull(area, positions)
+
+    monkeypatch.setattr(measure, "_gyrification_index", slow)
+    monkeypatch.setattr(runner, "hull_threads", lambda: 3)
+    assert run_batch(scenes, folders=[tmp_path / "three" / str(k) for k in range(3)], device=device) == ["completed"] * 3
+    for k in range(3):
+        one, three = tmp_path / "one" / str(k), tmp_path / "three" / str(k)
+        with h5py.File(one / "frames.h5") as a, h5py.File(three / "frames.h5") as b:
+            assert same_bits(a["frames/positions"][()], b["frames/positions"][()])
+        assert (one / "measures.csv").read_text() == (three / "measures.csv").read_text()
+        assert not (three / "measures.png").exists()
 
 
 def test_worlds_pressed_into_contact_keep_their_own_lists_and_passes(device):
