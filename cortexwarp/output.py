@@ -20,8 +20,8 @@ import platform
 import re
 import shutil
 import socket
-import threading
 import time as _time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -335,8 +335,11 @@ class RunWriter:
         self._lock = None
         self._reserve = None
         self._write_error: WriteError | None = None
-        self._committing: threading.Thread | None = None
-        """The thread committing the last frame written (:meth:`wait_committed`), or None."""
+        self._committer: ThreadPoolExecutor | None = None
+        """The writer's one commit thread (made at the first commit, kept for the run: starting a
+        thread a frame would cost the run's thread a wait each frame)."""
+        self._committing: Future | None = None
+        """The commit of the last frame written (:meth:`wait_committed`), or None."""
         self._commit_error: BaseException | None = None
         self._before_commit: tuple | None = None
         """What :meth:`write_frame` changed for the frame being committed, restored if its commit fails."""
@@ -586,8 +589,9 @@ class RunWriter:
             except BaseException as e:  # raised again in the caller's thread by wait_committed
                 self._commit_error = e
 
-        self._committing = threading.Thread(target=commit, name="cortexwarp-commit")
-        self._committing.start()
+        if self._committer is None:
+            self._committer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cortexwarp-commit")
+        self._committing = self._committer.submit(commit)
 
     def wait_committed(self) -> None:
         """Wait until the last frame written is committed: forced to the disk, and counted by
@@ -599,7 +603,7 @@ class RunWriter:
         """
         if self._committing is None:
             return
-        self._committing.join()
+        self._committing.result()
         self._committing = None
         if self._commit_error is not None:
             frames, self._csv_end, info, self._last = self._before_commit
@@ -761,7 +765,7 @@ class RunWriter:
         self._closed = True
         pending = self._committing
         if pending is not None:
-            pending.join()
+            pending.result()
         # A commit that failed unseen (no write after it) is this call's failure to report.
         failed_before = self._write_error is not None and not (pending is not None and self._commit_error is not None)
         try:
@@ -833,6 +837,9 @@ class RunWriter:
         self.out = self.target
 
     def _close_files(self) -> None:
+        if self._committer is not None:
+            self._committer.shutdown(wait=True)
+            self._committer = None
         for name in ("_h5", "_csv_file", "_log_file"):
             handle = getattr(self, name)
             if handle is not None:

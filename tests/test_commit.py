@@ -187,11 +187,15 @@ def test_a_commit_that_fails_drops_its_frame_from_every_file(tmp_path, monkeypat
     write(1)
     writer.wait_committed()
 
+    failed = threading.Event()
+
     def broken(fd):
+        failed.set()
         raise OSError(errno.EIO, "Input/output error")
 
     monkeypatch.setattr(output.os, "fsync", broken)
     write(2)
+    assert failed.wait(30)  # the commit, on the writer's thread, met the failing disk
     monkeypatch.undo()
     with pytest.raises(WriteError, match="frames.h5: cannot write: Input/output error") as e:
         if seen_by == "close":
