@@ -20,7 +20,7 @@ import numpy as np
 import warp as wp
 
 from . import stability
-from .device import resolve_device
+from .device import load_kernels, resolve_device
 from .constraints import Constraints, WorldSelfIntersections, WorldSkulls, build_constraints
 from .errors import CortexwarpError, NumericalError, SceneError
 from .kernels.energy import KERNELS as ENERGY_KERNELS
@@ -171,11 +171,10 @@ class Batch(FrameStepper):
         self._errors: list[NumericalError | None] = [None] * self.num_worlds
         compile_started = time.perf_counter()
         monitor_kernels = (flag_non_finite_worlds, vertex_curvature, *ENERGY_KERNELS.values())
-        for kernel in self.solver.kernels + monitor_kernels:
-            wp.load_module(kernel.module, device=self.device)
+        load_kernels(self.solver.kernels + monitor_kernels, self.device)
         self.compile_time = time.perf_counter() - compile_started
         """Seconds spent compiling or loading kernels and capturing graphs so far."""
-        self._energy = [stability.energy(m, self._view(w))["kinetic"] for w, m in enumerate(worlds)]
+        self._energy = [stability.energy(m, self._view(w), only="kinetic")["kinetic"] for w, m in enumerate(worlds)]
         self._checked_energy = list(self._energy)
         self.stable_dt = [
             stability.estimate_stable_dt(m, self._view(w), gamma=s.solver.gamma)
@@ -252,7 +251,7 @@ class Batch(FrameStepper):
     def _energy_problem(self, w: int) -> tuple[str, str] | None:
         """The energy check of world w, as :class:`~cortexwarp.Simulation` runs it."""
         m, s = self._world_model(w), self._view(w)
-        kinetic = stability.energy(m, s)["kinetic"]
+        kinetic = stability.energy(m, s, only="kinetic")["kinetic"]
         bound = float(self.scenes[w].solver.max_energy_growth) * max(self._energy[w], stability.energy_floor(m, s))
         if not kinetic <= bound:
             return "energy", (

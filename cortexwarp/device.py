@@ -16,7 +16,7 @@ import warp as wp
 
 from .errors import CortexwarpError
 
-__all__ = ["available_devices", "resolve_device"]
+__all__ = ["available_devices", "load_kernels", "resolve_device"]
 
 _warp_ready = False
 
@@ -81,3 +81,13 @@ def resolve_device(device: str | None) -> str:
     if name not in available:
         raise CortexwarpError(f"device {device!r} is not available; valid: {', '.join(available)}")
     return name
+
+
+def load_kernels(kernels, device: str) -> None:
+    """Compile (or load from Warp's kernel cache) the modules of ``kernels`` on ``device``, each
+    once, up to four at once: each step kernel is a module of its own, and a cold cache compiles
+    them all before a run's first step. The compilers run outside Python's lock, Warp's code
+    generation before them inside it: on a CPU, whose compiler is quick, that leaves little to
+    gain."""
+    modules = list(dict.fromkeys(kernel.module for kernel in kernels))
+    wp.force_load(device=device, modules=modules, max_workers=min(4, os.cpu_count() or 1))

@@ -33,6 +33,7 @@ from collections.abc import Callable, Mapping
 import numpy as np
 import warp as wp
 
+from .device import load_kernels
 from .errors import CortexwarpError, NumericalError
 from .kernels import adjoint as A
 from .kernels import terms as T
@@ -287,8 +288,7 @@ class RunGradient:
         kernels = [A.predict_kernel, self._forces, A.newmark_kernel, self._finish, A.accumulate, A.copy_state, A.copy_motion,
                    A.shift_positions,
                    A.initial_rest_lengths, A.initial_rest_areas, *(self._skull_kernels or ())]
-        for kernel in kernels:  # before any graph capture
-            wp.load_module(kernel.module, device=d)
+        load_kernels(kernels, d)  # before any graph capture
         self._tapes: dict[int, wp.Tape] = {}
         self._graphs: dict[tuple[str, int], object] = {}
         pool = self._pool

@@ -12,7 +12,7 @@ import warp as wp
 from . import stability
 from .checkpoint import SimulationState, restart_of
 from .constraints import build_constraints
-from .device import resolve_device
+from .device import load_kernels, resolve_device
 from .errors import CortexwarpError, NumericalError
 from .kernels.energy import KERNELS as ENERGY_KERNELS
 from .kernels.measures import vertex_curvature
@@ -206,11 +206,10 @@ class Simulation(FrameStepper):
         """(step count after a checked call, sub-step size it used) for every ``step(check=True)``."""
         compile_started = time.perf_counter()
         monitor_kernels = (flag_non_finite, vertex_curvature, *ENERGY_KERNELS.values())
-        for kernel in self.solver.kernels + monitor_kernels:
-            wp.load_module(kernel.module, device=self.device)
+        load_kernels(self.solver.kernels + monitor_kernels, self.device)
         self.compile_time = time.perf_counter() - compile_started
         """Seconds spent compiling or loading kernels and capturing graphs so far."""
-        self._energy = stability.energy(self.model, initial)["kinetic"]
+        self._energy = stability.energy(self.model, initial, only="kinetic")["kinetic"]
         self._checked_energy = self._energy
         self.stable_dt = stability.estimate_stable_dt(self.model, initial, gamma=self.solver.gamma)
         """Estimated stability limit of the explicit integrator at the initial state [time]."""
@@ -272,7 +271,7 @@ class Simulation(FrameStepper):
             return "displacement", f"more than {limit:.3g} mm, solver.max_step_displacement of the shortest edge"
         if not energy:
             return None
-        kinetic = stability.energy(self.model, s)["kinetic"]
+        kinetic = stability.energy(self.model, s, only="kinetic")["kinetic"]
         bound = self.max_energy_growth * max(self._energy, stability.energy_floor(self.model, s))
         if not kinetic <= bound:
             return "energy", (

@@ -52,9 +52,10 @@ _CHECK_WHAT = {
 }
 
 
-def energy(model: Model, state: State) -> dict:
+def energy(model: Model, state: State, *, only: str | None = None) -> dict:
     """The energies of ``state``, one per term module with an energy, in step order, and their
-    sum ``"total"`` [force * mm].
+    sum ``"total"`` [force * mm]; with ``only`` (an energy's name), that energy alone (the
+    monitor's ``"kinetic"``: the others' kernels are not launched).
 
     ``"kinetic"`` (sum of 1/2 m_i |v_i|^2, m_i = density * A_i from the rest areas),
     ``"elastic"`` (sum over edges of K_c (l - L - L ln(l / L))), ``"bending"`` (the same law
@@ -68,6 +69,8 @@ def energy(model: Model, state: State) -> dict:
     out = {}
     with np.errstate(invalid="ignore", over="ignore"):
         for term, kernel in ENERGY_KERNELS.items():
+            if only is not None and term.ENERGY != only:
+                continue
             if not terms.runs(term):
                 out[term.ENERGY] = 0.0
                 continue
@@ -81,7 +84,8 @@ def energy(model: Model, state: State) -> dict:
                 device=d,
             )
             out[term.ENERGY] = float(np.sum(values.numpy()))
-        out["total"] = sum(out.values())
+        if only is None:
+            out["total"] = sum(out.values())
     return out
 
 
