@@ -37,6 +37,7 @@ from .device import load_kernels
 from .errors import CortexwarpError, NumericalError
 from .kernels import adjoint as A
 from .kernels import terms as T
+from .kernels.worlds import ModelArrays
 from .model import State
 
 __all__ = ["Gradient", "RunGradient", "SurfaceDistance", "VertexDistance", "WRT", "grad", "gradient_memory"]
@@ -242,7 +243,6 @@ class RunGradient:
         self.model = m = self.sim.model
         self.device = d = m.device
         self.dt = self.sim.dt
-        self.gamma = self.sim.solver.gamma
         self.steps = int(steps)
         if self.steps < 0:
             raise CortexwarpError("grad: the run must have at least 0 steps")
@@ -259,8 +259,8 @@ class RunGradient:
         self._forces = A.force_kernel(terms)
         self._finish = A.finish_kernel(terms, newmark=c is None)
         self._skull_kernels = A.skull_kernels(self.skull.skull_rule) if self.skull is not None else None
-        self._elastic_decay = self.sim.solver._decay(self.dt, m.elastic_relaxation_time)
-        self._bending_decay = self.sim.solver._decay(self.dt, m.bending_relaxation_time)
+        self._params = self.sim.solver.params(self.dt)
+        """The step's :class:`~cortexwarp.kernels.worlds.WorldParams`, as the production step's."""
         K = self.checkpoint_every
         self._pool = _state(m, rows=K + 2, requires_grad=True)
         """The recorded segment's K + 1 states, with their adjoints, and one more: without constraints
@@ -280,6 +280,8 @@ class RunGradient:
         """(segments, n) blocks: the state at the start of each segment."""
         self.growth_rate = wp.zeros(m.num_triangles, dtype=wp.float32, device=d, requires_grad=True)
         self.carrying_capacity = wp.zeros(m.num_triangles, dtype=wp.float32, device=d, requires_grad=True)
+        self._arrays = _with_parameters(m.arrays, self.growth_rate, self.carrying_capacity)
+        """The model's arrays with the differentiated growth rate and carrying capacity."""
         self._carry = _state(m)
         self._x_world = wp.zeros(V, dtype=wp.vec3, device=d, requires_grad=True)
         self._x0 = wp.zeros(V, dtype=wp.vec3, device=d, requires_grad=True)
@@ -319,17 +321,13 @@ class RunGradient:
             self._launch(tape, A.predict_kernel, V, [dt, src.x, src.v, src.a], [x_pred])
         force, area = self._force[j], self._area[j]
         self._launch(
-            tape, self._forces, V,
-            [m.edges, m.flaps, m.vertex_edge_start, m.vertex_edges, m.vertex_flap_start, m.vertex_flaps,
-             m.vertex_triangle_start, m.vertex_triangles, m.elastic_stiffness, m.bending_stiffness,
-             src.rest_length, src.bending_rest_length, src.rest_area, x_pred],
+            tape, self._forces, V, [self._arrays, self._params, src.rest_length, src.bending_rest_length, src.rest_area, x_pred],
             [force, area],
         )
         v_in, a_in, v_out, a_out = src.v, src.a, dst.v, dst.a
         if constrained:
             v_pred = self._v_pred[j]
-            self._launch(tape, A.newmark_kernel, V, [m.density, m.damping, dt, self.gamma, src.v, src.a, force, area],
-                         [v_pred, dst.a])
+            self._launch(tape, A.newmark_kernel, V, [self._params, src.v, src.a, force, area], [v_pred, dst.a])
             if self.skull is not None:
                 forward, adjoint = self._skull_kernels
                 q = self.skull.query
@@ -350,8 +348,7 @@ class RunGradient:
             v_in, a_in, v_out, a_out = dst.v, dst.a, self._unused, self._unused
         self._launch(
             tape, self._finish, max(V, m.num_edges),
-            [V, m.num_edges, m.edges, m.flaps, m.edge_triangles, m.edge_owns, self.growth_rate, self.carrying_capacity,
-             self._elastic_decay, self._bending_decay, m.density, m.damping, dt, self.gamma, dst.x, v_in, a_in, force,
+            [V, m.num_edges, self._arrays, self._params, dst.x, v_in, a_in, force,
              area, src.rest_length, src.bending_rest_length, src.rest_area],
             [v_out, a_out, dst.rest_length, dst.bending_rest_length, dst.rest_area, self._pred(j + 1)],
         )
@@ -575,6 +572,20 @@ class RunGradient:
         out = wp.clone(self._x0.grad, requires_grad=False)
         _add(carry.x, out)
         return out
+
+
+def _with_parameters(arrays, growth_rate: wp.array, carrying_capacity: wp.array):
+    """A copy of a :class:`~cortexwarp.kernels.worlds.ModelArrays` with other per-triangle
+    parameters, and an empty array for each field a scene alone leaves unset (a tape's backward
+    pass reads every array field of a struct)."""
+    out = ModelArrays()
+    for name, var in ModelArrays.vars.items():
+        value = getattr(arrays, name)
+        if value is None:
+            value = wp.empty(0, dtype=var.type.dtype, device=growth_rate.device)
+        setattr(out, name, value)
+    out.growth_rate, out.carrying_capacity = growth_rate, carrying_capacity
+    return out
 
 
 def _add(src: wp.array, dst: wp.array) -> None:

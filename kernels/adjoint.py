@@ -31,7 +31,7 @@ from .damping import damped_acceleration
 from .newmark import corrected_velocity, predict_position, predict_velocity
 from .rest_state import update_func
 from .springs import gather_pair_forces
-from .worlds import WorldParams
+from .worlds import ModelArrays, WorldParams
 
 
 @wp.kernel
@@ -64,16 +64,8 @@ def force_kernel(terms) -> wp.Kernel:
     @wp.kernel(module="unique")
     def grad_forces(
         # Model:
-        edges: wp.array(dtype=wp.vec2i),
-        flaps: wp.array(dtype=wp.vec2i),
-        vertex_edge_start: wp.array(dtype=wp.int32),
-        vertex_edges: wp.array(dtype=wp.int32),
-        vertex_flap_start: wp.array(dtype=wp.int32),
-        vertex_flaps: wp.array(dtype=wp.int32),
-        vertex_triangle_start: wp.array(dtype=wp.int32),
-        vertex_triangles: wp.array(dtype=wp.int32),
-        elastic_stiffness: float,
-        bending_stiffness: float,
+        model: ModelArrays,
+        params: WorldParams,
         # State in:
         rest_length: wp.array(dtype=wp.float32),
         bending_rest_length: wp.array(dtype=wp.float32),
@@ -86,34 +78,35 @@ def force_kernel(terms) -> wp.Kernel:
         i = wp.tid()
         force = wp.vec3(0.0)
         if wp.static(ELASTIC):
-            force += gather_pair_forces(vertex_edge_start, vertex_edges, edges, rest_length, elastic_stiffness, x_pred, i)
+            force += gather_pair_forces(
+                model.vertex_edge_start, model.vertex_edges, model.edges, rest_length, params.elastic_stiffness, x_pred, i
+            )
         if wp.static(BENDING):
-            force += gather_pair_forces(vertex_flap_start, vertex_flaps, flaps, bending_rest_length, bending_stiffness, x_pred, i)
+            force += gather_pair_forces(
+                model.vertex_flap_start, model.vertex_flaps, model.flaps, bending_rest_length, params.bending_stiffness, x_pred, i
+            )
         force_out[i] = force
-        area_out[i] = masses.vertex_area(vertex_triangle_start, vertex_triangles, rest_area, i)
+        area_out[i] = masses.vertex_area(model.vertex_triangle_start, model.vertex_triangles, rest_area, i)
 
     return grad_forces
 
 
 @wp.func
-def newmark_update(v: wp.vec3, a: wp.vec3, force: wp.vec3, area: float, density: float, damping: float, dt: float, gamma: float):
+def newmark_update(v: wp.vec3, a: wp.vec3, force: wp.vec3, area: float, p: WorldParams):
     """(v_{n+1}, a_{n+1}) of a vertex from its force at x~ and its rest area; the mass is rho A_i / 3.
 
     With damping 0 the damped formula (F / m - 0 v~) / 1 is F / m bit for bit, the undamped step's value.
     """
-    mass = masses.mass(density, area)
-    v_pred = predict_velocity(v, a, dt, gamma)
-    a_new = damped_acceleration(force, mass, v_pred, damping, dt, gamma)
-    return corrected_velocity(v_pred, a_new, dt, gamma), a_new
+    mass = masses.mass(p.density, area)
+    v_pred = predict_velocity(v, a, p.dt, p.gamma)
+    a_new = damped_acceleration(force, mass, v_pred, p.damping, p.dt, p.gamma)
+    return corrected_velocity(v_pred, a_new, p.dt, p.gamma), a_new
 
 
 @wp.kernel
 def newmark_kernel(
     # Model:
-    density: float,
-    damping: float,
-    dt: float,
-    gamma: float,
+    params: WorldParams,
     # State in:
     v: wp.array(dtype=wp.vec3),
     a: wp.array(dtype=wp.vec3),
@@ -126,7 +119,7 @@ def newmark_kernel(
     """The Newmark update of v and a from the forces and areas of :func:`force_kernel`, one thread
     per vertex (a step with constraints, which then act on x~ and v_{n+1})."""
     i = wp.tid()
-    v_new, a_new = newmark_update(v[i], a[i], force[i], area[i], density, damping, dt, gamma)
+    v_new, a_new = newmark_update(v[i], a[i], force[i], area[i], params)
     v_out[i] = v_new
     a_out[i] = a_new
 
@@ -149,21 +142,11 @@ def finish_kernel(terms, *, newmark: bool) -> wp.Kernel:
 
     @wp.kernel(module="unique")
     def grad_finish(
-        # Model:
+        # Model (``model.growth_rate`` and ``model.carrying_capacity`` the differentiated ones):
         num_vertices: int,
         num_edges: int,
-        edges: wp.array(dtype=wp.vec2i),
-        flaps: wp.array(dtype=wp.vec2i),
-        edge_triangles: wp.array(dtype=wp.vec2i),
-        edge_owns: wp.array(dtype=wp.int32),
-        growth_rate: wp.array(dtype=wp.float32),
-        carrying_capacity: wp.array(dtype=wp.float32),
-        elastic_decay: float,
-        bending_decay: float,
-        density: float,
-        damping: float,
-        dt: float,
-        gamma: float,
+        model: ModelArrays,
+        params: WorldParams,
         # State in (v_in, a_in, force and area read with ``newmark``, else v and a of the state out):
         x: wp.array(dtype=wp.vec3),
         v_in: wp.array(dtype=wp.vec3),
@@ -186,18 +169,14 @@ def finish_kernel(terms, *, newmark: bool) -> wp.Kernel:
             vi = v_in[t]
             ai = a_in[t]
             if wp.static(NEWMARK):
-                vi, ai = newmark_update(vi, ai, force[t], area[t], density, damping, dt, gamma)
+                vi, ai = newmark_update(vi, ai, force[t], area[t], params)
                 v_out[t] = vi
                 a_out[t] = ai
-            x_pred_next[t] = predict_position(x[t], vi, ai, dt, 0.0)
+            x_pred_next[t] = predict_position(x[t], vi, ai, params.dt, 0.0)
         if t < num_edges:
             e = t
-            p = WorldParams()
-            p.dt = dt
-            p.elastic_decay = elastic_decay
-            p.bending_decay = bending_decay
-            ij = edges[e]
-            pq = flaps[e]
+            ij = model.edges[e]
+            pq = model.flaps[e]
             length = float(0.0)
             bending_length = float(0.0)
             if wp.static(EL_PLASTIC):
@@ -206,7 +185,7 @@ def finish_kernel(terms, *, newmark: bool) -> wp.Kernel:
                 if pq[0] >= 0:
                     bending_length = wp.length(x[pq[0]] - x[pq[1]])
             wp.static(update)(
-                e, edge_triangles, edge_owns, growth_rate, carrying_capacity, p,
+                e, model.edge_triangles, model.edge_owns, model.growth_rate, model.carrying_capacity, params,
                 True, length, rest_length[e], pq[0] >= 0, bending_length, bending_rest_length[e],
                 rest_area, rest_length_out, bending_rest_length_out, rest_area_out,
             )
