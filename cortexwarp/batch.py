@@ -25,7 +25,7 @@ from .constraints import Constraints, WorldSelfIntersections, WorldSkulls, build
 from .errors import CortexwarpError, NumericalError, SceneError
 from .kernels.energy import KERNELS as ENERGY_KERNELS
 from .kernels.measures import vertex_curvature
-from .kernels.monitor import flag_non_finite_worlds
+from .kernels.monitor import flag_non_finite_worlds, monitor_partials, monitor_totals
 from .measure import MeasureEvaluator
 from .model import Model, State
 from .simulation import MAX_SUBSTEP_LEVEL, FrameStepper, surface_measures
@@ -170,11 +170,14 @@ class Batch(FrameStepper):
         self._status = [RUNNING] * self.num_worlds
         self._errors: list[NumericalError | None] = [None] * self.num_worlds
         compile_started = time.perf_counter()
-        monitor_kernels = (flag_non_finite_worlds, vertex_curvature, *ENERGY_KERNELS.values())
+        monitor_kernels = (flag_non_finite_worlds, vertex_curvature, monitor_partials, monitor_totals, *ENERGY_KERNELS.values())
         load_kernels(self.solver.kernels + monitor_kernels, self.device)
         self.compile_time = time.perf_counter() - compile_started
         """Seconds spent compiling or loading kernels and capturing graphs so far."""
-        self._energy = [stability.energy(m, self._view(w), only="kinetic")["kinetic"] for w, m in enumerate(worlds)]
+        self._sums = stability.MonitorSums(
+            self.model.arrays, self.model.worlds.vertex_start, self.model.worlds.edge_start, worlds, self.device
+        )
+        self._energy = [float(k) for k in self._sums(initial)[0]]
         self._checked_energy = list(self._energy)
         self.stable_dt = [
             stability.estimate_stable_dt(m, self._view(w), gamma=s.solver.gamma)
@@ -248,11 +251,10 @@ class Batch(FrameStepper):
                 found[w] = ("displacement", f"more than {limit:.3g} mm, solver.max_step_displacement of the shortest edge")
         return found
 
-    def _energy_problem(self, w: int) -> tuple[str, str] | None:
-        """The energy check of world w, as :class:`~cortexwarp.Simulation` runs it."""
-        m, s = self._world_model(w), self._view(w)
-        kinetic = stability.energy(m, s, only="kinetic")["kinetic"]
-        bound = float(self.scenes[w].solver.max_energy_growth) * max(self._energy[w], stability.energy_floor(m, s))
+    def _energy_problem(self, w: int, kinetic: float, floor: float) -> tuple[str, str] | None:
+        """The energy check of world w (its kinetic energy and energy floor now), as
+        :class:`~cortexwarp.Simulation` runs it."""
+        bound = float(self.scenes[w].solver.max_energy_growth) * max(self._energy[w], floor)
         if not kinetic <= bound:
             return "energy", (
                 f"kinetic energy {kinetic:.4g} against a bound of {bound:.4g}: solver.max_energy_growth times "
@@ -292,9 +294,10 @@ class Batch(FrameStepper):
             self.solver.moved_too_far.zero_()
             self._advance(n, self._levels({w: levels[w] for w in todo}))
             problems = self._motion_problems(todo)
+            kinetic, floors = self._sums(self._states[self._current])
             for w in todo:
                 if w not in problems:
-                    problem = self._energy_problem(w)
+                    problem = self._energy_problem(w, float(kinetic[w]), float(floors[w]))
                     if problem is not None:
                         problems[w] = problem
             stats = self.solver.world_stats()

@@ -16,7 +16,7 @@ from .device import load_kernels, resolve_device
 from .errors import CortexwarpError, NumericalError
 from .kernels.energy import KERNELS as ENERGY_KERNELS
 from .kernels.measures import vertex_curvature
-from .kernels.monitor import flag_non_finite
+from .kernels.monitor import flag_non_finite, monitor_partials, monitor_totals
 from .measure import MeasureEvaluator
 from .model import Model, State
 from .solver import make_solver
@@ -205,11 +205,12 @@ class Simulation(FrameStepper):
         self.dt_history: list[tuple[int, float]] = []
         """(step count after a checked call, sub-step size it used) for every ``step(check=True)``."""
         compile_started = time.perf_counter()
-        monitor_kernels = (flag_non_finite, vertex_curvature, *ENERGY_KERNELS.values())
+        monitor_kernels = (flag_non_finite, vertex_curvature, monitor_partials, monitor_totals, *ENERGY_KERNELS.values())
         load_kernels(self.solver.kernels + monitor_kernels, self.device)
         self.compile_time = time.perf_counter() - compile_started
         """Seconds spent compiling or loading kernels and capturing graphs so far."""
-        self._energy = stability.energy(self.model, initial, only="kinetic")["kinetic"]
+        self._sums = stability.MonitorSums.alone(self.model)
+        self._energy = float(self._sums(initial)[0][0])
         self._checked_energy = self._energy
         self.stable_dt = stability.estimate_stable_dt(self.model, initial, gamma=self.solver.gamma)
         """Estimated stability limit of the explicit integrator at the initial state [time]."""
@@ -271,8 +272,9 @@ class Simulation(FrameStepper):
             return "displacement", f"more than {limit:.3g} mm, solver.max_step_displacement of the shortest edge"
         if not energy:
             return None
-        kinetic = stability.energy(self.model, s, only="kinetic")["kinetic"]
-        bound = self.max_energy_growth * max(self._energy, stability.energy_floor(self.model, s))
+        kinetics, floors = self._sums(s)
+        kinetic = float(kinetics[0])
+        bound = self.max_energy_growth * max(self._energy, float(floors[0]))
         if not kinetic <= bound:
             return "energy", (
                 f"kinetic energy {kinetic:.4g} against a bound of {bound:.4g}: solver.max_energy_growth times "

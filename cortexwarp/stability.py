@@ -26,10 +26,12 @@ from .kernels.energy import state_arrays
 from .kernels.terms import ALL as TERMS
 from .kernels.terms import StepTerms
 from .kernels.masses import host_masses
+from .kernels.monitor import PARTIALS, SUMS, monitor_partials, monitor_totals
 from .model import Model, State
 
 __all__ = [
     "CHECKS",
+    "MonitorSums",
     "energy",
     "energy_floor",
     "estimate_stable_dt",
@@ -111,6 +113,49 @@ def energy_floor(model: Model, state: State) -> float:
     interior = t.flaps[:, 0] >= 0
     springs = model.elastic_stiffness * float(np.sum(rest)) + model.bending_stiffness * float(np.sum(bend[interior]))
     return _FLOOR_FRACTION * springs
+
+
+class MonitorSums:
+    """What the stability monitor sums over each world of a state, in two launches and one
+    download, whatever the number of worlds: each world's kinetic energy and its
+    :func:`energy_floor`. The additions run in an order fixed by the world's own vertices and
+    edges, so a world gives the same bits alone and in a batch.
+
+    Args:
+        arrays: the model's :class:`~cortexwarp.kernels.worlds.ModelArrays` (a batch's: global indices).
+        vertex_start, edge_start: (B + 1,) prefix sums of the worlds' vertex and edge counts.
+        models: the B worlds' :class:`~cortexwarp.model.Model` (their density and stiffnesses).
+        device: the Warp device.
+    """
+
+    def __init__(self, arrays, vertex_start, edge_start, models, device):
+        B = len(models)
+        self._arrays = arrays
+        self._vertex_start = wp.array(np.asarray(vertex_start, dtype=np.int32), dtype=wp.int32, device=device)
+        self._edge_start = wp.array(np.asarray(edge_start, dtype=np.int32), dtype=wp.int32, device=device)
+        self._density = wp.array([float(m.density) for m in models], dtype=wp.float64, device=device)
+        self._stiffness = [(float(m.elastic_stiffness), float(m.bending_stiffness)) for m in models]
+        self._partial = wp.zeros((B * int(PARTIALS), SUMS), dtype=wp.float64, device=device)
+        self._total = wp.zeros((B, SUMS), dtype=wp.float64, device=device)
+        self._device = device
+
+    @classmethod
+    def alone(cls, model: Model) -> "MonitorSums":
+        """The sums of one scene's model."""
+        return cls(model.arrays, [0, model.num_vertices], [0, model.num_edges], [model], model.device)
+
+    def __call__(self, state: State) -> tuple[np.ndarray, np.ndarray]:
+        """((B,) kinetic energies, (B,) energy floors) of ``state`` [force * mm] (a host synchronisation)."""
+        B = len(self._stiffness)
+        wp.launch(
+            monitor_partials, dim=B * int(PARTIALS),
+            inputs=[self._arrays, self._vertex_start, self._edge_start, self._density, state_arrays(state)],
+            outputs=[self._partial], device=self._device,
+        )
+        wp.launch(monitor_totals, dim=B, inputs=[self._partial], outputs=[self._total], device=self._device)
+        total = self._total.numpy()
+        floors = np.array([_FLOOR_FRACTION * (kc * total[w, 1] + kb * total[w, 2]) for w, (kc, kb) in enumerate(self._stiffness)])
+        return total[:, 0].copy(), floors
 
 
 def estimate_stable_dt(model: Model, state: State, *, gamma: float = 0.5) -> float:

@@ -1,4 +1,6 @@
-"""Per-element energies of a state, for the stability monitor: one kernel per term with an energy.
+"""Per-element energies of a state (``cortexwarp.stability.energy``): one kernel per term with an
+energy. The stability monitor sums only the kinetic one, per world on the device
+(``kernels/monitor.py``).
 
 A term module with an energy declares its name (``ENERGY``), the elements it is summed over
 (``ENERGY_OVER``: ``"vertices"``, ``"edges"`` or ``"triangles"``), its float64 constant

@@ -10,6 +10,7 @@ import warp as wp
 
 import cortexwarp as cw
 import reference as ref
+from cortexwarp import stability
 from cortexwarp.model import Model
 from cortexwarp.stability import (
     CHECKS,
@@ -383,3 +384,27 @@ def test_stable_dt_warning():
     assert stable_dt_warning(0.05, 0.0123, "newmark-implicit") is None
     assert stable_dt_warning(0.05, math.inf, "newmark-explicit") is None
     assert stable_dt_warning(0.05, math.nan, "newmark-explicit") is None
+
+
+def test_the_monitor_s_sums_are_the_energy_and_floor_and_a_world_s_own_in_a_batch(device):
+    # The monitor sums every world in two launches: each world's kinetic energy and energy floor
+    # agree with energy() and energy_floor() (float64 sums in another order), and a world's bits
+    # are the same alone and in a batch, so its checks decide alike.
+    scenes = [
+        cw.Scene(mesh={"phantom": {"subdivisions": sub, "seed": seed}}, model=model, solver={"dt": 0.05})
+        for sub, seed, model in ((2, 1, {}), (1, 2, {"density": 3.0, "bending_stiffness": 0.0}), (2, 3, {"elastic_stiffness": 2.0}))
+    ]
+    batch = cw.Batch(scenes, device=device)
+    rng = np.random.default_rng(5)
+    for w in range(len(scenes)):
+        view = batch._view(w)
+        _assign(view.v, rng.normal(size=(view.v.shape[0], 3)).astype(np.float32))
+    kinetic, floors = batch._sums(batch._states[batch._current])
+    for w, scene in enumerate(scenes):
+        sim = cw.Simulation(scene, device=device)
+        sim.set_state(velocities=batch._view(w).v.numpy())
+        alone = stability.MonitorSums.alone(sim.model)(sim.device_state)
+        assert alone[0][0] == kinetic[w] and alone[1][0] == floors[w]
+        assert kinetic[w] == pytest.approx(energy(sim.model, sim.device_state)["kinetic"], rel=1e-12) and kinetic[w] > 0
+        assert floors[w] == pytest.approx(stability.energy_floor(sim.model, sim.device_state), rel=1e-12) and floors[w] > 0
+
