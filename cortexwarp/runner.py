@@ -232,7 +232,7 @@ def run(
 
     frame = 0
     warned = set()
-    stepping = 0.0  # wall seconds inside sim.step, compiling left out
+    stepping = 0.0  # wall seconds in sim.begin_step and sim.end_step, compiling left out
     framing = 0.0  # wall seconds of whole frames (step, measures, write), compiling left out
     depth = hull_threads()
 
