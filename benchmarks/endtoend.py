@@ -11,7 +11,7 @@ device, as every one here does, waits for the steps before it):
 
 - ``step_s``: :meth:`Simulation.begin_step` and :meth:`Simulation.end_step`, launching
   each frame's steps and waiting for them and their stability check (graph captures
-  left out: they count as compile time). The run writes the frames before between the
+  left out: they count as compile time). The run writes earlier frames between the
   two, so on a GPU ``write_s`` overlaps the steps and ``step_s`` is only the wait left;
 - ``surface_measures_s``: area, mean |K| and mean |H| (the curvature kernel and
   the host sums) and the start of the gyrification index;

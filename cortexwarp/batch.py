@@ -23,7 +23,6 @@ from . import stability
 from .device import load_kernels, resolve_device
 from .constraints import Constraints, WorldSelfIntersections, WorldSkulls, build_constraints
 from .errors import CortexwarpError, NumericalError, SceneError
-from .kernels.energy import KERNELS as ENERGY_KERNELS
 from .kernels.measures import vertex_curvature
 from .kernels.monitor import flag_non_finite_worlds, monitor_partials, monitor_totals
 from .measure import MeasureEvaluator
@@ -170,7 +169,7 @@ class Batch(FrameStepper):
         self._status = [RUNNING] * self.num_worlds
         self._errors: list[NumericalError | None] = [None] * self.num_worlds
         compile_started = time.perf_counter()
-        monitor_kernels = (flag_non_finite_worlds, vertex_curvature, monitor_partials, monitor_totals, *ENERGY_KERNELS.values())
+        monitor_kernels = (flag_non_finite_worlds, vertex_curvature, monitor_partials, monitor_totals)
         load_kernels(self.solver.kernels + monitor_kernels, self.device)
         self.compile_time = time.perf_counter() - compile_started
         """Seconds spent compiling or loading kernels and capturing graphs so far."""

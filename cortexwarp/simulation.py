@@ -14,7 +14,6 @@ from .checkpoint import SimulationState, restart_of
 from .constraints import build_constraints
 from .device import load_kernels, resolve_device
 from .errors import CortexwarpError, NumericalError
-from .kernels.energy import KERNELS as ENERGY_KERNELS
 from .kernels.measures import vertex_curvature
 from .kernels.monitor import flag_non_finite, monitor_partials, monitor_totals
 from .measure import MeasureEvaluator
@@ -205,7 +204,7 @@ class Simulation(FrameStepper):
         self.dt_history: list[tuple[int, float]] = []
         """(step count after a checked call, sub-step size it used) for every ``step(check=True)``."""
         compile_started = time.perf_counter()
-        monitor_kernels = (flag_non_finite, vertex_curvature, monitor_partials, monitor_totals, *ENERGY_KERNELS.values())
+        monitor_kernels = (flag_non_finite, vertex_curvature, monitor_partials, monitor_totals)
         load_kernels(self.solver.kernels + monitor_kernels, self.device)
         self.compile_time = time.perf_counter() - compile_started
         """Seconds spent compiling or loading kernels and capturing graphs so far."""

@@ -54,10 +54,9 @@ _CHECK_WHAT = {
 }
 
 
-def energy(model: Model, state: State, *, only: str | None = None) -> dict:
+def energy(model: Model, state: State) -> dict:
     """The energies of ``state``, one per term module with an energy, in step order, and their
-    sum ``"total"`` [force * mm]; with ``only`` (an energy's name), that energy alone (the
-    monitor's ``"kinetic"``: the others' kernels are not launched).
+    sum ``"total"`` [force * mm].
 
     ``"kinetic"`` (sum of 1/2 m_i |v_i|^2, m_i = density * A_i from the rest areas),
     ``"elastic"`` (sum over edges of K_c (l - L - L ln(l / L))), ``"bending"`` (the same law
@@ -71,8 +70,6 @@ def energy(model: Model, state: State, *, only: str | None = None) -> dict:
     out = {}
     with np.errstate(invalid="ignore", over="ignore"):
         for term, kernel in ENERGY_KERNELS.items():
-            if only is not None and term.ENERGY != only:
-                continue
             if not terms.runs(term):
                 out[term.ENERGY] = 0.0
                 continue
@@ -86,8 +83,7 @@ def energy(model: Model, state: State, *, only: str | None = None) -> dict:
                 device=d,
             )
             out[term.ENERGY] = float(np.sum(values.numpy()))
-        if only is None:
-            out["total"] = sum(out.values())
+        out["total"] = sum(out.values())
     return out
 
 
@@ -111,8 +107,12 @@ def energy_floor(model: Model, state: State) -> float:
     rest = state.rest_length.numpy().astype(np.float64)
     bend = state.bending_rest_length.numpy().astype(np.float64)
     interior = t.flaps[:, 0] >= 0
-    springs = model.elastic_stiffness * float(np.sum(rest)) + model.bending_stiffness * float(np.sum(bend[interior]))
-    return _FLOOR_FRACTION * springs
+    return _floor(model.elastic_stiffness, model.bending_stiffness, float(np.sum(rest)), float(np.sum(bend[interior])))
+
+
+def _floor(elastic_stiffness: float, bending_stiffness: float, rest_sum: float, bending_rest_sum: float) -> float:
+    """:func:`energy_floor` from the sums of the rest lengths and of the interior bending rest lengths."""
+    return _FLOOR_FRACTION * (elastic_stiffness * rest_sum + bending_stiffness * bending_rest_sum)
 
 
 class MonitorSums:
@@ -154,7 +154,7 @@ class MonitorSums:
         )
         wp.launch(monitor_totals, dim=B, inputs=[self._partial], outputs=[self._total], device=self._device)
         total = self._total.numpy()
-        floors = np.array([_FLOOR_FRACTION * (kc * total[w, 1] + kb * total[w, 2]) for w, (kc, kb) in enumerate(self._stiffness)])
+        floors = np.array([_floor(kc, kb, total[w, 1], total[w, 2]) for w, (kc, kb) in enumerate(self._stiffness)])
         return total[:, 0].copy(), floors
 
 

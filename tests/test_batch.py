@@ -365,12 +365,11 @@ def test_batch_command_writes_each_scene_s_run_folder(tmp_path, device):
 def test_run_batch_with_hulls_on_many_threads_writes_what_it_writes_with_one(tmp_path, device, monkeypatch):
     """Slow hulls on three threads (the many worlds of a GPU batch): the same files as with one
     thread, and, as cw.run, data only (no measures.png: the command draws it)."""
-    import time
-
     import h5py
 
-    from cortexwarp import measure, runner
+    from cortexwarp import runner
     from cortexwarp.batch_command import run_batch
+    from test_run_folder import _slow_hulls
 
     scenes = [
         cw.Scene(mesh={"phantom": {"subdivisions": 1, "seed": seed}}, solver={"frames": 4, "steps_per_frame": STEPS},
@@ -379,14 +378,7 @@ def test_run_batch_with_hulls_on_many_threads_writes_what_it_writes_with_one(tmp
     ]
     monkeypatch.setattr(runner, "hull_threads", lambda: 1)
     run_batch(scenes, folders=[tmp_path / "one" / str(k) for k in range(3)], device=device)
-    hull = measure._gyrification_index
-
-    def slow(area, positions):
-        time.sleep(0.03)
-        return hull(area, positions)
-
-    monkeypatch.setattr(measure, "_gyrification_index", slow)
-    monkeypatch.setattr(runner, "hull_threads", lambda: 3)
+    _slow_hulls(monkeypatch, threads=3, seconds=0.03)
     assert run_batch(scenes, folders=[tmp_path / "three" / str(k) for k in range(3)], device=device) == ["completed"] * 3
     for k in range(3):
         one, three = tmp_path / "one" / str(k), tmp_path / "three" / str(k)

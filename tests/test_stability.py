@@ -163,7 +163,6 @@ def test_kinetic_energy_of_known_velocity_fields(device):
     expected = 0.5 * 2.5 * float(np.sum(vertex_area * np.sum(v.astype(np.float64) ** 2, axis=1)))
     assert e["kinetic"] == pytest.approx(expected, rel=1e-12)
     assert e["total"] == pytest.approx(e["kinetic"] + e["elastic"] + e["bending"], rel=1e-15)
-    assert energy(sim.model, sim.device_state, only="kinetic") == {"kinetic": e["kinetic"]}  # the monitor's: the same bits
 
 
 def test_energy_against_float64_reference_on_jittered_sphere(device):
